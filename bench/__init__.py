@@ -1,0 +1,1 @@
+"""The harness: detection, metrics, experiments, reports and the command line."""

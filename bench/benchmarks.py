@@ -1,0 +1,128 @@
+"""``uwbench bench render``: seconds per image and corner error of three ways to render a view.
+
+All three render the same sun2024 views (1920x1080, its distortion set to zero because Mitsuba's
+perspective sensor has no lens distortion) in one process:
+- ``default``: the refract tracer with adaptive edge supersampling (what ``uwbench render`` uses);
+- ``uniform``: the same tracer, brute-force jittered-stratified ``--spp`` samples in every pixel;
+- ``mitsuba-path``: Mitsuba's own path integrator and perspective sensor, ``--spp`` samples.
+Corner error = mean / max Euclidean distance (px) between detected corners (bench.detect) and the
+exact projections (scenes.optics), over all corners of the views. Times are the median over views
+after a warm-up render (JIT compilation excluded); ratios are against ``default``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import time
+
+import numpy as np
+
+
+def _perspective_scene(cam, board, render_spec, set_name):
+    """The renderer's scene plus Mitsuba's perspective sensor for ``cam`` (no distortion, fx = fy)."""
+    import mitsuba as mi
+
+    from scenes.render import build_scene
+
+    w, h = cam.image_size
+    if abs(cam.fx - cam.fy) > 1e-9 or any(cam.dist):
+        raise ValueError("Mitsuba's perspective sensor needs fx == fy and no distortion")
+    sc = build_scene(cam, set_name, board, render_spec)
+    sensor = mi.load_dict(
+        {
+            "type": "perspective",
+            "fov_axis": "x",
+            "fov": math.degrees(2 * math.atan((w / 2) / cam.fx)),
+            "principal_point_offset_x": (cam.cx - (w - 1) / 2) / w,
+            "principal_point_offset_y": (cam.cy - (h - 1) / 2) / h,
+            "to_world": mi.ScalarTransform4f().look_at(origin=[0, 0, 0], target=[0, 0, 1], up=[0, -1, 0]),
+            "film": {"type": "hdrfilm", "width": w, "height": h, "rfilter": {"type": "box"}, "pixel_format": "rgb"},
+            "sampler": {"type": "independent"},
+        }
+    )
+    integrator = mi.load_dict({"type": "path", "max_depth": render_spec.max_depth})
+    return sc, sensor, integrator
+
+
+def bench_render(spp: int = 64, n_views: int = 3, scale: float = 1.0) -> list[dict]:
+    import mitsuba as mi
+
+    from scenes.poses import camera_from_board, sample_poses, true_corners
+    from scenes.render import Renderer, select_variant, set_board_pose
+    from scenes.spec import load_spec, scaled
+
+    from .detect import detect_corners
+
+    select_variant()
+    spec = scaled(load_spec("sun2024"), scale)
+    cam = dataclasses.replace(spec.cameras[0], dist=(0.0,) * 5)
+    spec = dataclasses.replace(spec, cameras=(cam,))
+    poses = sample_poses(spec, "water", spec.views.water)[:n_views]
+    renderer = Renderer(cam, "water", spec.board, spec.render)
+    sc, sensor, integrator = _perspective_scene(cam, spec.board, spec.render, "water")
+    gain = spec.render.white_level / renderer.white
+
+    def mitsuba_path(R, t, seed):
+        set_board_pose(sc, R, t, spec.board)
+        img = mi.render(sc.scene, sensor=sensor, integrator=integrator, spp=spp, seed=seed)
+        return np.asarray(img)[..., 0] * gain
+
+    methods = {
+        "default": lambda R, t, seed: renderer.render(R, t, seed=seed),
+        f"uniform-{spp}spp": lambda R, t, seed: renderer.render_uniform(R, t, spp, seed=seed),
+        f"mitsuba-path-{spp}spp": mitsuba_path,
+    }
+    rows = []
+    for name, fn in methods.items():
+        R0, t0 = camera_from_board(spec, 0, poses[0])
+        fn(R0, t0, 99)  # warm-up: kernels compile here, not in the timings
+        times, errors, failed = [], [], 0
+        for k, p in enumerate(poses):
+            R, t = camera_from_board(spec, 0, p)
+            start = time.perf_counter()
+            img = fn(R, t, k)
+            times.append(time.perf_counter() - start)
+            det = detect_corners(np.asarray(img, dtype=np.float32), spec.board.cols, spec.board.rows)
+            if det.corners is None:
+                failed += 1
+                continue
+            errors.append(np.linalg.norm(det.corners - true_corners(spec, 0, "water", R, t), axis=1))
+        e = np.concatenate(errors) if errors else np.array([np.nan])
+        rows.append(
+            {
+                "renderer": name,
+                "s_per_image": float(np.median(times)),
+                "mean_px": float(e.mean()),
+                "max_px": float(e.max()),
+                "failed_views": failed,
+            }
+        )
+    base = rows[0]["s_per_image"]
+    for r in rows:
+        r["time_ratio"] = r["s_per_image"] / base
+    return rows
+
+
+def run(what: str, args) -> int:
+    if what != "render":
+        raise ValueError(f"unknown benchmark {what!r}")
+    from scenes.render import mitsuba_versions
+
+    rows = bench_render(spp=args.spp, n_views=args.views, scale=args.scale)
+    v = mitsuba_versions()
+    w, h = round(1920 * args.scale), round(1080 * args.scale)
+    print(f"uwbench bench render: sun2024 water views, {w}x{h}, {args.views} views, {v['variant']}")
+    print("corner error = |detected - true projection| (px), mean / max over all corners; time = median s/image")
+    print(f"{'renderer':24s} {'s/image':>9s} {'x default':>10s} {'mean px':>9s} {'max px':>8s} {'failed':>7s}")
+    for r in rows:
+        print(
+            f"{r['renderer']:24s} {r['s_per_image']:9.3f} {r['time_ratio']:10.2f} {r['mean_px']:9.4f} "
+            f"{r['max_px']:8.4f} {r['failed_views']:7d}"
+        )
+    if args.json:
+        from scenes.io import atomic_write_json
+
+        atomic_write_json(args.json, {"benchmark": "render", "versions": v, "rows": rows})
+    return 0

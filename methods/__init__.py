@@ -1,0 +1,1 @@
+"""Calibrators: one module per method, plus the shared interface (base.py)."""

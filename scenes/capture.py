@@ -1,0 +1,214 @@
+"""Captures: ``uwbench render SPEC_OR_PRESET --out DIR`` -> DIR/{truth.json, capture.json, images}.
+
+- truth.json (``uwbench.truth/1``, DESIGN.md): the resolved spec, the true cameras and ports, every
+  view's camera_from_board and the exact projections of its corners (scenes.optics, not detections).
+- capture.json (``uwbench.capture/1``): what a user of a real rig would know — board geometry,
+  camera names and sizes, priors, image paths. Detection reads this, never truth.json.
+- .uwbench-cache.json: the cache key (content hash of the resolved spec + renderer revision +
+  Mitsuba version and variant) and the SHA-256 of every file above. A repeat with the same key and
+  intact files is a cache hit; any mismatch (a truncated image, an edited truth.json) rebuilds.
+
+Every file is written atomically. Images are rendered one by one and recorded in the manifest as
+they land, so an interrupted render resumes with the images already verified.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import platform
+import time
+from pathlib import Path
+
+import numpy as np
+
+from . import io, optics
+from .poses import camera_from_board, sample_poses, true_corners
+from .spec import SceneSpec
+
+log = logging.getLogger("uwbench.capture")
+
+# Bump when a change to the renderer or the capture layout changes the pixels or files.
+RENDERER_REVISION = 1
+SETS = ("water", "air")
+CACHE_FILE = ".uwbench-cache.json"
+
+
+def _versions() -> dict:
+    import cv2
+    import scipy
+
+    from .render import mitsuba_versions
+
+    v = {"uwbench_renderer": RENDERER_REVISION, "numpy": np.__version__, "scipy": scipy.__version__}
+    v["opencv"] = cv2.__version__
+    v["python"] = platform.python_version()
+    v.update(mitsuba_versions())
+    return v
+
+
+def cache_key(spec: SceneSpec) -> str:
+    from .render import mitsuba_versions
+
+    m = mitsuba_versions()
+    blob = json.dumps(
+        {"spec": spec.to_dict(), "renderer": RENDERER_REVISION, "mitsuba": m["mitsuba"], "variant": m["variant"]},
+        sort_keys=True,
+    )
+    return io.sha256_bytes(blob.encode())
+
+
+def _camera_truth(cam) -> dict:
+    R, t = cam.rig_from_camera
+    return {
+        "name": cam.name,
+        "image_size": list(cam.image_size),
+        "K": cam.K.tolist(),
+        "dist": list(cam.dist),
+        "port": None if cam.port is None else cam.port.to_dict(),
+        "tilt_deg": cam.tilt_deg,
+        "tilt_azimuth_deg": cam.tilt_azimuth_deg,
+        "rig_from_camera": {"R": R.tolist(), "t": t.tolist()},
+    }
+
+
+def _encode_png(img01: np.ndarray, bit_depth: int) -> bytes:
+    import cv2
+
+    dtype, full = (np.uint8, 255) if bit_depth <= 8 else (np.uint16, 65535)
+    ok, buf = cv2.imencode(".png", np.round(img01 * full).astype(dtype))
+    if not ok:
+        raise RuntimeError("PNG encoding failed")
+    return buf.tobytes()
+
+
+def _verify(out: Path, key: str) -> tuple[bool, str]:
+    """(is the capture in ``out`` complete and intact for ``key``, why not)."""
+    manifest_path = out / CACHE_FILE
+    if not manifest_path.is_file():
+        return False, "no cache manifest"
+    try:
+        manifest = json.loads(manifest_path.read_text())
+    except json.JSONDecodeError:
+        return False, "cache manifest unreadable"
+    if manifest.get("key") != key:
+        return False, "spec or renderer changed"
+    if not manifest.get("complete"):
+        return False, "previous render did not finish"
+    for rel, digest in manifest.get("files", {}).items():
+        p = out / rel
+        if not p.is_file() or io.sha256_file(p) != digest:
+            return False, f"{rel} is missing or altered"
+    return True, ""
+
+
+def render_capture(spec: SceneSpec, out: str | Path, *, force: bool = False, progress: bool = True) -> dict:
+    """Render ``spec`` into ``out`` unless an intact capture with the same key is there.
+
+    Returns a summary: {"cached": bool, "reason": str, "images": n, "wall_s": s, "variant": ...}.
+    """
+    from tqdm import tqdm
+
+    from .render import Renderer, apply_sensor, select_variant
+
+    out = Path(out)
+    t_start = time.perf_counter()
+    variant = select_variant()
+    key = cache_key(spec)
+    ok, reason = _verify(out, key)
+    if ok and not force:
+        return {"cached": True, "reason": "cache hit", "images": None, "wall_s": time.perf_counter() - t_start, "variant": variant}
+    reason = "forced" if force else reason
+
+    # Images that an interrupted render of the same key left behind, verified, are kept.
+    old = {}
+    manifest_path = out / CACHE_FILE
+    if manifest_path.is_file() and not force:
+        try:
+            m = json.loads(manifest_path.read_text())
+            if m.get("key") == key:
+                old = m.get("files", {})
+        except json.JSONDecodeError:
+            pass
+    manifest = {"schema": "uwbench.cache/1", "key": key, "complete": False, "files": {}}
+
+    poses = {s: sample_poses(spec, s, n) for s, n in (("water", spec.views.water), ("air", spec.views.air)) if n > 0}
+    jobs = [(s, k, ci) for s in poses for ci in range(len(spec.cameras)) for k in range(len(poses[s]))]
+    truth_sets: dict[str, list] = {s: [dict(camera_from_board={}, images={}, corners={}) for _ in poses[s]] for s in poses}
+    renderer, renderer_key = None, None
+    bar = tqdm(jobs, desc=f"render {spec.name}", unit="img", disable=not progress, leave=False)
+    rendered = 0
+    for set_name, k, ci in bar:
+        cam = spec.cameras[ci]
+        R, t = camera_from_board(spec, ci, poses[set_name][k])
+        view = truth_sets[set_name][k]
+        rel = f"{set_name}/{cam.name}_{k:03d}.png"
+        view["camera_from_board"][cam.name] = {"R": R.tolist(), "t": t.tolist()}
+        view["images"][cam.name] = rel
+        view["corners"][cam.name] = true_corners(spec, ci, set_name, R, t).tolist()
+        p = out / rel
+        if rel in old and p.is_file() and io.sha256_file(p) == old[rel]:
+            manifest["files"][rel] = old[rel]
+            continue
+        if renderer_key != (set_name, ci):  # jobs are grouped by (set, camera): one scene at a time
+            renderer, renderer_key = Renderer(cam, set_name, spec.board, spec.render), (set_name, ci)
+        seed = [spec.seed, SETS.index(set_name), k, ci]
+        img = renderer.render(R, t, seed=int(np.random.SeedSequence(seed).generate_state(1)[0]))
+        img = apply_sensor(img, spec.render, np.random.default_rng(seed))
+        data = _encode_png(img, spec.render.bit_depth)
+        io.atomic_write_bytes(p, data)
+        manifest["files"][rel] = io.sha256_bytes(data)
+        io.atomic_write_json(manifest_path, manifest)
+        rendered += 1
+
+    cameras = [_camera_truth(c) for c in spec.cameras]
+    board = {"cols": spec.board.cols, "rows": spec.board.rows, "square_mm": spec.board.square_mm}
+    truth = {
+        "schema": "uwbench.truth/1",
+        "scene": spec.name,
+        "spec": spec.to_dict(),
+        "versions": _versions(),
+        "conventions": {
+            "units": "mm, radians; pixel (0,0) centre at 0.0; OpenCV camera frame and dist order",
+            "camera_from_board": "X_cam = R X_board + t",
+            "air_set": "through the same housing with air outside: outside index = port.n_air",
+        },
+        "board": board,
+        "cameras": cameras,
+        "sets": truth_sets,
+    }
+    capture = {
+        "schema": "uwbench.capture/1",
+        "scene": spec.name,
+        "board": board,
+        "cameras": [{"name": c.name, "image_size": list(c.image_size)} for c in spec.cameras],
+        "priors": spec.priors.to_dict(),
+        "sets": {s: [{"images": dict(v["images"])} for v in views] for s, views in truth_sets.items()},
+    }
+    for name, obj in (("truth.json", truth), ("capture.json", capture)):
+        data = (json.dumps(obj, indent=1) + "\n").encode()
+        io.atomic_write_bytes(out / name, data)
+        manifest["files"][name] = io.sha256_bytes(data)
+    manifest["complete"] = True
+    io.atomic_write_json(manifest_path, manifest)
+    return {
+        "cached": False,
+        "reason": reason,
+        "images": rendered,
+        "wall_s": time.perf_counter() - t_start,
+        "variant": variant,
+    }
+
+
+def load_truth(capture_dir: str | Path) -> dict:
+    p = Path(capture_dir) / "truth.json"
+    if not p.is_file():
+        raise FileNotFoundError(f"{capture_dir}: no truth.json (render the capture with `uwbench render`)")
+    truth = json.loads(p.read_text())
+    if truth.get("schema") != "uwbench.truth/1":
+        raise ValueError(f"{p}: schema {truth.get('schema')!r}, expected 'uwbench.truth/1'")
+    return truth
+
+
+def truth_port(camera: dict) -> optics.FlatPort | None:
+    return None if camera.get("port") is None else optics.FlatPort.from_dict(camera["port"])

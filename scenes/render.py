@@ -1,0 +1,440 @@
+"""Mitsuba 3 renders of a checkerboard seen through a flat port.
+
+The scene is in millimetres, in the camera's frame (OpenCV axes). It holds the port's two faces as
+Mitsuba ``dielectric`` rectangles (their normals point back at the camera, so the camera side is
+each face's exterior) and the board as a rectangle ``area`` emitter whose radiance is a ``bitmap``
+texture with one texel per square and nearest filtering: the pattern's edges are exact.
+
+Primary rays are our own, not a Mitsuba sensor's: pixel sample positions go through the exact
+K (fx != fy allowed) and the inverse of OpenCV's distortion, with pixel (0, 0)'s centre at 0.0,
+so the images obey the same camera model as the truth.
+
+Two modes:
+- ``refract`` (default): deterministic. Each ray follows the transmitted lobe of each dielectric
+  (Mitsuba's own BSDF sample, transmission only, Fresnel-weighted) to the board. Pixels are box-
+  filtered: one sample at every pixel centre, then adaptive supersampling of the pixels whose 3x3
+  neighbourhood is not flat (the square edges), with a low-discrepancy pattern per pixel.
+- ``path``: Mitsuba's own path integrator fed with our rays: reflections, ghosts, noise.
+
+Continuation rays start a small step along their own direction, not along the surface normal as
+``spawn_ray`` does: a step along the ray keeps it on the same line, so it cannot bias the corners.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from dataclasses import dataclass
+
+import numpy as np
+
+from . import optics
+from .spec import BoardSpec, CameraSpec, RenderSpec
+
+_CONTINUE_MM = 1e-3  # step along the ray past an interface (scene in mm; faces >= 1e-3 mm apart)
+_MAX_RAYS = 1 << 23  # rays per wavefront: bounds memory (each ray holds ~200 bytes of state)
+_EDGE_THRESHOLD = 0.01  # a pixel is an edge pixel if its 3x3 neighbourhood spans > 1 % of white
+_EDGE_PROBE_SPP = 16  # first-level samples in edge pixels; only mixed pixels get the rest
+
+_VARIANT: str | None = None
+
+
+class RenderError(RuntimeError):
+    pass
+
+
+def _gpu_present() -> bool:
+    if os.environ.get("CUDA_VISIBLE_DEVICES", None) == "":
+        return False
+    return any(os.path.exists(p) for p in ("/dev/nvidia0", "/dev/nvidiactl"))
+
+
+def select_variant() -> str:
+    """Choose and set the Mitsuba variant once: UWBENCH_VARIANT, else cuda (GPU), else llvm."""
+    global _VARIANT
+    import mitsuba as mi
+
+    if _VARIANT is not None:
+        return _VARIANT
+    wanted = os.environ.get("UWBENCH_VARIANT")
+    candidates = [wanted] if wanted else (["cuda_ad_rgb"] if _gpu_present() else []) + ["llvm_ad_rgb"]
+    errors = []
+    for variant in candidates:
+        if variant not in mi.variants():
+            errors.append(f"{variant}: not in this Mitsuba build")
+            continue
+        try:
+            mi.set_variant(variant)
+            import drjit as dr
+
+            dr.eval(mi.Float(1.0) + 1.0)  # the first kernel is where a missing libLLVM/CUDA fails
+            _VARIANT = variant
+            return variant
+        except Exception as exc:  # noqa: BLE001 - report every backend that failed
+            errors.append(f"{variant}: {exc}")
+    raise RenderError(
+        "no vectorised Mitsuba variant works here ("
+        + "; ".join(errors)
+        + "). llvm_ad_rgb needs libLLVM >= 17: on Debian/Ubuntu `apt-get install libllvm19` "
+        "(or point DRJIT_LIBLLVM_PATH at libLLVM.so)."
+    )
+
+
+def mitsuba_versions() -> dict:
+    import drjit as dr
+    import mitsuba as mi
+
+    return {"mitsuba": mi.__version__, "drjit": dr.__version__, "variant": select_variant()}
+
+
+# --------------------------------------------------------------------------- scene building
+
+
+def board_texture(board: BoardSpec, black_level: float) -> np.ndarray:
+    """One texel per square, margin included; square (a, b) covering x in [(a-1)s, a s] is black iff a+b even.
+
+    Rows run along board y. Square (0, 0), diagonally outside corner 0, is black; with cols + rows
+    odd the 180-degree rotation swaps the colours, which is what orders the corners.
+    """
+    m = board.margin_squares
+    H, W = board.rows + 1 + 2 * m, board.cols + 1 + 2 * m
+    tex = np.ones((H, W), dtype=np.float32)
+    b, a = np.mgrid[0 : board.rows + 1, 0 : board.cols + 1]
+    tex[m : m + board.rows + 1, m : m + board.cols + 1] = np.where((a + b) % 2 == 0, black_level, 1.0)
+    return tex
+
+
+def _board_local_to_board(board: BoardSpec) -> np.ndarray:
+    """4x4: Mitsuba rectangle local ([-1,1]^2, normal +z) -> board frame, emitting towards -z_board.
+
+    A 180-degree turn about x (x, y, z) -> (x, -y, -z) keeps det = +1; texture row r then maps to
+    board y decreasing, which board_texture's rows are flipped for.
+    """
+    x0, x1, y0, y1 = board.extent_mm
+    hx, hy = (x1 - x0) / 2, (y1 - y0) / 2
+    return np.array(
+        [[hx, 0, 0, (x0 + x1) / 2], [0, -hy, 0, (y0 + y1) / 2], [0, 0, -1.0, 0], [0, 0, 0, 1.0]], dtype=float
+    )
+
+
+def _port_face_transform(normal: np.ndarray, offset_mm: float, half_size_mm: float) -> np.ndarray:
+    """4x4 for a square face n.X = offset whose Mitsuba normal (+z local) points back at the camera."""
+    z = -normal
+    helper = np.array([1.0, 0.0, 0.0]) if abs(z[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    x = np.cross(helper, z)
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    M = np.eye(4)
+    M[:3, 0], M[:3, 1], M[:3, 2] = x * half_size_mm, y * half_size_mm, z
+    M[:3, 3] = normal * offset_mm
+    return M
+
+
+def _max_field_tan(cam: CameraSpec) -> float:
+    w, h = cam.image_size
+    border = np.array([[0, 0], [w - 1, 0], [0, h - 1], [w - 1, h - 1], [w / 2, 0], [0, h / 2]], dtype=float)
+    xy = optics.undistort(optics.pixels_to_normalized(border, cam.K), cam.dist)
+    return float(np.max(np.linalg.norm(xy, axis=1)))
+
+
+@dataclass
+class _Scene:
+    scene: object
+    params: object
+    board_key: str
+    n_interfaces: int
+
+
+def build_scene(cam: CameraSpec, set_name: str, board: BoardSpec, render: RenderSpec) -> _Scene:
+    """The Mitsuba scene for one camera and one set (the board pose is set per view)."""
+    import mitsuba as mi
+
+    select_variant()
+    port = optics.port_for_set(cam.port, set_name)
+    tex = board_texture(board, render.black_level)[::-1].copy()  # see _board_local_to_board
+    shapes = {
+        "type": "scene",
+        "board": {
+            "type": "rectangle",
+            "to_world": mi.ScalarTransform4f(_board_local_to_board(board)),
+            "bsdf": {"type": "diffuse", "reflectance": {"type": "rgb", "value": 0.0}},
+            "emitter": {
+                "type": "area",
+                "radiance": {
+                    "type": "bitmap",
+                    "bitmap": mi.Bitmap(tex[:, :, None]),
+                    "filter_type": "nearest",
+                    "wrap_mode": "clamp",
+                    "raw": True,
+                },
+            },
+        },
+    }
+    n_interfaces = 0
+    if port is not None:
+        n = port.normal_array
+        # Faces just big enough for the field of view, so a stereo partner's rays never meet them.
+        half = 1.5 * (port.d0_mm + port.t_mm) * (_max_field_tan(cam) + 0.2) / max(n[2], 0.5) + 5.0
+        shapes["port_inner"] = {
+            "type": "rectangle",
+            "to_world": mi.ScalarTransform4f(_port_face_transform(n, port.d0_mm, half)),
+            "bsdf": {"type": "dielectric", "int_ior": port.n_glass, "ext_ior": port.n_air},
+        }
+        n_interfaces = 1
+        if port.t_mm > 0:
+            shapes["port_outer"] = {
+                "type": "rectangle",
+                "to_world": mi.ScalarTransform4f(_port_face_transform(n, port.d0_mm + port.t_mm, half)),
+                "bsdf": {"type": "dielectric", "int_ior": port.n_water, "ext_ior": port.n_glass},
+            }
+            n_interfaces = 2
+        else:
+            # No glass: the single interface is air -> outside medium.
+            shapes["port_inner"]["bsdf"] = {"type": "dielectric", "int_ior": port.n_water, "ext_ior": port.n_air}
+    scene = mi.load_dict(shapes)
+    params = mi.traverse(scene)
+    key = next(k for k in params.keys() if k.endswith("to_world") and "board" in k)
+    return _Scene(scene, params, key, n_interfaces)
+
+
+def set_board_pose(sc: _Scene, R: np.ndarray, t: np.ndarray, board: BoardSpec):
+    import mitsuba as mi
+
+    M = np.eye(4)
+    M[:3, :3], M[:3, 3] = R, t
+    sc.params[sc.board_key] = mi.Transform4f(M @ _board_local_to_board(board))
+    sc.params.update()
+
+
+# --------------------------------------------------------------------------- rays
+
+
+def pixel_directions(cam: CameraSpec, u: np.ndarray, v: np.ndarray):
+    """Unit air directions (drjit Vector3f) of pixel positions (u, v), exact K and distortion.
+
+    Undistortion runs in float64 inside drjit (Newton, analytic Jacobian); float32 rays follow.
+    """
+    import drjit as dr
+    import mitsuba as mi
+
+    F64 = dr.float64_array_t(mi.Float)
+    fx, fy, cx, cy = cam.fx, cam.fy, cam.cx, cam.cy
+    xd = (F64(u) - cx) / fx
+    yd = (F64(v) - cy) / fy
+    k1, k2, p1, p2, k3 = cam.dist
+    x, y = F64(xd), F64(yd)
+    if any(cam.dist):
+        for _ in range(8):  # quadratic convergence from the distorted point: 8 is ample
+            r2 = x * x + y * y
+            radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
+            dr_dr2 = k1 + r2 * (2 * k2 + 3 * k3 * r2)
+            fxv = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x) - xd
+            fyv = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y - yd
+            a = radial + 2 * x * x * dr_dr2 + 2 * p1 * y + 6 * p2 * x
+            b = 2 * x * y * dr_dr2 + 2 * p1 * x + 2 * p2 * y
+            e = radial + 2 * y * y * dr_dr2 + 6 * p1 * y + 2 * p2 * x
+            det = a * e - b * b
+            x = x - (e * fxv - b * fyv) / det
+            y = y - (-b * fxv + a * fyv) / det
+    inv = dr.rsqrt(x * x + y * y + 1)
+    return mi.Vector3f(mi.Float(x * inv), mi.Float(y * inv), mi.Float(inv))
+
+
+def _trace_refract(sc: _Scene, d):
+    """Radiance along camera rays with direction ``d``: transmitted lobes only, Fresnel-weighted."""
+    import drjit as dr
+    import mitsuba as mi
+
+    ctx = mi.BSDFContext(mi.TransportMode.Radiance, mi.BSDFFlags.DeltaTransmission)
+    ray = mi.Ray3f(mi.Point3f(0.0), d)
+    weight = mi.Float(1.0)
+    L = mi.Float(0.0)
+    active = mi.Bool(True)
+    for _ in range(sc.n_interfaces + 1):
+        si = sc.scene.ray_intersect(ray, active)
+        active &= si.is_valid()
+        emitter = si.emitter(sc.scene, active)
+        hit_board = active & (emitter != None)  # noqa: E711 - drjit pointer comparison
+        L += dr.select(hit_board, weight * emitter.eval(si, hit_board)[0], 0.0)
+        active &= ~hit_board
+        bsdf = si.bsdf(ray)
+        bs, w = bsdf.sample(ctx, si, 1.0, mi.Point2f(0.5, 0.5), active)
+        active &= bs.pdf > 0
+        weight *= w[0]
+        d_out = si.to_world(bs.wo)
+        ray = mi.Ray3f(si.p + d_out * _CONTINUE_MM, d_out)
+    return L
+
+
+def _trace_path(sc: _Scene, d, integrator, sampler):
+    import mitsuba as mi
+
+    ray = mi.Ray3f(mi.Point3f(0.0), d)
+    spec, _, _ = integrator.sample(sc.scene, sampler, ray, None, True)
+    return spec[0]
+
+
+class Renderer:
+    """Renders one camera of one capture set; reuse it across the views of that set."""
+
+    def __init__(self, cam: CameraSpec, set_name: str, board: BoardSpec, render: RenderSpec):
+        self.cam, self.set_name, self.board, self.render_spec = cam, set_name, board, render
+        self.sc = build_scene(cam, set_name, board, render)
+        w, h = cam.image_size
+        v, u = np.mgrid[0:h, 0:w]
+        self._centre_dirs = pixel_directions(cam, u.ravel().astype(np.float64), v.ravel().astype(np.float64))
+        port = optics.port_for_set(cam.port, set_name)
+        self.white = self._white_radiance(port)
+        self._path = None
+
+    def _white_radiance(self, port) -> float:
+        """Radiance of a white square seen head-on: the image is scaled so this is render.white_level."""
+        if port is None:
+            return 1.0
+        # Transmitted radiance: (1 - F) and Mitsuba's (n_i / n_t)^2 radiance scaling per interface.
+        idx = [port.n_air, port.n_glass, port.n_water] if port.t_mm > 0 else [port.n_air, port.n_water]
+        value = 1.0
+        for n1, n2 in zip(idx[:-1], idx[1:]):
+            f0 = ((n1 - n2) / (n1 + n2)) ** 2
+            value *= (1 - f0) * (n1 / n2) ** 2
+        return value
+
+    def _trace(self, d):
+        import drjit as dr
+
+        if self.render_spec.mode == "refract":
+            L = _trace_refract(self.sc, d)
+        else:
+            L = _trace_path(self.sc, d, *self._path)
+        return np.asarray(dr.detach(L)).astype(np.float64)
+
+    def render(self, R: np.ndarray, t: np.ndarray, seed: int = 0) -> np.ndarray:
+        """Linear image (h, w) float32, white squares at render.white_level, for camera_from_board (R, t)."""
+        set_board_pose(self.sc, R, t, self.board)
+        w, h = self.cam.image_size
+        if self.render_spec.mode == "refract":
+            img = self._render_adaptive(seed)
+        else:
+            img = self._render_path(seed)
+        return (img * (self.render_spec.white_level / self.white)).reshape(h, w).astype(np.float32)
+
+    def render_uniform(self, R, t, spp: int, seed: int = 0) -> np.ndarray:
+        """Brute force: ``spp`` jittered-stratified samples in every pixel (the benchmark's reference)."""
+        set_board_pose(self.sc, R, t, self.board)
+        w, h = self.cam.image_size
+        side = int(round(math.sqrt(spp)))
+        if side * side != spp:
+            raise ValueError("render_uniform needs a square spp (16, 64, 256, ...)")
+        rng = np.random.default_rng(seed)
+        v, u = np.mgrid[0:h, 0:w]
+        u, v = u.ravel().astype(np.float64), v.ravel().astype(np.float64)
+        acc = np.zeros(w * h)
+        for s in range(spp):
+            i, j = divmod(s, side)
+            ju = (i + rng.uniform(0, 1, u.size)) / side - 0.5
+            jv = (j + rng.uniform(0, 1, v.size)) / side - 0.5
+            acc += self._trace(pixel_directions(self.cam, u + ju, v + jv))
+        img = acc / spp
+        return (img * (self.render_spec.white_level / self.white)).reshape(h, w).astype(np.float32)
+
+    def _render_adaptive(self, seed: int) -> np.ndarray:
+        import cv2
+
+        w, h = self.cam.image_size
+        base = self._trace(self._centre_dirs)
+        img = base.reshape(h, w).astype(np.float32)
+        kernel = np.ones((3, 3), np.uint8)
+        # A straight edge crossing a pixel separates the 3x3 neighbourhood's centres (the pixel lies in
+        # their convex hull), so a flat neighbourhood means a flat pixel.
+        spread = cv2.dilate(img, kernel) - cv2.erode(img, kernel)
+        edge = np.flatnonzero(spread.ravel() > _EDGE_THRESHOLD * self.white)
+        n = self.render_spec.edge_spp
+        if edge.size == 0 or n == 1:
+            return base
+        # A random shift per pixel (Cranley-Patterson) decorrelates the pattern's error between
+        # neighbouring pixels, so the detector's smoothing averages it away.
+        rng = np.random.default_rng([seed, 0x5EED])
+        shift = rng.uniform(0.0, 1.0, (edge.size, 2))
+        first = min(n, _EDGE_PROBE_SPP)
+        probe = self._edge_samples(edge, shift, 0, first)  # (first, E)
+        total = probe.sum(axis=0)
+        # Pixels whose probe samples all agree lie on one side of the edge: the probe mean is final.
+        mixed = np.flatnonzero(probe.max(axis=0) - probe.min(axis=0) > _EDGE_THRESHOLD * self.white)
+        if n > first and mixed.size:
+            total[mixed] += self._edge_samples(edge[mixed], shift[mixed], first, n).sum(axis=0)
+        counts = np.full(edge.size, float(first))
+        counts[mixed] = n
+        out = base.copy()
+        out[edge] = total / counts
+        return out
+
+    def _edge_samples(self, pixels: np.ndarray, shift: np.ndarray, s0: int, s1: int) -> np.ndarray:
+        """Radiance of R2 samples s0..s1-1 (shifted per pixel) inside ``pixels``: (s1 - s0, len(pixels))."""
+        import drjit as dr
+        import mitsuba as mi
+
+        F64 = dr.float64_array_t(mi.Float)
+        U32 = mi.UInt32
+        w = self.cam.image_size[0]
+        g = 1.32471795724474602596
+        a1, a2 = 1 / g, 1 / (g * g)
+        E = pixels.size
+        pu, pv = F64((pixels % w).astype(np.float64)), F64((pixels // w).astype(np.float64))
+        su, sv = F64(shift[:, 0]), F64(shift[:, 1])
+        per_batch = max(1, _MAX_RAYS // E)
+        out = np.empty((s1 - s0, E))
+        for b0 in range(s0, s1, per_batch):
+            k = min(per_batch, s1 - b0)
+            # Sizes and offsets as opaque values: as literals they would make a new kernel per view.
+            E_op, b0_op = dr.opaque(U32, E), dr.opaque(U32, b0)
+            idx = dr.arange(U32, k * E)
+            pix = idx % E_op
+            sample = F64(idx // E_op + b0_op)
+            xu = 0.5 + sample * a1 + dr.gather(F64, su, pix)
+            xv = 0.5 + sample * a2 + dr.gather(F64, sv, pix)
+            ou = xu - dr.floor(xu) - 0.5
+            ov = xv - dr.floor(xv) - 0.5
+            u = dr.gather(F64, pu, pix) + ou
+            v = dr.gather(F64, pv, pix) + ov
+            out[b0 - s0 : b0 - s0 + k] = self._trace(pixel_directions(self.cam, u, v)).reshape(k, E)
+        return out
+
+    def _render_path(self, seed: int) -> np.ndarray:
+        import mitsuba as mi
+
+        w, h = self.cam.image_size
+        spp = self.render_spec.spp
+        per_batch = max(1, _MAX_RAYS // (w * h))
+        integrator = mi.load_dict({"type": "path", "max_depth": self.render_spec.max_depth})
+        rng = np.random.default_rng([seed, 0xA7])
+        v, u = np.mgrid[0:h, 0:w]
+        u, v = u.ravel().astype(np.float64), v.ravel().astype(np.float64)
+        acc = np.zeros(w * h)
+        for s0 in range(0, spp, per_batch):
+            k = min(per_batch, spp - s0)
+            sampler = mi.load_dict({"type": "independent"})
+            sampler.seed(int(rng.integers(0, 2**31)), k * w * h)
+            self._path = (integrator, sampler)
+            jitter = rng.uniform(-0.5, 0.5, (2, k * w * h))
+            L = self._trace(pixel_directions(self.cam, np.tile(u, k) + jitter[0], np.tile(v, k) + jitter[1]))
+            acc += L.reshape(k, w * h).sum(axis=0)
+        return acc / spp
+
+
+# --------------------------------------------------------------------------- sensor effects
+
+
+def apply_sensor(img: np.ndarray, render: RenderSpec, rng: np.random.Generator) -> np.ndarray:
+    """PSF blur, shot + read noise and quantisation, in that order; returns values in [0, 1]."""
+    import cv2
+
+    out = img.astype(np.float64)
+    if render.psf_sigma_px > 0:
+        out = cv2.GaussianBlur(out, (0, 0), render.psf_sigma_px, borderType=cv2.BORDER_REPLICATE)
+    if render.noise:
+        electrons = rng.poisson(np.clip(out, 0, None) * render.full_well_e).astype(np.float64)
+        if render.read_noise_e > 0:
+            electrons += rng.normal(0.0, render.read_noise_e, out.shape)
+        out = electrons / render.full_well_e
+    levels = (1 << render.bit_depth) - 1
+    return np.round(np.clip(out, 0.0, 1.0) * levels) / levels

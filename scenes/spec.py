@@ -1,0 +1,550 @@
+"""Scene specs: TOML files (or presets) validated into frozen dataclasses.
+
+Every rejection names the offending field (``cameras[1].port.n_glass``) and what is allowed, so
+a user can fix the file without reading this module. Unknown keys are errors, not silence: a
+misspelt ``tilt_degs`` must not quietly render an untilted port.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import math
+import tomllib
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from . import optics
+
+PRESET_DIR = Path(str(resources.files("scenes") / "presets"))
+RENDER_MODES = ("refract", "path")
+
+
+class SpecError(ValueError):
+    """A scene spec that cannot be rendered; the message names the field and the fix."""
+
+
+# --------------------------------------------------------------------------- dataclasses
+
+
+@dataclass(frozen=True)
+class BoardSpec:
+    cols: int
+    rows: int
+    square_mm: float
+    margin_squares: int = 1  # white border around the outermost squares, in squares
+
+    @property
+    def corners_board(self) -> np.ndarray:
+        """Inner corners (cols*rows, 3) in board order k = j*cols + i -> (i*s, j*s, 0)."""
+        j, i = np.mgrid[0 : self.rows, 0 : self.cols]
+        pts = np.stack([i.ravel() * self.square_mm, j.ravel() * self.square_mm, np.zeros(i.size)], axis=1)
+        return pts.astype(float)
+
+    @property
+    def extent_mm(self) -> tuple[float, float, float, float]:
+        """(x_min, x_max, y_min, y_max) of the printed board, margin included."""
+        s, m = self.square_mm, self.margin_squares
+        return (-(1 + m) * s, (self.cols + m) * s, -(1 + m) * s, (self.rows + m) * s)
+
+
+@dataclass(frozen=True)
+class CameraSpec:
+    name: str
+    image_size: tuple[int, int]
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    dist: tuple[float, float, float, float, float]
+    rig_from_camera_R: tuple[tuple[float, ...], ...]
+    rig_from_camera_t: tuple[float, float, float]
+    port: optics.FlatPort | None
+    tilt_deg: float = 0.0
+    tilt_azimuth_deg: float = 0.0
+
+    @property
+    def K(self) -> np.ndarray:
+        return optics.camera_matrix(self.fx, self.fy, self.cx, self.cy)
+
+    @property
+    def rig_from_camera(self) -> tuple[np.ndarray, np.ndarray]:
+        return np.array(self.rig_from_camera_R, dtype=float), np.array(self.rig_from_camera_t, dtype=float)
+
+    @property
+    def camera_from_rig(self) -> tuple[np.ndarray, np.ndarray]:
+        R, t = self.rig_from_camera
+        return R.T, -R.T @ t
+
+
+@dataclass(frozen=True)
+class ViewsSpec:
+    water: int = 10
+    air: int = 10
+    distance_mm: tuple[float, float] = (300.0, 800.0)
+    max_board_tilt_deg: float = 45.0
+    margin_px: float = 20.0  # every inner corner at least this far inside the image
+    max_roll_deg: float = 180.0  # in-plane rotation of the board, uniform in [-max, max]
+    distance_levels_mm: tuple[float, ...] = ()  # if given, views are split evenly over these (+-3 %)
+
+
+@dataclass(frozen=True)
+class PriorsSpec:
+    n_air: float = 1.0
+    n_glass: float = 1.5
+    n_water: float = 1.333
+    t_mm: float | None = None
+    d0_mm: float | None = None
+
+    def to_dict(self) -> dict:
+        d = {"n_air": self.n_air, "n_glass": self.n_glass, "n_water": self.n_water}
+        if self.t_mm is not None:
+            d["t_mm"] = self.t_mm
+        if self.d0_mm is not None:
+            d["d0_mm"] = self.d0_mm
+        return d
+
+
+@dataclass(frozen=True)
+class RenderSpec:
+    mode: str = "refract"
+    edge_spp: int = 256  # refract mode: samples per pixel on square edges (adaptive supersampling)
+    spp: int = 64  # path mode: samples per pixel everywhere
+    max_depth: int = 8  # path mode: path length
+    psf_sigma_px: float = 0.0  # Gaussian optical blur, pixels (0: off)
+    noise: bool = False  # shot + read noise, seeded from the scene seed
+    full_well_e: float = 20000.0  # electrons at the white level (shot noise scale)
+    read_noise_e: float = 0.0  # read noise, electrons RMS
+    bit_depth: int = 16  # quantisation of the stored PNG (8..16)
+    white_level: float = 0.85  # stored value of the white squares, fraction of full scale
+    black_level: float = 0.05  # radiance of the black squares relative to the white ones
+
+
+@dataclass(frozen=True)
+class SceneSpec:
+    name: str
+    seed: int
+    board: BoardSpec
+    cameras: tuple[CameraSpec, ...]
+    views: ViewsSpec
+    priors: PriorsSpec
+    render: RenderSpec
+    description: str = ""
+
+    @property
+    def is_stereo(self) -> bool:
+        return len(self.cameras) > 1
+
+    def camera(self, name: str) -> CameraSpec:
+        for cam in self.cameras:
+            if cam.name == name:
+                return cam
+        raise KeyError(name)
+
+    def to_dict(self) -> dict:
+        """The resolved spec as plain JSON-able data (every default filled in)."""
+        return _to_jsonable(dataclasses.asdict(self))
+
+    def content_hash(self) -> str:
+        blob = json.dumps(self.to_dict(), sort_keys=True, separators=(",", ":"))
+        return hashlib.sha256(blob.encode()).hexdigest()
+
+
+def _to_jsonable(obj):
+    if isinstance(obj, dict):
+        return {k: _to_jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_to_jsonable(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, (np.floating, np.integer)):
+        return obj.item()
+    return obj
+
+
+# --------------------------------------------------------------------------- parsing helpers
+
+
+def _check_keys(table: dict, allowed: set[str], where: str):
+    unknown = sorted(set(table) - allowed)
+    if unknown:
+        raise SpecError(f"{where}: unknown key(s) {unknown}; allowed keys are {sorted(allowed)}")
+
+
+def _num(table: dict, key: str, where: str, default=None, *, lo=None, hi=None, lo_open=False, why=""):
+    if key not in table:
+        if default is None:
+            raise SpecError(f"{where}.{key}: required, missing")
+        return default
+    v = table[key]
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+        raise SpecError(f"{where}.{key}: must be a finite number (got {v!r})")
+    v = float(v)
+    if lo is not None and (v <= lo if lo_open else v < lo):
+        raise SpecError(f"{where}.{key}: must be {'>' if lo_open else '>='} {lo} (got {v}){why}")
+    if hi is not None and v > hi:
+        raise SpecError(f"{where}.{key}: must be <= {hi} (got {v}){why}")
+    return v
+
+
+def _int(table: dict, key: str, where: str, default=None, *, lo=None, hi=None):
+    if key not in table:
+        if default is None:
+            raise SpecError(f"{where}.{key}: required, missing")
+        return default
+    v = table[key]
+    if isinstance(v, bool) or not isinstance(v, int):
+        raise SpecError(f"{where}.{key}: must be an integer (got {v!r})")
+    if lo is not None and v < lo:
+        raise SpecError(f"{where}.{key}: must be >= {lo} (got {v})")
+    if hi is not None and v > hi:
+        raise SpecError(f"{where}.{key}: must be <= {hi} (got {v})")
+    return v
+
+
+def _vec(table: dict, key: str, where: str, n: int, default=None):
+    if key not in table:
+        if default is None:
+            raise SpecError(f"{where}.{key}: required, missing")
+        return tuple(default)
+    v = table[key]
+    if not isinstance(v, (list, tuple)) or len(v) != n or not all(
+        isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) for x in v
+    ):
+        raise SpecError(f"{where}.{key}: must be a list of {n} finite numbers (got {v!r})")
+    return tuple(float(x) for x in v)
+
+
+def _transform(table, where: str) -> tuple[np.ndarray, np.ndarray]:
+    if not isinstance(table, dict):
+        raise SpecError(f"{where}: must be a table {{R = [[...]] or rvec = [...], t = [...]}}")
+    _check_keys(table, {"R", "rvec", "t"}, where)
+    if ("R" in table) == ("rvec" in table):
+        raise SpecError(f"{where}: give exactly one of R (3x3 matrix) or rvec (rotation vector, radians)")
+    t = np.array(_vec(table, "t", where, 3, default=(0.0, 0.0, 0.0)))
+    if "rvec" in table:
+        R = Rotation.from_rotvec(_vec(table, "rvec", where, 3)).as_matrix()
+    else:
+        R = np.asarray(table["R"], dtype=float)
+        if R.shape != (3, 3) or not np.all(np.isfinite(R)):
+            raise SpecError(f"{where}.R: must be a 3x3 matrix of finite numbers")
+        if np.abs(R @ R.T - np.eye(3)).max() > 1e-6 or np.linalg.det(R) < 0:
+            raise SpecError(f"{where}.R: must be a rotation matrix (orthonormal, det = +1)")
+        # Re-orthonormalise so six printed decimals do not leak into the optics.
+        R = Rotation.from_matrix(R).as_matrix()
+    return R, t
+
+
+# --------------------------------------------------------------------------- sections
+
+
+def _parse_board(t: dict) -> BoardSpec:
+    w = "board"
+    if not isinstance(t, dict):
+        raise SpecError("board: required table [board] with cols, rows, square_mm")
+    _check_keys(t, {"cols", "rows", "square_mm", "margin_squares"}, w)
+    cols = _int(t, "cols", w, lo=2)
+    rows = _int(t, "rows", w, lo=2)
+    if (cols + rows) % 2 == 0:
+        raise SpecError(
+            f"board.cols/board.rows: cols + rows must be odd (got {cols} + {rows}) so the checker "
+            "colours break the board's 180-degree symmetry and corners can be ordered unambiguously"
+        )
+    square = _num(t, "square_mm", w, lo=0, lo_open=True)
+    margin = _int(t, "margin_squares", w, default=1, lo=1)
+    return BoardSpec(cols, rows, square, margin)
+
+
+def _parse_port(t: dict, w: str):
+    _check_keys(t, {"tilt_deg", "tilt_azimuth_deg", "normal", "d0_mm", "t_mm", "n_air", "n_glass", "n_water"}, w)
+    if "normal" in t and ("tilt_deg" in t or "tilt_azimuth_deg" in t):
+        raise SpecError(f"{w}: give either normal or tilt_deg/tilt_azimuth_deg, not both")
+    if "normal" in t:
+        n = np.array(_vec(t, "normal", w, 3))
+        norm = np.linalg.norm(n)
+        if norm == 0:
+            raise SpecError(f"{w}.normal: must not be the zero vector")
+        n = n / norm
+        if n[2] <= 0:
+            raise SpecError(
+                f"{w}.normal: must point from the camera into the water, n_z > 0 (got {t['normal']}); "
+                "flip its sign"
+            )
+        tilt = math.degrees(math.acos(min(1.0, n[2])))
+        az = math.degrees(math.atan2(n[1], n[0])) if tilt > 0 else 0.0
+    else:
+        tilt = _num(t, "tilt_deg", w, default=0.0, lo=0.0, hi=60.0)
+        az = _num(t, "tilt_azimuth_deg", w, default=0.0, lo=-360.0, hi=360.0)
+        tr, ar = math.radians(tilt), math.radians(az)
+        n = np.array([math.sin(tr) * math.cos(ar), math.sin(tr) * math.sin(ar), math.cos(tr)])
+    why_n = "; refractive indices below 1 are not physical"
+    port = optics.FlatPort(
+        normal=tuple(float(v) for v in n),
+        d0_mm=_num(t, "d0_mm", w, lo=0.0, lo_open=True, why="; the inner glass face must be in front of the optical centre"),
+        t_mm=_num(t, "t_mm", w, lo=0.0, why="; glass thickness cannot be negative (0 means no glass)"),
+        n_air=_num(t, "n_air", w, default=1.0, lo=1.0, hi=3.0, why=why_n),
+        n_glass=_num(t, "n_glass", w, default=1.52, lo=1.0, hi=3.0, why=why_n),
+        n_water=_num(t, "n_water", w, default=1.333, lo=1.0, hi=3.0, why=why_n),
+    )
+    return port, tilt, az
+
+
+def _parse_camera(t: dict, idx: int) -> CameraSpec:
+    w = f"cameras[{idx}]"
+    if not isinstance(t, dict):
+        raise SpecError(f"{w}: must be a table")
+    _check_keys(
+        t,
+        {"name", "image_size", "fx", "fy", "hfov_deg", "cx", "cy", "dist", "rig_from_camera", "camera_from_rig", "port"},
+        w,
+    )
+    name = t.get("name", f"cam{idx}")
+    if not isinstance(name, str) or not name or not name.replace("_", "").replace("-", "").isalnum():
+        raise SpecError(f"{w}.name: must be a non-empty name of letters, digits, '-' or '_' (got {name!r})")
+    size = t.get("image_size")
+    if (
+        not isinstance(size, (list, tuple))
+        or len(size) != 2
+        or not all(isinstance(v, int) and not isinstance(v, bool) and 16 <= v <= 20000 for v in size)
+    ):
+        raise SpecError(f"{w}.image_size: required, [width, height] in pixels, integers 16..20000 (got {size!r})")
+    width, height = size
+    if ("fx" in t) == ("hfov_deg" in t):
+        raise SpecError(f"{w}: give exactly one of fx (pixels) or hfov_deg (horizontal field of view)")
+    if "fx" in t:
+        fx = _num(t, "fx", w, lo=0.0, lo_open=True)
+    else:
+        hfov = _num(t, "hfov_deg", w, lo=1.0, hi=150.0)
+        fx = (width / 2.0) / math.tan(math.radians(hfov) / 2.0)
+    fy = _num(t, "fy", w, default=fx, lo=0.0, lo_open=True)
+    cx = _num(t, "cx", w, default=(width - 1) / 2.0)
+    cy = _num(t, "cy", w, default=(height - 1) / 2.0)
+    if not (0 <= cx <= width - 1 and 0 <= cy <= height - 1):
+        raise SpecError(f"{w}.cx/cy: the principal point must lie inside the image (got {cx}, {cy})")
+    dist = _vec(t, "dist", w, 5, default=(0.0,) * 5)
+    if "rig_from_camera" in t and "camera_from_rig" in t:
+        raise SpecError(f"{w}: give rig_from_camera or camera_from_rig, not both")
+    if "camera_from_rig" in t:
+        R_cr, t_cr = _transform(t["camera_from_rig"], f"{w}.camera_from_rig")
+        R, tr = R_cr.T, -R_cr.T @ t_cr
+    elif "rig_from_camera" in t:
+        R, tr = _transform(t["rig_from_camera"], f"{w}.rig_from_camera")
+    else:
+        R, tr = np.eye(3), np.zeros(3)
+    port, tilt, az = (None, 0.0, 0.0)
+    if "port" in t:
+        if not isinstance(t["port"], dict):
+            raise SpecError(f"{w}.port: must be a table")
+        port, tilt, az = _parse_port(t["port"], f"{w}.port")
+    cam = CameraSpec(
+        name=name,
+        image_size=(width, height),
+        fx=fx,
+        fy=fy,
+        cx=cx,
+        cy=cy,
+        dist=dist,
+        rig_from_camera_R=tuple(tuple(float(v) for v in row) for row in R),
+        rig_from_camera_t=tuple(float(v) for v in tr),
+        port=port,
+        tilt_deg=tilt,
+        tilt_azimuth_deg=az,
+    )
+    _check_lens_fold(cam, w)
+    return cam
+
+
+def _check_lens_fold(cam: CameraSpec, w: str):
+    """Reject a distortion that folds over inside the image (undistortion would be ambiguous)."""
+    width, height = cam.image_size
+    border = np.array(
+        [[u, v] for u in np.linspace(0, width - 1, 9) for v in np.linspace(0, height - 1, 7)], dtype=float
+    )
+    try:
+        optics.undistort(optics.pixels_to_normalized(border, cam.K), cam.dist)
+    except optics.OpticsError as exc:
+        raise SpecError(f"{w}.dist: {exc}; use smaller coefficients") from None
+
+
+def _parse_views(t: dict) -> ViewsSpec:
+    w = "views"
+    _check_keys(
+        t, {"water", "air", "distance_mm", "distance_levels_mm", "max_board_tilt_deg", "max_roll_deg", "margin_px"}, w
+    )
+    levels = ()
+    if "distance_levels_mm" in t:
+        raw = t["distance_levels_mm"]
+        if not isinstance(raw, list) or not raw or not all(isinstance(v, (int, float)) and v > 0 for v in raw):
+            raise SpecError(f"{w}.distance_levels_mm: must be a non-empty list of positive distances (got {raw!r})")
+        levels = tuple(float(v) for v in raw)
+    default_range = (min(levels) * 0.97, max(levels) * 1.03) if levels else (300.0, 800.0)
+    dist = _vec(t, "distance_mm", w, 2, default=default_range)
+    if not 0 < dist[0] <= dist[1]:
+        raise SpecError(f"{w}.distance_mm: must be [near, far] with 0 < near <= far (got {list(dist)})")
+    return ViewsSpec(
+        water=_int(t, "water", w, default=10, lo=0, hi=500),
+        air=_int(t, "air", w, default=10, lo=0, hi=500),
+        distance_mm=dist,
+        max_board_tilt_deg=_num(t, "max_board_tilt_deg", w, default=45.0, lo=0.0, hi=80.0),
+        margin_px=_num(t, "margin_px", w, default=20.0, lo=0.0),
+        max_roll_deg=_num(t, "max_roll_deg", w, default=180.0, lo=0.0, hi=180.0),
+        distance_levels_mm=levels,
+    )
+
+
+def _parse_priors(t: dict) -> PriorsSpec:
+    w = "priors"
+    _check_keys(t, {"n_air", "n_glass", "n_water", "t_mm", "d0_mm"}, w)
+    why = "; refractive indices below 1 are not physical"
+    return PriorsSpec(
+        n_air=_num(t, "n_air", w, default=1.0, lo=1.0, hi=3.0, why=why),
+        n_glass=_num(t, "n_glass", w, default=1.5, lo=1.0, hi=3.0, why=why),
+        n_water=_num(t, "n_water", w, default=1.333, lo=1.0, hi=3.0, why=why),
+        t_mm=_num(t, "t_mm", w, lo=0.0) if "t_mm" in t else None,
+        d0_mm=_num(t, "d0_mm", w, lo=0.0, lo_open=True) if "d0_mm" in t else None,
+    )
+
+
+def _parse_render(t: dict) -> RenderSpec:
+    w = "render"
+    names = {f.name for f in dataclasses.fields(RenderSpec)}
+    _check_keys(t, names, w)
+    mode = t.get("mode", "refract")
+    if mode not in RENDER_MODES:
+        raise SpecError(f"{w}.mode: must be one of {list(RENDER_MODES)} (got {mode!r})")
+    noise = t.get("noise", False)
+    if not isinstance(noise, bool):
+        raise SpecError(f"{w}.noise: must be true or false (got {noise!r})")
+    d = RenderSpec()
+    return RenderSpec(
+        mode=mode,
+        edge_spp=_int(t, "edge_spp", w, default=d.edge_spp, lo=1, hi=4096),
+        spp=_int(t, "spp", w, default=d.spp, lo=1, hi=65536),
+        max_depth=_int(t, "max_depth", w, default=d.max_depth, lo=2, hi=64),
+        psf_sigma_px=_num(t, "psf_sigma_px", w, default=d.psf_sigma_px, lo=0.0, hi=20.0),
+        noise=noise,
+        full_well_e=_num(t, "full_well_e", w, default=d.full_well_e, lo=1.0, lo_open=False),
+        read_noise_e=_num(t, "read_noise_e", w, default=d.read_noise_e, lo=0.0),
+        bit_depth=_int(t, "bit_depth", w, default=d.bit_depth, lo=8, hi=16),
+        white_level=_num(t, "white_level", w, default=d.white_level, lo=0.0, hi=1.0, lo_open=True),
+        black_level=_num(t, "black_level", w, default=d.black_level, lo=0.0, hi=0.9),
+    )
+
+
+# --------------------------------------------------------------------------- entry points
+
+
+def parse_spec(data: dict, source: str = "<spec>") -> SceneSpec:
+    """Validate a spec's TOML data (a dict) into a SceneSpec."""
+    _check_keys(data, {"name", "seed", "description", "board", "cameras", "views", "priors", "render"}, "spec")
+    name = data.get("name")
+    if not isinstance(name, str) or not name:
+        raise SpecError(f"name: required, a non-empty string ({source})")
+    seed = _int(data, "seed", "spec", default=7, lo=0)
+    description = data.get("description", "")
+    if "board" not in data:
+        raise SpecError("board: required table [board] with cols, rows, square_mm")
+    board = _parse_board(data["board"])
+    cams_raw = data.get("cameras")
+    if not isinstance(cams_raw, list) or not 1 <= len(cams_raw) <= 2:
+        raise SpecError("cameras: required, one [[cameras]] table (mono) or two (stereo rig)")
+    cameras = tuple(_parse_camera(c, i) for i, c in enumerate(cams_raw))
+    if len({c.name for c in cameras}) != len(cameras):
+        raise SpecError("cameras[].name: camera names must be unique")
+    views = _parse_views(data.get("views", {}))
+    priors = _parse_priors(data.get("priors", {}))
+    render = _parse_render(data.get("render", {}))
+    for i, cam in enumerate(cameras):
+        if cam.port is None and views.water > 0:
+            raise SpecError(f"cameras[{i}].port: required when views.water > 0 (a camera under water needs a housing)")
+        if cam.port is not None:
+            face = cam.port.d0_mm + cam.port.t_mm
+            if views.distance_mm[0] <= face + board.square_mm:
+                raise SpecError(
+                    f"views.distance_mm: the near distance {views.distance_mm[0]} mm puts the board behind or "
+                    f"on {cam.name}'s port (outer face at {face} mm); use a near distance well beyond it"
+                )
+    spec = SceneSpec(name, seed, board, cameras, views, priors, render, description)
+    _check_board_fits(spec)
+    return spec
+
+
+def _check_board_fits(spec: SceneSpec):
+    """A board that cannot fit in the image even seen face-on at the far distance: no pose exists."""
+    far = spec.views.distance_mm[1]
+    b = spec.board
+    size = np.array([(b.cols - 1) * b.square_mm, (b.rows - 1) * b.square_mm])
+    for i, cam in enumerate(spec.cameras):
+        w, h = cam.image_size
+        scale = 1.0 if cam.port is None else cam.port.n_water / cam.port.n_air
+        # Paraxially the port multiplies the focal length by about n_water / n_air.
+        span_px = np.array([cam.fx, cam.fy]) * scale * size / far
+        room = np.array([w, h]) - 2 * spec.views.margin_px
+        if np.any(span_px > room) and np.any(span_px[::-1] > room):
+            raise SpecError(
+                f"views.distance_mm: the board's corners span about {span_px.round(0).tolist()} px at the far "
+                f"distance {far} mm, more than the {[int(v) for v in room]} px of {cam.name}'s image inside views.margin_px; no pose can satisfy "
+                "the range: increase distance_mm or use a smaller board"
+            )
+
+
+def load_spec(spec_or_preset: str | Path) -> SceneSpec:
+    """A spec from a TOML path or a preset name (see :func:`preset_names`)."""
+    p = Path(spec_or_preset)
+    if p.suffix == ".toml" or p.exists():
+        if not p.is_file():
+            raise SpecError(f"spec file {str(p)!r} does not exist")
+        source = str(p)
+    else:
+        p = PRESET_DIR / f"{spec_or_preset}.toml"
+        if not p.is_file():
+            raise SpecError(
+                f"{spec_or_preset!r} is neither a spec file nor a preset; presets: {', '.join(preset_names())}"
+            )
+        source = f"preset {spec_or_preset}"
+    try:
+        data = tomllib.loads(p.read_text())
+    except tomllib.TOMLDecodeError as exc:
+        raise SpecError(f"{source}: not valid TOML: {exc}") from None
+    return parse_spec(data, source)
+
+
+def preset_names() -> list[str]:
+    return sorted(p.stem for p in PRESET_DIR.glob("*.toml"))
+
+
+def preset_summary(name: str) -> str:
+    """The first comment line of a preset file: what it reproduces."""
+    for line in (PRESET_DIR / f"{name}.toml").read_text().splitlines():
+        if line.startswith("#"):
+            return line.lstrip("# ").strip()
+    return ""
+
+
+def scaled(spec: SceneSpec, factor: float) -> SceneSpec:
+    """The same scene at another resolution (tests use 1/4): K and image size scaled, geometry kept.
+
+    Pixel centres stay at integer coordinates: a coordinate u maps to (u + 0.5) * f - 0.5.
+    """
+    if factor == 1.0:
+        return spec
+    cams = []
+    for cam in spec.cameras:
+        w, h = cam.image_size
+        cams.append(
+            dataclasses.replace(
+                cam,
+                image_size=(max(16, round(w * factor)), max(16, round(h * factor))),
+                fx=cam.fx * factor,
+                fy=cam.fy * factor,
+                cx=(cam.cx + 0.5) * factor - 0.5,
+                cy=(cam.cy + 0.5) * factor - 0.5,
+            )
+        )
+    views = dataclasses.replace(spec.views, margin_px=spec.views.margin_px * factor)
+    return dataclasses.replace(spec, name=f"{spec.name}@{factor:g}", cameras=tuple(cams), views=views)

@@ -1,0 +1,81 @@
+"""The ground truth is proven against the pixels: corners detected in every rendered image must
+sit on the analytic projections of the true optics. If this fails, the renderer or the optics is
+wrong; the thresholds are the issue's, not tuned to pass."""
+
+import json
+
+import numpy as np
+import pytest
+
+from bench.detect import detect_capture, detect_corners, read_linear
+from scenes.capture import render_capture
+from scenes.poses import camera_from_board, sample_poses, true_corners
+from scenes.render import Renderer
+from scenes.spec import load_spec, preset_names, scaled
+
+from .conftest import REDUCED_SCALE, slow_reduced
+
+MEAN_PX, MAX_PX = 0.02, 0.1
+
+
+def corner_errors(capture_dir):
+    truth = json.loads((capture_dir / "truth.json").read_text())
+    obs = json.loads((capture_dir / "observations.json").read_text())
+    errors, missing = [], []
+    for set_name, views in truth["sets"].items():
+        for k, view in enumerate(views):
+            for cam, corners in view["corners"].items():
+                found = obs["sets"][set_name][k]["corners"][cam]
+                if found is None:
+                    missing.append(view["images"][cam])
+                    continue
+                errors.append(np.linalg.norm(np.array(found) - np.array(corners), axis=1))
+    return np.concatenate(errors) if errors else np.array([]), missing
+
+
+@pytest.mark.parametrize("preset", preset_names())
+def test_every_view_of_every_preset_matches_the_optics(preset, tmp_path, variant):
+    spec = scaled(load_spec(preset), REDUCED_SCALE)
+    render_capture(spec, tmp_path, progress=False)
+    detect_capture(tmp_path, progress=False)
+    err, missing = corner_errors(tmp_path)
+    assert not missing, f"detection failed on {missing}"
+    n_images = (spec.views.water + spec.views.air) * len(spec.cameras)
+    assert err.size == n_images * spec.board.cols * spec.board.rows
+    # A wrongly ordered view would put corners a square or more away: max catches it.
+    assert err.mean() <= MEAN_PX, f"mean corner error {err.mean():.4f} px"
+    assert err.max() <= MAX_PX, f"max corner error {err.max():.4f} px"
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("preset", preset_names())
+def test_full_resolution_matches_the_optics(preset, variant):
+    if slow_reduced() and preset != "sun2024":
+        pytest.skip("reduced slow run: one full-resolution image (sun2024)")
+    spec = load_spec(preset)
+    n_views = 1 if slow_reduced() else 3
+    for set_name in ("water", "air"):
+        poses = sample_poses(spec, set_name, getattr(spec.views, set_name))[:n_views]
+        for ci, cam in enumerate(spec.cameras):
+            r = Renderer(cam, set_name, spec.board, spec.render)
+            for p in poses:
+                R, t = camera_from_board(spec, ci, p)
+                det = detect_corners(r.render(R, t), spec.board.cols, spec.board.rows)
+                assert det.corners is not None, det.reason
+                e = np.linalg.norm(det.corners - true_corners(spec, ci, set_name, R, t), axis=1)
+                assert e.mean() <= MEAN_PX and e.max() <= MAX_PX, (set_name, cam.name, e.mean(), e.max())
+            if slow_reduced():
+                return
+
+
+def test_images_are_16_bit_linear(tmp_path, variant):
+    spec = scaled(load_spec("sun2024"), 0.25)
+    spec = spec.__class__(**{**spec.__dict__, "views": spec.views.__class__(**{**spec.views.__dict__, "water": 1, "air": 0})})
+    render_capture(spec, tmp_path, progress=False)
+    import cv2
+
+    raw = cv2.imread(str(tmp_path / "water" / "cam0_000.png"), cv2.IMREAD_UNCHANGED)
+    assert raw.dtype == np.uint16 and raw.ndim == 2
+    img = read_linear(tmp_path / "water" / "cam0_000.png")
+    # White squares sit at the configured white level, black ones at black_level of it.
+    assert np.percentile(img, 99.5) == pytest.approx(spec.render.white_level, abs=0.03)
