@@ -13,7 +13,6 @@ after a warm-up render (JIT compilation excluded); ratios are against ``default`
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 import time
 

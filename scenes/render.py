@@ -285,7 +285,6 @@ class Renderer:
         self._centre_dirs = pixel_directions(cam, u.ravel().astype(np.float64), v.ravel().astype(np.float64))
         port = optics.port_for_set(cam.port, set_name)
         self.white = self._white_radiance(port)
-        self._path = None
 
     def _white_radiance(self, port) -> float:
         """Radiance of a white square seen head-on: the image is scaled so this is render.white_level."""
@@ -299,13 +298,11 @@ class Renderer:
             value *= (1 - f0) * (n1 / n2) ** 2
         return value
 
-    def _trace(self, d):
+    def _trace(self, d, path_tools=None):
+        """Radiance along rays ``d``: the refract tracer, or (integrator, sampler) path tracing."""
         import drjit as dr
 
-        if self.render_spec.mode == "refract":
-            L = _trace_refract(self.sc, d)
-        else:
-            L = _trace_path(self.sc, d, *self._path)
+        L = _trace_refract(self.sc, d) if path_tools is None else _trace_path(self.sc, d, *path_tools)
         return np.asarray(dr.detach(L)).astype(np.float64)
 
     def render(self, R: np.ndarray, t: np.ndarray, seed: int = 0) -> np.ndarray:
@@ -414,9 +411,9 @@ class Renderer:
             k = min(per_batch, spp - s0)
             sampler = mi.load_dict({"type": "independent"})
             sampler.seed(int(rng.integers(0, 2**31)), k * w * h)
-            self._path = (integrator, sampler)
             jitter = rng.uniform(-0.5, 0.5, (2, k * w * h))
-            L = self._trace(pixel_directions(self.cam, np.tile(u, k) + jitter[0], np.tile(v, k) + jitter[1]))
+            dirs = pixel_directions(self.cam, np.tile(u, k) + jitter[0], np.tile(v, k) + jitter[1])
+            L = self._trace(dirs, (integrator, sampler))
             acc += L.reshape(k, w * h).sum(axis=0)
         return acc / spp
 
