@@ -104,7 +104,65 @@ def bench_render(spp: int = 64, n_views: int = 3, scale: float = 1.0) -> list[di
     return rows
 
 
+def bench_methods(preset: str = "sun2024", noise_px: float = 0.2, repeats: int = 3, names: list[str] | None = None,
+                  seed: int = 0) -> tuple[list[dict], dict]:
+    """Runtime of every method on one synthetic observation set (exact corners + N(0, noise_px^2)).
+
+    Each method runs ``repeats`` times in this process after one warm-up run; the median is reported,
+    with its ratio to zhang's. Returns (rows, setup).
+    """
+    import methods
+    from scenes.spec import load_spec
+    from scenes.synthetic import synthetic_capture
+
+    spec = load_spec(preset)
+    truth, obs = synthetic_capture(spec, noise_px, seed)
+    setup = {
+        "preset": preset, "noise_px": noise_px, "seed": seed, "repeats": repeats,
+        "water_views": spec.views.water, "air_views": spec.views.air,
+        "corners_per_view": spec.board.cols * spec.board.rows, "cameras": len(spec.cameras),
+    }
+    rows = []
+    for name in names or methods.available():
+        mod = methods.get(name)
+        mod.calibrate(obs)  # warm-up (imports, caches)
+        times, calib = [], None
+        for _ in range(repeats):
+            start = time.perf_counter()
+            calib = mod.calibrate(obs)
+            times.append(time.perf_counter() - start)
+        rows.append({
+            "method": name, "s_median": float(np.median(times)), "s_min": float(np.min(times)),
+            "converged": calib.converged, "reprojection_px": calib.residuals.get("reprojection_px"),
+            "reason": calib.reason,
+        })
+    ref = next((r["s_median"] for r in rows if r["method"] == "zhang"), rows[0]["s_median"])
+    for r in rows:
+        r["time_ratio_vs_zhang"] = r["s_median"] / ref
+    return rows, setup
+
+
+def _run_methods(args) -> int:
+    rows, setup = bench_methods(args.preset, args.noise, args.repeats, args.methods.split(",") if args.methods else None)
+    print(
+        f"uwbench bench methods: {setup['preset']} synthetic corners, {setup['water_views']} water + {setup['air_views']} air views x "
+        f"{setup['corners_per_view']} corners x {setup['cameras']} camera(s), noise {setup['noise_px']} px (seed {setup['seed']})"
+    )
+    print(f"time = median of {setup['repeats']} runs in one process (after a warm-up); reprojection = mean |e| over train views (px)")
+    print(f"{'method':16s} {'s':>8s} {'x zhang':>8s} {'converged':>10s} {'reproj px':>10s}")
+    for r in rows:
+        rp = "-" if r["reprojection_px"] is None else f"{r['reprojection_px']:.4f}"
+        print(f"{r['method']:16s} {r['s_median']:8.3f} {r['time_ratio_vs_zhang']:8.1f} {str(r['converged']):>10s} {rp:>10s}  {r['reason']}")
+    if args.json:
+        from scenes.io import atomic_write_json
+
+        atomic_write_json(args.json, {"benchmark": "methods", "setup": setup, "rows": rows})
+    return 0
+
+
 def run(what: str, args) -> int:
+    if what == "methods":
+        return _run_methods(args)
     if what != "render":
         raise ValueError(f"unknown benchmark {what!r}")
     from scenes.render import mitsuba_versions

@@ -48,6 +48,68 @@ def _cmd_detect(args) -> int:
     return 0
 
 
+def _parse_opts(pairs: list[str]) -> dict:
+    opts = {}
+    for pair in pairs or []:
+        if "=" not in pair:
+            raise ValueError(f"--opt {pair!r}: expected key=value, e.g. --opt free=normal,d0")
+        k, v = pair.split("=", 1)
+        opts[k.strip()] = v.strip()
+    return opts
+
+
+def _cmd_calibrate(args) -> int:
+    import methods
+    from methods.base import load_observations
+
+    src = Path(args.input)
+    if src.is_dir() and not (src / "observations.json").is_file():
+        if not (src / "capture.json").is_file():
+            raise FileNotFoundError(f"{src}: neither observations.json nor capture.json here; give a capture folder or an observations.json")
+        from .detect import detect_capture
+
+        print(f"{src}: no observations.json yet; detecting corners first", file=sys.stderr)
+        detect_capture(src, progress=not args.quiet)
+    try:
+        mod = methods.get(args.method)
+    except KeyError as exc:
+        raise ValueError(str(exc.args[0])) from None
+    opts = _parse_opts(args.opt)
+    if args.set is not None:
+        if "set" not in mod.OPTIONS:
+            raise ValueError(f"--set: {args.method} always uses both sets (the in-air views are its prior); --set applies to zhang")
+        opts["set"] = args.set
+    obs = load_observations(src)
+    calib = mod.calibrate(obs, **opts)
+    base = src if src.is_dir() else src.parent
+    out = Path(args.out) if args.out else base / f"calibration_{args.method}.json"
+    calib.save(out)
+    if not calib.converged:
+        print(f"{out}: {args.method} did not converge: {calib.reason}", file=sys.stderr)
+        return 1
+    r = calib.residuals
+    held = r.get("held_out", {})
+    msg = f"{out}: {args.method} in {calib.runtime_s:.2f} s; train reprojection {r['reprojection_px']:.4f} px, rmse {r['rmse_px']:.4f} px"
+    if held.get("n_corners"):
+        msg += f"; held-out reprojection {held['reprojection_px']:.4f} px"
+    print(msg)
+    for w in calib.extra.get("warnings", []):
+        print(f"  warning: {w}", file=sys.stderr)
+    return 0
+
+
+def _cmd_methods(args) -> int:
+    import methods
+
+    for name in methods.available():
+        mod = methods.get(name)
+        print(f"{name}: {mod.SUMMARY}")
+        print(f"    assumes: {mod.ASSUMPTIONS}")
+        for key, opt in mod.calibrate.OPTIONS.items():
+            print(f"    --opt {f'{key}={opt.default}':28s} {opt.help}")
+    return 0
+
+
 def _cmd_bench(args) -> int:
     from . import benchmarks
 
@@ -75,11 +137,28 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--quiet", action="store_true", help="no progress bar")
     s.set_defaults(func=_cmd_detect)
 
+    s = sub.add_parser("calibrate", help="run one calibrator on a capture or observations.json -> calibration.json")
+    s.add_argument("input", help="a capture folder (detected if needed) or an observations.json")
+    s.add_argument("--method", required=True, help="a method name (see `uwbench methods`)")
+    s.add_argument("--set", choices=["water", "air"], help="the set a single-set method (zhang) calibrates on")
+    s.add_argument("--opt", action="append", metavar="KEY=VALUE", help="a method option; repeatable")
+    s.add_argument("--out", help="calibration.json path (default INPUT/calibration_METHOD.json)")
+    s.add_argument("--quiet", action="store_true", help="no progress bar")
+    s.set_defaults(func=_cmd_calibrate)
+
+    s = sub.add_parser("methods", help="list the calibrators, their assumptions and options")
+    s.set_defaults(func=_cmd_methods)
+
     s = sub.add_parser("bench", help="performance benchmarks")
-    s.add_argument("what", choices=["render"], help="render: s/image and corner error of the renderers")
+    s.add_argument("what", choices=["render", "methods"], help="render: s/image and corner error of the renderers; "
+                   "methods: runtime of every calibrator on one observation set")
     s.add_argument("--spp", type=int, default=64, help="spp of the brute-force and path-traced references")
     s.add_argument("--views", type=int, default=3, help="views to average over")
     s.add_argument("--scale", type=float, default=1.0, help="resolution factor")
+    s.add_argument("--preset", default="sun2024", help="methods: the scene whose synthetic corners are used")
+    s.add_argument("--noise", type=float, default=0.2, help="methods: corner noise sigma (px)")
+    s.add_argument("--repeats", type=int, default=3, help="methods: timed runs per method")
+    s.add_argument("--methods", help="methods: comma-separated subset")
     s.add_argument("--json", help="also write the table as JSON here")
     s.set_defaults(func=_cmd_bench)
     return p
@@ -88,11 +167,12 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    from methods.base import CalibrationFileError, ObservationsError, OptionError
     from scenes.spec import SpecError
 
     try:
         return int(args.func(args) or 0)
-    except (SpecError, FileNotFoundError, ValueError) as exc:
+    except (SpecError, FileNotFoundError, ValueError, ObservationsError, OptionError, CalibrationFileError) as exc:
         print(f"uwbench {args.command}: error: {exc}", file=sys.stderr)
         return 2
 

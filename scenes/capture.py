@@ -132,20 +132,16 @@ def render_capture(spec: SceneSpec, out: str | Path, *, force: bool = False, pro
             pass
     manifest = {"schema": "uwbench.cache/1", "key": key, "complete": False, "files": {}}
 
-    poses = {s: sample_poses(spec, s, n) for s, n in (("water", spec.views.water), ("air", spec.views.air)) if n > 0}
+    poses = sample_all_poses(spec)
     jobs = [(s, k, ci) for s in poses for ci in range(len(spec.cameras)) for k in range(len(poses[s]))]
-    truth_sets: dict[str, list] = {s: [dict(camera_from_board={}, images={}, corners={}) for _ in poses[s]] for s in poses}
+    truth_sets = truth_views(spec, poses)
     renderer, renderer_key = None, None
     bar = tqdm(jobs, desc=f"render {spec.name}", unit="img", disable=not progress, leave=False)
     rendered = 0
     for set_name, k, ci in bar:
         cam = spec.cameras[ci]
         R, t = camera_from_board(spec, ci, poses[set_name][k])
-        view = truth_sets[set_name][k]
-        rel = f"{set_name}/{cam.name}_{k:03d}.png"
-        view["camera_from_board"][cam.name] = {"R": R.tolist(), "t": t.tolist()}
-        view["images"][cam.name] = rel
-        view["corners"][cam.name] = true_corners(spec, ci, set_name, R, t).tolist()
+        rel = truth_sets[set_name][k]["images"][cam.name]
         p = out / rel
         if rel in old and p.is_file() and io.sha256_file(p) == old[rel]:
             manifest["files"][rel] = old[rel]
@@ -161,30 +157,8 @@ def render_capture(spec: SceneSpec, out: str | Path, *, force: bool = False, pro
         io.atomic_write_json(manifest_path, manifest)
         rendered += 1
 
-    cameras = [_camera_truth(c) for c in spec.cameras]
-    board = {"cols": spec.board.cols, "rows": spec.board.rows, "square_mm": spec.board.square_mm}
-    truth = {
-        "schema": "uwbench.truth/1",
-        "scene": spec.name,
-        "spec": spec.to_dict(),
-        "versions": _versions(),
-        "conventions": {
-            "units": "mm, radians; pixel (0,0) centre at 0.0; OpenCV camera frame and dist order",
-            "camera_from_board": "X_cam = R X_board + t",
-            "air_set": "through the same housing with air outside: outside index = port.n_air",
-        },
-        "board": board,
-        "cameras": cameras,
-        "sets": truth_sets,
-    }
-    capture = {
-        "schema": "uwbench.capture/1",
-        "scene": spec.name,
-        "board": board,
-        "cameras": [{"name": c.name, "image_size": list(c.image_size)} for c in spec.cameras],
-        "priors": spec.priors.to_dict(),
-        "sets": {s: [{"images": dict(v["images"])} for v in views] for s, views in truth_sets.items()},
-    }
+    truth = truth_record(spec, truth_sets)
+    capture = capture_record(spec, truth_sets)
     for name, obj in (("truth.json", truth), ("capture.json", capture)):
         data = (json.dumps(obj, indent=1) + "\n").encode()
         io.atomic_write_bytes(out / name, data)
@@ -197,6 +171,60 @@ def render_capture(spec: SceneSpec, out: str | Path, *, force: bool = False, pro
         "images": rendered,
         "wall_s": time.perf_counter() - t_start,
         "variant": variant,
+    }
+
+
+def sample_all_poses(spec: SceneSpec) -> dict[str, list]:
+    return {s: sample_poses(spec, s, n) for s, n in (("water", spec.views.water), ("air", spec.views.air)) if n > 0}
+
+
+def truth_views(spec: SceneSpec, poses: dict[str, list]) -> dict[str, list[dict]]:
+    """truth.json's sets: every view's camera_from_board, image path and exact corner projections."""
+    sets: dict[str, list] = {}
+    for set_name, set_poses in poses.items():
+        sets[set_name] = []
+        for k, pose in enumerate(set_poses):
+            view = {"camera_from_board": {}, "images": {}, "corners": {}}
+            for ci, cam in enumerate(spec.cameras):
+                R, t = camera_from_board(spec, ci, pose)
+                view["camera_from_board"][cam.name] = {"R": R.tolist(), "t": t.tolist()}
+                view["images"][cam.name] = f"{set_name}/{cam.name}_{k:03d}.png"
+                view["corners"][cam.name] = true_corners(spec, ci, set_name, R, t).tolist()
+            sets[set_name].append(view)
+    return sets
+
+
+def _board_record(spec: SceneSpec) -> dict:
+    return {"cols": spec.board.cols, "rows": spec.board.rows, "square_mm": spec.board.square_mm}
+
+
+def truth_record(spec: SceneSpec, truth_sets: dict, versions: dict | None = None) -> dict:
+    cameras = [_camera_truth(c) for c in spec.cameras]
+    board = _board_record(spec)
+    return {
+        "schema": "uwbench.truth/1",
+        "scene": spec.name,
+        "spec": spec.to_dict(),
+        "versions": _versions() if versions is None else versions,
+        "conventions": {
+            "units": "mm, radians; pixel (0,0) centre at 0.0; OpenCV camera frame and dist order",
+            "camera_from_board": "X_cam = R X_board + t",
+            "air_set": "through the same housing with air outside: outside index = port.n_air",
+        },
+        "board": board,
+        "cameras": cameras,
+        "sets": truth_sets,
+    }
+
+
+def capture_record(spec: SceneSpec, truth_sets: dict) -> dict:
+    return {
+        "schema": "uwbench.capture/1",
+        "scene": spec.name,
+        "board": _board_record(spec),
+        "cameras": [{"name": c.name, "image_size": list(c.image_size)} for c in spec.cameras],
+        "priors": spec.priors.to_dict(),
+        "sets": {s: [{"images": dict(v["images"])} for v in views] for s, views in truth_sets.items()},
     }
 
 

@@ -1,0 +1,368 @@
+"""refractive_ba — the full flat-port model estimated jointly (ours: the accuracy ceiling).
+
+Model per camera: OpenCV K and distortion, a tilted thick flat port (unit normal on the sphere,
+d0_mm, t_mm, n_air, n_glass, n_water), exact forward projection (methods.flatport). For a stereo
+rig, each further camera's camera_from_rig. Every view's rig_from_board.
+
+Estimation: joint bundle adjustment on pixel reprojection error over the in-air views through the
+housing (outside index n_air: they pin the intrinsics and distortion) and the underwater views,
+with scipy's least_squares and the Jacobian's sparsity pattern (each view's residuals depend on
+its own pose and its camera's parameters only). Free by default: intrinsics, distortion, normal,
+d0 and all poses; ``free=normal,d0,t,n_water`` adds t and n_water. Fixed values come from the
+priors (n_glass, n_water, t_mm).
+
+Initialisation: in-air zhang per camera (K, distortion, air poses); the normal from the
+coplanarity constraint on the underwater views; d0 from the priors or a coarse scan; each
+underwater pose by pose-only refinement.
+
+Uncertainty: cov = sigma^2 (J^T J)^-1 at the optimum with sigma^2 = SSR / (m - p); ``std`` holds
+the square roots (the normal as an angle, deg). A parameter whose std exceeds a useful accuracy
+(POORLY_OBSERVED) is named in ``extra.warnings`` with the parameter it trades off against, as
+the known degeneracies predict (d0 vs the poses' z, t vs d0, n_water vs d0).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.optimize import least_squares
+from scipy.spatial.transform import Rotation
+
+from . import coplanarity, zhang
+from .base import Calibration, CameraModel, MethodError, ModelError, Observations, Option, estimate_rig_pose, method_entry
+from .flatport import Port, project, unit_normal_from_chart
+
+NAME = "refractive_ba"
+SUMMARY = "exact tilted thick flat port, joint bundle adjustment of intrinsics, port and poses (air + water)"
+ASSUMPTIONS = "a flat port (any tilt, any thickness); n_glass known; t and n_water known unless freed"
+OPTIONS = {
+    "free": Option("normal,d0", "port parameters to estimate, from normal, d0, t, n_water"),
+    "dist_terms": Option(5, "distortion terms estimated: 0, 1, 2, 4 or 5 (k1, k2, p1, p2, k3)"),
+    "d0_init_mm": Option(0.0, "initial d0 (0: the priors' d0_mm, else a coarse scan)"),
+    "max_nfev": Option(200, "bundle adjustment iterations (function evaluations) at most"),
+}
+PORT_FREE = ("normal", "d0", "t", "n_water")
+# Standard deviations beyond these are reported as "poorly observed" (a useful accuracy for each).
+POORLY_OBSERVED = {"normal_angle_deg": 0.5, "d0_mm": 2.0, "t_mm": 2.0, "n_water": 0.01, "fx": 10.0, "fy": 10.0}
+_D0_SCAN_MM = (5.0, 10.0, 20.0, 40.0, 80.0)
+_DIST_IDX = {0: [], 1: [0], 2: [0, 1], 4: [0, 1, 2, 3], 5: [0, 1, 2, 3, 4]}
+
+
+class _Layout:
+    """Where each parameter lives in the solver's vector x, and how to turn x into models."""
+
+    def __init__(self, obs: Observations, free: set[str], dist_terms: int, sets: list[str]):
+        self.names: list[str] = []
+        self.cams = obs.camera_names
+        self.free = free
+        self.dist_idx = _DIST_IDX[dist_terms]
+        self.cam_cols: dict[str, list[int]] = {}
+        for c in self.cams:
+            start = len(self.names)
+            self.names += [f"{c}.{p}" for p in ("fx", "fy", "cx", "cy")]
+            self.names += [f"{c}.{('k1', 'k2', 'p1', 'p2', 'k3')[i]}" for i in self.dist_idx]
+            if "normal" in free:
+                self.names += [f"{c}.normal_a", f"{c}.normal_b"]
+            for p in ("d0", "t", "n_water"):
+                if p in free:
+                    self.names.append(f"{c}.{p}")
+            self.cam_cols[c] = list(range(start, len(self.names)))
+        self.rig_cols: dict[str, list[int]] = {}
+        for c in self.cams[1:]:
+            start = len(self.names)
+            self.names += [f"{c}.rig_{p}" for p in ("rx", "ry", "rz", "tx", "ty", "tz")]
+            self.rig_cols[c] = list(range(start, len(self.names)))
+        self.view_cols: dict[tuple[str, int], list[int]] = {}
+        for s in sets:
+            for k in range(len(obs.views(s))):
+                if any(obs.views(s)[k][c] is not None for c in self.cams):
+                    start = len(self.names)
+                    self.names += [f"{s}[{k}].{p}" for p in ("rx", "ry", "rz", "tx", "ty", "tz")]
+                    self.view_cols[(s, k)] = list(range(start, len(self.names)))
+        self.index = {n: i for i, n in enumerate(self.names)}
+
+
+def _pack(layout: _Layout, cams: list[CameraModel], normal_base: dict, views: dict) -> np.ndarray:
+    x = np.zeros(len(layout.names))
+    for cam in cams:
+        c = cam.name
+        x[layout.index[f"{c}.fx"]], x[layout.index[f"{c}.fy"]] = cam.K[0, 0], cam.K[1, 1]
+        x[layout.index[f"{c}.cx"]], x[layout.index[f"{c}.cy"]] = cam.K[0, 2], cam.K[1, 2]
+        for i in layout.dist_idx:
+            x[layout.index[f"{c}.{('k1', 'k2', 'p1', 'p2', 'k3')[i]}"]] = cam.dist[i]
+        for p, v in (("d0", cam.port.d0_mm), ("t", cam.port.t_mm), ("n_water", cam.port.n_water)):
+            if p in layout.free:
+                x[layout.index[f"{c}.{p}"]] = v
+        if c in layout.rig_cols:
+            R, t = cam.camera_from_rig
+            x[layout.rig_cols[c]] = np.concatenate([Rotation.from_matrix(R).as_rotvec(), t])
+    for key, (R, t) in views.items():
+        x[layout.view_cols[key]] = np.concatenate([Rotation.from_matrix(R).as_rotvec(), t])
+    return x
+
+
+def _models(layout: _Layout, x: np.ndarray, template: list[CameraModel], normal_base: dict) -> list[CameraModel]:
+    out = []
+    for cam in template:
+        c = cam.name
+        g = lambda p: x[layout.index[f"{c}.{p}"]]  # noqa: E731
+        K = np.array([[g("fx"), 0.0, g("cx")], [0.0, g("fy"), g("cy")], [0.0, 0.0, 1.0]])
+        dist = cam.dist.copy()
+        for i in layout.dist_idx:
+            dist[i] = g(("k1", "k2", "p1", "p2", "k3")[i])
+        n = unit_normal_from_chart(normal_base[c], np.array([g("normal_a"), g("normal_b")])) if "normal" in layout.free else cam.port.normal_array
+        p = cam.port
+        port = Port(
+            tuple(n), g("d0") if "d0" in layout.free else p.d0_mm, g("t") if "t" in layout.free else p.t_mm,
+            p.n_air, p.n_glass, g("n_water") if "n_water" in layout.free else p.n_water,
+        ) if _port_ok(layout, x, c, p) else None
+        if port is None:
+            raise ModelError(f"{c}: port parameters left the physical range")
+        rig = cam.rig_from_camera
+        if c in layout.rig_cols:
+            v = x[layout.rig_cols[c]]
+            R = Rotation.from_rotvec(v[:3]).as_matrix()
+            rig = (R.T, -R.T @ v[3:])
+        out.append(CameraModel(c, cam.image_size, K, dist, port, rig))
+    return out
+
+
+def _port_ok(layout, x, c, p) -> bool:
+    d0 = x[layout.index[f"{c}.d0"]] if "d0" in layout.free else p.d0_mm
+    t = x[layout.index[f"{c}.t"]] if "t" in layout.free else p.t_mm
+    nw = x[layout.index[f"{c}.n_water"]] if "n_water" in layout.free else p.n_water
+    return d0 > 0 and t >= 0 and nw >= 1.0
+
+
+class _Problem:
+    def __init__(self, obs: Observations, layout: _Layout, template: list[CameraModel], normal_base: dict):
+        self.layout, self.template, self.normal_base = layout, template, normal_base
+        self.pts = obs.board.points()
+        self.blocks = []  # (camera index, set, [view keys], observed (n*N, 2))
+        for ci, c in enumerate(layout.cams):
+            for s in sorted({k[0] for k in layout.view_cols}):
+                keys = [(s, k) for k in range(len(obs.views(s))) if (s, k) in layout.view_cols and obs.views(s)[k][c] is not None]
+                if keys:
+                    uv = np.concatenate([obs.views(s)[k][c] for _, k in keys])
+                    self.blocks.append((ci, s, keys, uv))
+        self.n_res = sum(2 * len(b[3]) for b in self.blocks)
+
+    def residuals(self, x: np.ndarray) -> np.ndarray:
+        try:
+            cams = _models(self.layout, x, self.template, self.normal_base)
+        except ModelError:
+            return np.full(self.n_res, 1e4)
+        out = []
+        for ci, s, keys, uv in self.blocks:
+            cam = cams[ci]
+            cols = np.array([self.layout.view_cols[k] for k in keys])
+            v = x[cols]
+            R = Rotation.from_rotvec(v[:, :3]).as_matrix()
+            X_rig = np.einsum("vij,nj->vni", R, self.pts) + v[:, None, 3:]
+            Rc, tc = cam.camera_from_rig
+            X = X_rig.reshape(-1, 3) @ Rc.T + tc
+            try:
+                pred = project(X, cam.K, cam.dist, cam.port_in(s))
+            except ModelError:
+                pred = np.full_like(uv, 1e4)
+            out.append((pred - uv).ravel())
+        return np.concatenate(out)
+
+    def groups(self) -> list[list[int]]:
+        """Column groups for finite differences: columns in one group never share a residual row."""
+        L = self.layout
+        glob = [[c] for cols in list(L.cam_cols.values()) + list(L.rig_cols.values()) for c in cols]
+        return glob + [[cols[i] for cols in L.view_cols.values()] for i in range(6)]
+
+    def jacobian(self, x: np.ndarray) -> np.ndarray:
+        """Dense Jacobian by forward differences, one residual evaluation per column group."""
+        f0 = self.residuals(x)
+        S = self._S if hasattr(self, "_S") else self.sparsity().tocsc()
+        self._S = S
+        J = np.zeros((len(f0), len(x)))
+        for group in self.groups():
+            h = 1e-7 * np.maximum(1.0, np.abs(x[group]))
+            xp = x.copy()
+            xp[group] += h
+            df = self.residuals(xp) - f0
+            for col, hc in zip(group, h):
+                rows = S.indices[S.indptr[col] : S.indptr[col + 1]]
+                J[rows, col] = df[rows] / hc
+        return J
+
+    def sparsity(self) -> sp.csr_matrix:
+        L = self.layout
+        S = sp.lil_matrix((self.n_res, len(L.names)), dtype=np.int8)
+        row = 0
+        n2 = 2 * len(self.pts)
+        for ci, s, keys, uv in self.blocks:
+            c = L.cams[ci]
+            glob = L.cam_cols[c] + L.rig_cols.get(c, [])
+            for k in keys:
+                for col in glob + L.view_cols[k]:
+                    S[row : row + n2, col] = 1
+                row += n2
+        return S.tocsr()
+
+
+def _initial(obs: Observations, free: set[str], dist_terms: int, d0_init_mm: float):
+    """Starting models and poses: in-air zhang, coplanarity normal, d0 (priors or scan), PnP poses."""
+    pr = obs.priors
+    air_cams, air_views, _, _ = zhang.calibrate_rig(obs, "air", dist_terms, method=NAME)
+    pts = obs.board.points()
+    if "t" not in free and pr.get("t_mm") is None:
+        raise MethodError(
+            f"{NAME}: the glass thickness is fixed but the observations' priors have no t_mm; "
+            "add priors.t_mm (the housing datasheet) or free it with --opt free=normal,d0,t"
+        )
+    t0 = 5.0 if pr.get("t_mm") is None else float(pr["t_mm"])
+    cams = []
+    for cam in air_cams:
+        water_idx = obs.require_views("water", cam.name, 2, NAME)
+        views = []
+        for k in water_idx:
+            d = cam.backproject(obs.views("water")[k][cam.name])[1]
+            views.append((d, pts))
+        n = coplanarity.normal_from_views(views) if "normal" in free else np.array([0.0, 0.0, 1.0])
+        port = Port(tuple(n), 20.0, t0, pr["n_air"], pr["n_glass"], pr["n_water"])
+        cams.append(CameraModel(cam.name, cam.image_size, cam.K, cam.dist, port, cam.rig_from_camera))
+    d0 = d0_init_mm or float(pr.get("d0_mm") or 0.0)
+    if not d0:
+        d0 = _scan_d0(obs, cams, pts)
+    cams = [CameraModel(c.name, c.image_size, c.K, c.dist, Port(c.port.normal, d0, c.port.t_mm, c.port.n_air, c.port.n_glass, c.port.n_water), c.rig_from_camera) for c in cams]
+    views = {}
+    ref = cams[0]
+    for s in ("air", "water"):
+        for k, v in enumerate(obs.views(s)):
+            if not any(uv is not None for uv in v.values()):
+                continue
+            if s == "air" and k < len(air_views) and ref.name in air_views[k]:
+                R, t = air_views[k][ref.name]
+                views[(s, k)] = (R, t)
+                continue
+            poses = estimate_rig_pose(cams, v, pts, s, tol=1e-8)
+            R, t = poses[ref.name]
+            views[(s, k)] = (R, t)  # rig frame = reference camera frame
+    return cams, views
+
+
+def _scan_d0(obs: Observations, cams: list[CameraModel], pts: np.ndarray) -> float:
+    """The d0 of a coarse grid with the smallest pose-only residual on a few underwater views."""
+    idx = obs.usable("water", cams[0].name)[:2]
+    best, best_cost = _D0_SCAN_MM[0], np.inf
+    for d0 in _D0_SCAN_MM:
+        trial = [CameraModel(c.name, c.image_size, c.K, c.dist, Port(c.port.normal, d0, c.port.t_mm, c.port.n_air, c.port.n_glass, c.port.n_water), c.rig_from_camera) for c in cams]
+        cost = 0.0
+        try:
+            for k in idx:
+                v = obs.views("water")[k]
+                poses = estimate_rig_pose(trial, v, pts, "water", tol=1e-6)
+                for c in trial:
+                    if v[c.name] is not None:
+                        R, t = poses[c.name]
+                        cost += np.sum((c.project(pts @ R.T + t) - v[c.name]) ** 2)
+        except (ModelError, MethodError):
+            continue
+        if cost < best_cost:
+            best, best_cost = d0, cost
+    return best
+
+
+def _uncertainty(layout: _Layout, jac, res: np.ndarray, x: np.ndarray, cams: list[CameraModel], normal_base: dict):
+    J = jac.toarray() if sp.issparse(jac) else np.asarray(jac)
+    m, p = J.shape
+    dof = max(m - p, 1)
+    sigma2 = float(res @ res) / dof
+    JtJ = J.T @ J
+    # Scale columns so the inverse is well conditioned whatever the units.
+    scale = np.sqrt(np.maximum(np.diag(JtJ), 1e-300))
+    Jn = JtJ / np.outer(scale, scale)
+    cond = float(np.linalg.cond(Jn))
+    cov = np.linalg.pinv(Jn, rcond=1e-15) / np.outer(scale, scale) * sigma2
+    var = np.diag(cov)
+    corr = cov / np.sqrt(np.outer(np.maximum(var, 1e-300), np.maximum(var, 1e-300)))
+    std, observability, warnings = {}, {}, []
+    for cam in cams:
+        c = cam.name
+        d = {}
+        for q in ("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2", "k3", "d0", "t", "n_water"):
+            key = f"{c}.{q}"
+            if key in layout.index:
+                d[{"d0": "d0_mm", "t": "t_mm"}.get(q, q)] = float(np.sqrt(max(var[layout.index[key]], 0.0)))
+        if "normal" in layout.free:
+            ia, ib = layout.index[f"{c}.normal_a"], layout.index[f"{c}.normal_b"]
+            ab = x[[ia, ib]]
+            eps = 1e-7
+            n0 = unit_normal_from_chart(normal_base[c], ab)
+            Jn_ab = np.stack([(unit_normal_from_chart(normal_base[c], ab + eps * e) - n0) / eps for e in np.eye(2)], axis=1)
+            cov_n = Jn_ab @ cov[np.ix_([ia, ib], [ia, ib])] @ Jn_ab.T
+            d["normal"] = np.sqrt(np.maximum(np.diag(cov_n), 0)).tolist()
+            # Expected RMS angle error: sqrt(trace) of the normal's covariance (rank 2, tangent plane).
+            d["normal_angle_deg"] = float(np.degrees(np.sqrt(max(np.trace(cov_n), 0.0))))
+        if c in layout.rig_cols:
+            cols = layout.rig_cols[c]
+            d["rig_angle_deg"] = float(np.degrees(np.sqrt(max(np.trace(cov[np.ix_(cols[:3], cols[:3])]), 0))))
+            d["rig_t_mm"] = float(np.sqrt(max(np.trace(cov[np.ix_(cols[3:], cols[3:])]), 0)))
+        std[c] = d
+        for q, limit in POORLY_OBSERVED.items():
+            key = {"normal_angle_deg": "normal_a", "d0_mm": "d0", "t_mm": "t"}.get(q, q)
+            if q not in d or f"{c}.{key}" not in layout.index:
+                continue
+            i = layout.index[f"{c}.{key}"]
+            row = np.abs(corr[i]).copy()
+            row[i] = 0
+            j = int(np.argmax(row))
+            observability[f"{c}.{q}"] = {"std": d[q], "limit": limit, "most_correlated_with": layout.names[j], "correlation": float(corr[i, j])}
+            if d[q] > limit:
+                warnings.append(
+                    f"{c}.{q} is poorly observed: std {d[q]:.3g} > {limit} (correlation {corr[i, j]:+.4f} with "
+                    f"{layout.names[j]}); add views at more distances and tilts, or fix it from a datasheet"
+                )
+    return std, {"sigma_px": float(np.sqrt(sigma2)), "dof": dof, "condition_number": cond, "parameters": observability}, warnings
+
+
+@method_entry(NAME, OPTIONS)
+def calibrate(obs: Observations, *, free: str = "normal,d0", dist_terms: int = 5, d0_init_mm: float = 0.0, max_nfev: int = 200) -> Calibration:
+    free_set = {f.strip() for f in free.split(",") if f.strip()}
+    bad = free_set - set(PORT_FREE)
+    if bad:
+        raise MethodError(f"{NAME}: free={free}: unknown parameter(s) {sorted(bad)}; choose from {', '.join(PORT_FREE)}")
+    if dist_terms not in _DIST_IDX:
+        raise MethodError(f"{NAME}: dist_terms must be one of {sorted(_DIST_IDX)} (got {dist_terms})")
+    cams, views = _initial(obs, free_set, dist_terms, d0_init_mm)
+    normal_base = {c.name: c.port.normal_array for c in cams}
+    sets = [s for s in ("air", "water") if obs.views(s)]
+    layout = _Layout(obs, free_set, dist_terms, sets)
+    problem = _Problem(obs, layout, cams, normal_base)
+    x0 = _pack(layout, cams, normal_base, views)
+    r0 = problem.residuals(x0)
+    sol = least_squares(
+        problem.residuals, x0, jac=problem.jacobian, x_scale="jac", method="lm",
+        ftol=1e-12, xtol=1e-12, gtol=1e-12, max_nfev=max_nfev,
+    )
+    final = _models(layout, sol.x, cams, normal_base)
+    std, diag, warnings = _uncertainty(layout, sol.jac, sol.fun, sol.x, final, normal_base)
+    out_views = {}
+    for s in sets:
+        out_views[s] = []
+        for k in range(len(obs.views(s))):
+            if (s, k) in layout.view_cols:
+                v = sol.x[layout.view_cols[(s, k)]]
+                R = Rotation.from_rotvec(v[:3]).as_matrix()
+                out_views[s].append({c.name: (c.camera_from_rig[0] @ R, c.camera_from_rig[0] @ v[3:] + c.camera_from_rig[1]) for c in final})
+            else:
+                out_views[s].append({})
+    rms = float(np.sqrt(np.mean(sol.fun**2) * 2))
+    converged = bool(sol.success) and np.isfinite(rms) and rms < 1e3
+    extra = {
+        "solver": {
+            "status": int(sol.status), "message": sol.message, "nfev": int(sol.nfev), "njev": int(sol.njev or 0),
+            "initial_rmse_px": float(np.sqrt(np.mean(r0**2) * 2)), "final_rmse_px": rms,
+            "n_parameters": len(x0), "n_residuals": problem.n_res, **diag,
+        },
+        "free": sorted(free_set),
+        "initial": {c.name: c.port.to_dict() for c in cams},
+        "warnings": warnings,
+    }
+    reason = "" if converged else f"least_squares stopped without converging: {sol.message}"
+    return Calibration(NAME, {}, final, out_views, converged=converged, reason=reason, std=std, extra=extra)
