@@ -1,0 +1,388 @@
+"""sun_ga — Sun et al. 2024: the double-refraction model calibrated by an elitist genetic algorithm.
+
+The model (paper Section 2), for a port perpendicular to the optical axis:
+- world -> camera, Eq. 1-3: X_cam = R(psi, theta, phi) X_board + T. The printed Eq. 2 has typos
+  (e.g. "sin(theta) sin(theta) sin(phi)"); the matrix it means is the standard Z-Y-X product
+  R = Rz(psi) Ry(theta) Rx(phi), used here (its third row, -sin(theta), cos(theta) sin(phi),
+  cos(theta) cos(phi), matches the paper's).
+- refraction, Eq. 4-9 with n_a = 1: r_w = r_a + t r_a / sqrt(n_g^2 h^2 + (n_g^2 - 1) r_a^2)
+  + (z - t - h) r_a / sqrt(n_w^2 h^2 + (n_w^2 - 1) r_a^2), solved for r_a by Newton (Eq. 10-11)
+  started at r_a = r_w h / z. g'(r_a) = 1 + t n_g^2 h^2 / (.)^1.5 + (z - t - h) n_w^2 h^2 / (.)^1.5
+  (Eq. 12 as printed has typos; this is its correct form). A1 = (x_w, y_w) r_a / r_w at depth h.
+- pinhole Eq. 13 (x = x_a / h), distortion Eq. 14 (OpenCV's k1, k2, p1, p2, k3), pixels Eq. 15.
+  Intrinsics and distortion come from in-air zhang and stay fixed (the paper's Section 4).
+- h is DESIGN's d0_mm with normal (0, 0, 1); t, n_g, n_w are estimated with h.
+
+Fitness, Eq. 23: mean over the corners of (du^2 + dv^2), px^2 (lower is better).
+
+GA (Table 2, elitist reservation): a population of N; each generation records the best and mean
+fitness, selects N - 1 parents, crosses them over, mutates them, and re-inserts the current best
+at the first position. The operators (the paper leaves them open; options):
+- selection: tournament of ``tournament_k`` (default 8: with 2, the noise-free sun2024 fit stalls at ~1 px);
+- crossover: BLX-alpha on consecutive parent pairs with probability ``crossover_prob``;
+- mutation: each gene with probability ``mutation_prob`` gets Gaussian noise of standard deviation
+  ``mutation_scale`` x (bound width), the scale decaying geometrically to ``mutation_scale_end`` by
+  the last generation (the GA can then converge finely instead of wandering at a fixed step);
+- everything is clipped to the bounds; the whole population is evaluated at once (individuals x
+  corners), and one seeded numpy Generator drives it, so a run repeats exactly.
+
+Strategies (``strategy``, default 3), with the paper's settings as defaults:
+1. all images at once, 6 m + 4 genes, angles in [-pi, pi], translations in [-500, 500] mm,
+   ``generations`` (default 2000 for strategy 1, 500 otherwise);
+2. one image at a time (6 + 4 genes), the refraction genes of each image's population started
+   around the previous image's best (spread REFRACTION_CARRY_SPREAD of their bound widths);
+3. as 2, but each image's extrinsics are initialised from zhang on the underwater images and
+   bounded by x(1 +- ``bound_fraction``): [v - f|v|, v + f|v|], with a minimum half-width of
+   ``min_half_width_rad`` / ``min_half_width_mm`` so that a value near 0 still has room.
+Refraction bounds: h in [h_min_mm, h_max_mm], t in [0, t_max_mm], n_g in [1.40, 1.90],
+n_w in [1.30, 1.40] (documented defaults; options). Strategies 2 and 3 end with the last image's
+refraction parameters, as the paper does; every image is then scored with them.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from . import zhang
+from .base import Calibration, CameraModel, MethodError, Observations, Option, estimate_rig_pose, method_entry
+from .flatport import Port
+
+NAME = "sun_ga"
+SUMMARY = "Sun 2024: double refraction (perpendicular port) + elitist genetic algorithm, strategies 1/2/3"
+ASSUMPTIONS = "port perpendicular to the optical axis; in-air intrinsics and distortion hold under water"
+OPTIONS = {
+    "strategy": Option(3, "1: all images at once; 2: one image at a time; 3: as 2 from zhang's underwater extrinsics"),
+    "population": Option(100, "individuals per generation (N)"),
+    "generations": Option(0, "generations per run (0: the paper's 2000 for strategy 1, 500 for 2 and 3)"),
+    "seed": Option(0, "seed of the GA's random generator"),
+    "tournament_k": Option(8, "tournament size of the selection (high pressure: the GA must converge finely)"),
+    "crossover_prob": Option(0.9, "probability that a parent pair is crossed over (BLX-alpha)"),
+    "blx_alpha": Option(0.5, "BLX-alpha's alpha"),
+    "mutation_prob": Option(0.2, "probability that a gene is mutated"),
+    "mutation_scale": Option(0.1, "initial mutation std as a fraction of the gene's bound width"),
+    "mutation_scale_end": Option(1e-4, "final mutation std fraction (geometric decay)"),
+    "bound_fraction": Option(0.5, "strategy 3: extrinsic bounds x(1 +- f) around zhang's values"),
+    "min_half_width_rad": Option(0.2, "strategy 3: smallest half-width of an angle's bounds"),
+    "min_half_width_mm": Option(50.0, "strategy 3: smallest half-width of a translation's bounds"),
+    "translation_limit_mm": Option(500.0, "strategies 1, 2: translations in [-L, L]"),
+    "h_min_mm": Option(1.0, "lower bound of h (d0)"),
+    "h_max_mm": Option(100.0, "upper bound of h (d0)"),
+    "t_max_mm": Option(30.0, "upper bound of the glass thickness"),
+    "n_glass_range": Option("1.40,1.90", "bounds of n_g"),
+    "n_water_range": Option("1.30,1.40", "bounds of n_w"),
+    "dist_terms": Option(5, "distortion terms of the in-air zhang prior"),
+    "final_extrinsics": Option("ga", "strategies 2, 3: re-fit each image's extrinsics with the final refraction "
+                                     "parameters fixed: 'ga' (same GA, 6 genes), 'lsq' (least squares) or 'none'"),
+    "final_generations": Option(100, "generations of the final 'ga' extrinsics re-fit"),
+}
+REFRACTION_CARRY_SPREAD = 0.05
+_NEWTON_ITERS = 30
+_INVALID_PX2 = 1e8
+
+
+# --------------------------------------------------------------------------- Sun's model
+
+
+def euler_zyx_matrix(psi, theta, phi) -> np.ndarray:
+    """R = Rz(psi) Ry(theta) Rx(phi), broadcast over leading dims: (..., 3, 3)."""
+    cps, sps = np.cos(psi), np.sin(psi)
+    cth, sth = np.cos(theta), np.sin(theta)
+    cph, sph = np.cos(phi), np.sin(phi)
+    R = np.empty(np.shape(psi) + (3, 3), dtype=np.result_type(psi, np.float32))
+    R[..., 0, 0] = cps * cth
+    R[..., 0, 1] = cps * sth * sph - sps * cph
+    R[..., 0, 2] = cps * sth * cph + sps * sph
+    R[..., 1, 0] = sps * cth
+    R[..., 1, 1] = sps * sth * sph + cps * cph
+    R[..., 1, 2] = sps * sth * cph - cps * sph
+    R[..., 2, 0] = -sth
+    R[..., 2, 1] = cth * sph
+    R[..., 2, 2] = cth * cph
+    return R
+
+
+def matrix_to_euler_zyx(R: np.ndarray) -> np.ndarray:
+    """(psi, theta, phi) of R = Rz(psi) Ry(theta) Rx(phi)."""
+    return Rotation.from_matrix(R).as_euler("ZYX")
+
+
+def solve_r_a(r_w, z, h, t, n_g, n_w, iters: int = _NEWTON_ITERS, tol_mm: float = 1e-9):
+    """Newton on Sun's Eq. 10 from r_a = r_w h / z (all arguments broadcast)."""
+    r_a = r_w * h / z
+    ng2h2, nw2h2 = n_g * n_g * h * h, n_w * n_w * h * h
+    cg, cw = n_g * n_g - 1, n_w * n_w - 1
+    water = z - t - h
+    for _ in range(iters):
+        r2 = r_a * r_a
+        qg = ng2h2 + cg * r2
+        qw = nw2h2 + cw * r2
+        sg, sw = np.sqrt(qg), np.sqrt(qw)
+        g = r_a * (1 + t / sg + water / sw) - r_w
+        dg = 1 + t * ng2h2 / (qg * sg) + water * nw2h2 / (qw * sw)
+        step = g / dg
+        r_a = r_a - step
+        if np.max(np.abs(step)) < tol_mm:
+            break
+    return r_a
+
+
+def sun_pixels_xyz(x_w, y_w, z, h, t, n_g, n_w, K: np.ndarray, dist, tol_mm: float = 1e-9) -> tuple[np.ndarray, np.ndarray]:
+    """(u, v) of camera-frame coordinates by Sun's Eq. 4-15 (everything broadcasts)."""
+    r_w = np.sqrt(x_w * x_w + y_w * y_w)
+    r_a = solve_r_a(r_w, z, h, t, n_g, n_w, tol_mm=tol_mm)
+    # x = x_a / h with x_a = x_w r_a / r_w (Eq. 4: A1 on the ray's azimuth); on the axis r_a / r_w -> h / z.
+    on_axis = r_w == 0
+    ratio = np.where(on_axis, 1.0 / z, r_a / (np.where(on_axis, 1.0, r_w) * h))
+    x, y = x_w * ratio, y_w * ratio
+    k1, k2, p1, p2, k3 = dist
+    r2 = x * x + y * y
+    radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
+    xy2 = 2 * x * y
+    xc = x * radial + p1 * xy2 + p2 * (r2 + 2 * x * x)
+    yc = y * radial + p1 * (r2 + 2 * y * y) + p2 * xy2
+    return K[0, 0] * xc + K[0, 1] * yc + K[0, 2], K[1, 1] * yc + K[1, 2]
+
+
+def sun_pixels(X_cam: np.ndarray, h, t, n_g, n_w, K: np.ndarray, dist) -> tuple[np.ndarray, np.ndarray]:
+    return sun_pixels_xyz(X_cam[..., 0], X_cam[..., 1], X_cam[..., 2], h, t, n_g, n_w, K, dist)
+
+
+def sun_project(X_cam: np.ndarray, h, t, n_g, n_w, K: np.ndarray, dist) -> np.ndarray:
+    """Pixels (..., 2) of camera-frame points (..., 3) by Sun's model."""
+    return np.stack(sun_pixels(X_cam, h, t, n_g, n_w, K, dist), axis=-1)
+
+
+# --------------------------------------------------------------------------- the GA
+
+
+class GA:
+    """Elitist-reservation GA (Table 2) minimising ``fitness(pop) -> (N,)`` within [lo, hi]."""
+
+    def __init__(self, lo, hi, *, population, generations, rng, tournament_k, crossover_prob, blx_alpha,
+                 mutation_prob, mutation_scale, mutation_scale_end):
+        self.lo, self.hi = np.asarray(lo, float), np.asarray(hi, float)
+        if np.any(self.hi < self.lo):
+            raise MethodError(f"{NAME}: a gene has upper bound < lower bound")
+        self.n, self.generations, self.rng = population, generations, rng
+        self.k, self.pc, self.alpha, self.pm = tournament_k, crossover_prob, blx_alpha, mutation_prob
+        self.s0, self.s1 = mutation_scale, mutation_scale_end
+
+    def run(self, fitness, init: np.ndarray):
+        rng, lo, hi = self.rng, self.lo, self.hi
+        pop = np.clip(init, lo, hi)
+        width = hi - lo
+        best_hist, mean_hist = [], []
+        f = fitness(pop)
+        decay = (self.s1 / self.s0) ** (1.0 / max(self.generations - 1, 1))
+        for g in range(self.generations):
+            finite = np.where(np.isfinite(f), f, np.inf)
+            ib = int(np.argmin(finite))
+            best, best_f = pop[ib].copy(), finite[ib]
+            best_hist.append(float(best_f))
+            mean_hist.append(float(np.mean(finite[np.isfinite(finite)])) if np.any(np.isfinite(finite)) else float("inf"))
+            # Selection: N - 1 tournament winners.
+            m = self.n - 1
+            cand = rng.integers(0, self.n, size=(m, self.k))
+            parents = pop[cand[np.arange(m), np.argmin(finite[cand], axis=1)]]
+            # Crossover: BLX-alpha on consecutive pairs.
+            children = parents.copy()
+            pairs = m // 2
+            a, b = parents[0 : 2 * pairs : 2], parents[1 : 2 * pairs : 2]
+            do = rng.random(pairs) < self.pc
+            lo_ab, hi_ab = np.minimum(a, b), np.maximum(a, b)
+            span = hi_ab - lo_ab
+            u1 = rng.uniform(lo_ab - self.alpha * span, hi_ab + self.alpha * span)
+            u2 = rng.uniform(lo_ab - self.alpha * span, hi_ab + self.alpha * span)
+            children[0 : 2 * pairs : 2] = np.where(do[:, None], u1, a)
+            children[1 : 2 * pairs : 2] = np.where(do[:, None], u2, b)
+            # Mutation: Gaussian, decaying scale.
+            scale = self.s0 * decay**g
+            mask = rng.random(children.shape) < self.pm
+            children = children + mask * rng.normal(0.0, 1.0, children.shape) * (scale * width)
+            children = np.clip(children, lo, hi)
+            # Elitism: the best individual at the first position.
+            pop = np.concatenate([best[None], children])
+            f = fitness(pop)
+        finite = np.where(np.isfinite(f), f, np.inf)
+        ib = int(np.argmin(finite))
+        return pop[ib].copy(), float(finite[ib]), {"best": best_hist, "mean": mean_hist}
+
+
+def _ga_from(opts, lo, hi, generations, rng) -> GA:
+    return GA(lo, hi, population=opts["population"], generations=generations, rng=rng,
+              tournament_k=opts["tournament_k"], crossover_prob=opts["crossover_prob"], blx_alpha=opts["blx_alpha"],
+              mutation_prob=opts["mutation_prob"], mutation_scale=opts["mutation_scale"],
+              mutation_scale_end=opts["mutation_scale_end"])
+
+
+def _range(text: str, name: str) -> tuple[float, float]:
+    try:
+        a, b = (float(v) for v in text.split(","))
+    except ValueError:
+        raise MethodError(f"{NAME}: {name}={text!r}: expected 'low,high'") from None
+    return a, b
+
+
+def _fitness_fn(views_pts: list[np.ndarray], views_uv: list[np.ndarray], K, dist, n_views_in_genes: int):
+    """Eq. 23 for a population: genes = [6 per view..., h, t, n_g, n_w]."""
+    P = np.stack(views_pts)  # (V, N, 3)
+    UV = np.stack(views_uv)  # (V, N, 2)
+    U, Vv = UV[None, ..., 0], UV[None, ..., 1]
+    if np.any(P[..., 2] != 0):
+        raise MethodError(f"{NAME}: board points must be planar (z = 0)")
+
+    # The population is scored in float32 (half the memory traffic, ~2x faster; 1e-4 px resolution,
+    # far below what the GA reaches); the final calibration is evaluated in float64.
+    f32 = np.float32
+    Px, Py = P[None, ..., 0].astype(f32), P[None, ..., 1].astype(f32)
+    U, Vv = U.astype(f32), Vv.astype(f32)
+    K32 = K.astype(f32)
+    dist32 = np.asarray(dist, f32)
+
+    def fitness(pop: np.ndarray) -> np.ndarray:
+        V = n_views_in_genes
+        pop = pop.astype(f32)
+        ext = pop[:, : 6 * V].reshape(len(pop), V, 6)
+        h, t, n_g, n_w = (pop[:, 6 * V + i][:, None, None] for i in range(4))
+        R = euler_zyx_matrix(ext[..., 0], ext[..., 1], ext[..., 2])[..., None]  # (M, V, 3, 3, 1)
+        tr = ext[..., 3:6, None]  # (M, V, 3, 1)
+        x_w = R[:, :, 0, 0] * Px + R[:, :, 0, 1] * Py + tr[:, :, 0]
+        y_w = R[:, :, 1, 0] * Px + R[:, :, 1, 1] * Py + tr[:, :, 1]
+        z = R[:, :, 2, 0] * Px + R[:, :, 2, 1] * Py + tr[:, :, 2]
+        with np.errstate(all="ignore"):
+            u, v = sun_pixels_xyz(x_w, y_w, z, h, t, n_g, n_w, K32, dist32, tol_mm=1e-5)
+            du, dv = u - U, v - Vv
+            e2 = du * du + dv * dv
+            # A corner the model cannot image (not beyond the glass, z <= t + h) counts (1e4 px)^2 plus a
+            # penalty growing with its depth violation, so a population that starts infeasible (strategy 1's
+            # random poses) can climb out instead of seeing a flat landscape.
+            violation = (t + h + 1.0) - z
+            invalid = (violation > 0) | ~np.isfinite(e2)
+            e2 = np.where(invalid, _INVALID_PX2 + 1e3 * np.maximum(violation, 0.0) ** 2, e2)
+        return e2.mean(axis=(1, 2), dtype=np.float64)
+
+    return fitness
+
+
+def _image_error(ext6, refraction, pts, uv, K, dist) -> float:
+    """Mean |e| (px) of one image with its extrinsics and the given refraction parameters."""
+    R = euler_zyx_matrix(*ext6[:3])
+    pred = sun_project(pts @ R.T + ext6[3:], *refraction, K, dist)
+    return float(np.linalg.norm(pred - uv, axis=1).mean())
+
+
+@method_entry(NAME, OPTIONS)
+def calibrate(obs: Observations, **o) -> Calibration:
+    strategy = o["strategy"]
+    if strategy not in (1, 2, 3):
+        raise MethodError(f"{NAME}: strategy must be 1, 2 or 3 (got {strategy})")
+    if o["population"] < 4:
+        raise MethodError(f"{NAME}: population must be >= 4 (got {o['population']})")
+    if len(obs.cameras) != 1:
+        raise MethodError(f"{NAME}: Sun's method calibrates one camera; these observations have {len(obs.cameras)}")
+    generations = o["generations"] or (2000 if strategy == 1 else 500)
+    cam = obs.camera_names[0]
+    K, dist, _, _, _ = zhang.calibrate_camera(obs, "air", cam, dist_terms=o["dist_terms"], method=NAME)
+    idx = obs.require_views("water", cam, 1, NAME)
+    pts = obs.board.points()
+    uv = {k: obs.views("water")[k][cam] for k in idx}
+    ng_lo, ng_hi = _range(o["n_glass_range"], "n_glass_range")
+    nw_lo, nw_hi = _range(o["n_water_range"], "n_water_range")
+    ref_lo = np.array([o["h_min_mm"], 0.0, ng_lo, nw_lo])
+    ref_hi = np.array([o["h_max_mm"], o["t_max_mm"], ng_hi, nw_hi])
+    L = o["translation_limit_mm"]
+    free_lo = np.array([-np.pi] * 3 + [-L] * 3)
+    free_hi = np.array([np.pi] * 3 + [L] * 3)
+    rng = np.random.default_rng(o["seed"])
+    N = o["population"]
+    history, per_image_at_fit = [], []
+
+    if strategy == 3:
+        # Zhang on the underwater images, refraction ignored (the paper's Table 5).
+        _, _, zposes, _, _ = zhang.calibrate_camera(obs, "water", cam, dist_terms=o["dist_terms"], method=NAME)
+        zhang_ext = {k: np.concatenate([matrix_to_euler_zyx(R), t]) for k, (R, t) in zposes.items()}
+
+    def bounds_for(k):
+        if strategy != 3:
+            return free_lo, free_hi
+        v = zhang_ext[k]
+        half = np.abs(v) * o["bound_fraction"]
+        half = np.maximum(half, np.r_[[o["min_half_width_rad"]] * 3, [o["min_half_width_mm"]] * 3])
+        return v - half, v + half
+
+    ext = {}
+    if strategy == 1:
+        lo = np.concatenate([free_lo] * len(idx) + [ref_lo])
+        hi = np.concatenate([free_hi] * len(idx) + [ref_hi])
+        init = rng.uniform(lo, hi, size=(N, len(lo)))
+        fit = _fitness_fn([pts] * len(idx), [uv[k] for k in idx], K, dist, len(idx))
+        best, best_f, hist = _ga_from(o, lo, hi, generations, rng).run(fit, init)
+        for i, k in enumerate(idx):
+            ext[k] = best[6 * i : 6 * i + 6]
+        refraction = best[-4:]
+        history.append({"images": [int(k) for k in idx], **hist})
+    else:
+        refraction = None
+        for k in idx:
+            e_lo, e_hi = bounds_for(k)
+            lo, hi = np.r_[e_lo, ref_lo], np.r_[e_hi, ref_hi]
+            init = rng.uniform(lo, hi, size=(N, len(lo)))
+            if strategy == 3:
+                init[0, :6] = zhang_ext[k]
+            if refraction is not None:
+                spread = REFRACTION_CARRY_SPREAD * (ref_hi - ref_lo)
+                init[:, 6:] = refraction + rng.normal(0.0, 1.0, (N, 4)) * spread
+                init[0, 6:] = refraction
+            fit = _fitness_fn([pts], [uv[k]], K, dist, 1)
+            best, best_f, hist = _ga_from(o, lo, hi, generations, rng).run(fit, init)
+            ext[k] = best[:6]
+            refraction = best[6:]
+            per_image_at_fit.append(float(np.sqrt(best_f)))
+            history.append({"images": [int(k)], **hist})
+
+    h, t, n_g, n_w = (float(v) for v in refraction)
+    as_fit = {int(k): _image_error(ext[k], refraction, pts, uv[k], K, dist) for k in idx}
+    mode = o["final_extrinsics"]
+    if mode not in ("ga", "lsq", "none"):
+        raise MethodError(f"{NAME}: final_extrinsics must be 'ga', 'lsq' or 'none' (got {mode!r})")
+    if strategy != 1 and mode == "ga":
+        for k in idx:
+            lo, hi = bounds_for(k)
+            init = rng.uniform(lo, hi, size=(N, 6))
+            init[0] = ext[k]
+            fit6 = _fitness_fn([pts], [uv[k]], K, dist, 1)
+            ga = _ga_from(o, lo, hi, o["final_generations"], rng)
+            fixed = np.broadcast_to(refraction, (N, 4))
+            best, _, hist = ga.run(lambda pop: fit6(np.concatenate([pop, fixed[: len(pop)]], axis=1)), init)
+            ext[k] = best
+            history.append({"images": [int(k)], "final_extrinsics": True, **hist})
+    elif strategy != 1 and mode == "lsq":
+        port = Port((0.0, 0.0, 1.0), h, t, obs.priors["n_air"], n_g, n_w)
+        model = CameraModel(cam, obs.image_size(cam), K, dist, port)
+        for k in idx:
+            R0 = euler_zyx_matrix(*ext[k][:3])
+            R, tv = estimate_rig_pose([model], {cam: uv[k]}, pts, "water", init=(R0, ext[k][3:]))[cam]
+            ext[k] = np.concatenate([matrix_to_euler_zyx(R), tv])
+    views = [{} for _ in obs.views("water")]
+    per_image = {}
+    for k in idx:
+        R = euler_zyx_matrix(*ext[k][:3])
+        views[k][cam] = (R, ext[k][3:].copy())
+        pred = sun_project(pts @ R.T + ext[k][3:], h, t, n_g, n_w, K, dist)
+        per_image[int(k)] = float(np.linalg.norm(pred - uv[k], axis=1).mean())
+    port = Port((0.0, 0.0, 1.0), h, t, obs.priors["n_air"], n_g, n_w)
+    camera = CameraModel(cam, obs.image_size(cam), K, dist, port)
+    extra = {
+        "strategy": strategy,
+        "generations": generations,
+        "sun_parameters": {"h_mm": h, "t_mm": t, "n_g": n_g, "n_w": n_w},
+        "per_image_reprojection_px": per_image,
+        "per_image_reprojection_px_as_fit": as_fit,
+        "final_extrinsics": mode if strategy != 1 else "none",
+        "per_image_rms_at_own_fit_px": per_image_at_fit,
+        "fitness_history": history,
+        "fitness": "Eq. 23: mean over corners of du^2 + dv^2 (px^2)",
+        "euler": "R = Rz(psi) Ry(theta) Rx(phi) (Eq. 2 as meant)",
+    }
+    return Calibration(NAME, {}, [camera], {"water": views}, extra=extra)
