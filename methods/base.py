@@ -488,6 +488,26 @@ def estimate_rig_pose(
     return rig_from_board_to_cameras(cameras, R, sol.x[3:])
 
 
+def grouped_jacobian(fun: Callable[[np.ndarray], np.ndarray], x: np.ndarray, f0: np.ndarray,
+                     groups: list[list[int]], rows_of: list[np.ndarray], rel_step: float = 1e-7) -> np.ndarray:
+    """Dense forward-difference Jacobian with one evaluation per column group (Curtis-Powell-Reid).
+
+    Columns in one group must never share a residual row; ``rows_of[col]`` are the rows column col
+    touches. A bundle adjustment's 6-column pose blocks all fit in 6 groups, so a Jacobian costs
+    (global parameters + 6) evaluations instead of one per parameter.
+    """
+    J = np.zeros((len(f0), len(x)))
+    for group in groups:
+        h = rel_step * np.maximum(1.0, np.abs(x[group]))
+        xp = x.copy()
+        xp[group] += h
+        df = fun(xp) - f0
+        for col, hc in zip(group, h):
+            rows = rows_of[col]
+            J[rows, col] = df[rows] / hc
+    return J
+
+
 def residual_stats(errors: np.ndarray) -> dict:
     """The DESIGN.md numbers for observed - predicted pixel errors (N, 2)."""
     e = np.asarray(errors, float).reshape(-1, 2)

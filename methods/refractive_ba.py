@@ -29,7 +29,8 @@ from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
 from . import coplanarity, zhang
-from .base import Calibration, CameraModel, MethodError, ModelError, Observations, Option, estimate_rig_pose, method_entry
+from .base import (Calibration, CameraModel, MethodError, ModelError, Observations, Option, estimate_rig_pose,
+                   grouped_jacobian, method_entry)
 from .flatport import Port, project, unit_normal_from_chart
 
 NAME = "refractive_ba"
@@ -175,20 +176,10 @@ class _Problem:
         return glob + [[cols[i] for cols in L.view_cols.values()] for i in range(6)]
 
     def jacobian(self, x: np.ndarray) -> np.ndarray:
-        """Dense Jacobian by forward differences, one residual evaluation per column group."""
-        f0 = self.residuals(x)
-        S = self._S if hasattr(self, "_S") else self.sparsity().tocsc()
-        self._S = S
-        J = np.zeros((len(f0), len(x)))
-        for group in self.groups():
-            h = 1e-7 * np.maximum(1.0, np.abs(x[group]))
-            xp = x.copy()
-            xp[group] += h
-            df = self.residuals(xp) - f0
-            for col, hc in zip(group, h):
-                rows = S.indices[S.indptr[col] : S.indptr[col + 1]]
-                J[rows, col] = df[rows] / hc
-        return J
+        if not hasattr(self, "_rows_of"):
+            S = self.sparsity().tocsc()
+            self._rows_of = [S.indices[S.indptr[c] : S.indptr[c + 1]] for c in range(S.shape[1])]
+        return grouped_jacobian(self.residuals, x, self.residuals(x), self.groups(), self._rows_of)
 
     def sparsity(self) -> sp.csr_matrix:
         L = self.layout
