@@ -110,6 +110,47 @@ def _cmd_methods(args) -> int:
     return 0
 
 
+def _cmd_run(args) -> int:
+    from .experiments import run
+
+    ctx, _ = run(args.experiment, args.out, args.captures, args.workers, args.scheduler, progress=not args.quiet)
+    wall = __import__("time").perf_counter() - ctx.started
+    print(f"{ctx.out}: {args.experiment} done in {wall:.1f} s")
+    for p in sorted(ctx.out.iterdir()):
+        if p.is_file():
+            print(f"  {p}")
+    return 0
+
+
+def _cmd_regress(args) -> int:
+    from methods.base import atomic_write_json
+
+    from . import regress
+    from .experiments import gate_values, provenance, run
+
+    ctx, df = run("ci", args.out, args.captures, args.workers, args.scheduler, progress=not args.quiet)
+    now = gate_values(df)
+    path = Path(args.baseline) if args.baseline else regress.DEFAULT_BASELINE
+    if args.update:
+        atomic_write_json(path, regress.make_baseline(now, provenance(ctx, "ci")))
+        print(f"{path}: baseline rewritten with {len(now)} values (review the diff before committing)")
+        return 0
+    baseline = regress.load_baseline(path)
+    bad, new = regress.compare(now, baseline)
+    print(f"uwbench regress: {len(baseline['values'])} gated values from {path}; rule: {baseline['rule']}")
+    if new:
+        print(f"  {len(new)} values not in the baseline (not gated): " + ", ".join(f"{r['scene']}/{r['method']}/{r['metric']}" for r in new[:8]))
+    if not bad:
+        print("  no regression")
+        return 0
+    print(f"  {len(bad)} regression(s):")
+    print(f"  {'scene':26s} {'method':14s} {'metric':26s} {'baseline':>10s} {'now':>10s} {'tolerance':>10s}  why")
+    for b in bad:
+        now_s = "—" if b["now"] is None else f"{b['now']:.4g}"
+        print(f"  {b['scene']:26s} {b['method']:14s} {b['metric']:26s} {b['value']:10.4g} {now_s:>10s} {b['tolerance']:10.3g}  {b['why']}")
+    return 1
+
+
 def _cmd_bench(args) -> int:
     from . import benchmarks
 
@@ -148,6 +189,24 @@ def build_parser() -> argparse.ArgumentParser:
 
     s = sub.add_parser("methods", help="list the calibrators, their assumptions and options")
     s.set_defaults(func=_cmd_methods)
+
+    def _runner_args(s):
+        s.add_argument("--out", help="report folder (default reports/EXPERIMENT)")
+        s.add_argument("--captures", default="captures", help="where captures and cached calibrations live")
+        s.add_argument("--workers", type=int, help="Dask worker processes (default: one per core; 1 = no Dask)")
+        s.add_argument("--scheduler", help="a Dask scheduler address (tcp://host:8786) instead of a local cluster")
+        s.add_argument("--quiet", action="store_true", help="no progress bars")
+
+    s = sub.add_parser("run", help="run an experiment: paper (the seed papers' tables and figures) or ci (the gate's)")
+    s.add_argument("experiment", choices=["paper", "ci"])
+    _runner_args(s)
+    s.set_defaults(func=_cmd_run)
+
+    s = sub.add_parser("regress", help="run ci and compare with the committed baseline; exit 1 on any regression")
+    s.add_argument("--baseline", help="baseline file (default reports/baseline/ci.json)")
+    s.add_argument("--update", action="store_true", help="rewrite the baseline from this run (deliberately)")
+    _runner_args(s)
+    s.set_defaults(func=_cmd_regress)
 
     s = sub.add_parser("bench", help="performance benchmarks")
     s.add_argument("what", choices=["render", "methods"], help="render: s/image and corner error of the renderers; "

@@ -25,6 +25,8 @@ from scenes.io import atomic_write_json
 
 log = logging.getLogger("uwbench.detect")
 
+# Bump when a change to detection changes the corners it returns (invalidates cached observations).
+DETECTOR_REVISION = 1
 DETECT_BLUR_SIGMA_PX = 2.0  # measured: sigma 2 px brings a 256-spp render to ~0.01 px
 _FIND_MAX_WIDTH = 1024
 _WINDOW_FRACTION = 0.5
@@ -149,8 +151,14 @@ def detect_corners(img: np.ndarray, cols: int, rows: int, blur_sigma_px: float =
     return Detection(refined)
 
 
-def detect_capture(capture_dir: str | Path, progress: bool = True) -> dict:
-    """Detect every image of a capture and write observations.json; returns the observations."""
+def detect_capture(capture_dir: str | Path, progress: bool = True, *, intensity_noise_gray: float = 0.0,
+                   noise_seed: int = 0, out_name: str = "observations.json") -> dict:
+    """Detect every image of a capture and write ``out_name`` (observations.json); returns the observations.
+
+    ``intensity_noise_gray`` > 0 adds i.i.d. Gaussian image noise of that many 8-bit grey levels
+    (sigma / 255 of full scale) to every image before detection, seeded per image from
+    ``noise_seed``: the image-noise sweeps of the reports, without re-rendering.
+    """
     from tqdm import tqdm
 
     capture_dir = Path(capture_dir)
@@ -171,7 +179,11 @@ def detect_capture(capture_dir: str | Path, progress: bool = True) -> dict:
     jobs = [(s, i, cam, rel) for s, views in meta["sets"].items() for i, v in enumerate(views) for cam, rel in v["images"].items()]
     results = {}
     for set_name, i, cam, rel in tqdm(jobs, desc="detect", unit="img", disable=not progress, leave=False):
-        det = detect_corners(read_linear(capture_dir / rel), cols, rows)
+        img = read_linear(capture_dir / rel)
+        if intensity_noise_gray > 0:
+            rng = np.random.default_rng([noise_seed, ("water", "air").index(set_name), i, [c["name"] for c in meta["cameras"]].index(cam)])
+            img = (img + rng.normal(0.0, intensity_noise_gray / 255.0, img.shape)).astype(np.float32)
+        det = detect_corners(img, cols, rows)
         results[(set_name, i, cam)] = det
         if det.corners is None:
             log.warning("%s: %s", rel, det.reason)
@@ -187,5 +199,36 @@ def detect_capture(capture_dir: str | Path, progress: bool = True) -> dict:
             }
             for i, v in enumerate(views)
         ]
-    atomic_write_json(capture_dir / "observations.json", obs)
+    obs["source"] = {
+        "capture_key": _capture_key(capture_dir),
+        "detector_revision": DETECTOR_REVISION,
+        "intensity_noise_gray": intensity_noise_gray,
+        "noise_seed": noise_seed if intensity_noise_gray > 0 else None,
+    }
+    atomic_write_json(capture_dir / out_name, obs)
     return obs
+
+
+def _capture_key(capture_dir: Path) -> str | None:
+    try:
+        return json.loads((capture_dir / ".uwbench-cache.json").read_text()).get("key")
+    except (FileNotFoundError, json.JSONDecodeError):
+        return None
+
+
+def ensure_observations(capture_dir: str | Path, progress: bool = True, *, intensity_noise_gray: float = 0.0,
+                        noise_seed: int = 0) -> Path:
+    """The capture's observations file, detected again only when the capture or the detector changed."""
+    capture_dir = Path(capture_dir)
+    name = "observations.json" if intensity_noise_gray == 0 else f"observations_noise{intensity_noise_gray:g}gray_seed{noise_seed}.json"
+    p = capture_dir / name
+    want = {"capture_key": _capture_key(capture_dir), "detector_revision": DETECTOR_REVISION,
+            "intensity_noise_gray": intensity_noise_gray, "noise_seed": noise_seed if intensity_noise_gray > 0 else None}
+    if p.is_file():
+        try:
+            if json.loads(p.read_text()).get("source") == want and want["capture_key"] is not None:
+                return p
+        except json.JSONDecodeError:
+            pass
+    detect_capture(capture_dir, progress, intensity_noise_gray=intensity_noise_gray, noise_seed=noise_seed, out_name=name)
+    return p

@@ -77,7 +77,10 @@ class Port:
     @classmethod
     def from_dict(cls, d: dict) -> "Port":
         n = np.asarray(d["normal"], dtype=float)
-        return cls(tuple(float(v) for v in n / np.linalg.norm(n)), float(d["d0_mm"]), float(d["t_mm"]),
+        norm = np.linalg.norm(n)
+        if abs(norm - 1.0) > 1e-12:  # keep a stored unit normal bit-exact; only fix hand-written ones
+            n = n / norm
+        return cls(tuple(float(v) for v in n), float(d["d0_mm"]), float(d["t_mm"]),
                    float(d.get("n_air", 1.0)), float(d["n_glass"]), float(d["n_water"]))
 
 

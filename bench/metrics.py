@@ -1,0 +1,197 @@
+"""Calibration + truth -> tidy metric rows (pandas): the numbers users came for.
+
+One row per (method, scene, set, split, view, camera, metric) with its value and unit. The
+definitions (DESIGN.md) are in METRICS and are printed in every report. e = observed - predicted
+pixel; "train" views were used to calibrate; "held_out" views were not: their poses are
+re-estimated with the calibrated cameras fixed (methods.base.estimate_rig_pose), then scored.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pandas as pd
+
+from methods.base import Calibration, Observations, estimate_rig_pose, load_observations, residual_stats
+from methods.flatport import ModelError
+# Eq. 9-10 of Liu 2022 is a plain least-squares ray intersection: every method's rays use it.
+from methods.liu_4d import triangulate
+
+METRICS: dict[str, tuple[str, str]] = {
+    "converged": ("bool", "1 if the method converged, else 0 (then no other metric is computed)"),
+    "average_px": ("px", "Average Error: mean of |e_x| and |e_y| over all corners (Sun's Table 7)"),
+    "reprojection_px": ("px", "Reprojection error: mean ||e|| over all corners"),
+    "rmse_px": ("px", "RMSE: sqrt(mean ||e||^2) over all corners (OpenCV's rms)"),
+    "max_px": ("px", "largest ||e|| over all corners"),
+    "normal_angle_deg": ("deg", "angle between the estimated and the true port normal"),
+    "d0_error_mm": ("mm", "estimated - true d0 (optical centre to inner glass face along the normal)"),
+    "t_error_mm": ("mm", "estimated - true glass thickness"),
+    "n_glass_error": ("1", "estimated - true glass index"),
+    "n_water_error": ("1", "estimated - true water index"),
+    "fx_error_px": ("px", "estimated - true fx"),
+    "fy_error_px": ("px", "estimated - true fy"),
+    "cx_error_px": ("px", "estimated - true cx"),
+    "cy_error_px": ("px", "estimated - true cy"),
+    "rotation_error_deg": ("deg", "mean over train views of the angle of R_est R_true^T (camera_from_board)"),
+    "translation_error_mm": ("mm", "mean over train views of ||t_est - t_true|| (camera_from_board)"),
+    "baseline_error_mm": ("mm", "estimated - true distance between the stereo cameras' optical centres"),
+    "points3d_mean_mm": ("mm", "stereo: mean ||X_est - X_true|| of held-out corners triangulated with the method's own backproject"),
+    "points3d_max_mm": ("mm", "stereo: largest ||X_est - X_true|| of those corners"),
+    "points3d_rms_mm": ("mm", "stereo: sqrt(mean ||X_est - X_true||^2) of those corners"),
+}
+
+_PIXEL = ("average_px", "reprojection_px", "rmse_px", "max_px")
+
+
+def _row(method, scene, set_name, split, view, camera, metric, value):
+    return {"method": method, "scene": scene, "set": set_name, "split": split, "view": str(view), "camera": camera,
+            "metric": metric, "value": float(value) if value is not None else math.nan, "unit": METRICS[metric][0]}
+
+
+def _rot_angle_deg(Ra, Rb) -> float:
+    from scipy.spatial.transform import Rotation
+
+    if np.array_equal(Ra, Rb):  # R Rb^T rounds to ~1e-16 off the identity; the same pose is no error
+        return 0.0
+    # The quaternion's magnitude keeps small angles accurate (arccos of the trace loses ~1e-8 rad).
+    return float(np.degrees(Rotation.from_matrix(Ra @ Rb.T).magnitude()))
+
+
+def _errors(calib: Calibration, obs: Observations, set_name: str, view: dict, poses: dict) -> np.ndarray:
+    pts = obs.board.points()
+    out = []
+    for cam, uv in view.items():
+        if uv is None or cam not in poses:
+            continue
+        R, t = poses[cam]
+        try:
+            out.append(uv - calib.project(cam, pts @ R.T + t, set_name))
+        except ModelError:
+            out.append(np.full_like(uv, np.nan))
+    return np.concatenate(out) if out else np.zeros((0, 2))
+
+
+def _pixel_rows(method, scene, set_name, split, view, e):
+    st = residual_stats(e)
+    return [_row(method, scene, set_name, split, view, "all", m, st[m]) for m in _PIXEL if st["n_corners"]]
+
+
+def score(calib: Calibration, obs, truth: dict, *, scene: str, method: str | None = None,
+          heldout: tuple | None = None) -> pd.DataFrame:
+    """Metric rows for one calibration.
+
+    ``heldout`` = (observations, truth) of an independent capture of the same rig: its views are
+    held out (poses re-estimated with the cameras fixed), on top of any views the calibration held out.
+    """
+    obs = load_observations(obs)
+    method = method or calib.method
+    rows = [_row(method, scene, "-", "-", "all", "all", "converged", 1.0 if calib.converged else 0.0)]
+    if not calib.converged:
+        return pd.DataFrame(rows)
+    # --- pixel errors, per view and over each split
+    for s, poses in calib.views.items():
+        held = set(calib.held_out.get(s, []))
+        split_errors = {"train": [], "held_out": []}
+        for k, pose in enumerate(poses):
+            split = "held_out" if k in held else "train"
+            e = _errors(calib, obs, s, obs.views(s)[k], pose)
+            if len(e):
+                rows += _pixel_rows(method, scene, s, split, k, e)
+                split_errors[split].append(e)
+        for split, es in split_errors.items():
+            if es:
+                rows += _pixel_rows(method, scene, s, split, "all", np.concatenate(es))
+    ext_views = []
+    if heldout is not None:
+        h_obs, h_truth = heldout
+        h_obs = load_observations(h_obs)
+        es = []
+        for k, view in enumerate(h_obs.views("water")):
+            if not any(v is not None for v in view.values()):
+                continue
+            try:
+                poses = estimate_rig_pose(calib.cameras, view, h_obs.board.points(), "water")
+            except (ModelError, ValueError, RuntimeError):
+                continue
+            e = _errors(calib, h_obs, "water", view, poses)
+            rows += _pixel_rows(method, scene, "water", "held_out", f"h{k}", e)
+            es.append(e)
+            ext_views.append((view, h_truth["sets"]["water"][k]))
+        if es:
+            rows += _pixel_rows(method, scene, "water", "held_out_capture", "all", np.concatenate(es))
+    # --- truth-based parameter errors
+    tcams = {c["name"]: c for c in truth["cameras"]}
+    for cam in calib.cameras:
+        tc = tcams.get(cam.name)
+        if tc is None:
+            continue
+        K = np.array(tc["K"])
+        for m, (i, j) in (("fx_error_px", (0, 0)), ("fy_error_px", (1, 1)), ("cx_error_px", (0, 2)), ("cy_error_px", (1, 2))):
+            rows.append(_row(method, scene, "-", "-", "all", cam.name, m, cam.K[i, j] - K[i, j]))
+        tp = tc.get("port")
+        if cam.port is not None and tp is not None:
+            n_true = np.array(tp["normal"])
+            n_est = cam.port.normal_array
+            ang = np.degrees(np.arctan2(np.linalg.norm(np.cross(n_est, n_true)), n_est @ n_true))
+            rows.append(_row(method, scene, "-", "-", "all", cam.name, "normal_angle_deg", ang))
+            rows.append(_row(method, scene, "-", "-", "all", cam.name, "d0_error_mm", cam.port.d0_mm - tp["d0_mm"]))
+            rows.append(_row(method, scene, "-", "-", "all", cam.name, "t_error_mm", cam.port.t_mm - tp["t_mm"]))
+            rows.append(_row(method, scene, "-", "-", "all", cam.name, "n_glass_error", cam.port.n_glass - tp["n_glass"]))
+            rows.append(_row(method, scene, "-", "-", "all", cam.name, "n_water_error", cam.port.n_water - tp["n_water"]))
+        for s, poses in calib.views.items():
+            held = set(calib.held_out.get(s, []))
+            rot, tra = [], []
+            for k, pose in enumerate(poses):
+                if k in held or cam.name not in pose or k >= len(truth["sets"].get(s, [])):
+                    continue
+                tpose = truth["sets"][s][k]["camera_from_board"][cam.name]
+                rot.append(_rot_angle_deg(pose[cam.name][0], np.array(tpose["R"])))
+                tra.append(np.linalg.norm(pose[cam.name][1] - np.array(tpose["t"])))
+            if rot:
+                rows.append(_row(method, scene, s, "train", "all", cam.name, "rotation_error_deg", np.mean(rot)))
+                rows.append(_row(method, scene, s, "train", "all", cam.name, "translation_error_mm", np.mean(tra)))
+    # --- stereo
+    if len(calib.cameras) >= 2 and len(truth["cameras"]) >= 2:
+        c0, c1 = calib.cameras[0], calib.cameras[1]
+        b_est = np.linalg.norm(c1.rig_from_camera[1] - c0.rig_from_camera[1])
+        t0, t1 = (np.array(truth["cameras"][i]["rig_from_camera"]["t"]) for i in (0, 1))
+        rows.append(_row(method, scene, "-", "-", "all", "all", "baseline_error_mm", b_est - np.linalg.norm(t1 - t0)))
+        pairs = [(obs.views("water")[k], truth["sets"]["water"][k]) for k in calib.held_out.get("water", [])]
+        pairs += ext_views
+        err = points3d_errors(calib, pairs, obs.board.points())
+        if len(err):
+            rows.append(_row(method, scene, "water", "held_out", "all", "all", "points3d_mean_mm", err.mean()))
+            rows.append(_row(method, scene, "water", "held_out", "all", "all", "points3d_max_mm", err.max()))
+            rows.append(_row(method, scene, "water", "held_out", "all", "all", "points3d_rms_mm", np.sqrt(np.mean(err**2))))
+    return pd.DataFrame(rows)
+
+
+def points3d_errors(calib: Calibration, pairs: list[tuple[dict, dict]], board_pts: np.ndarray) -> np.ndarray:
+    """||X_est - X_true|| (mm) of every corner seen by the first two cameras in (observed view, truth view) pairs."""
+    names = [c.name for c in calib.cameras[:2]]
+    out = []
+    for view, tview in pairs:
+        if any(view.get(n) is None for n in names):
+            continue
+        try:
+            X = triangulate(calib, {n: view[n] for n in names})
+        except ModelError:
+            continue
+        p = tview["camera_from_board"][names[0]]
+        X_true = board_pts @ np.array(p["R"]).T + np.array(p["t"])
+        out.append(np.linalg.norm(X - X_true, axis=1))
+    return np.concatenate(out) if out else np.zeros(0)
+
+
+def summary(df: pd.DataFrame, metric: str, set_name: str | None = None, split: str | None = None,
+            camera: str | None = None) -> pd.Series:
+    """One value per method for view 'all' (NaN where absent)."""
+    q = (df["metric"] == metric) & (df["view"] == "all")
+    if set_name is not None:
+        q &= df["set"] == set_name
+    if split is not None:
+        q &= df["split"] == split
+    if camera is not None:
+        q &= df["camera"] == camera
+    return df[q].groupby("method", sort=False)["value"].mean()

@@ -1,0 +1,37 @@
+"""The ``truth`` pseudo-method: a Calibration built from truth.json.
+
+Every metric computed on it is the harness's own floor: on noise-free observations (the exact
+corner projections) its reprojection error is ~1e-12 px and every parameter error is 0 (tests
+hold it to < 1e-6 px and exactly 0). On detected corners its residual is the detection error.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from methods.base import Calibration, CameraModel, Observations, compute_residuals, load_observations
+from methods.flatport import Port
+
+
+def truth_cameras(truth: dict) -> list[CameraModel]:
+    cams = []
+    for c in truth["cameras"]:
+        rig = c["rig_from_camera"]
+        cams.append(CameraModel(
+            c["name"], tuple(c["image_size"]), np.array(c["K"], float), np.array(c["dist"], float),
+            None if c.get("port") is None else Port.from_dict(c["port"]),
+            (np.array(rig["R"], float), np.array(rig["t"], float)),
+        ))
+    return cams
+
+
+def truth_calibration(truth: dict, obs: Observations | dict | None = None) -> Calibration:
+    """The true cameras and every view's true pose; residuals against ``obs`` when given."""
+    views = {
+        s: [{cam: (np.array(p["R"], float), np.array(p["t"], float)) for cam, p in v["camera_from_board"].items()} for v in vs]
+        for s, vs in truth["sets"].items()
+    }
+    calib = Calibration("truth", {}, truth_cameras(truth), views, extra={"scene": truth.get("scene")})
+    if obs is not None:
+        calib.residuals = compute_residuals(calib, load_observations(obs))
+    return calib

@@ -1,0 +1,78 @@
+"""Captures, observations and calibrations with content-hash caches.
+
+- :func:`prepare` renders a spec into ``root/NAME`` (scenes.capture's verified cache) and detects
+  it (bench.detect.ensure_observations: redone only when the capture or the detector changed).
+- :func:`calibrate_cached` runs one method on one observations file, cached under
+  ``root/.calibrations/`` by SHA-256 of (observations file bytes, method, options, the source of
+  every methods/*.py file). A cached file is used only if it loads, passes the schema check and
+  carries the same key; anything else is recomputed. Atomic writes, so a killed sweep resumes.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from functools import lru_cache
+from pathlib import Path
+
+from methods.base import Calibration, CalibrationFileError, load_observations
+
+
+@lru_cache(maxsize=1)
+def methods_code_hash() -> str:
+    import methods
+
+    h = hashlib.sha256()
+    for p in sorted(Path(methods.__file__).parent.glob("*.py")):
+        h.update(p.name.encode())
+        h.update(p.read_bytes())
+    return h.hexdigest()
+
+
+def prepare(spec, root: str | Path, progress: bool = True, *, intensity_noise_gray: float = 0.0, noise_seed: int = 0):
+    """(capture dir, observations path) of ``spec``, rendered and detected as needed."""
+    from scenes.capture import render_capture
+
+    from .detect import ensure_observations
+
+    out = Path(root) / spec.name
+    render_capture(spec, out, progress=progress)
+    return out, ensure_observations(out, progress, intensity_noise_gray=intensity_noise_gray, noise_seed=noise_seed)
+
+
+def cache_key(obs_path: str | Path, method: str, options: dict) -> str:
+    blob = json.dumps({"method": method, "options": options, "code": methods_code_hash()}, sort_keys=True).encode()
+    return hashlib.sha256(Path(obs_path).read_bytes() + b"\0" + blob).hexdigest()
+
+
+def calibrate_cached(method: str, obs_path: str | Path, options: dict, cache_dir: str | Path) -> dict:
+    """calibration.json (as a dict) of ``method`` on ``obs_path``; computed once per content key."""
+    import methods
+
+    key = cache_key(obs_path, method, options)
+    path = Path(cache_dir) / f"{method}-{key[:20]}.json"
+    if path.is_file():
+        try:
+            data = json.loads(path.read_text())
+            Calibration.from_dict(data, str(path))
+            if data.get("extra", {}).get("cache_key") == key:
+                return data
+        except (json.JSONDecodeError, CalibrationFileError):
+            pass
+    calib = methods.get(method).calibrate(load_observations(obs_path), **options)
+    calib.extra["cache_key"] = key
+    calib.extra["observations"] = str(obs_path)
+    calib.save(path)
+    return calib.to_dict()
+
+
+def write_observations(obs: dict, path: str | Path) -> Path:
+    """Store synthetic observations (a dict) so they can be cached and shipped to workers by path."""
+    from methods.base import atomic_write_json
+
+    path = Path(path)
+    blob = json.dumps(obs, sort_keys=True)
+    if not path.is_file() or path.read_text() != blob:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        atomic_write_json(path, json.loads(blob))
+    return path

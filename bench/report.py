@@ -1,0 +1,193 @@
+"""Report writing: Markdown tables with their definitions, and the figures (matplotlib, Agg)."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from methods.base import atomic_write_json  # noqa: F401  (re-exported for callers writing JSON beside reports)
+from scenes.io import atomic_write_bytes
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def write_text(path: Path, text: str) -> None:
+    atomic_write_bytes(path, text.encode())
+
+
+def save_figure(fig, path: Path) -> None:
+    import io
+
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110, bbox_inches="tight")
+    _plt().close(fig)
+    atomic_write_bytes(path, buf.getvalue())
+
+
+def header(title: str, notes: list[str]) -> str:
+    return f"# {title}\n\n" + "".join(f"- {n}\n" for n in notes) + "\n"
+
+
+def _fmt(v, floatfmt: str) -> str:
+    if v is None or (isinstance(v, float) and math.isnan(v)):
+        return "—"
+    if isinstance(v, (bool, np.bool_)):
+        return "yes" if v else "no"
+    if isinstance(v, (float, np.floating)):
+        return format(float(v), floatfmt)
+    return str(v)
+
+
+def markdown_table(df: pd.DataFrame, floatfmt: str = ".4f") -> str:
+    cols = list(df.columns)
+    lines = ["| " + " | ".join(cols) + " |", "|" + "|".join(" --- " for _ in cols) + "|"]
+    for _, row in df.iterrows():
+        lines.append("| " + " | ".join(_fmt(row[c], floatfmt) for c in cols) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def plot_ga_convergence(runs: dict, path: Path) -> None:
+    """Sun's Figs. 6, 9, 12: best and mean fitness (Eq. 23, px^2) per generation."""
+    plt = _plt()
+    fig, axes = plt.subplots(1, 3, figsize=(14, 3.8))
+    for ax, k in zip(axes, (1, 2, 3)):
+        hist = [h for h in runs[f"s{k}"].extra["fitness_history"] if not h.get("final_extrinsics")]
+        h = hist[-1]  # strategy 1: the single run; 2, 3: the last image, as the paper's figures
+        gen = np.arange(1, len(h["best"]) + 1)
+        mean = np.array(h["mean"], float)
+        ax.semilogy(gen, np.where(np.isfinite(mean), mean, np.nan), label="population mean", color="0.6")
+        ax.semilogy(gen, h["best"], label="best individual", color="C0")
+        ax.set_title(f"strategy {k}" + ("" if k == 1 else f" (image {h['images'][0] + 1})"))
+        ax.set_xlabel("generation")
+        ax.set_ylabel("fitness, Eq. 23 (px²)")
+        ax.grid(alpha=0.3)
+    axes[0].legend()
+    fig.suptitle("sun_ga on sun2024: GA convergence (Sun Figs. 6, 9, 12), GA seed 0")
+    save_figure(fig, path)
+
+
+def plot_corner_errors(runs: dict, obs, path: Path, scene: str) -> None:
+    """Sun's Fig. 15: per-corner error (e_x, e_y) of every method on the train views, and ||e|| histograms."""
+    from methods.base import view_errors
+
+    plt = _plt()
+    names = list(runs)
+    fig, axes = plt.subplots(2, len(names), figsize=(3.0 * len(names), 6.2), squeeze=False)
+    for j, m in enumerate(names):
+        c = runs[m]
+        if not c.converged:
+            axes[0, j].set_title(f"{m}\n(did not converge)")
+            continue
+        errs = [e for k in range(len(c.views.get("water", []))) for e in view_errors(c, obs, "water", k).values()]
+        e = np.concatenate(errs) if errs else np.zeros((0, 2))
+        lim = max(0.05, float(np.nanpercentile(np.abs(e), 99.5)) * 1.1) if len(e) else 1
+        axes[0, j].scatter(e[:, 0], e[:, 1], s=3, alpha=0.5)
+        axes[0, j].set_xlim(-lim, lim)
+        axes[0, j].set_ylim(-lim, lim)
+        axes[0, j].set_aspect("equal")
+        axes[0, j].set_title(f"{m}\nmean ‖e‖ {np.nanmean(np.linalg.norm(e, axis=1)):.3f} px")
+        axes[0, j].set_xlabel("e_x (px)")
+        axes[1, j].hist(np.linalg.norm(e, axis=1), bins=30, color="C1")
+        axes[1, j].set_xlabel("‖e‖ (px)")
+    axes[0, 0].set_ylabel("e_y (px)")
+    axes[1, 0].set_ylabel("corners")
+    fig.suptitle(f"{scene}: per-corner re-projection error e = detected − predicted, train views (Sun Fig. 15 style)")
+    save_figure(fig, path)
+
+
+def plot_noise_curves(df: pd.DataFrame, path: Path) -> None:
+    plt = _plt()
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4.2))
+    for ax, (kind, xlabel) in zip(axes, (("corner_px", "corner noise σ (px, per coordinate)"),
+                                         ("intensity_gray", "image noise σ (8-bit grey levels)"))):
+        d = df[df["noise"] == kind]
+        for m, g in d.groupby("method", sort=False):
+            g = g.sort_values("sigma")
+            ax.plot(g["sigma"], g["held_out_reprojection_px"], marker="o", label=m)
+        ax.axhline(0.078, color="k", ls=":", lw=1, label="Liu Table 1: 0.078 px")
+        ax.set_xlabel(xlabel)
+        ax.set_ylabel("mean re-projection, 4 held-out views (px)")
+        ax.set_yscale("log")
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=8)
+    fig.suptitle("liu2022-sim: held-out re-projection vs noise (Liu Fig. 6); noise seed 0, 12 train / 4 held-out views")
+    save_figure(fig, path)
+
+
+def plot_fig8(df: pd.DataFrame, path: Path, sigma_px: float) -> None:
+    plt = _plt()
+    methods = list(dict.fromkeys(df["method"]))
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4))
+    x = np.arange(len(methods))
+    for ax, col, title in ((axes[0], "max_abs_mm", "max |error|"), (axes[1], "sd_mm", "SD of error")):
+        for i, axis in enumerate("XYZ"):
+            vals = [float(df[(df["method"] == m) & (df["axis"] == axis)][col].iloc[0]) for m in methods]
+            ax.bar(x + (i - 1) * 0.27, vals, 0.27, label=axis)
+        ax.set_xticks(x, methods, rotation=20)
+        ax.set_yscale("log")
+        ax.set_ylabel(f"{title} (mm)")
+        ax.grid(alpha=0.3, axis="y")
+    axes[0].legend()
+    fig.suptitle(f"3D points (11×11 on a 2 m × 2 m plane at 3 m), parallel rig, baseline 1200 mm, σ = {sigma_px:g} px (Liu Fig. 8)")
+    save_figure(fig, path)
+
+
+def write_paper_index(ctx, t7: dict, f6: pd.DataFrame, f8: pd.DataFrame) -> None:
+    import json
+
+    from .experiments import provenance
+    from .metrics import METRICS
+
+    prov = provenance(ctx, "paper")
+    t = t7["sun2024"]["table"]
+    lines = [
+        "# uwbench — the seed papers' tables and figures, regenerated from renders",
+        "",
+        "Regenerate with `uwbench run paper` (renders and calibrations are cached; a warm rerun only rescores).",
+        "",
+        "| file | what |",
+        "| --- | --- |",
+        "| [sun_tables_3_4_6.md](sun_tables_3_4_6.md) | per-image re-projection of sun_ga strategies 1, 2, 3 on sun2024 (Sun Tables 3, 4, 6) |",
+        "| [sun_table7.md](sun_table7.md) | every method on sun2024: Average Error, RMSE, Re-projection, train and held-out, beside Sun's Table 7, plus truth-based errors |",
+        "| [sun_table7_tilted.md](sun_table7_tilted.md) | the same on sun2024-tilted (port tilted 3°): what the axial-port assumption costs |",
+        "| [liu_table1.md](liu_table1.md) | liu_4d on liu2022-sim: normal and d0, truth / initial / optimized, held-out re-projection (Liu Table 1) |",
+        "| [liu_fig6.png](liu_fig6.png), [liu_fig6.csv](liu_fig6.csv) | held-out re-projection vs corner noise (px) and vs image noise (grey levels), every method (Liu Fig. 6) |",
+        "| [liu_fig8.png](liu_fig8.png), [liu_fig8.csv](liu_fig8.csv) | 3D point X/Y/Z errors, max and SD, σ = 1 px, every stereo method (Liu Fig. 8) |",
+        "| [sun_fig15_corner_errors.png](sun_fig15_corner_errors.png) | per-corner error scatter per method (Sun Fig. 15) |",
+        "| [sun_ga_convergence.png](sun_ga_convergence.png) | GA best/mean fitness per generation (Sun Figs. 6, 9, 12) |",
+        "| [provenance.json](provenance.json) | git SHA, package versions, renderer variant, wall time, every scene's setup and seed |",
+        "",
+        "## Sun Table 7 on sun2024 (px; train = the 10 calibration images, held-out = 5 more)",
+        "",
+        markdown_table(t[["method", "Average Error train", "RMSE train", "Re-projection train", "Re-projection held-out",
+                          "paper Avg/RMSE/Reproj", "normal err deg", "d0 err mm", "fx err px"]]),
+        "## Metric definitions (e = observed − predicted pixel)",
+        "",
+        "| metric | unit | definition |",
+        "| --- | --- | --- |",
+    ]
+    lines += [f"| {k} | {u} | {d.replace('|', chr(92) + '|')} |" for k, (u, d) in METRICS.items()]
+    lines += ["", "## Setups and seeds", "", "| scene | seed | cameras | views (water/air) | distance (mm) | board |", "| --- | --- | --- | --- | --- | --- |"]
+    for name, s in prov["setups"].items():
+        cams = ", ".join(f"{c['name']} {c['image_size'][0]}×{c['image_size'][1]} tilt {c['tilt_deg']:g}°" for c in s["cameras"])
+        b = s["board"]
+        lines.append(f"| {name} | {s['seed']} | {cams} | {s['views']['water']}/{s['views']['air']} | "
+                     f"{s['views']['distance_mm'][0]:g}–{s['views']['distance_mm'][1]:g} | {b['cols']}×{b['rows']} × {b['square_mm']:g} mm |")
+    lines += [
+        "", "Synthetic sweeps (liu_fig6 corner noise, liu_fig8) use the exact corner projections of the same specs plus "
+        "seeded Gaussian noise (seed 0); the image-noise sweep adds seeded Gaussian noise (seed 0) to the rendered images "
+        "before detection. GA seed 0 everywhere.",
+        "", "## Provenance", "", "```json",
+        json.dumps({k: prov[k] for k in ("git_sha", "git_dirty", "versions", "machine", "wall_s")}, indent=1), "```", "",
+    ]
+    write_text(ctx.out / "README.md", "\n".join(lines))
