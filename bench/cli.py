@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import logging
 import sys
+import time
 from pathlib import Path
 
 
@@ -114,7 +115,7 @@ def _cmd_run(args) -> int:
     from .experiments import run
 
     ctx, _ = run(args.experiment, args.out, args.captures, args.workers, args.scheduler, progress=not args.quiet)
-    wall = __import__("time").perf_counter() - ctx.started
+    wall = time.perf_counter() - ctx.started
     print(f"{ctx.out}: {args.experiment} done in {wall:.1f} s")
     for p in sorted(ctx.out.iterdir()):
         if p.is_file():

@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from methods.base import Calibration, atomic_write_json, load_observations
+from methods.base import Calibration, atomic_write_json, compute_residuals, load_observations
 
 from . import report
 from .executor import map_jobs
@@ -279,8 +279,6 @@ def liu_fig6(ctx: Context, liu: dict, levels=(0.0, 0.25, 0.5, 0.75, 1.0)) -> pd.
     for (kind, s), p in where.items():
         tc = truth_calibration(liu["truth"], p)
         tc.held_out = {"water": [12, 13, 14, 15]}
-        from methods.base import compute_residuals
-
         r = compute_residuals(tc, load_observations(p))
         rows.append({"noise": kind, "sigma": s, "method": "truth", "converged": True,
                      "held_out_reprojection_px": r["held_out"]["reprojection_px"]})

@@ -13,7 +13,7 @@ import math
 import numpy as np
 import pandas as pd
 
-from methods.base import Calibration, Observations, estimate_rig_pose, load_observations, residual_stats
+from methods.base import Calibration, Observations, estimate_rig_pose, load_observations, pose_errors, residual_stats
 from methods.flatport import ModelError
 # Eq. 9-10 of Liu 2022 is a plain least-squares ray intersection: every method's rays use it.
 from methods.liu_4d import triangulate
@@ -59,17 +59,8 @@ def _rot_angle_deg(Ra, Rb) -> float:
 
 
 def _errors(calib: Calibration, obs: Observations, set_name: str, view: dict, poses: dict) -> np.ndarray:
-    pts = obs.board.points()
-    out = []
-    for cam, uv in view.items():
-        if uv is None or cam not in poses:
-            continue
-        R, t = poses[cam]
-        try:
-            out.append(uv - calib.project(cam, pts @ R.T + t, set_name))
-        except ModelError:
-            out.append(np.full_like(uv, np.nan))
-    return np.concatenate(out) if out else np.zeros((0, 2))
+    errs = pose_errors(calib, obs.board.points(), set_name, view, poses)
+    return np.concatenate(list(errs.values())) if errs else np.zeros((0, 2))
 
 
 def _pixel_rows(method, scene, set_name, split, view, e):

@@ -67,12 +67,11 @@ def calibrate_cached(method: str, obs_path: str | Path, options: dict, cache_dir
 
 
 def write_observations(obs: dict, path: str | Path) -> Path:
-    """Store synthetic observations (a dict) so they can be cached and shipped to workers by path."""
+    """Store synthetic observations (a dict) so they can be cached and shipped to workers by path.
+
+    The bytes depend only on the content, so the calibration cache key is stable across runs.
+    """
     from methods.base import atomic_write_json
 
-    path = Path(path)
-    blob = json.dumps(obs, sort_keys=True)
-    if not path.is_file() or path.read_text() != blob:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        atomic_write_json(path, json.loads(blob))
-    return path
+    atomic_write_json(path, obs)
+    return Path(path)

@@ -8,7 +8,6 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from methods.base import atomic_write_json  # noqa: F401  (re-exported for callers writing JSON beside reports)
 from scenes.io import atomic_write_bytes
 
 

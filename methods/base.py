@@ -523,22 +523,26 @@ def residual_stats(errors: np.ndarray) -> dict:
     }
 
 
-def view_errors(calib: Calibration, obs: Observations, set_name: str, k: int) -> dict[str, np.ndarray]:
-    """observed - predicted per camera for view k of a set, using the calibration's own pose."""
+def pose_errors(calib: Calibration, board_pts: np.ndarray, set_name: str, corners: dict, poses: dict[str, Pose]) -> dict[str, np.ndarray]:
+    """observed - predicted per camera of one view, for the given camera_from_board poses (NaN where unmappable)."""
     out = {}
-    pts = obs.board.points()
-    poses = calib.views.get(set_name, [])
-    if k >= len(poses):
-        return out
-    for cam, uv in obs.views(set_name)[k].items():
-        if uv is None or cam not in poses[k]:
+    for cam, uv in corners.items():
+        if uv is None or cam not in poses:
             continue
-        R, t = poses[k][cam]
+        R, t = poses[cam]
         try:
-            out[cam] = uv - calib.project(cam, pts @ R.T + t, set_name)
+            out[cam] = uv - calib.project(cam, board_pts @ R.T + t, set_name)
         except ModelError:
             out[cam] = np.full_like(uv, np.nan)
     return out
+
+
+def view_errors(calib: Calibration, obs: Observations, set_name: str, k: int) -> dict[str, np.ndarray]:
+    """observed - predicted per camera for view k of a set, using the calibration's own pose."""
+    poses = calib.views.get(set_name, [])
+    if k >= len(poses):
+        return {}
+    return pose_errors(calib, obs.board.points(), set_name, obs.views(set_name)[k], poses[k])
 
 
 def compute_residuals(calib: Calibration, obs: Observations) -> dict:

@@ -146,8 +146,7 @@ def initial_values(dirs_cam: np.ndarray, board_pts: np.ndarray, n_air: float, n_
     scale = max(np.abs(board_pts).max(), 1e-12)
     P = board_pts / scale
     A = np.concatenate([dirs_cam * P[:, 0:1], dirs_cam * P[:, 1:2], dirs_cam], axis=1)  # Eq. 13 rows, planar
-    _, sv, vt = np.linalg.svd(A)
-    h = vt[-1]
+    h = np.linalg.svd(A)[2][-1]
     e1, e2, s = h[0:3] / scale, h[3:6] / scale, h[6:9]  # undo the board scaling
     rows = np.stack([e1, e2, s])
     _, _, vt2 = np.linalg.svd(rows / np.linalg.norm(rows, axis=1, keepdims=True))
@@ -206,7 +205,7 @@ def refine(views: list[tuple[np.ndarray, np.ndarray, np.ndarray]], board_pts: np
         for i, (dirs, _, _) in enumerate(views):
             p = x[3 + 6 * i : 9 + 6 * i]
             Pc = board_pts @ Rotation.from_rotvec(p[:3]).as_matrix().T + p[3:]
-            out.append(forward_error(dirs, Pc, n, x[2], n_air, n_water)[:, :].ravel())
+            out.append(forward_error(dirs, Pc, n, x[2], n_air, n_water).ravel())
         return np.concatenate(out)
 
     m = 3 * len(board_pts)
@@ -264,7 +263,7 @@ def triangulate(calib: Calibration, uv: dict[str, np.ndarray], medium: str = "wa
 # --------------------------------------------------------------------------- the method
 
 
-def _stereo_air(obs: Observations, cams: list[CameraModel], per_cam_poses: dict) -> None:
+def _stereo_air(obs: Observations, cams: list[CameraModel]) -> None:
     """Refine each further camera's rig transform with cv2.stereoCalibrate (intrinsics fixed)."""
     ref = cams[0]
     pts = obs.board.points().astype(np.float32)
@@ -287,7 +286,7 @@ def calibrate(obs: Observations, *, init_view: int = 0, dist_terms: int = 5) -> 
     pr = obs.priors
     air_cams, _, _, _ = zhang.calibrate_rig(obs, "air", dist_terms, method=NAME)
     if len(air_cams) > 1:
-        _stereo_air(obs, air_cams, {})
+        _stereo_air(obs, air_cams)
     pts = obs.board.points()
     out_cams, initial, solver = [], {}, {}
     poses_out = [{} for _ in obs.views("water")]

@@ -23,6 +23,8 @@ the known degeneracies predict (d0 vs the poses' z, t vs d0, n_water vs d0).
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import scipy.sparse as sp
 from scipy.optimize import least_squares
@@ -83,7 +85,7 @@ class _Layout:
         self.index = {n: i for i, n in enumerate(self.names)}
 
 
-def _pack(layout: _Layout, cams: list[CameraModel], normal_base: dict, views: dict) -> np.ndarray:
+def _pack(layout: _Layout, cams: list[CameraModel], views: dict) -> np.ndarray:
     x = np.zeros(len(layout.names))
     for cam in cams:
         c = cam.name
@@ -113,12 +115,12 @@ def _models(layout: _Layout, x: np.ndarray, template: list[CameraModel], normal_
             dist[i] = g(("k1", "k2", "p1", "p2", "k3")[i])
         n = unit_normal_from_chart(normal_base[c], np.array([g("normal_a"), g("normal_b")])) if "normal" in layout.free else cam.port.normal_array
         p = cam.port
-        port = Port(
-            tuple(n), g("d0") if "d0" in layout.free else p.d0_mm, g("t") if "t" in layout.free else p.t_mm,
-            p.n_air, p.n_glass, g("n_water") if "n_water" in layout.free else p.n_water,
-        ) if _port_ok(layout, x, c, p) else None
-        if port is None:
+        d0 = g("d0") if "d0" in layout.free else p.d0_mm
+        t = g("t") if "t" in layout.free else p.t_mm
+        n_water = g("n_water") if "n_water" in layout.free else p.n_water
+        if not (d0 > 0 and t >= 0 and n_water >= 1.0):
             raise ModelError(f"{c}: port parameters left the physical range")
+        port = Port(tuple(n), d0, t, p.n_air, p.n_glass, n_water)
         rig = cam.rig_from_camera
         if c in layout.rig_cols:
             v = x[layout.rig_cols[c]]
@@ -126,13 +128,6 @@ def _models(layout: _Layout, x: np.ndarray, template: list[CameraModel], normal_
             rig = (R.T, -R.T @ v[3:])
         out.append(CameraModel(c, cam.image_size, K, dist, port, rig))
     return out
-
-
-def _port_ok(layout, x, c, p) -> bool:
-    d0 = x[layout.index[f"{c}.d0"]] if "d0" in layout.free else p.d0_mm
-    t = x[layout.index[f"{c}.t"]] if "t" in layout.free else p.t_mm
-    nw = x[layout.index[f"{c}.n_water"]] if "n_water" in layout.free else p.n_water
-    return d0 > 0 and t >= 0 and nw >= 1.0
 
 
 class _Problem:
@@ -147,6 +142,8 @@ class _Problem:
                     uv = np.concatenate([obs.views(s)[k][c] for _, k in keys])
                     self.blocks.append((ci, s, keys, uv))
         self.n_res = sum(2 * len(b[3]) for b in self.blocks)
+        S = self.sparsity().tocsc()
+        self.rows_of = [S.indices[S.indptr[c] : S.indptr[c + 1]] for c in range(S.shape[1])]
 
     def residuals(self, x: np.ndarray) -> np.ndarray:
         try:
@@ -176,10 +173,7 @@ class _Problem:
         return glob + [[cols[i] for cols in L.view_cols.values()] for i in range(6)]
 
     def jacobian(self, x: np.ndarray) -> np.ndarray:
-        if not hasattr(self, "_rows_of"):
-            S = self.sparsity().tocsc()
-            self._rows_of = [S.indices[S.indptr[c] : S.indptr[c + 1]] for c in range(S.shape[1])]
-        return grouped_jacobian(self.residuals, x, self.residuals(x), self.groups(), self._rows_of)
+        return grouped_jacobian(self.residuals, x, self.residuals(x), self.groups(), self.rows_of)
 
     def sparsity(self) -> sp.csr_matrix:
         L = self.layout
@@ -220,7 +214,7 @@ def _initial(obs: Observations, free: set[str], dist_terms: int, d0_init_mm: flo
     d0 = d0_init_mm or float(pr.get("d0_mm") or 0.0)
     if not d0:
         d0 = _scan_d0(obs, cams, pts)
-    cams = [CameraModel(c.name, c.image_size, c.K, c.dist, Port(c.port.normal, d0, c.port.t_mm, c.port.n_air, c.port.n_glass, c.port.n_water), c.rig_from_camera) for c in cams]
+    cams = [dataclasses.replace(c, port=dataclasses.replace(c.port, d0_mm=d0)) for c in cams]
     views = {}
     ref = cams[0]
     for s in ("air", "water"):
@@ -242,7 +236,7 @@ def _scan_d0(obs: Observations, cams: list[CameraModel], pts: np.ndarray) -> flo
     idx = obs.usable("water", cams[0].name)[:2]
     best, best_cost = _D0_SCAN_MM[0], np.inf
     for d0 in _D0_SCAN_MM:
-        trial = [CameraModel(c.name, c.image_size, c.K, c.dist, Port(c.port.normal, d0, c.port.t_mm, c.port.n_air, c.port.n_glass, c.port.n_water), c.rig_from_camera) for c in cams]
+        trial = [dataclasses.replace(c, port=dataclasses.replace(c.port, d0_mm=d0)) for c in cams]
         cost = 0.0
         try:
             for k in idx:
@@ -325,7 +319,7 @@ def calibrate(obs: Observations, *, free: str = "normal,d0", dist_terms: int = 5
     sets = [s for s in ("air", "water") if obs.views(s)]
     layout = _Layout(obs, free_set, dist_terms, sets)
     problem = _Problem(obs, layout, cams, normal_base)
-    x0 = _pack(layout, cams, normal_base, views)
+    x0 = _pack(layout, cams, views)
     r0 = problem.residuals(x0)
     sol = least_squares(
         problem.residuals, x0, jac=problem.jacobian, x_scale="jac", method="lm",

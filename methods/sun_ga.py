@@ -228,7 +228,6 @@ def _fitness_fn(views_pts: list[np.ndarray], views_uv: list[np.ndarray], K, dist
     """Eq. 23 for a population: genes = [6 per view..., h, t, n_g, n_w]."""
     P = np.stack(views_pts)  # (V, N, 3)
     UV = np.stack(views_uv)  # (V, N, 2)
-    U, Vv = UV[None, ..., 0], UV[None, ..., 1]
     if np.any(P[..., 2] != 0):
         raise MethodError(f"{NAME}: board points must be planar (z = 0)")
 
@@ -236,7 +235,7 @@ def _fitness_fn(views_pts: list[np.ndarray], views_uv: list[np.ndarray], K, dist
     # far below what the GA reaches); the final calibration is evaluated in float64.
     f32 = np.float32
     Px, Py = P[None, ..., 0].astype(f32), P[None, ..., 1].astype(f32)
-    U, Vv = U.astype(f32), Vv.astype(f32)
+    U, Vv = UV[None, ..., 0].astype(f32), UV[None, ..., 1].astype(f32)
     K32 = K.astype(f32)
     dist32 = np.asarray(dist, f32)
 

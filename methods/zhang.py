@@ -86,11 +86,17 @@ def rig_from_views(poses_ref: dict, poses_cam: dict) -> tuple[np.ndarray, np.nda
     return R, np.median(np.array(ts), axis=0)
 
 
-def calibrate_rig(obs: Observations, set_name: str, dist_terms: int = 5, method: str = NAME, **kw):
-    """Per camera calibrateCamera, the rig from the shared views. Returns (cameras, views, std, rms)."""
+def calibrate_rig(obs: Observations, set_name: str, dist_terms: int = 5, method: str = NAME,
+                  starts: dict[str, tuple[np.ndarray, np.ndarray]] | None = None):
+    """Per camera calibrateCamera, the rig from the shared views. Returns (cameras, views, std, rms).
+
+    ``starts`` maps a camera name to an initial (K, dist) for OpenCV (CALIB_USE_INTRINSIC_GUESS).
+    """
     cams, per_cam, std, rms = [], {}, {}, {}
     for c in obs.cameras:
-        K, dist, poses, r, s = calibrate_camera(obs, set_name, c["name"], dist_terms=dist_terms, method=method, **kw)
+        K0, dist0 = (starts or {}).get(c["name"], (None, None))
+        K, dist, poses, r, s = calibrate_camera(obs, set_name, c["name"], dist_terms=dist_terms, K0=K0, dist0=dist0,
+                                                method=method)
         per_cam[c["name"]] = poses
         cams.append(CameraModel(c["name"], c["image_size"], K, dist))
         std[c["name"]] = dict(zip(("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2", "k3"), s.tolist()))
