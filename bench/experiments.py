@@ -19,7 +19,10 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from methods.base import Calibration, atomic_write_json, compute_residuals, load_observations
+from methods.calibration import Calibration
+from methods.fileio import atomic_write_json
+from methods.observations import load_observations
+from methods.residuals import compute_residuals
 
 from . import report
 from .executor import map_jobs
@@ -320,13 +323,11 @@ def liu_fig8(ctx: Context, sigma_px: float = 1.0, seed: int = 0) -> pd.DataFrame
         R, t = cam.camera_from_rig
         uv[cam.name] = optics.project(X @ R.T + t, cam.K, cam.dist, optics.port_for_set(cam.port, "water"))
         uv[cam.name] = uv[cam.name] + rng.normal(0.0, sigma_px, uv[cam.name].shape)
-    from .metrics import triangulate
-
     rows = []
     for m, c in runs.items():
         if not c.converged:
             continue
-        E = triangulate(c, uv) - X
+        E = c.triangulate(uv) - X
         for axis, i in (("X", 0), ("Y", 1), ("Z", 2)):
             rows.append({"method": m, "axis": axis, "max_abs_mm": float(np.abs(E[:, i]).max()), "sd_mm": float(E[:, i].std()),
                          "mean_mm": float(E[:, i].mean())})

@@ -3,7 +3,7 @@
 One row per (method, scene, set, split, view, camera, metric) with its value and unit. The
 definitions (DESIGN.md) are in METRICS and are printed in every report. e = observed - predicted
 pixel; "train" views were used to calibrate; "held_out" views were not: their poses are
-re-estimated with the calibrated cameras fixed (methods.base.estimate_rig_pose), then scored.
+re-estimated with the calibrated cameras fixed (methods.residuals.estimate_rig_pose), then scored.
 """
 
 from __future__ import annotations
@@ -13,10 +13,11 @@ import math
 import numpy as np
 import pandas as pd
 
-from methods.base import Calibration, Observations, estimate_rig_pose, load_observations, pose_errors, residual_stats
+from methods.calibration import Calibration
+from methods.observations import Observations, load_observations
+from methods.residuals import estimate_rig_pose, pose_errors, residual_stats
 from methods.flatport import ModelError
 # Eq. 9-10 of Liu 2022 is a plain least-squares ray intersection: every method's rays use it.
-from methods.liu_4d import triangulate
 
 METRICS: dict[str, tuple[str, str]] = {
     "converged": ("bool", "1 if the method converged, else 0 (then no other metric is computed)"),
@@ -166,7 +167,7 @@ def points3d_errors(calib: Calibration, pairs: list[tuple[dict, dict]], board_pt
         if any(view.get(n) is None for n in names):
             continue
         try:
-            X = triangulate(calib, {n: view[n] for n in names})
+            X = calib.triangulate({n: view[n] for n in names})
         except ModelError:
             continue
         p = tview["camera_from_board"][names[0]]

@@ -9,7 +9,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from methods.base import Calibration, CameraModel, Observations, compute_residuals, load_observations
+from methods.calibration import Calibration
+from methods.camera import CameraModel
+from methods.observations import Observations, load_observations
+from methods.residuals import compute_residuals
 from methods.flatport import Port
 
 

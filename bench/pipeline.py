@@ -15,7 +15,9 @@ import json
 from functools import lru_cache
 from pathlib import Path
 
-from methods.base import Calibration, CalibrationFileError, load_observations
+from methods.calibration import Calibration
+from methods.errors import CalibrationFileError
+from methods.observations import load_observations
 
 
 @lru_cache(maxsize=1)
@@ -71,7 +73,7 @@ def write_observations(obs: dict, path: str | Path) -> Path:
 
     The bytes depend only on the content, so the calibration cache key is stable across runs.
     """
-    from methods.base import atomic_write_json
+    from methods.fileio import atomic_write_json
 
     atomic_write_json(path, obs)
     return Path(path)

@@ -77,7 +77,7 @@ def plot_ga_convergence(runs: dict, path: Path) -> None:
 
 def plot_corner_errors(runs: dict, obs, path: Path, scene: str) -> None:
     """Sun's Fig. 15: per-corner error (e_x, e_y) of every method on the train views, and ||e|| histograms."""
-    from methods.base import view_errors
+    from methods.residuals import view_errors
 
     plt = _plt()
     names = list(runs)

@@ -31,6 +31,7 @@ import numpy as np
 
 from . import zhang
 from .base import Calibration, CameraModel, MethodError, Observations, Option, method_entry
+from .camera import invert
 from .flatport import Port
 
 NAME = "bashar_linear"
@@ -157,5 +158,5 @@ def calibrate(obs: Observations, *, dist_terms: int = 5, radial_model: str = "se
             pc = {k: v[cam.name] for k, v in enumerate(views_out) if cam.name in v and ref in v}
             pr_ = {k: v[ref] for k, v in enumerate(views_out) if ref in v}
             R, t = zhang.rig_from_views(pr_, pc)
-            cam.rig_from_camera = (R.T, -R.T @ t)
+            cam.rig_from_camera = invert((R, t))
     return Calibration(NAME, {}, cams, {"water": views_out}, extra=extra)

@@ -19,8 +19,9 @@ Following the paper (shared/papers/liu2022_binocular_4d_ray.txt) and Agrawal et 
       residual of this system (the point-to-ray error) is kept.
   (3) nonlinear refinement of n, d0 and every training image's pose on the forward (object-space)
       error of Eq. 24-25, least squares over the training images.
-- Stereo 3D points (Eq. 9-10): :func:`triangulate` stacks [a]x P = [a]x q for the water ray
-  (origin q on the port, direction a) of each camera and solves by SVD (least squares).
+- Stereo 3D points (Eq. 9-10): stack [a]x P = [a]x q for the water ray (origin q on the port,
+  direction a) of each camera and solve by SVD (least squares). Any calibration does this the
+  same way, so it is shared: ``Calibration.triangulate`` (``methods.numerics.intersect_rays``).
 Protocol default (``held_out=last:4``): 16 views, 12 to calibrate, 4 held out (the paper's).
 The initial values (Table 1's "Initial value" column) are kept under ``extra.initial``.
 """
@@ -33,8 +34,9 @@ from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
 from . import zhang
-from .base import (COMMON_OPTIONS, Calibration, CameraModel, MethodError, Observations, Option, estimate_rig_pose,
-                   grouped_jacobian, method_entry)
+from .base import COMMON_OPTIONS, Calibration, CameraModel, MethodError, Observations, Option, estimate_rig_pose, method_entry
+from .camera import invert
+from .numerics import grouped_jacobian
 from .flatport import Port, unit_normal_from_chart
 
 NAME = "liu_4d"
@@ -229,37 +231,6 @@ def stereo_frame(n_left: np.ndarray, baseline_dir: np.ndarray) -> np.ndarray:
     return np.stack([x, y, np.cross(x, y)], axis=1)
 
 
-def _skew(a: np.ndarray) -> np.ndarray:
-    """[a]x for every row of a: (N, 3, 3)."""
-    z = np.zeros(len(a))
-    return np.stack([np.stack([z, -a[:, 2], a[:, 1]], 1), np.stack([a[:, 2], z, -a[:, 0]], 1),
-                     np.stack([-a[:, 1], a[:, 0], z], 1)], axis=1)
-
-
-def intersect_rays(origins: list[np.ndarray], dirs: list[np.ndarray]) -> np.ndarray:
-    """Eq. 9-10 for any number of rays per point: stack [a]x P = [a]x q, least squares by SVD."""
-    A = np.concatenate([_skew(d) for d in dirs], axis=1)  # (N, 3k, 3)
-    b = np.concatenate([np.einsum("nij,nj->ni", _skew(d), q) for q, d in zip(origins, dirs)], axis=1)
-    out = np.empty((A.shape[0], 3))
-    for i in range(A.shape[0]):
-        out[i] = np.linalg.lstsq(A[i], b[i], rcond=None)[0]  # lstsq solves by SVD
-    return out
-
-
-def triangulate(calib: Calibration, uv: dict[str, np.ndarray], medium: str = "water") -> np.ndarray:
-    """3D points (N, 3) in the rig frame from pixel correspondences {camera: (N, 2)} (two or more cameras)."""
-    origins, dirs = [], []
-    for name, pix in uv.items():
-        cam = calib.camera(name)
-        o, d = cam.backproject(np.asarray(pix, float), medium)
-        R, t = cam.rig_from_camera
-        origins.append(o @ R.T + t)
-        dirs.append(d @ R.T)
-    if len(origins) < 2:
-        raise MethodError("triangulate needs pixels from at least two cameras")
-    return intersect_rays(origins, dirs)
-
-
 # --------------------------------------------------------------------------- the method
 
 
@@ -278,7 +249,7 @@ def _stereo_air(obs: Observations, cams: list[CameraModel]) -> None:
             criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 200, 1e-12),
         )
         R, T = ret[5], ret[6].ravel()  # camera_from_ref
-        cam.rig_from_camera = (R.T, -R.T @ T)
+        cam.rig_from_camera = invert((R, T))
 
 
 @method_entry(NAME, OPTIONS)

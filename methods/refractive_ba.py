@@ -31,8 +31,8 @@ from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
 from . import coplanarity, zhang
-from .base import (Calibration, CameraModel, MethodError, ModelError, Observations, Option, estimate_rig_pose,
-                   grouped_jacobian, method_entry)
+from .base import Calibration, CameraModel, MethodError, ModelError, Observations, Option, estimate_rig_pose, method_entry
+from .numerics import grouped_jacobian
 from .flatport import Port, project, unit_normal_from_chart
 
 NAME = "refractive_ba"

@@ -13,6 +13,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from .base import Calibration, CameraModel, MethodError, Observations, Option, method_entry
+from .camera import invert
 
 NAME = "zhang"
 SUMMARY = "pinhole + OpenCV distortion, cv2.calibrateCamera on one set (refraction ignored)"
@@ -104,7 +105,7 @@ def calibrate_rig(obs: Observations, set_name: str, dist_terms: int = 5, method:
     ref = cams[0].name
     for cam in cams[1:]:
         R, t = rig_from_views(per_cam[ref], per_cam[cam.name])
-        cam.rig_from_camera = (R.T, -R.T @ t)
+        cam.rig_from_camera = invert((R, t))
     views = [{c: per_cam[c][k] for c in per_cam if k in per_cam[c]} for k in range(len(obs.views(set_name)))]
     return cams, views, std, rms
 

@@ -10,7 +10,7 @@ import pytest
 
 from bench.metrics import METRICS, score, summary
 from bench.oracle import truth_calibration
-from methods import base
+from methods.residuals import residual_stats
 from methods.flatport import Port
 from tests.synth import observations, spec_with
 
@@ -62,7 +62,7 @@ def test_metrics_measure_what_they_say():
     assert [_value(df, f"{p}_error_px")[0] for p in ("fx", "fy", "cx", "cy")] == pytest.approx([2.0, -3.0, -1.0, 0.5])
     # The pixel metrics on hand-made errors: e = (3, 4) everywhere -> avg 3.5, reprojection 5, rmse 5.
     e = np.tile([3.0, 4.0], (10, 1))
-    st = base.residual_stats(e)
+    st = residual_stats(e)
     assert (st["average_px"], st["reprojection_px"], st["rmse_px"]) == (3.5, 5.0, 5.0)
     # A worse model scores worse than the truth on the same views.
     assert summary(df, "reprojection_px", "water", "train").iloc[0] > 0.1

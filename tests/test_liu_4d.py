@@ -58,7 +58,7 @@ def test_triangulated_points_match_the_truth(tilted):
         v = truth["sets"]["water"][k]
         R, t = (np.array(v["camera_from_board"]["left"][key]) for key in ("R", "t"))
         X_true = base.Board(14, 11, 60.0).points() @ R.T + t  # rig frame = left camera
-        X = liu_4d.triangulate(c, {name: np.array(v["corners"][name]) for name in ("left", "right")})
+        X = c.triangulate({name: np.array(v["corners"][name]) for name in ("left", "right")})
         errs.append(np.linalg.norm(X - X_true, axis=1))
     assert np.concatenate(errs).max() < 0.01
 
