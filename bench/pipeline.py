@@ -4,7 +4,8 @@
   it (bench.detect.ensure_observations: redone only when the capture or the detector changed).
 - :func:`calibrate_cached` runs one method on one observations file, cached under
   ``root/.calibrations/`` by SHA-256 of (observations file bytes, method, options, the source of
-  every methods/*.py file). A cached file is used only if it loads, passes the schema check and
+  every methods/*.py file, and the versions of the libraries the methods call: Python, numpy,
+  scipy, OpenCV — a new LAPACK or OpenCV can move an optimum). A cached file is used only if it loads, passes the schema check and
   carries the same key; anything else is recomputed. Atomic writes, so a killed sweep resumes.
 """
 
@@ -43,7 +44,10 @@ def prepare(spec, root: str | Path, progress: bool = True, *, intensity_noise_gr
 
 
 def cache_key(obs_path: str | Path, method: str, options: dict) -> str:
-    blob = json.dumps({"method": method, "options": options, "code": methods_code_hash()}, sort_keys=True).encode()
+    from methods.fileio import versions
+
+    blob = json.dumps({"method": method, "options": options, "code": methods_code_hash(), "versions": versions()},
+                      sort_keys=True).encode()
     return hashlib.sha256(Path(obs_path).read_bytes() + b"\0" + blob).hexdigest()
 
 

@@ -38,8 +38,9 @@ NAME = "bashar_linear"
 SUMMARY = "radial-alignment linear pose + linear (series) radial model for t_z and d0; perpendicular port"
 ASSUMPTIONS = "port perpendicular to the optical axis; indices and glass thickness from the priors"
 OPTIONS = {
-    "dist_terms": Option(5, "distortion terms of the in-air zhang prior: 0, 1, 2, 4 or 5"),
-    "radial_model": Option("series", "stage 2's tan(theta_g), tan(theta_w): 'series' (the published approximation) or 'exact'"),
+    "dist_terms": Option(5, "distortion terms of the in-air zhang prior: 0, 1, 2, 4 or 5", choices=(0, 1, 2, 4, 5)),
+    "radial_model": Option("series", "stage 2's tan(theta_g), tan(theta_w): 'series' (the published approximation) or 'exact'",
+                           choices=("series", "exact")),
 }
 
 
@@ -114,9 +115,13 @@ def calibrate(obs: Observations, *, dist_terms: int = 5, radial_model: str = "se
         raise MethodError(f"{NAME}: radial_model must be 'series' or 'exact' (got {radial_model!r})")
     tan_model = _series_tan if radial_model == "series" else _exact_tan
     pr = obs.priors
-    t_mm = float(pr.get("t_mm") or 0.0)
     pts = obs.board.points()
-    cams, views_out, extra = [], [{} for _ in obs.views("water")], {"d0_mm": {}, "stage1_candidates_kept": {}}
+    cams, views_out, extra = [], [{} for _ in obs.views("water")], {"d0_mm": {}, "stage1_candidates_kept": {}, "warnings": []}
+    if pr.get("t_mm") is None:
+        # The radial model needs the glass; a port without a datasheet value is taken as thin.
+        extra["warnings"].append("priors.t_mm is missing: bashar_linear assumed no glass (t = 0 mm); add priors.t_mm, "
+                                 "the port's glass thickness, for a port with glass")
+    t_mm = float(pr.get("t_mm") or 0.0)
     for c in obs.cameras:
         name = c["name"]
         K, dist, _, _, _ = zhang.calibrate_camera(obs, "air", name, dist_terms=dist_terms, method=NAME)

@@ -10,6 +10,7 @@ into ``converged=False`` with a reason instead of a traceback.
 from __future__ import annotations
 
 import functools
+import math
 import time
 from dataclasses import dataclass
 from typing import Any, Callable
@@ -27,8 +28,17 @@ from .residuals import compute_residuals, estimate_rig_pose
 
 @dataclass(frozen=True)
 class Option:
+    """A method option: its default (whose type is the option's type), help, and what is allowed.
+
+    ``choices``: the allowed values; ``lo``/``hi``: inclusive bounds of a number. Checked when the
+    options are resolved, so a bad value is an :class:`OptionError` before anything runs.
+    """
+
     default: Any
     help: str
+    choices: tuple | None = None
+    lo: float | None = None
+    hi: float | None = None
 
 
 COMMON_OPTIONS = {
@@ -37,7 +47,7 @@ COMMON_OPTIONS = {
 }
 
 
-def _parse_option(name: str, value, default):
+def _typed(name: str, value, default):
     if isinstance(default, bool):
         if isinstance(value, bool):
             return value
@@ -47,16 +57,35 @@ def _parse_option(name: str, value, default):
             return False
         raise OptionError(f"option {name}: expected true/false, got {value!r}")
     if isinstance(default, int):
+        if isinstance(value, float) and not value.is_integer():
+            raise OptionError(f"option {name}: expected an integer, got {value!r}")
         try:
             return int(value)
-        except (TypeError, ValueError):
+        except (TypeError, ValueError, OverflowError):
             raise OptionError(f"option {name}: expected an integer, got {value!r}") from None
     if isinstance(default, float):
         try:
-            return float(value)
+            v = float(value)
         except (TypeError, ValueError):
             raise OptionError(f"option {name}: expected a number, got {value!r}") from None
-    return str(value)
+        if not math.isfinite(v):
+            raise OptionError(f"option {name}: expected a finite number, got {value!r}")
+        return v
+    if not isinstance(value, (str, int, float)):
+        raise OptionError(f"option {name}: expected text, got {type(value).__name__}")
+    return str(value).strip()
+
+
+def parse_option(name: str, value, opt: Option):
+    """``value`` (text from the command line, or a Python value) as the option's type, checked."""
+    v = _typed(name, value, opt.default)
+    if opt.choices is not None and v not in opt.choices:
+        raise OptionError(f"option {name}: {v!r} is not one of {', '.join(map(str, opt.choices))}")
+    if opt.lo is not None and v < opt.lo:
+        raise OptionError(f"option {name}: must be >= {opt.lo:g} (got {v!r})")
+    if opt.hi is not None and v > opt.hi:
+        raise OptionError(f"option {name}: must be <= {opt.hi:g} (got {v!r})")
+    return v
 
 
 def resolve_options(method: str, declared: dict[str, Option], given: dict) -> dict:
@@ -64,34 +93,65 @@ def resolve_options(method: str, declared: dict[str, Option], given: dict) -> di
     unknown = sorted(set(given) - set(allowed))
     if unknown:
         raise OptionError(f"{method}: unknown option(s) {', '.join(unknown)}; options are: {', '.join(sorted(allowed))}")
-    return {k: _parse_option(k, given[k], o.default) if k in given else o.default for k, o in allowed.items()}
+    return {k: parse_option(k, given[k], o) if k in given else o.default for k, o in allowed.items()}
 
 
 def held_out_indices(spec: str, n_views: int) -> list[int]:
+    """View indices from ``held_out``: '' (none), 'last:N', or comma-separated indices."""
     spec = str(spec).strip()
     if not spec:
         return []
     if spec.startswith("last:"):
-        n = int(spec[5:])
+        try:
+            n = int(spec[5:])
+        except ValueError:
+            raise OptionError(f"option held_out={spec!r}: 'last:N' needs an integer N (e.g. last:4)") from None
         if not 0 <= n < n_views:
-            raise OptionError(f"held_out={spec}: cannot hold out {n} of {n_views} views")
+            raise OptionError(f"option held_out={spec}: cannot hold out {n} of {n_views} views (0 <= N < {n_views})")
         return list(range(n_views - n, n_views))
     try:
         idx = sorted({int(v) for v in spec.split(",")})
     except ValueError:
-        raise OptionError(f"held_out={spec!r}: expected comma-separated view indices or 'last:N'") from None
+        raise OptionError(f"option held_out={spec!r}: expected comma-separated view indices or 'last:N'") from None
     if idx and (idx[0] < 0 or idx[-1] >= n_views):
-        raise OptionError(f"held_out={spec}: indices must be in 0..{n_views - 1}")
+        raise OptionError(f"option held_out={spec}: indices must be in 0..{n_views - 1}")
+    if len(idx) >= n_views:
+        raise OptionError(f"option held_out={spec}: holds out all {n_views} views; keep some to calibrate on")
     return idx
 
 
-def method_entry(name: str, options: dict[str, Option], primary_set: Callable[[dict], str] = lambda o: "water"):
-    """Turn ``solve(obs, **options) -> Calibration`` (train views only) into the public ``calibrate``."""
+# Cameras of a rig closer than this cannot triangulate anything useful: say so.
+MIN_BASELINE_MM = 1.0
+
+
+def _sanity_warnings(calib: Calibration) -> list[str]:
+    """What a converged calibration should not look like, as warnings (the data may be wrong)."""
+    out = []
+    centres = {c.name: c.rig_from_camera[1] for c in calib.cameras}
+    names = list(centres)
+    for i, a in enumerate(names):
+        for b in names[i + 1:]:
+            d = float(np.linalg.norm(centres[a] - centres[b]))
+            if d < MIN_BASELINE_MM:
+                out.append(f"cameras {a} and {b} are {d:.3g} mm apart: a stereo rig needs a baseline; check that the "
+                           "two cameras' images are not the same files or swapped")
+    return out
+
+
+def method_entry(name: str, options: dict[str, Option], primary_set: Callable[[dict], str] = lambda o: "water",
+                 check: Callable[[dict], None] | None = None):
+    """Turn ``solve(obs, **options) -> Calibration`` (train views only) into the public ``calibrate``.
+
+    ``check(options)`` may raise :class:`OptionError` for constraints between options (a range's
+    ends, a size against another); it runs before anything else.
+    """
 
     def deco(solve):
         @functools.wraps(solve)
         def calibrate(obs, **given) -> Calibration:
             opts = resolve_options(name, options, given)
+            if check is not None:
+                check(opts)
             obs = load_observations(obs)
             t0 = time.perf_counter()
             s = primary_set(opts)
@@ -119,6 +179,13 @@ def method_entry(name: str, options: dict[str, Option], primary_set: Callable[[d
                 calib.residuals = {**compute_residuals(calib, obs), **calib.residuals}
                 if not calib.converged and not calib.reason:
                     calib.reason = "the solver did not converge"
+                rmse = calib.residuals.get("rmse_px")
+                if calib.converged and rmse is not None and not math.isfinite(rmse):
+                    calib.converged = False
+                    calib.reason = (f"the fitted model does not reproduce the train corners (rmse {rmse}): it cannot map some "
+                                    "of them; check that the sets are not swapped (water/air) and the corners are in pixels")
+                if calib.converged:
+                    calib.extra.setdefault("warnings", []).extend(_sanity_warnings(calib))
             except (MethodError, ModelError, np.linalg.LinAlgError, cv2.error) as exc:
                 msg = str(exc).strip().splitlines()[-1] if isinstance(exc, cv2.error) else str(exc)
                 calib = Calibration.failed(name, opts, f"{type(exc).__name__}: {msg}")

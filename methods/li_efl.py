@@ -17,7 +17,7 @@ NAME = "li_efl"
 SUMMARY = "pinhole with an equivalent focal length under water, started from in-air K x n_water"
 ASSUMPTIONS = "refraction absorbed into focal length and radial distortion (paraxial, perpendicular port)"
 OPTIONS = {
-    "dist_terms": Option(5, "distortion terms estimated under water: 0, 1, 2, 4 or 5"),
+    "dist_terms": Option(5, "distortion terms estimated under water: 0, 1, 2, 4 or 5", choices=(0, 1, 2, 4, 5)),
 }
 
 

@@ -45,8 +45,8 @@ ASSUMPTIONS = "flat port (any tilt), glass neglected (air layer d0 then water), 
 OPTIONS = {
     # Liu's protocol: 12 views to calibrate, the last 4 held out.
     "held_out": Option("last:4", COMMON_OPTIONS["held_out"].help),
-    "init_view": Option(0, "the training view whose corners give the linear initial values"),
-    "dist_terms": Option(5, "distortion terms of the in-air zhang prior"),
+    "init_view": Option(0, "the training view whose corners give the linear initial values", lo=0),
+    "dist_terms": Option(5, "distortion terms of the in-air zhang prior", choices=(0, 1, 2, 4, 5)),
 }
 
 

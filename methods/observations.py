@@ -8,7 +8,8 @@ and checks it, naming the field and the fix on any error. Corners are in board o
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass, field, replace
+import math
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -18,6 +19,9 @@ from .errors import MethodError, ObservationsError
 OBS_SCHEMA = "uwbench.observations/1"
 # The sets a capture may hold: underwater views, and in-air views through the same housing.
 SETS = ("water", "air")
+# A detected corner lies in its image; this much slack (px) beyond the outermost pixel centres
+# admits exact projections of corners on the border, nothing that was never seen.
+CORNER_SLACK_PX = 1.0
 
 
 @dataclass(frozen=True)
@@ -42,7 +46,6 @@ class Observations:
     cameras: list[dict]  # {"name", "image_size": (w, h)}
     priors: dict
     sets: dict[str, list[dict[str, np.ndarray | None]]]  # set -> views -> camera -> (N, 2) or None
-    images: dict[str, list[dict[str, str]]] = field(default_factory=dict)
     source: str = "<observations>"
 
     @property
@@ -78,6 +81,14 @@ def _obs_error(src: str, where: str, msg: str) -> ObservationsError:
     return ObservationsError(f"{src}: {where}: {msg}")
 
 
+def _is_int(v) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def _is_number(v, finite: bool = True) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and (not finite or math.isfinite(v))
+
+
 def load_observations(src: str | Path | dict | Observations) -> Observations:
     """Observations from a path (observations.json or a folder holding one) or an already-parsed dict."""
     if isinstance(src, Observations):
@@ -94,7 +105,7 @@ def load_observations(src: str | Path | dict | Observations) -> Observations:
             raise ObservationsError(f"{name}: no such file{hint}")
         try:
             data = json.loads(p.read_text())
-        except json.JSONDecodeError as exc:
+        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
             raise ObservationsError(f"{name}: not valid JSON ({exc})") from None
     if not isinstance(data, dict):
         raise _obs_error(name, "top level", "must be a JSON object")
@@ -104,10 +115,9 @@ def load_observations(src: str | Path | dict | Observations) -> Observations:
         if key not in data:
             raise _obs_error(name, key, "missing (required by uwbench.observations/1)")
     b = data["board"]
-    try:
-        board = Board(int(b["cols"]), int(b["rows"]), float(b["square_mm"]))
-    except (KeyError, TypeError, ValueError):
-        raise _obs_error(name, "board", "needs integer cols, rows and a number square_mm") from None
+    if not (isinstance(b, dict) and _is_int(b.get("cols")) and _is_int(b.get("rows")) and _is_number(b.get("square_mm"))):
+        raise _obs_error(name, "board", f"needs integer cols, rows and a finite number square_mm (got {b!r})")
+    board = Board(int(b["cols"]), int(b["rows"]), float(b["square_mm"]))
     if board.cols < 2 or board.rows < 2 or not board.square_mm > 0:
         raise _obs_error(name, "board", f"cols, rows >= 2 and square_mm > 0 required (got {b})")
     cams = data["cameras"]
@@ -118,18 +128,24 @@ def load_observations(src: str | Path | dict | Observations) -> Observations:
         if not isinstance(c, dict) or not isinstance(c.get("name"), str):
             raise _obs_error(name, f"cameras[{i}].name", "missing or not a string")
         size = c.get("image_size")
-        if not (isinstance(size, list) and len(size) == 2 and all(isinstance(v, int) and v > 0 for v in size)):
+        if not (isinstance(size, list) and len(size) == 2 and all(_is_int(v) and v > 0 for v in size)):
             raise _obs_error(name, f"cameras[{i}].image_size", f"must be [width, height] in pixels (got {size!r})")
         cameras.append({"name": c["name"], "image_size": (size[0], size[1])})
     names = [c["name"] for c in cameras]
+    size_of = {c["name"]: c["image_size"] for c in cameras}
     if len(set(names)) != len(names):
         raise _obs_error(name, "cameras[].name", "camera names must be unique")
+    if not isinstance(data.get("priors") or {}, dict):
+        raise _obs_error(name, "priors", "must be an object {n_air, n_glass, n_water[, t_mm, d0_mm]}")
     priors = dict(data.get("priors") or {})
     for key in ("n_air", "n_glass", "n_water"):
         priors.setdefault(key, {"n_air": 1.0, "n_glass": 1.5, "n_water": 1.333}[key])
-        if not isinstance(priors[key], (int, float)) or not priors[key] >= 1.0:
+        if not _is_number(priors[key]) or not priors[key] >= 1.0:
             raise _obs_error(name, f"priors.{key}", f"must be a refractive index >= 1 (got {priors[key]!r})")
-    sets, images = {}, {}
+    for key in ("t_mm", "d0_mm"):
+        if priors.get(key) is not None and not (_is_number(priors[key]) and priors[key] >= 0):
+            raise _obs_error(name, f"priors.{key}", f"must be a length >= 0 in mm, or null if unknown (got {priors[key]!r})")
+    sets = {}
     if not isinstance(data["sets"], dict):
         raise _obs_error(name, "sets", "must map set names ('air', 'water') to lists of views")
     for set_name, views in data["sets"].items():
@@ -137,7 +153,7 @@ def load_observations(src: str | Path | dict | Observations) -> Observations:
             raise _obs_error(name, f"sets.{set_name}", f"unknown set; expected one of {SETS}")
         if not isinstance(views, list):
             raise _obs_error(name, f"sets.{set_name}", "must be a list of views")
-        parsed, imgs = [], []
+        parsed = []
         for k, v in enumerate(views):
             where = f"sets.{set_name}[{k}]"
             if not isinstance(v, dict) or not isinstance(v.get("corners"), dict):
@@ -149,8 +165,12 @@ def load_observations(src: str | Path | dict | Observations) -> Observations:
                 if pts is None:
                     view[cam] = None
                     continue
-                arr = np.asarray(pts, dtype=float)
-                if arr.shape != (board.n_corners, 2):
+                try:
+                    arr = np.asarray(pts, dtype=float)
+                except (TypeError, ValueError):
+                    arr = np.zeros((0,))
+                if arr.shape != (board.n_corners, 2) or (isinstance(pts, list) and any(
+                        not isinstance(q, list) or not all(_is_number(c, finite=False) for c in q) for q in pts)):
                     raise _obs_error(
                         name, f"{where}.corners.{cam}",
                         f"expected {board.n_corners} corners ({board.cols}x{board.rows}) as [u, v] pairs, got shape "
@@ -158,11 +178,19 @@ def load_observations(src: str | Path | dict | Observations) -> Observations:
                     )
                 if not np.all(np.isfinite(arr)):
                     raise _obs_error(name, f"{where}.corners.{cam}", "non-finite coordinates; use null for a failed detection")
+                w, h = size_of[cam]
+                outside = (arr[:, 0] < -CORNER_SLACK_PX) | (arr[:, 0] > w - 1 + CORNER_SLACK_PX) | \
+                          (arr[:, 1] < -CORNER_SLACK_PX) | (arr[:, 1] > h - 1 + CORNER_SLACK_PX)
+                if np.any(outside):
+                    i = int(np.argmax(outside))
+                    raise _obs_error(
+                        name, f"{where}.corners.{cam}[{i}]",
+                        f"({arr[i, 0]:.6g}, {arr[i, 1]:.6g}) lies outside the {w}x{h} image; corners are pixel coordinates "
+                        "with (0, 0) the centre of the top-left pixel (check image_size, or use null for a failed detection)",
+                    )
                 view[cam] = arr
             for cam in names:
                 view.setdefault(cam, None)
             parsed.append(view)
-            imgs.append(dict(v.get("images") or {}))
         sets[set_name] = parsed
-        images[set_name] = imgs
-    return Observations(board, cameras, priors, sets, images, name)
+    return Observations(board, cameras, priors, sets, name)

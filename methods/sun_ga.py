@@ -45,37 +45,54 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from . import zhang
-from .base import Calibration, CameraModel, MethodError, Observations, Option, estimate_rig_pose, method_entry
+from .base import Calibration, CameraModel, MethodError, Observations, Option, OptionError, estimate_rig_pose, method_entry
 from .flatport import Port
 
 NAME = "sun_ga"
 SUMMARY = "Sun 2024: double refraction (perpendicular port) + elitist genetic algorithm, strategies 1/2/3"
 ASSUMPTIONS = "port perpendicular to the optical axis; in-air intrinsics and distortion hold under water"
 OPTIONS = {
-    "strategy": Option(3, "1: all images at once; 2: one image at a time; 3: as 2 from zhang's underwater extrinsics"),
-    "population": Option(100, "individuals per generation (N)"),
-    "generations": Option(0, "generations per run (0: the paper's 2000 for strategy 1, 500 for 2 and 3)"),
-    "seed": Option(0, "seed of the GA's random generator"),
-    "tournament_k": Option(8, "tournament size of the selection (high pressure: the GA must converge finely)"),
-    "crossover_prob": Option(0.9, "probability that a parent pair is crossed over (BLX-alpha)"),
-    "blx_alpha": Option(0.5, "BLX-alpha's alpha"),
-    "mutation_prob": Option(0.2, "probability that a gene is mutated"),
-    "mutation_scale": Option(0.1, "initial mutation std as a fraction of the gene's bound width"),
-    "mutation_scale_end": Option(1e-4, "final mutation std fraction (geometric decay)"),
-    "bound_fraction": Option(0.5, "strategy 3: extrinsic bounds x(1 +- f) around zhang's values"),
-    "min_half_width_rad": Option(0.2, "strategy 3: smallest half-width of an angle's bounds"),
-    "min_half_width_mm": Option(50.0, "strategy 3: smallest half-width of a translation's bounds"),
-    "translation_limit_mm": Option(500.0, "strategies 1, 2: translations in [-L, L]"),
-    "h_min_mm": Option(1.0, "lower bound of h (d0)"),
-    "h_max_mm": Option(100.0, "upper bound of h (d0)"),
-    "t_max_mm": Option(30.0, "upper bound of the glass thickness"),
+    "strategy": Option(3, "1: all images at once; 2: one image at a time; 3: as 2 from zhang's underwater extrinsics",
+                       choices=(1, 2, 3)),
+    "population": Option(100, "individuals per generation (N)", lo=4, hi=100_000),
+    "generations": Option(0, "generations per run (0: the paper's 2000 for strategy 1, 500 for 2 and 3)", lo=0, hi=1_000_000),
+    "seed": Option(0, "seed of the GA's random generator", lo=0),
+    "tournament_k": Option(8, "tournament size of the selection (high pressure: the GA must converge finely)", lo=1),
+    "crossover_prob": Option(0.9, "probability that a parent pair is crossed over (BLX-alpha)", lo=0.0, hi=1.0),
+    "blx_alpha": Option(0.5, "BLX-alpha's alpha", lo=0.0, hi=10.0),
+    "mutation_prob": Option(0.2, "probability that a gene is mutated", lo=0.0, hi=1.0),
+    "mutation_scale": Option(0.1, "initial mutation std as a fraction of the gene's bound width", lo=0.0, hi=10.0),
+    "mutation_scale_end": Option(1e-4, "final mutation std fraction (geometric decay)", lo=0.0, hi=10.0),
+    "bound_fraction": Option(0.5, "strategy 3: extrinsic bounds x(1 +- f) around zhang's values", lo=0.0, hi=10.0),
+    "min_half_width_rad": Option(0.2, "strategy 3: smallest half-width of an angle's bounds", lo=0.0, hi=3.2),
+    "min_half_width_mm": Option(50.0, "strategy 3: smallest half-width of a translation's bounds", lo=0.0),
+    "translation_limit_mm": Option(500.0, "strategies 1, 2: translations in [-L, L]", lo=1e-3),
+    "h_min_mm": Option(1.0, "lower bound of h (d0)", lo=1e-3),
+    "h_max_mm": Option(100.0, "upper bound of h (d0)", lo=1e-3),
+    "t_max_mm": Option(30.0, "upper bound of the glass thickness", lo=0.0),
     "n_glass_range": Option("1.40,1.90", "bounds of n_g"),
     "n_water_range": Option("1.30,1.40", "bounds of n_w"),
-    "dist_terms": Option(5, "distortion terms of the in-air zhang prior"),
+    "dist_terms": Option(5, "distortion terms of the in-air zhang prior", choices=(0, 1, 2, 4, 5)),
     "final_extrinsics": Option("ga", "strategies 2, 3: re-fit each image's extrinsics with the final refraction "
-                                     "parameters fixed: 'ga' (same GA, 6 genes), 'lsq' (least squares) or 'none'"),
-    "final_generations": Option(100, "generations of the final 'ga' extrinsics re-fit"),
+                                     "parameters fixed: 'ga' (same GA, 6 genes), 'lsq' (least squares) or 'none'",
+                               choices=("ga", "lsq", "none")),
+    "final_generations": Option(100, "generations of the final 'ga' extrinsics re-fit", lo=0, hi=1_000_000),
 }
+
+
+def check_options(o: dict) -> None:
+    """Constraints between options (each option's own range is declared above)."""
+    if o["tournament_k"] > o["population"]:
+        raise OptionError(f"option tournament_k: {o['tournament_k']} is larger than the population ({o['population']}); "
+                          "a tournament draws from the population")
+    if not o["h_min_mm"] < o["h_max_mm"]:
+        raise OptionError(f"options h_min_mm, h_max_mm: need h_min_mm < h_max_mm (got {o['h_min_mm']:g}, {o['h_max_mm']:g})")
+    if o["mutation_scale_end"] > o["mutation_scale"]:
+        raise OptionError("option mutation_scale_end: must not exceed mutation_scale (the mutation std decays from one to the other)")
+    for name in ("n_glass_range", "n_water_range"):
+        _range(o[name], name)
+
+
 REFRACTION_CARRY_SPREAD = 0.05
 _NEWTON_ITERS = 30
 _INVALID_PX2 = 1e8
@@ -217,10 +234,13 @@ def _ga_from(opts, lo, hi, generations, rng) -> GA:
 
 
 def _range(text: str, name: str) -> tuple[float, float]:
+    """'low,high' of a refractive index's bounds: finite, 1 <= low < high."""
     try:
-        a, b = (float(v) for v in text.split(","))
+        a, b = (float(v) for v in str(text).split(","))
     except ValueError:
-        raise MethodError(f"{NAME}: {name}={text!r}: expected 'low,high'") from None
+        raise OptionError(f"option {name}={text!r}: expected 'low,high', e.g. 1.40,1.90") from None
+    if not (np.isfinite(a) and np.isfinite(b) and 1.0 <= a < b):
+        raise OptionError(f"option {name}={text!r}: need finite indices with 1 <= low < high")
     return a, b
 
 
@@ -271,13 +291,9 @@ def _image_error(ext6, refraction, pts, uv, K, dist) -> float:
     return float(np.linalg.norm(pred - uv, axis=1).mean())
 
 
-@method_entry(NAME, OPTIONS)
+@method_entry(NAME, OPTIONS, check=check_options)
 def calibrate(obs: Observations, **o) -> Calibration:
     strategy = o["strategy"]
-    if strategy not in (1, 2, 3):
-        raise MethodError(f"{NAME}: strategy must be 1, 2 or 3 (got {strategy})")
-    if o["population"] < 4:
-        raise MethodError(f"{NAME}: population must be >= 4 (got {o['population']})")
     if len(obs.cameras) != 1:
         raise MethodError(f"{NAME}: Sun's method calibrates one camera; these observations have {len(obs.cameras)}")
     generations = o["generations"] or (2000 if strategy == 1 else 500)

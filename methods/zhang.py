@@ -19,8 +19,8 @@ NAME = "zhang"
 SUMMARY = "pinhole + OpenCV distortion, cv2.calibrateCamera on one set (refraction ignored)"
 ASSUMPTIONS = "a central pinhole camera: exact in air, an approximation under water (no port model)"
 OPTIONS = {
-    "set": Option("water", "which set to calibrate on: 'air' (the in-air prior) or 'water' (naive)"),
-    "dist_terms": Option(5, "distortion terms estimated: 0, 1 (k1), 2 (k1, k2), 4 (+ p1, p2) or 5 (+ k3)"),
+    "set": Option("water", "which set to calibrate on: 'air' (the in-air prior) or 'water' (naive)", choices=("water", "air")),
+    "dist_terms": Option(5, "distortion terms estimated: 0, 1 (k1), 2 (k1, k2), 4 (+ p1, p2) or 5 (+ k3)", choices=(0, 1, 2, 4, 5)),
 }
 MIN_VIEWS = 3
 # Boards whose orientations all lie within this angle of each other leave the focal length
