@@ -13,19 +13,11 @@ from methods.calibration import Calibration
 from methods.camera import CameraModel
 from methods.observations import Observations, load_observations
 from methods.residuals import compute_residuals
-from methods.flatport import Port
 
 
 def truth_cameras(truth: dict) -> list[CameraModel]:
-    cams = []
-    for c in truth["cameras"]:
-        rig = c["rig_from_camera"]
-        cams.append(CameraModel(
-            c["name"], tuple(c["image_size"]), np.array(c["K"], float), np.array(c["dist"], float),
-            None if c.get("port") is None else Port.from_dict(c["port"]),
-            (np.array(rig["R"], float), np.array(rig["t"], float)),
-        ))
-    return cams
+    """The true cameras: truth.json's camera records have the calibration contract's camera fields."""
+    return [CameraModel.from_dict(c, f"truth.json cameras[{i}]") for i, c in enumerate(truth["cameras"])]
 
 
 def truth_calibration(truth: dict, obs: Observations | dict | None = None) -> Calibration:

@@ -33,7 +33,7 @@ import numpy as np
 from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
-from . import zhang
+from . import coplanarity, zhang
 from .base import COMMON_OPTIONS, Calibration, CameraModel, MethodError, Observations, Option, estimate_rig_pose, method_entry
 from .camera import invert
 from .numerics import grouped_jacobian
@@ -147,7 +147,7 @@ def initial_values(dirs_cam: np.ndarray, board_pts: np.ndarray, n_air: float, n_
     """Steps (1) and (2) from one image: normal, d0 and the board pose, linear throughout."""
     scale = max(np.abs(board_pts).max(), 1e-12)
     P = board_pts / scale
-    A = np.concatenate([dirs_cam * P[:, 0:1], dirs_cam * P[:, 1:2], dirs_cam], axis=1)  # Eq. 13 rows, planar
+    A = coplanarity.coplanarity_system(dirs_cam, P)  # Eq. 13 rows, planar board
     h = np.linalg.svd(A)[2][-1]
     e1, e2, s = h[0:3] / scale, h[3:6] / scale, h[6:9]  # undo the board scaling
     rows = np.stack([e1, e2, s])
