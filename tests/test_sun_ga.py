@@ -96,9 +96,13 @@ def test_tilted_port_runs_and_reports_its_worse_result(record_property):
     assert np.isfinite(c.residuals["reprojection_px"])
 
 
-def test_bad_options_are_reasons():
+def test_bad_options_are_errors_and_bad_data_are_reasons():
+    from methods.errors import OptionError
+
     _, obs = observations(spec_with("sun2024", water=2, air=4))
-    assert "strategy must be 1, 2 or 3" in sun_ga.calibrate(obs, strategy=4).reason
-    assert "n_glass_range" in sun_ga.calibrate(obs, n_glass_range="1.5").reason
+    with pytest.raises(OptionError, match="strategy: 4 is not one of 1, 2, 3"):
+        sun_ga.calibrate(obs, strategy=4)
+    with pytest.raises(OptionError, match="n_glass_range"):
+        sun_ga.calibrate(obs, n_glass_range="1.5")
     _, stereo = observations(spec_with("liu2022-sim", water=2, air=3))
     assert "one camera" in sun_ga.calibrate(stereo).reason
