@@ -7,7 +7,7 @@ REDUCED_SCALE = 0.5
 
 
 def slow_reduced() -> bool:
-    """CI runs the slow tests in a reduced form (one image) when UWBENCH_SLOW_REDUCED=1."""
+    """CI runs the slow tests in a reduced form (fewer views) when UWBENCH_SLOW_REDUCED=1."""
     return os.environ.get("UWBENCH_SLOW_REDUCED", "") == "1"
 
 

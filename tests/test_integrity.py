@@ -2,6 +2,7 @@
 sit on the analytic projections of the true optics. If this fails, the renderer or the optics is
 wrong; the thresholds are the issue's, not tuned to pass."""
 
+import dataclasses
 import json
 
 import numpy as np
@@ -34,8 +35,14 @@ def corner_errors(capture_dir):
 
 
 @pytest.mark.parametrize("preset", preset_names())
-def test_every_view_of_every_preset_matches_the_optics(preset, tmp_path, variant):
+def test_every_preset_matches_the_optics(preset, tmp_path, variant):
+    """Half resolution, two views per set: every preset's renders against the optics, in every run.
+
+    The full-resolution check of more views is the slow test below (CI runs it with one view per
+    set and camera of every preset).
+    """
     spec = scaled(load_spec(preset), REDUCED_SCALE)
+    spec = dataclasses.replace(spec, views=dataclasses.replace(spec.views, water=2, air=min(2, spec.views.air)))
     render_capture(spec, tmp_path, progress=False)
     detect_capture(tmp_path, progress=False)
     err, missing = corner_errors(tmp_path)
@@ -50,8 +57,6 @@ def test_every_view_of_every_preset_matches_the_optics(preset, tmp_path, variant
 @pytest.mark.slow
 @pytest.mark.parametrize("preset", preset_names())
 def test_full_resolution_matches_the_optics(preset, variant):
-    if slow_reduced() and preset != "sun2024":
-        pytest.skip("reduced slow run: one full-resolution image (sun2024)")
     spec = load_spec(preset)
     n_views = 1 if slow_reduced() else 3
     for set_name in ("water", "air"):
@@ -64,8 +69,6 @@ def test_full_resolution_matches_the_optics(preset, variant):
                 assert det.corners is not None, det.reason
                 e = np.linalg.norm(det.corners - true_corners(spec, ci, set_name, R, t), axis=1)
                 assert e.mean() <= MEAN_PX and e.max() <= MAX_PX, (set_name, cam.name, e.mean(), e.max())
-            if slow_reduced():
-                return
 
 
 def test_images_are_16_bit_linear(tmp_path, variant):
