@@ -17,7 +17,6 @@ from methods.calibration import Calibration
 from methods.observations import Observations, load_observations
 from methods.residuals import estimate_rig_pose, pose_errors, residual_stats
 from methods.flatport import ModelError
-# Eq. 9-10 of Liu 2022 is a plain least-squares ray intersection: every method's rays use it.
 
 METRICS: dict[str, tuple[str, str]] = {
     "converged": ("bool", "1 if the method converged, else 0 (then no other metric is computed)"),
