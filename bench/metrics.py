@@ -1,7 +1,7 @@
 """Calibration + truth -> tidy metric rows (pandas): the numbers users came for.
 
 One row per (method, scene, set, split, view, camera, metric) with its value and unit. The
-definitions (DESIGN.md) are in METRICS and are printed in every report. e = observed - predicted
+definitions (docs/formats.md#metric-definitions) are in METRICS and are printed in every report. e = observed - predicted
 pixel; "train" views were used to calibrate; "held_out" views were not: their poses are
 re-estimated with the calibrated cameras fixed (methods.residuals.estimate_rig_pose), then scored.
 """

@@ -1,6 +1,6 @@
 """bashar_linear — refraction-invariant direct linear model (Elnashef & Filin 2019, "Bashar" in Sun 2024).
 
-This is a RECONSTRUCTION from the published descriptions (METHODS.md): no text or code of the
+This is a RECONSTRUCTION from the published descriptions (docs/methods.md#bashar_linear): no text or code of the
 original was available. It keeps the method's assumption: the port is perpendicular to the
 optical axis (normal (0, 0, 1)).
 

@@ -21,7 +21,7 @@ CALIB_SCHEMA = "uwbench.calibration/1"
 
 @dataclass
 class Calibration:
-    """calibration.json as an object (DESIGN.md). ``views[set][k]`` maps camera -> camera_from_board."""
+    """calibration.json as an object (docs/formats.md#calibrationjson). ``views[set][k]`` maps camera -> camera_from_board."""
 
     method: str
     options: dict

@@ -1,7 +1,7 @@
 """The camera models the calibrators estimate: OpenCV pinhole, optionally behind a flat port.
 
 This is the methods' own implementation, written apart from ``scenes.optics`` (the truth) on
-purpose: methods may not import scenes (DESIGN.md), and two independent implementations let the
+purpose: methods may not import scenes (docs/architecture.md#import-rule), and two independent implementations let the
 tests check each against the other (they agree to < 1e-9 px).
 
 Conventions: mm; OpenCV camera frame; distortion (k1, k2, p1, p2, k3). A port has unit ``normal``

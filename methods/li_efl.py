@@ -1,6 +1,6 @@
 """li_efl — equivalent focal length (Li, Xie, Zhuang 2018; Lavest et al. 2000).
 
-A reconstruction from how the seed papers describe the method (METHODS.md: no public text or
+A reconstruction from how the seed papers describe the method (docs/methods.md#li_efl: no public text or
 code was found). The underwater camera is treated as a pinhole whose focal length and distortion
 absorb the refraction: Zhang's calibration on the underwater corners, started from the in-air
 intrinsics with fx, fy scaled by n_water / n_air (the paraxial magnification of a flat port) and

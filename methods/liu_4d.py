@@ -1,6 +1,6 @@
 """liu_4d — Liu et al. 2022: 4D-ray modelling and calibration of an underwater stereo rig.
 
-Following the paper (shared/papers/liu2022_binocular_4d_ray.txt) and Agrawal et al. 2012:
+Following the paper (Liu et al. 2022, Acta Photonica Sinica 51(12), 1211002; docs/methods.md#liu_4d) and Agrawal et al. 2012:
 - A ray is 4D, (u, v, s, t): its position on the plane z = 0 of the refraction frame and its
   direction per unit length along the normal (Eq. 5). Propagation T(d) adds d (s, t) to the
   position; refraction R(s, t, mu, mu') scales (s, t) by tan(theta') / tan(theta) (Eq. 6-7).

@@ -80,7 +80,7 @@ def estimate_rig_pose(
 
 
 def residual_stats(errors: np.ndarray) -> dict:
-    """The residual numbers of docs/formats.md for observed - predicted pixel errors (N, 2)."""
+    """The residual numbers of docs/formats.md#calibrationjson for observed - predicted pixel errors (N, 2)."""
     e = np.asarray(errors, float).reshape(-1, 2)
     if not len(e):
         return {"average_px": None, "reprojection_px": None, "rmse_px": None, "max_px": None, "n_corners": 0}

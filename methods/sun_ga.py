@@ -11,7 +11,7 @@ The model (paper Section 2), for a port perpendicular to the optical axis:
   (Eq. 12 as printed has typos; this is its correct form). A1 = (x_w, y_w) r_a / r_w at depth h.
 - pinhole Eq. 13 (x = x_a / h), distortion Eq. 14 (OpenCV's k1, k2, p1, p2, k3), pixels Eq. 15.
   Intrinsics and distortion come from in-air zhang and stay fixed (the paper's Section 4).
-- h is DESIGN's d0_mm with normal (0, 0, 1); t, n_g, n_w are estimated with h.
+- h is the port's d0_mm (docs/architecture.md#conventions) with normal (0, 0, 1); t, n_g, n_w are estimated with h.
 
 Fitness, Eq. 23: mean over the corners of (du^2 + dv^2), px^2 (lower is better).
 

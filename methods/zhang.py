@@ -1,6 +1,6 @@
 """zhang — the pinhole baseline: OpenCV's calibrateCamera on one set's corners.
 
-Used twice (METHODS.md): in air, it gives the intrinsics and distortion prior that sun_ga, liu_4d
+Used twice (docs/methods.md#zhang): in air, it gives the intrinsics and distortion prior that sun_ga, liu_4d
 and refractive_ba start from; under water it is the naive baseline that ignores refraction. For a
 stereo rig every camera is calibrated on its own, then the rig (camera_from_rig of each camera)
 is the median over the views both cameras saw.

@@ -1,6 +1,6 @@
 """Captures: ``uwbench render SPEC_OR_PRESET --out DIR`` -> DIR/{truth.json, capture.json, images}.
 
-- truth.json (``uwbench.truth/1``, DESIGN.md): the resolved spec, the true cameras and ports, every
+- truth.json (``uwbench.truth/1``, docs/formats.md#truthjson): the resolved spec, the true cameras and ports, every
   view's camera_from_board and the exact projections of its corners (scenes.optics, not detections).
 - capture.json (``uwbench.capture/1``): what a user of a real rig would know — board geometry,
   camera names and sizes, priors, image paths. Detection reads this, never truth.json.

@@ -1,6 +1,6 @@
 """The true optics of a camera behind a flat port: pure, vectorised, float64.
 
-Conventions (DESIGN.md): millimetres, OpenCV camera frame (x right, y down, z forward), pixel
+Conventions (docs/architecture.md#conventions): millimetres, OpenCV camera frame (x right, y down, z forward), pixel
 (0, 0)'s centre at coordinate 0.0, distortion in OpenCV order (k1, k2, p1, p2, k3).
 
 A flat port is two parallel planes with unit normal ``normal`` (camera -> water, n_z > 0):
