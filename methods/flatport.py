@@ -84,13 +84,26 @@ class Port:
                    float(d.get("n_air", 1.0)), float(d["n_glass"]), float(d["n_water"]))
 
 
-def unit_normal_from_chart(base: np.ndarray, ab: np.ndarray) -> np.ndarray:
-    """normalize(base + a e1 + b e2): a 2-parameter chart of the sphere around ``base`` (no poles)."""
+def _chart_axes(base: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     e1 = np.cross(base, [0.0, 1.0, 0.0] if abs(base[1]) < 0.9 else [1.0, 0.0, 0.0])
     e1 /= np.linalg.norm(e1)
-    e2 = np.cross(base, e1)
+    return e1, np.cross(base, e1)
+
+
+def unit_normal_from_chart(base: np.ndarray, ab: np.ndarray) -> np.ndarray:
+    """normalize(base + a e1 + b e2): a 2-parameter chart of the sphere around ``base`` (no poles)."""
+    e1, e2 = _chart_axes(base)
     n = base + ab[0] * e1 + ab[1] * e2
     return n / np.linalg.norm(n)
+
+
+def unit_normal_chart_jacobian(base: np.ndarray, ab: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(n, dn/d(a, b) (3, 2)) of :func:`unit_normal_from_chart`."""
+    e1, e2 = _chart_axes(base)
+    m = base + ab[0] * e1 + ab[1] * e2
+    norm = np.linalg.norm(m)
+    n = m / norm
+    return n, (np.eye(3) - np.outer(n, n)) @ np.stack([e1, e2], axis=1) / norm
 
 
 # --------------------------------------------------------------------------- lens (OpenCV)
@@ -154,16 +167,22 @@ def air_sine(r_mm, axial_mm, d0_mm, t_mm, n_air, n_glass, n_water):
     return s
 
 
-def air_directions(X_cam: np.ndarray, port: Port) -> np.ndarray:
-    """Unit air directions (N, 3) from the optical centre of the rays that reach camera-frame X."""
-    X = np.asarray(X_cam, dtype=float).reshape(-1, 3)
+def _plane_of_refraction(X: np.ndarray, port: Port):
+    """(axial depth a, radius r, unit radial direction e_r, air sine s) of camera-frame points (N, 3)."""
     n = port.normal_array
     axial = X @ n
     radial = X - axial[:, None] * n
     r = np.linalg.norm(radial, axis=1)
     s = air_sine(r, axial, port.d0_mm, port.t_mm, port.n_air, port.n_glass, port.n_water)
     e_r = radial / np.where(r > 0, r, 1.0)[:, None]
-    return np.sqrt(1 - s * s)[:, None] * n + s[:, None] * e_r
+    return axial, r, e_r, s
+
+
+def air_directions(X_cam: np.ndarray, port: Port) -> np.ndarray:
+    """Unit air directions (N, 3) from the optical centre of the rays that reach camera-frame X."""
+    X = np.asarray(X_cam, dtype=float).reshape(-1, 3)
+    _, _, e_r, s = _plane_of_refraction(X, port)
+    return np.sqrt(1 - s * s)[:, None] * port.normal_array + s[:, None] * e_r
 
 
 def _snell(d, n, n1, n2):
@@ -203,3 +222,90 @@ def backproject(uv: np.ndarray, K: np.ndarray, dist, port: Port | None = None) -
     if port is None:
         return np.zeros_like(d), d
     return rays_outside(d, port)
+
+
+# --------------------------------------------------------------------------- exact derivatives
+
+
+@dataclass(frozen=True)
+class ProjectionJacobian:
+    """Pixels (N, 2) and their partial derivatives, each (N, 2, k) with rows (du, dv)."""
+
+    uv: np.ndarray
+    d_point: np.ndarray  # wrt the camera-frame point (x, y, z)
+    d_K: np.ndarray  # wrt fx, fy, cx, cy
+    d_dist: np.ndarray  # wrt k1, k2, p1, p2, k3
+    # wrt the normal's three components, the unit constraint ignored: chain with the chart's
+    # tangent (unit_normal_chart_jacobian), which keeps the normal on the sphere. None: no port.
+    d_normal: np.ndarray | None = None
+    d_port: np.ndarray | None = None  # wrt d0_mm, t_mm and the outside index (port.n_water)
+
+
+def pixels_with_jacobian(dirs: np.ndarray, K: np.ndarray, dist):
+    """:func:`pixels_from_directions` plus d(pixels)/d(direction) (N, 2, 3), d/dK (N, 2, 4), d/d(dist) (N, 2, 5)."""
+    dirs = np.ascontiguousarray(np.asarray(dirs, dtype=float).reshape(-1, 3))
+    if np.any(dirs[:, 2] <= 0):
+        raise ModelError("a point or ray is not in front of the camera (z <= 0)")
+    dist5 = np.zeros(5)
+    dist = np.asarray(dist, float).ravel()
+    dist5[: len(dist)] = dist
+    uv, J = cv2.projectPoints(dirs, np.zeros(3), np.zeros(3), np.asarray(K, float), dist5)
+    J = J.reshape(-1, 2, J.shape[-1])  # OpenCV's rows alternate u, v per point
+    # OpenCV's columns: rvec (3), tvec (3), fx, fy, cx, cy, dist (5). With rvec = tvec = 0 a point
+    # shifts exactly as the translation does, so d/dtvec is d/d(direction).
+    return uv.reshape(-1, 2), J[:, :, 3:6], J[:, :, 6:10], J[:, :, 10:15]
+
+
+def air_directions_with_jacobian(X_cam: np.ndarray, port: Port):
+    """:func:`air_directions` D (N, 3) plus dD/dX (N, 3, 3), dD/dnormal (N, 3, 3), dD/d(d0, t, n_water) (N, 3, 3).
+
+    s = sin(theta_air) is defined implicitly by f(s; r, a, d0, t, n_water) = 0 (the module
+    docstring), so by the implicit-function theorem ds/dq = -(df/dq) / (df/ds) for every q, then
+    D = sqrt(1 - s^2) n + s e_r with a = n.X, e_r = (X - a n) / r. A point on the normal axis
+    (r = 0, never a board corner in practice) gets the limit of e_r's derivative set to zero.
+    """
+    X = np.asarray(X_cam, dtype=float).reshape(-1, 3)
+    n = port.normal_array
+    a, r, e_r, s = _plane_of_refraction(X, port)
+    d0, t = port.d0_mm, port.t_mm
+    kg, kw = port.n_air / port.n_glass, port.n_air / port.n_water
+    water = a - d0 - t
+    sg, sw = kg * s, kw * s
+    tan_a, tan_g, tan_w = _tan_of_sin(s), _tan_of_sin(sg), _tan_of_sin(sw)
+    dtan_w = 1.0 / (1 - sw * sw) ** 1.5  # d tan(theta_w) / d sin(theta_w)
+    f_s = d0 / (1 - s * s) ** 1.5 + t * kg / (1 - sg * sg) ** 1.5 + water * kw * dtan_w
+    s_r = 1.0 / f_s
+    s_a = -tan_w / f_s
+    s_port = np.stack([
+        -(tan_a - tan_w) / f_s,  # d0
+        -(tan_g - tan_w) / f_s,  # t
+        -(water * s * dtan_w * (-port.n_air / port.n_water**2)) / f_s,  # n_water, through kw
+    ], axis=1)
+    c = np.sqrt(1 - s * s)
+    D = c[:, None] * n + s[:, None] * e_r
+    dD_ds = -(s / c)[:, None] * n + e_r
+    inv_r = np.where(r > 0, 1.0 / np.where(r > 0, r, 1.0), 0.0)
+    eye = np.eye(3)
+    ee = e_r[:, :, None] * e_r[:, None, :]
+    # X: da/dX = n, dr/dX = e_r, de_r/dX = (I - n n^T - e_r e_r^T) / r.
+    ds_dX = s_r[:, None] * e_r + s_a[:, None] * n
+    de_dX = (eye - np.outer(n, n) - ee) * inv_r[:, None, None]
+    dD_dX = dD_ds[:, :, None] * ds_dX[:, None, :] + s[:, None, None] * de_dX
+    # normal (X fixed): da/dn = X, d(X - a n)/dn = -(n X^T + a I), dr/dn = -a e_r,
+    # de_r/dn = -(n X^T + a (I - e_r e_r^T)) / r  (e_r is orthogonal to n).
+    ds_dn = -(s_r * a)[:, None] * e_r + s_a[:, None] * X
+    de_dn = -(n[None, :, None] * X[:, None, :] + a[:, None, None] * (eye - ee)) * inv_r[:, None, None]
+    dD_dn = c[:, None, None] * eye + dD_ds[:, :, None] * ds_dn[:, None, :] + s[:, None, None] * de_dn
+    dD_dport = dD_ds[:, :, None] * s_port[:, None, :]
+    return D, dD_dX, dD_dn, dD_dport
+
+
+def project_with_jacobian(X_cam: np.ndarray, K: np.ndarray, dist, port: Port | None = None) -> ProjectionJacobian:
+    """:func:`project` (the same pixels) with exact derivatives wrt the point, K, distortion and the port."""
+    X = np.asarray(X_cam, dtype=float).reshape(-1, 3)
+    if port is None:
+        uv, d_dir, d_K, d_dist = pixels_with_jacobian(X, K, dist)
+        return ProjectionJacobian(uv, d_dir, d_K, d_dist)
+    D, dD_dX, dD_dn, dD_dport = air_directions_with_jacobian(X, port)
+    uv, d_dir, d_K, d_dist = pixels_with_jacobian(D, K, dist)
+    return ProjectionJacobian(uv, d_dir @ dD_dX, d_K, d_dist, d_dir @ dD_dn, d_dir @ dD_dport)

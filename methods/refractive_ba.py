@@ -5,18 +5,29 @@ d0_mm, t_mm, n_air, n_glass, n_water), exact forward projection (methods.flatpor
 rig, each further camera's camera_from_rig. Every view's rig_from_board.
 
 Estimation: joint bundle adjustment on pixel reprojection error over the in-air views through the
-housing (outside index n_air: they pin the intrinsics and distortion) and the underwater views,
-with scipy's least_squares and the Jacobian's sparsity pattern (each view's residuals depend on
-its own pose and its camera's parameters only). Free by default: intrinsics, distortion, normal,
-d0 and all poses; ``free=normal,d0,t,n_water`` adds t and n_water. Fixed values come from the
-priors (n_glass, n_water, t_mm).
+housing (outside index n_air: they pin the intrinsics and distortion) and the underwater views.
+Free by default: intrinsics, distortion, normal, d0 and all poses; ``free=normal,d0,t,n_water``
+adds t and n_water. Fixed values come from the priors (n_glass, n_water, t_mm).
+
+Solver: Levenberg-Marquardt with exact derivatives (methods.flatport.project_with_jacobian, the
+implicit-function theorem through the refraction) and a Schur-complement step
+(methods.numerics.schur_lm): each view's 6 x 6 pose block is eliminated and the reduced
+camera/port/rig system (a few dozen parameters) is solved dense, so an iteration costs time
+linear in the views. Chosen over scipy's least_squares(trf, tr_solver='lsmr') with a sparse
+Jacobian because the reduced system is solved exactly: LSMR's inexact steps on this badly scaled
+problem (condition ~1e5-1e6 after column scaling) need many more iterations to reach the same
+1e-12 tolerances, while the Schur step converges in as many iterations as MINPACK's dense LM and
+reaches the same optimum (tests/test_ba_derivatives.py). The same solver refines the starting
+poses of all views at once (cameras fixed).
 
 Initialisation: in-air zhang per camera (K, distortion, air poses); the normal from the
 coplanarity constraint on the underwater views; d0 from the priors or a coarse scan; each
 underwater pose by pose-only refinement.
 
-Uncertainty: cov = sigma^2 (J^T J)^-1 at the optimum with sigma^2 = SSR / (m - p); ``std`` holds
-the square roots (the normal as an angle, deg). A parameter whose std exceeds a useful accuracy
+Uncertainty: cov = sigma^2 (J^T J)^-1 at the optimum with sigma^2 = SSR / (m - p), its
+camera/port/rig block as the inverse of the Schur complement (the full matrix is never inverted);
+``std`` holds the square roots (the normal as an angle, deg); ``condition_number`` is that of the
+full column-scaled J^T J, from its extreme eigenvalues. A parameter whose std exceeds a useful accuracy
 (POORLY_OBSERVED) is named in ``extra.warnings`` with the parameter it trades off against, as
 the known degeneracies predict (d0 vs the poses' z, t vs d0, n_water vs d0).
 """
@@ -26,14 +37,12 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
-import scipy.sparse as sp
-from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
 from . import coplanarity, zhang
-from .base import (Calibration, CameraModel, MethodError, ModelError, Observations, Option, estimate_rig_pose,
-                   grouped_jacobian, method_entry)
-from .flatport import Port, project, unit_normal_from_chart
+from .base import Calibration, CameraModel, MethodError, ModelError, Observations, Option, initial_pose, method_entry
+from .flatport import Port, project_with_jacobian, unit_normal_chart_jacobian, unit_normal_from_chart
+from .numerics import Chunk, NormalEquations, block_covariance, condition_number, rotvec_left_jacobian, schur_lm, skew
 
 NAME = "refractive_ba"
 SUMMARY = "exact tilted thick flat port, joint bundle adjustment of intrinsics, port and poses (air + water)"
@@ -52,36 +61,43 @@ _DIST_IDX = {0: [], 1: [0], 2: [0, 1], 4: [0, 1, 2, 3], 5: [0, 1, 2, 3, 4]}
 
 
 class _Layout:
-    """Where each parameter lives in the solver's vector x, and how to turn x into models."""
+    """Where each parameter lives in the solver's vector x, and how to turn x into models.
 
-    def __init__(self, obs: Observations, free: set[str], dist_terms: int, sets: list[str]):
+    Global parameters (per camera, then the rig) come first, then one 6-column pose block per
+    view. ``poses=`` makes a pose-only layout over those views, every camera parameter fixed.
+    """
+
+    def __init__(self, obs: Observations, free: set[str], dist_terms: int, sets: list[str],
+                 poses: list[tuple[str, int]] | None = None):
         self.names: list[str] = []
         self.cams = obs.camera_names
-        self.free = free
-        self.dist_idx = _DIST_IDX[dist_terms]
+        self.free = free if poses is None else set()
+        self.dist_idx = _DIST_IDX[dist_terms] if poses is None else []
         self.cam_cols: dict[str, list[int]] = {}
-        for c in self.cams:
-            start = len(self.names)
-            self.names += [f"{c}.{p}" for p in ("fx", "fy", "cx", "cy")]
-            self.names += [f"{c}.{('k1', 'k2', 'p1', 'p2', 'k3')[i]}" for i in self.dist_idx]
-            if "normal" in free:
-                self.names += [f"{c}.normal_a", f"{c}.normal_b"]
-            for p in ("d0", "t", "n_water"):
-                if p in free:
-                    self.names.append(f"{c}.{p}")
-            self.cam_cols[c] = list(range(start, len(self.names)))
         self.rig_cols: dict[str, list[int]] = {}
-        for c in self.cams[1:]:
-            start = len(self.names)
-            self.names += [f"{c}.rig_{p}" for p in ("rx", "ry", "rz", "tx", "ty", "tz")]
-            self.rig_cols[c] = list(range(start, len(self.names)))
+        if poses is None:
+            for c in self.cams:
+                start = len(self.names)
+                self.names += [f"{c}.{p}" for p in ("fx", "fy", "cx", "cy")]
+                self.names += [f"{c}.{('k1', 'k2', 'p1', 'p2', 'k3')[i]}" for i in self.dist_idx]
+                if "normal" in free:
+                    self.names += [f"{c}.normal_a", f"{c}.normal_b"]
+                for p in ("d0", "t", "n_water"):
+                    if p in free:
+                        self.names.append(f"{c}.{p}")
+                self.cam_cols[c] = list(range(start, len(self.names)))
+            for c in self.cams[1:]:
+                start = len(self.names)
+                self.names += [f"{c}.rig_{p}" for p in ("rx", "ry", "rz", "tx", "ty", "tz")]
+                self.rig_cols[c] = list(range(start, len(self.names)))
+            poses = [(s, k) for s in sets for k in range(len(obs.views(s)))
+                     if any(obs.views(s)[k][c] is not None for c in self.cams)]
+        self.n_global = len(self.names)
         self.view_cols: dict[tuple[str, int], list[int]] = {}
-        for s in sets:
-            for k in range(len(obs.views(s))):
-                if any(obs.views(s)[k][c] is not None for c in self.cams):
-                    start = len(self.names)
-                    self.names += [f"{s}[{k}].{p}" for p in ("rx", "ry", "rz", "tx", "ty", "tz")]
-                    self.view_cols[(s, k)] = list(range(start, len(self.names)))
+        for s, k in poses:
+            start = len(self.names)
+            self.names += [f"{s}[{k}].{p}" for p in ("rx", "ry", "rz", "tx", "ty", "tz")]
+            self.view_cols[(s, k)] = list(range(start, len(self.names)))
         self.index = {n: i for i, n in enumerate(self.names)}
 
 
@@ -109,7 +125,7 @@ def _models(layout: _Layout, x: np.ndarray, template: list[CameraModel], normal_
     for cam in template:
         c = cam.name
         g = lambda p: x[layout.index[f"{c}.{p}"]]  # noqa: E731
-        K = np.array([[g("fx"), 0.0, g("cx")], [0.0, g("fy"), g("cy")], [0.0, 0.0, 1.0]])
+        K = np.array([[g("fx"), 0.0, g("cx")], [0.0, g("fy"), g("cy")], [0.0, 0.0, 1.0]]) if layout.cam_cols else cam.K
         dist = cam.dist.copy()
         for i in layout.dist_idx:
             dist[i] = g(("k1", "k2", "p1", "p2", "k3")[i])
@@ -131,63 +147,87 @@ def _models(layout: _Layout, x: np.ndarray, template: list[CameraModel], normal_
 
 
 class _Problem:
+    """Residuals and their exact Jacobian in block form: one chunk per (camera, set)."""
+
     def __init__(self, obs: Observations, layout: _Layout, template: list[CameraModel], normal_base: dict):
         self.layout, self.template, self.normal_base = layout, template, normal_base
         self.pts = obs.board.points()
-        self.blocks = []  # (camera index, set, [view keys], observed (n*N, 2))
+        self.n_global = layout.n_global
+        self.view_block = {key: (cols[0] - layout.n_global) // 6 for key, cols in layout.view_cols.items()}
+        self.blocks = []  # (camera index, set, [view keys], observed (n, N, 2))
         for ci, c in enumerate(layout.cams):
             for s in sorted({k[0] for k in layout.view_cols}):
                 keys = [(s, k) for k in range(len(obs.views(s))) if (s, k) in layout.view_cols and obs.views(s)[k][c] is not None]
                 if keys:
-                    uv = np.concatenate([obs.views(s)[k][c] for _, k in keys])
+                    uv = np.stack([obs.views(s)[k][c] for _, k in keys])
                     self.blocks.append((ci, s, keys, uv))
-        self.n_res = sum(2 * len(b[3]) for b in self.blocks)
-        S = self.sparsity().tocsc()
-        self.rows_of = [S.indices[S.indptr[c] : S.indptr[c + 1]] for c in range(S.shape[1])]
+        self.n_res = sum(2 * b[3].shape[0] * b[3].shape[1] for b in self.blocks)
 
-    def residuals(self, x: np.ndarray) -> np.ndarray:
-        try:
-            cams = _models(self.layout, x, self.template, self.normal_base)
-        except ModelError:
-            return np.full(self.n_res, 1e4)
+    def chunks(self, x: np.ndarray) -> list[Chunk]:
+        """Residuals (predicted - observed, px) and exact derivatives at x; ModelError if a corner cannot be mapped."""
+        L = self.layout
+        cams = _models(L, x, self.template, self.normal_base)
         out = []
         for ci, s, keys, uv in self.blocks:
-            cam = cams[ci]
-            cols = np.array([self.layout.view_cols[k] for k in keys])
-            v = x[cols]
+            cam, c = cams[ci], L.cams[ci]
+            n_views, n_pts = uv.shape[:2]
+            v = x[np.array([L.view_cols[k] for k in keys])]
             R = Rotation.from_rotvec(v[:, :3]).as_matrix()
-            X_rig = np.einsum("vij,nj->vni", R, self.pts) + v[:, None, 3:]
+            RP = np.einsum("vij,nj->vni", R, self.pts)
+            X_rig = RP + v[:, None, 3:]
             Rc, tc = cam.camera_from_rig
             X = X_rig.reshape(-1, 3) @ Rc.T + tc
-            try:
-                pred = project(X, cam.K, cam.dist, cam.port_in(s))
-            except ModelError:
-                pred = np.full_like(uv, 1e4)
-            out.append((pred - uv).ravel())
-        return np.concatenate(out)
+            pj = project_with_jacobian(X, cam.K, cam.dist, cam.port_in(s))
+            res = (pj.uv - uv.reshape(-1, 2)).reshape(n_views, -1)
+            d_rig = pj.d_point @ Rc  # d(pixels)/d(point in the rig frame)
+            # d(R(w) P)/dw = -[R P]x J_l(w): the pose's rotation vector, as the layout stores it.
+            d_rot = -skew(RP) @ rotvec_left_jacobian(v[:, :3])[:, None]
+            J_local = np.concatenate([np.einsum("vnij,vnjk->vnik", d_rig.reshape(n_views, n_pts, 2, 3), d_rot),
+                                      d_rig.reshape(n_views, n_pts, 2, 3)], axis=3)
+            cols, parts = [], []
+            for q, j in (("fx", 0), ("fy", 1), ("cx", 2), ("cy", 3)) if L.cam_cols else ():
+                cols.append(L.index[f"{c}.{q}"])
+                parts.append(pj.d_K[:, :, j])
+            for i in L.dist_idx:
+                cols.append(L.index[f"{c}.{('k1', 'k2', 'p1', 'p2', 'k3')[i]}"])
+                parts.append(pj.d_dist[:, :, i])
+            if "normal" in L.free:
+                ab = x[[L.index[f"{c}.normal_a"], L.index[f"{c}.normal_b"]]]
+                dn_dab = unit_normal_chart_jacobian(self.normal_base[c], ab)[1]
+                d_ab = pj.d_normal @ dn_dab
+                cols += [L.index[f"{c}.normal_a"], L.index[f"{c}.normal_b"]]
+                parts += [d_ab[:, :, 0], d_ab[:, :, 1]]
+            for q, j in (("d0", 0), ("t", 1), ("n_water", 2)):
+                if q in L.free:
+                    cols.append(L.index[f"{c}.{q}"])
+                    # In air the outside index is n_air: the n_water parameter does not enter.
+                    parts.append(np.zeros(pj.d_port.shape[:2]) if q == "n_water" and s == "air" else pj.d_port[:, :, j])
+            if c in L.rig_cols:
+                R_cam = Rotation.from_rotvec(x[L.rig_cols[c][:3]]).as_matrix()
+                RY = X_rig.reshape(-1, 3) @ R_cam.T
+                d_rig_rot = pj.d_point @ (-skew(RY) @ rotvec_left_jacobian(x[L.rig_cols[c][:3]]))
+                cols += L.rig_cols[c]
+                parts += [d_rig_rot[:, :, j] for j in range(3)] + [pj.d_point[:, :, j] for j in range(3)]
+            J_global = (np.stack(parts, axis=2) if parts else np.zeros((len(X), 2, 0))).reshape(n_views, 2 * n_pts, len(cols))
+            out.append(Chunk(res, J_global, np.array(cols, dtype=int), J_local.reshape(n_views, 2 * n_pts, 6),
+                             np.array([self.view_block[k] for k in keys])))
+        return out
 
-    def groups(self) -> list[list[int]]:
-        """Column groups for finite differences: columns in one group never share a residual row."""
-        L = self.layout
-        glob = [[c] for cols in list(L.cam_cols.values()) + list(L.rig_cols.values()) for c in cols]
-        return glob + [[cols[i] for cols in L.view_cols.values()] for i in range(6)]
+    def residuals(self, x: np.ndarray) -> np.ndarray:
+        return np.concatenate([c.res.ravel() for c in self.chunks(x)])
 
-    def jacobian(self, x: np.ndarray) -> np.ndarray:
-        return grouped_jacobian(self.residuals, x, self.residuals(x), self.groups(), self.rows_of)
-
-    def sparsity(self) -> sp.csr_matrix:
-        L = self.layout
-        S = sp.lil_matrix((self.n_res, len(L.names)), dtype=np.int8)
+    def dense_jacobian(self, x: np.ndarray) -> np.ndarray:
+        """The same Jacobian as a dense matrix (tests and small problems only)."""
+        chunks = self.chunks(x)
+        J = np.zeros((self.n_res, len(self.layout.names)))
         row = 0
-        n2 = 2 * len(self.pts)
-        for ci, s, keys, uv in self.blocks:
-            c = L.cams[ci]
-            glob = L.cam_cols[c] + L.rig_cols.get(c, [])
-            for k in keys:
-                for col in glob + L.view_cols[k]:
-                    S[row : row + n2, col] = 1
-                row += n2
-        return S.tocsr()
+        for ch in chunks:
+            for i in range(len(ch.blocks)):
+                q = ch.res.shape[1]
+                J[row : row + q, ch.global_cols] = ch.J_global[i]
+                J[row : row + q, self.n_global + 6 * ch.blocks[i] : self.n_global + 6 * ch.blocks[i] + 6] = ch.J_local[i]
+                row += q
+        return J
 
 
 def _initial(obs: Observations, free: set[str], dist_terms: int, d0_init_mm: float):
@@ -215,20 +255,42 @@ def _initial(obs: Observations, free: set[str], dist_terms: int, d0_init_mm: flo
     if not d0:
         d0 = _scan_d0(obs, cams, pts)
     cams = [dataclasses.replace(c, port=dataclasses.replace(c.port, d0_mm=d0)) for c in cams]
-    views = {}
+    views, start = {}, {}
     ref = cams[0]
     for s in ("air", "water"):
         for k, v in enumerate(obs.views(s)):
             if not any(uv is not None for uv in v.values()):
                 continue
             if s == "air" and k < len(air_views) and ref.name in air_views[k]:
-                R, t = air_views[k][ref.name]
-                views[(s, k)] = (R, t)
-                continue
-            poses = estimate_rig_pose(cams, v, pts, s, tol=1e-8)
-            R, t = poses[ref.name]
-            views[(s, k)] = (R, t)  # rig frame = reference camera frame
+                views[(s, k)] = air_views[k][ref.name]  # rig frame = reference camera frame
+            else:
+                start[(s, k)] = _pnp_rig_pose(cams, v, pts, s)
+    views.update(_refine_poses(obs, cams, start, tol=1e-8)[0])
     return cams, views
+
+
+def _pnp_rig_pose(cams: list[CameraModel], corners: dict, pts: np.ndarray, medium: str):
+    """rig_from_board from PnP in the first camera that saw the board (as estimate_rig_pose starts)."""
+    c0 = next(c for c in cams if corners.get(c.name) is not None)
+    Rc, tc = initial_pose(c0, corners[c0.name], pts, medium)
+    Rr, tr = c0.rig_from_camera
+    return Rr @ Rc, Rr @ tc + tr
+
+
+def _refine_poses(obs: Observations, cams: list[CameraModel], start: dict, tol: float):
+    """Pose-only refinement of many views at once, every camera fixed: ({key: rig_from_board}, SSR px^2).
+
+    The same least squares as estimate_rig_pose per view, solved jointly: the views share no
+    parameter, so the Schur solver's work is one 6 x 6 system per view and iteration.
+    """
+    if not start:
+        return {}, 0.0
+    layout = _Layout(obs, set(), 0, [], poses=list(start))
+    problem = _Problem(obs, layout, cams, {c.name: c.port.normal_array for c in cams})
+    sol = schur_lm(problem.chunks, _pack(layout, [], start), 0, len(start), 6, ftol=tol, xtol=tol, gtol=tol,
+                   max_nfev=100, errors=(ModelError,))
+    poses = {key: (Rotation.from_rotvec(sol.x[cols[:3]]).as_matrix(), sol.x[cols[3:]]) for key, cols in layout.view_cols.items()}
+    return poses, float(sol.fun @ sol.fun)
 
 
 def _scan_d0(obs: Observations, cams: list[CameraModel], pts: np.ndarray) -> float:
@@ -237,15 +299,9 @@ def _scan_d0(obs: Observations, cams: list[CameraModel], pts: np.ndarray) -> flo
     best, best_cost = _D0_SCAN_MM[0], np.inf
     for d0 in _D0_SCAN_MM:
         trial = [dataclasses.replace(c, port=dataclasses.replace(c.port, d0_mm=d0)) for c in cams]
-        cost = 0.0
         try:
-            for k in idx:
-                v = obs.views("water")[k]
-                poses = estimate_rig_pose(trial, v, pts, "water", tol=1e-6)
-                for c in trial:
-                    if v[c.name] is not None:
-                        R, t = poses[c.name]
-                        cost += np.sum((c.project(pts @ R.T + t) - v[c.name]) ** 2)
+            start = {("water", k): _pnp_rig_pose(trial, obs.views("water")[k], pts, "water") for k in idx}
+            cost = _refine_poses(obs, trial, start, tol=1e-6)[1]
         except (ModelError, MethodError):
             continue
         if cost < best_cost:
@@ -253,19 +309,21 @@ def _scan_d0(obs: Observations, cams: list[CameraModel], pts: np.ndarray) -> flo
     return best
 
 
-def _uncertainty(layout: _Layout, jac, res: np.ndarray, x: np.ndarray, cams: list[CameraModel], normal_base: dict):
-    J = jac.toarray() if sp.issparse(jac) else np.asarray(jac)
-    m, p = J.shape
+def _uncertainty(layout: _Layout, ne: NormalEquations, res: np.ndarray, x: np.ndarray, cams: list[CameraModel], normal_base: dict):
+    m, p = len(res), len(x)
     dof = max(m - p, 1)
     sigma2 = float(res @ res) / dof
-    JtJ = J.T @ J
-    # Scale columns so the inverse is well conditioned whatever the units.
-    scale = np.sqrt(np.maximum(np.diag(JtJ), 1e-300))
-    Jn = JtJ / np.outer(scale, scale)
-    cond = float(np.linalg.cond(Jn))
-    cov = np.linalg.pinv(Jn, rcond=1e-15) / np.outer(scale, scale) * sigma2
-    var = np.diag(cov)
-    corr = cov / np.sqrt(np.outer(np.maximum(var, 1e-300), np.maximum(var, 1e-300)))
+    cond = condition_number(ne)
+    cov_g, cov_lg, var_l = block_covariance(ne, sigma2)
+    var = np.diag(cov_g)
+    var_all = np.maximum(np.concatenate([var, var_l.ravel()]), 1e-300)
+
+    def corr_row(i: int) -> np.ndarray:
+        """Correlations of global parameter i with every parameter (globals, then the poses)."""
+        cov_row = np.concatenate([cov_g[i], cov_lg[:, :, i].ravel()])
+        return cov_row / np.sqrt(var_all[i] * var_all)
+
+    cov = cov_g
     std, observability, warnings = {}, {}, []
     for cam in cams:
         c = cam.name
@@ -276,10 +334,7 @@ def _uncertainty(layout: _Layout, jac, res: np.ndarray, x: np.ndarray, cams: lis
                 d[{"d0": "d0_mm", "t": "t_mm"}.get(q, q)] = float(np.sqrt(max(var[layout.index[key]], 0.0)))
         if "normal" in layout.free:
             ia, ib = layout.index[f"{c}.normal_a"], layout.index[f"{c}.normal_b"]
-            ab = x[[ia, ib]]
-            eps = 1e-7
-            n0 = unit_normal_from_chart(normal_base[c], ab)
-            Jn_ab = np.stack([(unit_normal_from_chart(normal_base[c], ab + eps * e) - n0) / eps for e in np.eye(2)], axis=1)
+            Jn_ab = unit_normal_chart_jacobian(normal_base[c], x[[ia, ib]])[1]
             cov_n = Jn_ab @ cov[np.ix_([ia, ib], [ia, ib])] @ Jn_ab.T
             d["normal"] = np.sqrt(np.maximum(np.diag(cov_n), 0)).tolist()
             # Expected RMS angle error: sqrt(trace) of the normal's covariance (rank 2, tangent plane).
@@ -294,13 +349,14 @@ def _uncertainty(layout: _Layout, jac, res: np.ndarray, x: np.ndarray, cams: lis
             if q not in d or f"{c}.{key}" not in layout.index:
                 continue
             i = layout.index[f"{c}.{key}"]
-            row = np.abs(corr[i]).copy()
+            corr = corr_row(i)
+            row = np.abs(corr)
             row[i] = 0
             j = int(np.argmax(row))
-            observability[f"{c}.{q}"] = {"std": d[q], "limit": limit, "most_correlated_with": layout.names[j], "correlation": float(corr[i, j])}
+            observability[f"{c}.{q}"] = {"std": d[q], "limit": limit, "most_correlated_with": layout.names[j], "correlation": float(corr[j])}
             if d[q] > limit:
                 warnings.append(
-                    f"{c}.{q} is poorly observed: std {d[q]:.3g} > {limit} (correlation {corr[i, j]:+.4f} with "
+                    f"{c}.{q} is poorly observed: std {d[q]:.3g} > {limit} (correlation {corr[j]:+.4f} with "
                     f"{layout.names[j]}); add views at more distances and tilts, or fix it from a datasheet"
                 )
     return std, {"sigma_px": float(np.sqrt(sigma2)), "dof": dof, "condition_number": cond, "parameters": observability}, warnings
@@ -320,13 +376,14 @@ def calibrate(obs: Observations, *, free: str = "normal,d0", dist_terms: int = 5
     layout = _Layout(obs, free_set, dist_terms, sets)
     problem = _Problem(obs, layout, cams, normal_base)
     x0 = _pack(layout, cams, views)
-    r0 = problem.residuals(x0)
-    sol = least_squares(
-        problem.residuals, x0, jac=problem.jacobian, x_scale="jac", method="lm",
-        ftol=1e-12, xtol=1e-12, gtol=1e-12, max_nfev=max_nfev,
-    )
+    try:
+        r0 = problem.residuals(x0)
+    except ModelError as exc:
+        raise MethodError(f"{NAME}: the initial model cannot map every corner ({exc}); set --opt d0_init_mm to the housing's d0") from None
+    sol = schur_lm(problem.chunks, x0, problem.n_global, len(layout.view_cols), 6, ftol=1e-12, xtol=1e-12, gtol=1e-12,
+                   max_nfev=max_nfev, errors=(ModelError,))
     final = _models(layout, sol.x, cams, normal_base)
-    std, diag, warnings = _uncertainty(layout, sol.jac, sol.fun, sol.x, final, normal_base)
+    std, diag, warnings = _uncertainty(layout, sol.normal, sol.fun, sol.x, final, normal_base)
     out_views = {}
     for s in sets:
         out_views[s] = []
@@ -341,7 +398,8 @@ def calibrate(obs: Observations, *, free: str = "normal,d0", dist_terms: int = 5
     converged = bool(sol.success) and np.isfinite(rms) and rms < 1e3
     extra = {
         "solver": {
-            "status": int(sol.status), "message": sol.message, "nfev": int(sol.nfev), "njev": int(sol.njev or 0),
+            "status": int(sol.status), "message": sol.message, "nfev": int(sol.nfev), "njev": int(sol.njev),
+            "iterations": int(sol.iterations),
             "initial_rmse_px": float(np.sqrt(np.mean(r0**2) * 2)), "final_rmse_px": rms,
             "n_parameters": len(x0), "n_residuals": problem.n_res, **diag,
         },
@@ -349,5 +407,5 @@ def calibrate(obs: Observations, *, free: str = "normal,d0", dist_terms: int = 5
         "initial": {c.name: c.port.to_dict() for c in cams},
         "warnings": warnings,
     }
-    reason = "" if converged else f"least_squares stopped without converging: {sol.message}"
+    reason = "" if converged else f"the bundle adjustment stopped without converging: {sol.message}"
     return Calibration(NAME, {}, final, out_views, converged=converged, reason=reason, std=std, extra=extra)
