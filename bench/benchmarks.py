@@ -104,55 +104,101 @@ def bench_render(spp: int = 64, n_views: int = 3, scale: float = 1.0) -> list[di
     return rows
 
 
-def bench_methods(preset: str = "sun2024", noise_px: float = 0.2, repeats: int = 3, names: list[str] | None = None,
-                  seed: int = 0) -> tuple[list[dict], dict]:
-    """Runtime of every method on one synthetic observation set (exact corners + N(0, noise_px^2)).
-
-    Each method runs ``repeats`` times in this process after one warm-up run; the median is reported,
-    with its ratio to zhang's. Returns (rows, setup).
-    """
-    import methods
+def methods_spec(preset: str = "sun2024", water_views: int | None = None, air_fraction: float | None = None,
+                 board: tuple[int, int] | None = None):
+    """The preset with ``water_views`` water views (air views: ``air_fraction`` of them, default the
+    preset's own ratio, at least 3 so that zhang can run) and optionally another board size."""
     from scenes.spec import load_spec
-    from scenes.synthetic import synthetic_capture
 
     spec = load_spec(preset)
-    truth, obs = synthetic_capture(spec, noise_px, seed)
+    if board is not None:
+        spec = dataclasses.replace(spec, board=dataclasses.replace(spec.board, cols=board[0], rows=board[1]))
+    if water_views is not None:
+        frac = spec.views.air / spec.views.water if air_fraction is None else air_fraction
+        air = max(3, round(water_views * frac)) if spec.views.air or air_fraction else 0
+        spec = dataclasses.replace(spec, views=dataclasses.replace(spec.views, water=water_views, air=air))
+    return spec
+
+
+def bench_methods(preset: str = "sun2024", noise_px: float = 0.2, repeats: int = 3, names: list[str] | None = None,
+                  seed: int = 0, water_views: list[int] | None = None, air_fraction: float | None = None,
+                  board: tuple[int, int] | None = None) -> tuple[list[dict], dict]:
+    """Runtime of every method on synthetic observation sets (exact corners + N(0, noise_px^2)).
+
+    One set per entry of ``water_views`` (default: the preset's own view counts). Each method runs
+    ``repeats`` times per set in this process after one warm-up run; the median is reported, per
+    view (water + air) too, with its ratio to zhang's on the same set. Returns (rows, setup).
+    """
+    import methods
+    from scenes.synthetic import synthetic_capture
+
+    sizes = water_views or [None]
+    rows, sets = [], []
+    for n_water in sizes:
+        spec = methods_spec(preset, n_water, air_fraction, board)
+        truth, obs = synthetic_capture(spec, noise_px, seed)
+        n_views = spec.views.water + spec.views.air
+        sets.append({"water_views": spec.views.water, "air_views": spec.views.air})
+        set_rows = []
+        for name in names or methods.available():
+            mod = methods.get(name)
+            mod.calibrate(obs)  # warm-up (imports, caches)
+            times, calib = [], None
+            for _ in range(repeats):
+                start = time.perf_counter()
+                calib = mod.calibrate(obs)
+                times.append(time.perf_counter() - start)
+            set_rows.append({
+                "method": name, "water_views": spec.views.water, "air_views": spec.views.air,
+                "s_median": float(np.median(times)), "s_min": float(np.min(times)),
+                "s_per_view": float(np.median(times)) / n_views,
+                "converged": calib.converged, "reprojection_px": calib.residuals.get("reprojection_px"),
+                "reason": calib.reason,
+            })
+        ref = next((r["s_median"] for r in set_rows if r["method"] == "zhang"), set_rows[0]["s_median"])
+        for r in set_rows:
+            r["time_ratio_vs_zhang"] = r["s_median"] / ref
+        rows += set_rows
     setup = {
-        "preset": preset, "noise_px": noise_px, "seed": seed, "repeats": repeats,
-        "water_views": spec.views.water, "air_views": spec.views.air,
-        "corners_per_view": spec.board.cols * spec.board.rows, "cameras": len(spec.cameras),
+        "preset": preset, "noise_px": noise_px, "seed": seed, "repeats": repeats, "sets": sets,
+        "corners_per_view": spec.board.cols * spec.board.rows, "board": [spec.board.cols, spec.board.rows],
+        "cameras": len(spec.cameras),
     }
-    rows = []
-    for name in names or methods.available():
-        mod = methods.get(name)
-        mod.calibrate(obs)  # warm-up (imports, caches)
-        times, calib = [], None
-        for _ in range(repeats):
-            start = time.perf_counter()
-            calib = mod.calibrate(obs)
-            times.append(time.perf_counter() - start)
-        rows.append({
-            "method": name, "s_median": float(np.median(times)), "s_min": float(np.min(times)),
-            "converged": calib.converged, "reprojection_px": calib.residuals.get("reprojection_px"),
-            "reason": calib.reason,
-        })
-    ref = next((r["s_median"] for r in rows if r["method"] == "zhang"), rows[0]["s_median"])
-    for r in rows:
-        r["time_ratio_vs_zhang"] = r["s_median"] / ref
     return rows, setup
 
 
+def _parse_list(text: str, what: str, convert, fix: str):
+    try:
+        values = [convert(v) for v in text.replace("x", ",").split(",") if v.strip()]
+    except ValueError:
+        values = []
+    if not values or any(v <= 0 for v in values):
+        raise ValueError(f"{what}: expected {fix} (got {text!r})")
+    return values
+
+
 def _run_methods(args) -> int:
-    rows, setup = bench_methods(args.preset, args.noise, args.repeats, args.methods.split(",") if args.methods else None)
+    water = _parse_list(args.views, "--views", int, "comma-separated positive water view counts, e.g. 10,30,60") if args.views else None
+    board = None
+    if args.board:
+        board = _parse_list(args.board, "--board", int, "COLSxROWS inner corners, e.g. 9x6")
+        if len(board) != 2:
+            raise ValueError(f"--board: expected COLSxROWS inner corners, e.g. 9x6 (got {args.board!r})")
+    if args.air_fraction is not None and args.air_fraction < 0:
+        raise ValueError(f"--air-fraction: must be >= 0 (got {args.air_fraction})")
+    rows, setup = bench_methods(args.preset, args.noise, args.repeats, args.methods.split(",") if args.methods else None,
+                                water_views=water, air_fraction=args.air_fraction, board=tuple(board) if board else None)
     print(
-        f"uwbench bench methods: {setup['preset']} synthetic corners, {setup['water_views']} water + {setup['air_views']} air views x "
-        f"{setup['corners_per_view']} corners x {setup['cameras']} camera(s), noise {setup['noise_px']} px (seed {setup['seed']})"
+        f"uwbench bench methods: {setup['preset']} synthetic corners, {setup['corners_per_view']} corners "
+        f"({setup['board'][0]}x{setup['board'][1]}) x {setup['cameras']} camera(s), noise {setup['noise_px']} px (seed {setup['seed']})"
     )
-    print(f"time = median of {setup['repeats']} runs in one process (after a warm-up); reprojection = mean |e| over train views (px)")
-    print(f"{'method':16s} {'s':>8s} {'x zhang':>8s} {'converged':>10s} {'reproj px':>10s}")
+    print(f"time = median of {setup['repeats']} runs in one process (after a warm-up); per view = over water + air views; "
+          "reprojection = mean |e| over train views (px)")
+    print(f"{'method':16s} {'water':>6s} {'air':>5s} {'s':>8s} {'ms/view':>8s} {'x zhang':>8s} {'converged':>10s} {'reproj px':>10s}")
     for r in rows:
         rp = "-" if r["reprojection_px"] is None else f"{r['reprojection_px']:.4f}"
-        print(f"{r['method']:16s} {r['s_median']:8.3f} {r['time_ratio_vs_zhang']:8.1f} {str(r['converged']):>10s} {rp:>10s}  {r['reason']}")
+        print(f"{r['method']:16s} {r['water_views']:6d} {r['air_views']:5d} {r['s_median']:8.3f} {1e3 * r['s_per_view']:8.2f} "
+              f"{r['time_ratio_vs_zhang']:8.1f} {str(r['converged']):>10s} {rp:>10s}  {r['reason']}")
     if args.json:
         from scenes.io import atomic_write_json
 
@@ -167,10 +213,13 @@ def run(what: str, args) -> int:
         raise ValueError(f"unknown benchmark {what!r}")
     from scenes.render import mitsuba_versions
 
-    rows = bench_render(spp=args.spp, n_views=args.views, scale=args.scale)
+    n_views = _parse_list(args.views, "--views", int, "one positive number of views for render") if args.views else [3]
+    if len(n_views) != 1:
+        raise ValueError(f"--views: render takes one number of views (got {args.views!r})")
+    rows = bench_render(spp=args.spp, n_views=n_views[0], scale=args.scale)
     v = mitsuba_versions()
     w, h = round(1920 * args.scale), round(1080 * args.scale)
-    print(f"uwbench bench render: sun2024 water views, {w}x{h}, {args.views} views, {v['variant']}")
+    print(f"uwbench bench render: sun2024 water views, {w}x{h}, {n_views[0]} views, {v['variant']}")
     print("corner error = |detected - true projection| (px), mean / max over all corners; time = median s/image")
     print(f"{'renderer':24s} {'s/image':>9s} {'x default':>10s} {'mean px':>9s} {'max px':>8s} {'failed':>7s}")
     for r in rows:

@@ -213,12 +213,15 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("what", choices=["render", "methods"], help="render: s/image and corner error of the renderers; "
                    "methods: runtime of every calibrator on one observation set")
     s.add_argument("--spp", type=int, default=64, help="spp of the brute-force and path-traced references")
-    s.add_argument("--views", type=int, default=3, help="views to average over")
+    s.add_argument("--views", help="render: views to average over [3]; methods: water views per set, "
+                   "comma-separated, e.g. 10,30,60,120 [the preset's]")
     s.add_argument("--scale", type=float, default=1.0, help="resolution factor")
     s.add_argument("--preset", default="sun2024", help="methods: the scene whose synthetic corners are used")
     s.add_argument("--noise", type=float, default=0.2, help="methods: corner noise sigma (px)")
     s.add_argument("--repeats", type=int, default=3, help="methods: timed runs per method")
     s.add_argument("--methods", help="methods: comma-separated subset")
+    s.add_argument("--air-fraction", type=float, help="methods, with --views: air views per water view [the preset's ratio]")
+    s.add_argument("--board", help="methods: another board size, COLSxROWS inner corners (e.g. 9x6)")
     s.add_argument("--json", help="also write the table as JSON here")
     s.set_defaults(func=_cmd_bench)
     return p

@@ -74,12 +74,15 @@ class NormalEquations:
         gl = np.zeros((n_local, block))
         for c in chunks:
             cols = c.global_cols
-            U[np.ix_(cols, cols)] += np.einsum("kqi,kqj->ij", c.J_global, c.J_global)
-            gg[cols] += np.einsum("kqi,kq->i", c.J_global, c.res)
+            Jg_t = c.J_global.transpose(0, 2, 1)
+            Jl_t = c.J_local.transpose(0, 2, 1)
+            flat = c.J_global.reshape(c.res.size, len(cols))
+            U[np.ix_(cols, cols)] += flat.T @ flat
+            gg[cols] += flat.T @ c.res.ravel()
             # A chunk's blocks are distinct, so plain fancy-index accumulation is exact here.
-            W[c.blocks[:, None], cols[None, :]] += np.einsum("kqi,kqj->kij", c.J_global, c.J_local)
-            V[c.blocks] += np.einsum("kqi,kqj->kij", c.J_local, c.J_local)
-            gl[c.blocks] += np.einsum("kqi,kq->ki", c.J_local, c.res)
+            W[c.blocks[:, None], cols[None, :]] += Jg_t @ c.J_local
+            V[c.blocks] += Jl_t @ c.J_local
+            gl[c.blocks] += (Jl_t @ c.res[:, :, None])[:, :, 0]
         return cls(U, W, V, gg, gl)
 
     @property

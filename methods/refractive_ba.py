@@ -15,9 +15,10 @@ implicit-function theorem through the refraction) and a Schur-complement step
 camera/port/rig system (a few dozen parameters) is solved dense, so an iteration costs time
 linear in the views. Chosen over scipy's least_squares(trf, tr_solver='lsmr') with a sparse
 Jacobian because the reduced system is solved exactly: LSMR's inexact steps on this badly scaled
-problem (condition ~1e5-1e6 after column scaling) need many more iterations to reach the same
-1e-12 tolerances, while the Schur step converges in as many iterations as MINPACK's dense LM and
-reaches the same optimum (tests/test_ba_derivatives.py). The same solver refines the starting
+problem (condition ~1e5-1e6 after column scaling) stall. Measured on liu2022-sim (16 + 12 stereo
+views, same start, same exact Jacobian): trf/lsmr hit max_nfev = 200 with parameters still up to
+3e-3 (relative) from the optimum, the Schur step converged in 5 evaluations, as many as MINPACK's
+dense LM, and reaches its optimum (tests/test_ba_derivatives.py). The same solver refines the starting
 poses of all views at once (cameras fixed).
 
 Initialisation: in-air zhang per camera (K, distortion, air poses); the normal from the
