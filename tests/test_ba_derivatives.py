@@ -139,3 +139,17 @@ def test_block_covariance_and_condition_equal_the_dense_inverse():
     np.testing.assert_allclose(cov_lg.reshape(-1, g), cov[g:, :g], rtol=1e-6, atol=1e-9 * np.abs(cov[g:, :g]).max())
     np.testing.assert_allclose(var_l.ravel(), np.diag(cov)[g:], rtol=1e-6)
     assert numerics.condition_number(ne) == pytest.approx(np.linalg.cond(A / np.outer(d, d)), rel=1e-5)
+
+
+def test_bench_methods_times_several_view_counts(capsys):
+    from bench.benchmarks import bench_methods
+    from bench.cli import main
+
+    rows, setup = bench_methods("sun2024", 0.2, 1, ["refractive_ba"], water_views=[3, 5], air_fraction=1.0, board=(5, 4))
+    assert [(r["water_views"], r["air_views"]) for r in rows] == [(3, 3), (5, 5)]
+    assert setup["board"] == [5, 4] and setup["corners_per_view"] == 20
+    assert all(r["converged"] and r["s_per_view"] == pytest.approx(r["s_median"] / (2 * r["water_views"])) for r in rows)
+    assert main(["bench", "methods", "--views", "3,zero"]) == 2
+    assert "--views: expected comma-separated positive water view counts" in capsys.readouterr().err
+    assert main(["bench", "methods", "--board", "9"]) == 2
+    assert "--board: expected COLSxROWS" in capsys.readouterr().err
