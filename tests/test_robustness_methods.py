@@ -105,6 +105,8 @@ BAD_OPTIONS = [
     ("zhang", {"dist_terms": 3}, "dist_terms: 3 is not one of 0, 1, 2, 4, 5"),
     ("liu_4d", {"init_view": -1}, "init_view: must be >= 0"),
     ("bashar_linear", {"radial_model": "cubic"}, "radial_model: 'cubic' is not one of series, exact"),
+    ("refractive_ba", {"free": "normal,focal"}, "free=normal,focal: unknown parameter.*focal"),
+    ("refractive_ba", {"max_nfev": 0}, "max_nfev: must be >= 1"),
 ]
 
 
