@@ -51,8 +51,10 @@ def cache_key(spec: SceneSpec) -> str:
     from .render import mitsuba_versions
 
     m = mitsuba_versions()
+    # The kernels' ISA changes the pixels' last bits (the vector width does): part of the key.
+    isa = {k: m["isa"].get(k) for k in ("backend", "target_cpu", "target_features", "vector_width")}
     blob = json.dumps(
-        {"spec": spec.to_dict(), "renderer": RENDERER_REVISION, "mitsuba": m["mitsuba"], "variant": m["variant"]},
+        {"spec": spec.to_dict(), "renderer": RENDERER_REVISION, "mitsuba": m["mitsuba"], "variant": m["variant"], "isa": isa},
         sort_keys=True,
     )
     return io.sha256_bytes(blob.encode())
