@@ -129,27 +129,18 @@ def _cmd_regress(args) -> int:
     from . import regress
     from .experiments import gate_values, provenance, run
 
+    path = Path(args.baseline) if args.baseline else regress.DEFAULT_BASELINE
+    # A missing or malformed baseline is reported before minutes of rendering, not after.
+    baseline = None if args.update else regress.load_baseline(path)
     ctx, df = run("ci", args.out, args.captures, args.workers, args.scheduler, progress=not args.quiet)
     now = gate_values(df)
-    path = Path(args.baseline) if args.baseline else regress.DEFAULT_BASELINE
     if args.update:
         atomic_write_json(path, regress.make_baseline(now, provenance(ctx, "ci")))
         print(f"{path}: baseline rewritten with {len(now)} values (review the diff before committing)")
         return 0
-    baseline = regress.load_baseline(path)
-    bad, new = regress.compare(now, baseline)
-    print(f"uwbench regress: {len(baseline['values'])} gated values from {path}; rule: {baseline['rule']}")
-    if new:
-        print(f"  {len(new)} values not in the baseline (not gated): " + ", ".join(f"{r['scene']}/{r['method']}/{r['metric']}" for r in new[:8]))
-    if not bad:
-        print("  no regression")
-        return 0
-    print(f"  {len(bad)} regression(s):")
-    print(f"  {'scene':26s} {'method':14s} {'metric':26s} {'baseline':>10s} {'now':>10s} {'tolerance':>10s}  why")
-    for b in bad:
-        now_s = "—" if b["now"] is None else f"{b['now']:.4g}"
-        print(f"  {b['scene']:26s} {b['method']:14s} {b['metric']:26s} {b['value']:10.4g} {now_s:>10s} {b['tolerance']:10.3g}  {b['why']}")
-    return 1
+    code, text = regress.report(*regress.compare(now, baseline), baseline, path)
+    print(text)
+    return code
 
 
 def _cmd_bench(args) -> int:

@@ -3,73 +3,200 @@
 The baseline (reports/baseline/ci.json) holds, per (scene, method, metric), the value and the
 tolerance the gate allows: a metric regresses when now > baseline + tolerance (every gated
 number is an error magnitude: lower is better), ``converged`` regresses when it drops, and a
-gated number that disappears regresses. Tolerances are stored beside the values so a reviewer
-sees what the gate allows; they are max(absolute floor of the unit, 10 % of the baseline) by
-default (renders, detection and every method are deterministic on one machine; the slack covers
-other CPUs and library builds), 50 % for sun_ga: its GA is seeded but chaotic, so a last-digit
-change in one detected corner can move it to another point of its degenerate optimum.
-``--update`` rewrites the baseline deliberately.
+gated number that disappears regresses. ``--update`` rewrites the baseline deliberately; the
+tolerance rule (RULE below) is stored in it, so a reviewer sees what the gate allows.
+
+Tolerance (RULE): max(floor of the unit, REL_TOL x |value|, SPREAD_MARGIN x the measured spread
+of that method's metric), never more than MAX_TOL of the unit. Spreads are max - min over
+  - three render configurations, which change the pixels' last bits the way another CPU does
+    (scenes.render): UWBENCH_LLVM_WIDTH=8 (the portable default), =4, and UWBENCH_LLVM_TARGET=native
+    at 16 lanes (this AVX-512 machine's default before the target was pinned); and
+  - for sun_ga, the only random method, GA seeds 0-4 (ci gates their median, bench.experiments).
+Measured on the ci experiment (2 scenes, 11 method runs each, Intel rocketlake, 2 cores):
+  - deterministic methods: reprojection <= 2.4e-4 px (floor 0.01), normal <= 0.0017 deg (floor
+    0.005 or 10 %), d0 <= 0.013 mm and points3d <= 0.010 mm (floor 0.05), bashar's d0 (a model
+    bias, 43.7 / 143.3 mm) 0.01 mm, zhang/li_efl fx 0.0018 px of 112 / 241; in-air fx (the prior of
+    bashar, sun_ga, liu_4d on sun2024-tilted) 0.0078 px, refractive_ba fx 0.0043 px.
+  - sun_ga single runs: train 0.101-0.286 px, held-out 0.051-0.085 px, d0 error 2.8-42.6 mm
+    (15 runs); the median over seeds 0-4: train 0.144-0.179 px (spread 0.034), held-out
+    0.058-0.070 px (spread 0.011).
+So floor or 10 % covers every other deterministic number by >= 2x; MEASURED_SPREAD lists the rest.
+Not gated (bench.experiments.NOT_GATED): sun_ga's d0, which its perpendicular model cannot
+identify (it trades off against t and n_glass), and its normal (fixed: the angle is the true tilt).
 """
 
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 
 DEFAULT_BASELINE = Path("reports/baseline/ci.json")
+SCHEMA = "uwbench.baseline/1"
 ABS_TOL = {"px": 0.01, "deg": 0.005, "mm": 0.05}
 REL_TOL = 0.10
-REL_TOL_BY_METHOD = {"sun_ga": 0.5}
+MAX_TOL = {"px": 0.1, "deg": 0.5, "mm": 10.0}
+MAX_REL = 10.0  # a stored tolerance above 10 x a non-zero value gates nothing: refused
+# "method/metric" -> measured spread (max - min over the configurations and seeds in the module
+# docstring), listed where SPREAD_MARGIN x spread exceeds the floor / relative tolerance.
+MEASURED_SPREAD = {
+    "sun_ga/reprojection_px@train": 0.0344,
+    "sun_ga/reprojection_px@held_out": 0.0113,
+    "sun_ga/fx_error_px": 0.0078,
+    "bashar_linear/fx_error_px": 0.0078,
+    "liu_4d/fx_error_px": 0.0078,
+}
+SPREAD_MARGIN = 2.0
+RULE = {
+    "regression": "now > value + tolerance (error magnitudes, lower is better); converged must not drop; "
+                  "a gated value that disappears regresses",
+    "tolerance": "max(abs_floor[unit], rel x |value|, spread_margin x measured_spread[method/metric]), "
+                 "at most max_tolerance[unit]",
+    "abs_floor": ABS_TOL,
+    "rel": REL_TOL,
+    "measured_spread": MEASURED_SPREAD,
+    "spread_margin": SPREAD_MARGIN,
+    "max_tolerance": MAX_TOL,
+}
+_KEYS = ("scene", "method", "metric")
 
 
-def _unit(metric: str) -> str:
+class BaselineError(ValueError):
+    """A baseline file that cannot be used: the message names the file, the field and the fix."""
+
+
+def unit(metric: str) -> str:
     return "px" if metric.startswith(("reprojection", "fx")) else "deg" if "deg" in metric else "mm"
 
 
-def default_tolerance(metric: str, value: float, method: str = "") -> float:
+def default_tolerance(metric: str, value: float, method: str = "", rule: dict = RULE) -> float:
     if metric == "converged":
         return 0.0
-    return max(ABS_TOL[_unit(metric)], REL_TOL_BY_METHOD.get(method, REL_TOL) * abs(value))
+    u = unit(metric)
+    spread = rule["spread_margin"] * rule["measured_spread"].get(f"{method}/{metric}", 0.0)
+    return min(max(rule["abs_floor"][u], rule["rel"] * abs(value), spread), rule["max_tolerance"][u])
 
 
 def compare(now: list[dict], baseline: dict) -> tuple[list[dict], list[dict]]:
     """(regressions, not gated) of ``now`` against ``baseline``."""
-    cur = {(r["scene"], r["method"], r["metric"]): r["value"] for r in now}
+    cur = {tuple(r[k] for k in _KEYS): r["value"] for r in now}
     bad = []
     for b in baseline["values"]:
-        key = (b["scene"], b["method"], b["metric"])
-        v = cur.get(key)
-        if v is None:
-            bad.append({**b, "now": None, "why": "missing"})
+        v = cur.get(tuple(b[k] for k in _KEYS))
+        if v is None or not math.isfinite(v):
+            bad.append({**b, "now": v, "why": "missing"})
         elif b["metric"] == "converged":
             if v < b["value"]:
                 bad.append({**b, "now": v, "why": "no longer converges"})
         elif v > b["value"] + b["tolerance"]:
             bad.append({**b, "now": v, "why": "worse"})
-    known = {(b["scene"], b["method"], b["metric"]) for b in baseline["values"]}
-    new = [r for r in now if (r["scene"], r["method"], r["metric"]) not in known]
+    known = {tuple(b[k] for k in _KEYS) for b in baseline["values"]}
+    new = [r for r in now if tuple(r[k] for k in _KEYS) not in known]
     return bad, new
+
+
+def report(bad: list[dict], new: list[dict], baseline: dict, path: str | Path) -> tuple[int, str]:
+    """(exit code, text) of a comparison: 0 with "no regression", else 1 with one line per regression."""
+    lines = [f"uwbench regress: {len(baseline['values'])} gated values from {path}; rule: {baseline['rule']['regression']}"]
+    if new:
+        lines.append(f"  {len(new)} values not in the baseline (not gated): "
+                     + ", ".join(f"{r['scene']}/{r['method']}/{r['metric']}" for r in new[:8]))
+    if not bad:
+        lines.append("  no regression")
+        return 0, "\n".join(lines)
+    lines.append(f"  {len(bad)} regression(s):")
+    lines.append(f"  {'scene':26s} {'method':14s} {'metric':26s} {'baseline':>10s} {'now':>10s} {'tolerance':>10s}  why")
+    for b in bad:
+        now_s = "—" if b["now"] is None else f"{b['now']:.4g}"
+        lines.append(f"  {b['scene']:26s} {b['method']:14s} {b['metric']:26s} {b['value']:10.4g} {now_s:>10s} "
+                     f"{b['tolerance']:10.3g}  {b['why']}")
+    return 1, "\n".join(lines)
 
 
 def make_baseline(now: list[dict], provenance: dict) -> dict:
     return {
-        "schema": "uwbench.baseline/1",
+        "schema": SCHEMA,
         "experiment": "ci",
-        "rule": "regression when now > value + tolerance (error magnitudes, lower is better); converged must not drop",
+        "rule": RULE,
         "provenance": {k: provenance.get(k) for k in ("git_sha", "versions", "machine")},
         "values": [{**r, "tolerance": default_tolerance(r["metric"], r["value"], r["method"])} for r in now],
     }
 
 
+def _number(x) -> bool:
+    return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
+
+
+def _check_rule(p: Path, rule) -> None:
+    fix = "regenerate the baseline with `uwbench regress --update`"
+    if not isinstance(rule, dict):
+        raise BaselineError(f"{p}: rule: must be an object with the tolerance rule (got {type(rule).__name__}); {fix}")
+    for key in ("regression", "abs_floor", "rel", "measured_spread", "spread_margin", "max_tolerance"):
+        if key not in rule:
+            raise BaselineError(f"{p}: rule.{key}: missing; {fix}")
+    if not _number(rule["rel"]) or not 0 <= rule["rel"] <= 1:
+        raise BaselineError(f"{p}: rule.rel: must be a number in [0, 1] (got {rule['rel']!r}); {fix}")
+    spreads = rule["measured_spread"]
+    if not isinstance(spreads, dict) or not all(isinstance(k, str) and _number(v) and v >= 0 for k, v in spreads.items()):
+        raise BaselineError(f"{p}: rule.measured_spread: must map 'method/metric' to a number >= 0; {fix}")
+    if not _number(rule["spread_margin"]) or not 1 <= rule["spread_margin"] <= 10:
+        raise BaselineError(f"{p}: rule.spread_margin: must be a number in [1, 10] (got {rule['spread_margin']!r}); {fix}")
+    for key in ("abs_floor", "max_tolerance"):
+        d = rule[key]
+        if not isinstance(d, dict) or set(d) != set(ABS_TOL) or not all(_number(v) and v >= 0 for v in d.values()):
+            raise BaselineError(f"{p}: rule.{key}: must map each of {sorted(ABS_TOL)} to a number >= 0 (got {d!r}); {fix}")
+
+
 def load_baseline(path: str | Path) -> dict:
+    """The baseline, validated: every refusal is one line naming the file and the field."""
     p = Path(path)
+    fix = "regenerate it with `uwbench regress --update` and review the diff"
     if not p.is_file():
         raise FileNotFoundError(f"{p}: no baseline; create one deliberately with `uwbench regress --update`")
-    data = json.loads(p.read_text())
-    if data.get("schema") != "uwbench.baseline/1" or not isinstance(data.get("values"), list):
-        raise ValueError(f"{p}: not a uwbench.baseline/1 file")
-    for i, v in enumerate(data["values"]):
-        missing = {"scene", "method", "metric", "value", "tolerance"} - set(v)
+    try:
+        data = json.loads(p.read_bytes().decode("utf-8"), parse_constant=lambda c: float("nan"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise BaselineError(f"{p}: not a JSON file ({str(exc).splitlines()[0]}); {fix}") from None
+    if not isinstance(data, dict):
+        raise BaselineError(f"{p}: top level: must be an object (got {type(data).__name__}); {fix}")
+    if data.get("schema") != SCHEMA:
+        raise BaselineError(f"{p}: schema: must be {SCHEMA!r} (got {data.get('schema')!r}); {fix}")
+    if "rule" not in data:
+        raise BaselineError(f"{p}: rule: missing (the tolerance rule the values were made with); {fix}")
+    _check_rule(p, data["rule"])
+    rule = data["rule"]
+    values = data.get("values")
+    if not isinstance(values, list) or not values:
+        raise BaselineError(f"{p}: values: must be a non-empty list of {{scene, method, metric, value, tolerance}} "
+                            f"(got {values!r:.40}); {fix}")
+    seen = set()
+    for i, v in enumerate(values):
+        where = f"{p}: values[{i}]"
+        if not isinstance(v, dict):
+            raise BaselineError(f"{where}: must be an object (got {v!r:.40}); {fix}")
+        missing = {*_KEYS, "value", "tolerance"} - set(v)
         if missing:
-            raise ValueError(f"{p}: values[{i}] lacks {sorted(missing)}")
+            raise BaselineError(f"{where}: lacks {sorted(missing)}; {fix}")
+        for k in _KEYS:
+            if not isinstance(v[k], str) or not v[k]:
+                raise BaselineError(f"{where}.{k}: must be a non-empty string (got {v[k]!r}); {fix}")
+        key = tuple(v[k] for k in _KEYS)
+        if key in seen:
+            raise BaselineError(f"{where}: {'/'.join(key)} appears twice; {fix}")
+        seen.add(key)
+        for k in ("value", "tolerance"):
+            if not _number(v[k]) or v[k] < 0:
+                raise BaselineError(f"{where}.{k}: must be a finite number >= 0 (got {v[k]!r}); {fix}")
+        value, tol = v["value"], v["tolerance"]
+        if v["metric"] == "converged":
+            if value not in (0, 1) or tol != 0:
+                raise BaselineError(f"{where}: converged: value must be 0 or 1 and tolerance 0 (got {value!r}, {tol!r}); {fix}")
+            continue
+        u = unit(v["metric"])
+        if tol > rule["max_tolerance"][u] + 1e-12:
+            raise BaselineError(f"{where}.tolerance: {tol:g} {u} exceeds the rule's maximum {rule['max_tolerance'][u]:g} {u} "
+                                f"for {'/'.join(key)}; {fix}")
+        if value > 0 and tol > MAX_REL * value and tol > rule["abs_floor"][u] + 1e-12:
+            raise BaselineError(f"{where}.tolerance: {tol:g} is more than {MAX_REL:g} x the value {value:g} "
+                                f"for {'/'.join(key)}: it would gate nothing; {fix}")
     return data
