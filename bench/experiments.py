@@ -362,31 +362,60 @@ CI_METRICS = {  # metric -> (set, split): what the gate compares
 }
 
 
+# sun_ga is seeded but chaotic: one run's residuals are a draw (0.10-0.29 px train over seeds 0-4
+# and three render configurations), so the gate scores the median over these GA seeds.
+CI_GA_SEEDS = (0, 1, 2, 3, 4)
+
+
+def _median_over_seeds(frames: list[pd.DataFrame]) -> pd.DataFrame:
+    """One method's metric rows from several seeded runs: the median of each row; converged only if all did."""
+    conv = [float(f.loc[f["metric"] == "converged", "value"].iloc[0]) for f in frames]
+    ok = [f for f, c in zip(frames, conv) if c == 1.0]
+    if not ok:
+        return frames[0]
+    keys = [c for c in frames[0].columns if c != "value"]
+    df = pd.concat(ok).groupby(keys, sort=False, dropna=False)["value"].median().reset_index()[list(frames[0].columns)]
+    df.loc[df["metric"] == "converged", "value"] = min(conv)
+    return df
+
+
 def ci(ctx: Context) -> pd.DataFrame:
-    """Small images, few views, every method: the numbers `uwbench regress` compares."""
+    """Small images, few views, every method: the numbers `uwbench regress` compares (sun_ga: median of CI_GA_SEEDS)."""
     scenes = [
         (scene(ctx, _spec("sun2024-tilted", scale=0.25, water=8, air=6)), MONO_METHODS),
         (scene(ctx, _spec("liu2022-sim", scale=0.5, water=8, air=6)), STEREO_METHODS),
     ]
+    seeds = {"sun_ga": CI_GA_SEEDS}
     jobs = {}
     for sc, methods in scenes:
         for m in methods:
             opts = {"held_out": "last:2"} | ({"set": "water"} if m == "zhang" else {})
-            jobs[(sc["spec"].name, m)] = (m, sc["obs"], opts)
+            for seed in seeds.get(m, (None,)):
+                jobs[(sc["spec"].name, m, seed)] = (m, sc["obs"], opts | ({} if seed is None else {"seed": seed}))
     runs = ctx.calibrate(jobs, "ci calibrations")
     frames = []
     for sc, methods in scenes:
         name = sc["spec"].name
         for m in methods:
-            frames.append(score(runs[(name, m)], sc["obs"], sc["truth"], scene=name, method=m))
+            per_seed = [score(runs[(name, m, seed)], sc["obs"], sc["truth"], scene=name, method=m) for seed in seeds.get(m, (None,))]
+            frames.append(per_seed[0] if len(per_seed) == 1 else _median_over_seeds(per_seed))
         tc = truth_calibration(sc["truth"], sc["obs"])
         n = len(sc["truth"]["sets"]["water"])
         tc.held_out = {"water": [n - 2, n - 1]}
         frames.append(score(tc, sc["obs"], sc["truth"], scene=name, method="truth"))
     df = pd.concat(frames, ignore_index=True)
     ctx.out.mkdir(parents=True, exist_ok=True)
-    df.to_csv(ctx.out / "metrics.csv", index=False)
+    report.write_text(ctx.out / "metrics.csv", df.to_csv(index=False))
     return df
+
+
+# (method, gated metric) -> why it is not gated: a parameter the method's model cannot identify
+# moves with the last bit of a corner, so gating it would fail on another CPU, not on a regression.
+NOT_GATED = {
+    ("sun_ga", "d0_error_mm"): "perpendicular-port GA: d0 trades off against t and n_glass (its estimate spans the "
+                               "whole search range across seeds)",
+    ("sun_ga", "normal_angle_deg"): "perpendicular-port model: the normal is fixed, the angle is the true tilt",
+}
 
 
 def gate_values(df: pd.DataFrame) -> list[dict]:
@@ -396,6 +425,8 @@ def gate_values(df: pd.DataFrame) -> list[dict]:
         conv = g[g["metric"] == "converged"]["value"]
         out.append({"scene": scene_name, "method": method, "metric": "converged", "value": float(conv.iloc[0]) if len(conv) else 0.0})
         for key, (metric, set_name, split) in CI_METRICS.items():
+            if (method, key) in NOT_GATED:
+                continue
             sel = g[(g["metric"] == metric) & (g["view"] == "all") & (g["set"] == set_name) & (g["split"] == split)]["value"]
             if len(sel) and np.all(np.isfinite(sel)):
                 out.append({"scene": scene_name, "method": method, "metric": key, "value": float(np.abs(sel).mean())})

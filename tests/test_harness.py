@@ -82,47 +82,62 @@ def test_failed_calibrations_are_scored_as_not_converged():
 
 @pytest.fixture(scope="module")
 def gate(tmp_path_factory):
+    """The only ci run of these tests: `uwbench regress --update` into a temporary baseline."""
+    import pandas as pd
+
     from bench.cli import main
+    from bench.experiments import gate_values
 
     root = tmp_path_factory.mktemp("gate")
     captures, out = root / "captures", root / "ci"
     baseline = root / "baseline.json"
     args = ["--captures", str(captures), "--out", str(out), "--quiet", "--workers", "1"]
     assert main(["regress", "--update", "--baseline", str(baseline), *args]) == 0
-    return main, root, baseline, args
+    now = gate_values(pd.read_csv(out / "metrics.csv"))
+    return now, root, baseline
 
 
-def test_gate_passes_against_its_own_baseline(gate, capsys):
-    main, root, baseline, args = gate
-    assert main(["regress", "--baseline", str(baseline), *args]) == 0
-    assert "no regression" in capsys.readouterr().out
+def _check(now, path):
+    from bench import regress
+
+    baseline = regress.load_baseline(path)
+    return regress.report(*regress.compare(now, baseline), baseline, path)
+
+
+def test_gate_passes_against_its_own_baseline(gate):
+    now, root, baseline = gate
+    code, text = _check(now, baseline)
+    assert code == 0 and "no regression" in text
     data = json.loads(baseline.read_text())
     methods_in = {v["method"] for v in data["values"]}
     assert methods_in >= {"zhang", "li_efl", "bashar_linear", "sun_ga", "liu_4d", "refractive_ba", "truth"}
-    assert all("tolerance" in v for v in data["values"])
+    gated = {(v["method"], v["metric"]) for v in data["values"]}
+    assert ("sun_ga", "d0_error_mm") not in gated and ("sun_ga", "reprojection_px@held_out") in gated
+    assert data["provenance"]["versions"]["isa"]["vector_width"] > 0
 
 
-def test_gate_fails_when_the_baseline_claims_better_accuracy(gate, capsys):
-    main, root, baseline, args = gate
+def test_gate_fails_when_the_baseline_claims_better_accuracy(gate):
+    now, root, baseline = gate
     data = json.loads(baseline.read_text())
     better = next(v for v in data["values"] if v["method"] == "refractive_ba" and v["metric"] == "reprojection_px@held_out")
-    better["value"] = better["value"] / 2 - better["tolerance"] - 1e-6  # claims twice the accuracy
+    better["value"] = better["value"] - better["tolerance"] - 1e-6  # claims more accuracy than the tolerance allows
+    assert better["value"] > 0
     copy = root / "better.json"
     copy.write_text(json.dumps(data))
-    capsys.readouterr()
-    assert main(["regress", "--baseline", str(copy), *args]) == 1
-    out = capsys.readouterr().out
-    assert "1 regression" in out and "refractive_ba" in out and "reprojection_px@held_out" in out and "worse" in out
+    code, text = _check(now, copy)
+    assert code == 1
+    assert "1 regression" in text and "refractive_ba" in text and "reprojection_px@held_out" in text and "worse" in text
 
 
-def test_gate_fails_when_a_method_stops_converging_or_a_value_disappears(gate, capsys):
-    main, root, baseline, args = gate
+def test_gate_fails_when_a_method_stops_converging_or_a_value_disappears(gate):
+    now, root, baseline = gate
     data = json.loads(baseline.read_text())
     data["values"].append({"scene": "nowhere", "method": "zhang", "metric": "reprojection_px@train", "value": 0.1, "tolerance": 0.01})
     copy = root / "missing.json"
     copy.write_text(json.dumps(data))
-    assert main(["regress", "--baseline", str(copy), *args]) == 1
-    assert "missing" in capsys.readouterr().out
+    dropped = [dict(r, value=0.0) if (r["method"], r["metric"]) == ("liu_4d", "converged") else r for r in now]
+    code, text = _check(dropped, copy)
+    assert code == 1 and "missing" in text and "no longer converges" in text
 
 
 def test_committed_baseline_is_well_formed():
