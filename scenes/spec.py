@@ -11,6 +11,7 @@ import dataclasses
 import hashlib
 import json
 import math
+import re
 import tomllib
 from dataclasses import dataclass
 from importlib import resources
@@ -23,6 +24,18 @@ from . import optics
 
 PRESET_DIR = Path(str(resources.files("scenes") / "presets"))
 RENDER_MODES = ("refract", "path")
+
+# A scene name becomes the folder captures/NAME: one path component, not hidden, no separators.
+# '@' and '.' are allowed because scaled() names scenes "sun2024@0.25".
+NAME_PATTERN = re.compile(r"[A-Za-z0-9][A-Za-z0-9._@+-]{0,99}")
+NAME_RULE = "1-100 characters: letters, digits, '.', '_', '-', '@', '+', starting with a letter or digit"
+# Images below this side cannot hold a detectable board with a margin (and scaled() would have to
+# clamp the size, moving the principal point off the image).
+MIN_IMAGE_SIDE_PX = 32
+# 8K UHD (7680 x 4320): the renderer keeps several float64 buffers per pixel and sample, so much
+# larger images exhaust memory (a 100x scale of a 1080p preset asked for 46 GiB).
+MAX_IMAGE_PIXELS = 7680 * 4320
+_BOARD_MAX_CORNERS_PER_SIDE = 200
 
 
 class SpecError(ValueError):
@@ -171,6 +184,8 @@ def _to_jsonable(obj):
 
 
 def _check_keys(table: dict, allowed: set[str], where: str):
+    if not isinstance(table, dict):
+        raise SpecError(f"{where}: must be a table (got {type(table).__name__} {table!r:.60})")
     unknown = sorted(set(table) - allowed)
     if unknown:
         raise SpecError(f"{where}: unknown key(s) {unknown}; allowed keys are {sorted(allowed)}")
@@ -230,7 +245,10 @@ def _transform(table, where: str) -> tuple[np.ndarray, np.ndarray]:
     if "rvec" in table:
         R = Rotation.from_rotvec(_vec(table, "rvec", where, 3)).as_matrix()
     else:
-        R = np.asarray(table["R"], dtype=float)
+        try:
+            R = np.asarray(table["R"], dtype=float)
+        except (TypeError, ValueError):
+            raise SpecError(f"{where}.R: must be a 3x3 matrix of finite numbers (got {table['R']!r:.80})") from None
         if R.shape != (3, 3) or not np.all(np.isfinite(R)):
             raise SpecError(f"{where}.R: must be a 3x3 matrix of finite numbers")
         if np.abs(R @ R.T - np.eye(3)).max() > 1e-6 or np.linalg.det(R) < 0:
@@ -248,15 +266,15 @@ def _parse_board(t: dict) -> BoardSpec:
     if not isinstance(t, dict):
         raise SpecError("board: required table [board] with cols, rows, square_mm")
     _check_keys(t, {"cols", "rows", "square_mm", "margin_squares"}, w)
-    cols = _int(t, "cols", w, lo=2)
-    rows = _int(t, "rows", w, lo=2)
+    cols = _int(t, "cols", w, lo=2, hi=_BOARD_MAX_CORNERS_PER_SIDE)
+    rows = _int(t, "rows", w, lo=2, hi=_BOARD_MAX_CORNERS_PER_SIDE)
     if (cols + rows) % 2 == 0:
         raise SpecError(
             f"board.cols/board.rows: cols + rows must be odd (got {cols} + {rows}) so the checker "
             "colours break the board's 180-degree symmetry and corners can be ordered unambiguously"
         )
     square = _num(t, "square_mm", w, lo=0, lo_open=True)
-    margin = _int(t, "margin_squares", w, default=1, lo=1)
+    margin = _int(t, "margin_squares", w, default=1, lo=1, hi=50)
     return BoardSpec(cols, rows, square, margin)
 
 
@@ -291,6 +309,15 @@ def _parse_port(t: dict, w: str):
         n_glass=_num(t, "n_glass", w, default=1.52, lo=1.0, hi=3.0, why=why_n),
         n_water=_num(t, "n_water", w, default=1.333, lo=1.0, hi=3.0, why=why_n),
     )
+    if port.n_water < port.n_air:
+        # An error, not a warning: the benchmark's housings hold air (or a lighter medium) inside
+        # and water outside; swapped indices are almost surely a typo, the calibrators' paraxial
+        # priors (focal length x n_water / n_air) assume the port magnifies, and rays leaving a
+        # denser inside are totally reflected beyond arcsin(n_water / n_air).
+        raise SpecError(
+            f"{w}.n_water: must be >= n_air (got n_water {port.n_water:g} < n_air {port.n_air:g}); the housing "
+            "holds air inside and water outside; check that the two are not swapped"
+        )
     return port, tilt, az
 
 
@@ -310,10 +337,13 @@ def _parse_camera(t: dict, idx: int) -> CameraSpec:
     if (
         not isinstance(size, (list, tuple))
         or len(size) != 2
-        or not all(isinstance(v, int) and not isinstance(v, bool) and 16 <= v <= 20000 for v in size)
+        or not all(isinstance(v, int) and not isinstance(v, bool) and MIN_IMAGE_SIDE_PX <= v <= 20000 for v in size)
     ):
-        raise SpecError(f"{w}.image_size: required, [width, height] in pixels, integers 16..20000 (got {size!r})")
+        raise SpecError(
+            f"{w}.image_size: required, [width, height] in pixels, integers {MIN_IMAGE_SIDE_PX}..20000 (got {size!r})"
+        )
     width, height = size
+    _check_pixel_budget(width, height, f"{w}.image_size")
     if ("fx" in t) == ("hfov_deg" in t):
         raise SpecError(f"{w}: give exactly one of fx (pixels) or hfov_deg (horizontal field of view)")
     if "fx" in t:
@@ -356,7 +386,59 @@ def _parse_camera(t: dict, idx: int) -> CameraSpec:
         tilt_azimuth_deg=az,
     )
     _check_lens_fold(cam, w)
+    _check_port_transmits(cam, w)
     return cam
+
+
+def _check_pixel_budget(width: int, height: int, where: str, fix: str = "use a smaller image_size"):
+    if width * height > MAX_IMAGE_PIXELS:
+        raise SpecError(
+            f"{where}: {width} x {height} = {width * height / 1e6:.1f} megapixels is over the renderer's budget of "
+            f"{MAX_IMAGE_PIXELS / 1e6:.1f} (8K UHD); {fix}"
+        )
+
+
+def _image_border_rays(cam: CameraSpec) -> np.ndarray:
+    """Unit lines of sight (n, 3) through the image border and centre: the field of view's extremes."""
+    width, height = cam.image_size
+    u = np.linspace(0, width - 1, 17)
+    v = np.linspace(0, height - 1, 9)
+    px = np.array([[a, b] for a in u for b in (0, height - 1)] + [[a, b] for a in (0, width - 1) for b in v])
+    xy = optics.undistort(optics.pixels_to_normalized(px, cam.K), cam.dist)
+    rays = np.concatenate([xy, np.ones((len(xy), 1))], axis=1)
+    return rays / np.linalg.norm(rays, axis=1, keepdims=True)
+
+
+def _check_port_transmits(cam: CameraSpec, w: str):
+    """Every line of sight in the field of view must cross the port into the outside medium.
+
+    Across parallel faces n sin(theta) is conserved, so a ray leaving the housing at angle theta to
+    the normal is totally reflected at a face into index n2 when n_air sin(theta) >= n2: the image
+    would be black there and the truth's corners undefined. Checked for the water set (n_water
+    outside) and the glass (both sets; the air set's outside index is n_air itself).
+    """
+    port = cam.port
+    if port is None:
+        return
+    with np.errstate(all="ignore"):
+        cos = _image_border_rays(cam) @ np.asarray(port.normal)
+    if not np.all(np.isfinite(cos)):  # NaN would pass every comparison below
+        raise SpecError(f"{w}.dist: the distortion overflows inside the image; use smaller coefficients")
+    if np.any(cos <= 1e-6):
+        raise SpecError(
+            f"{w}.port: part of the field of view runs parallel to or behind the port plane (tilt "
+            f"{cam.tilt_deg:g} deg); reduce the tilt or the field of view"
+        )
+    sin_max = float(np.sqrt(1.0 - np.min(cos) ** 2))
+    worst = math.degrees(math.asin(min(1.0, sin_max)))
+    faces = [("n_water", port.n_water)] + ([("n_glass", port.n_glass)] if port.t_mm > 0 else [])
+    for key, n2 in faces:
+        if port.n_air * sin_max >= n2:
+            raise SpecError(
+                f"{w}.port.n_air: {port.n_air:g} gives total internal reflection into {key} = {n2:g} for rays "
+                f"{worst:.1f} deg off the port normal, inside the field of view (needs n_air * sin(angle) < {key}); "
+                "housings are air-filled: use n_air = 1.0, or a smaller field of view or tilt"
+            )
 
 
 def _check_lens_fold(cam: CameraSpec, w: str):
@@ -366,9 +448,12 @@ def _check_lens_fold(cam: CameraSpec, w: str):
         [[u, v] for u in np.linspace(0, width - 1, 9) for v in np.linspace(0, height - 1, 7)], dtype=float
     )
     try:
-        optics.undistort(optics.pixels_to_normalized(border, cam.K), cam.dist)
+        with np.errstate(all="ignore"):  # huge coefficients overflow; the result is checked below
+            xy = optics.undistort(optics.pixels_to_normalized(border, cam.K), cam.dist)
     except optics.OpticsError as exc:
         raise SpecError(f"{w}.dist: {exc}; use smaller coefficients") from None
+    if not np.all(np.isfinite(xy)):
+        raise SpecError(f"{w}.dist: the distortion overflows inside the image (no finite undistortion); use smaller coefficients")
 
 
 def _parse_views(t: dict) -> ViewsSpec:
@@ -376,19 +461,30 @@ def _parse_views(t: dict) -> ViewsSpec:
     _check_keys(
         t, {"water", "air", "distance_mm", "distance_levels_mm", "max_board_tilt_deg", "max_roll_deg", "margin_px"}, w
     )
+    if "distance_mm" in t and "distance_levels_mm" in t:
+        raise SpecError(
+            f"{w}.distance_mm/{w}.distance_levels_mm: give one, not both (levels draw each view within +-3 % "
+            "of a level and would ignore the range)"
+        )
     levels = ()
     if "distance_levels_mm" in t:
         raw = t["distance_levels_mm"]
-        if not isinstance(raw, list) or not raw or not all(isinstance(v, (int, float)) and v > 0 for v in raw):
-            raise SpecError(f"{w}.distance_levels_mm: must be a non-empty list of positive distances (got {raw!r})")
+        if not isinstance(raw, list) or not raw or not all(
+            isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v > 0 for v in raw
+        ):
+            raise SpecError(f"{w}.distance_levels_mm: must be a non-empty list of positive finite distances (got {raw!r:.80})")
         levels = tuple(float(v) for v in raw)
     default_range = (min(levels) * 0.97, max(levels) * 1.03) if levels else (300.0, 800.0)
     dist = _vec(t, "distance_mm", w, 2, default=default_range)
     if not 0 < dist[0] <= dist[1]:
         raise SpecError(f"{w}.distance_mm: must be [near, far] with 0 < near <= far (got {list(dist)})")
+    water = _int(t, "water", w, default=10, lo=0, hi=500)
+    air = _int(t, "air", w, default=10, lo=0, hi=500)
+    if water + air == 0:
+        raise SpecError(f"{w}.water/{w}.air: both are 0, so nothing would be rendered; give at least one view")
     return ViewsSpec(
-        water=_int(t, "water", w, default=10, lo=0, hi=500),
-        air=_int(t, "air", w, default=10, lo=0, hi=500),
+        water=water,
+        air=air,
         distance_mm=dist,
         max_board_tilt_deg=_num(t, "max_board_tilt_deg", w, default=45.0, lo=0.0, hi=80.0),
         margin_px=_num(t, "margin_px", w, default=20.0, lo=0.0),
@@ -445,8 +541,11 @@ def parse_spec(data: dict, source: str = "<spec>") -> SceneSpec:
     name = data.get("name")
     if not isinstance(name, str) or not name:
         raise SpecError(f"name: required, a non-empty string ({source})")
-    seed = _int(data, "seed", "spec", default=7, lo=0)
+    check_scene_name(name, f"name ({source})")
+    seed = _int(data, "seed", "spec", default=7, lo=0, hi=2**63 - 1)
     description = data.get("description", "")
+    if not isinstance(description, str):
+        raise SpecError(f"description: must be a string (got {description!r:.60})")
     if "board" not in data:
         raise SpecError("board: required table [board] with cols, rows, square_mm")
     board = _parse_board(data["board"])
@@ -474,6 +573,12 @@ def parse_spec(data: dict, source: str = "<spec>") -> SceneSpec:
     return spec
 
 
+def check_scene_name(name: str, where: str = "name"):
+    """A scene name is used as a folder name (captures/NAME): refuse paths, '..' and hidden names."""
+    if not isinstance(name, str) or not NAME_PATTERN.fullmatch(name):
+        raise SpecError(f"{where}: {name!r:.80} is not a safe folder name; use {NAME_RULE}")
+
+
 def _check_board_fits(spec: SceneSpec):
     """A board that cannot fit in the image even seen face-on at the far distance: no pose exists."""
     far = spec.views.distance_mm[1]
@@ -483,7 +588,8 @@ def _check_board_fits(spec: SceneSpec):
         w, h = cam.image_size
         scale = 1.0 if cam.port is None else cam.port.n_water / cam.port.n_air
         # Paraxially the port multiplies the focal length by about n_water / n_air.
-        span_px = np.array([cam.fx, cam.fy]) * scale * size / far
+        with np.errstate(over="ignore"):  # an overflow to inf is still a board that does not fit
+            span_px = np.array([cam.fx, cam.fy]) * scale * size / far
         room = np.array([w, h]) - 2 * spec.views.margin_px
         if np.any(span_px > room) and np.any(span_px[::-1] > room):
             raise SpecError(
@@ -526,20 +632,43 @@ def preset_summary(name: str) -> str:
     return ""
 
 
+class ScaleError(SpecError):
+    """A resolution factor (``--scale``) that gives no usable image."""
+
+
 def scaled(spec: SceneSpec, factor: float) -> SceneSpec:
     """The same scene at another resolution (tests use 1/4): K and image size scaled, geometry kept.
 
-    Pixel centres stay at integer coordinates: a coordinate u maps to (u + 0.5) * f - 0.5.
+    Pixel centres stay at integer coordinates: a coordinate u maps to (u + 0.5) * f - 0.5. Raises
+    ScaleError for a factor that is not positive and finite, or that gives an image below
+    MIN_IMAGE_SIDE_PX or above MAX_IMAGE_PIXELS; the scaled scene is re-checked like a parsed one.
     """
+    if isinstance(factor, bool) or not isinstance(factor, (int, float)) or not math.isfinite(factor) or factor <= 0:
+        raise ScaleError(f"scale: must be a positive finite factor such as 0.25 or 2 (got {factor!r})")
     if factor == 1.0:
         return spec
     cams = []
     for cam in spec.cameras:
         w, h = cam.image_size
+        # Compared as floats first: a factor like 1e300 must be refused, not overflow round().
+        if (w * factor) * (h * factor) > MAX_IMAGE_PIXELS:
+            highest = math.sqrt(MAX_IMAGE_PIXELS / (w * h))
+            raise ScaleError(
+                f"scale: {factor:g} makes {cam.name}'s {w} x {h} image {w * factor:.0f} x {h * factor:.0f} = "
+                f"{w * h * factor * factor / 1e6:.3g} megapixels, over the renderer's budget of {MAX_IMAGE_PIXELS / 1e6:.1f} "
+                f"(8K UHD); use a scale of at most {highest:.3g}"
+            )
+        sw, sh = round(w * factor), round(h * factor)
+        if min(sw, sh) < MIN_IMAGE_SIDE_PX:
+            lowest = MIN_IMAGE_SIDE_PX / min(w, h)
+            raise ScaleError(
+                f"scale: {factor:g} makes {cam.name}'s {w} x {h} image {sw} x {sh} px, below the usable minimum of "
+                f"{MIN_IMAGE_SIDE_PX} px a side; use a scale of at least {lowest:.3g}"
+            )
         cams.append(
             dataclasses.replace(
                 cam,
-                image_size=(max(16, round(w * factor)), max(16, round(h * factor))),
+                image_size=(sw, sh),
                 fx=cam.fx * factor,
                 fy=cam.fy * factor,
                 cx=(cam.cx + 0.5) * factor - 0.5,
@@ -547,4 +676,13 @@ def scaled(spec: SceneSpec, factor: float) -> SceneSpec:
             )
         )
     views = dataclasses.replace(spec.views, margin_px=spec.views.margin_px * factor)
-    return dataclasses.replace(spec, name=f"{spec.name}@{factor:g}", cameras=tuple(cams), views=views)
+    out = dataclasses.replace(spec, name=f"{spec.name}@{factor:g}", cameras=tuple(cams), views=views)
+    for cam in out.cameras:
+        if not (0 <= cam.cx <= cam.image_size[0] - 1 and 0 <= cam.cy <= cam.image_size[1] - 1):
+            raise ScaleError(f"scale: {factor:g} moves {cam.name}'s principal point off the image ({cam.cx:.2f}, {cam.cy:.2f}); use a larger scale")
+    check_scene_name(out.name, "scale")
+    try:
+        _check_board_fits(out)
+    except SpecError as exc:
+        raise ScaleError(f"scale: {factor:g} leaves no room for the board ({exc})") from None
+    return out
