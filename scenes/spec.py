@@ -614,7 +614,9 @@ def load_spec(spec_or_preset: str | Path) -> SceneSpec:
             )
         source = f"preset {spec_or_preset}"
     try:
-        data = tomllib.loads(p.read_text())
+        data = tomllib.loads(p.read_bytes().decode("utf-8"))
+    except UnicodeDecodeError:
+        raise SpecError(f"{source}: not a UTF-8 text file; a spec is a TOML text file") from None
     except tomllib.TOMLDecodeError as exc:
         raise SpecError(f"{source}: not valid TOML: {exc}") from None
     return parse_spec(data, source)
