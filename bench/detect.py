@@ -13,7 +13,6 @@ turn would make white.
 
 from __future__ import annotations
 
-import json
 import logging
 from dataclasses import dataclass
 from pathlib import Path
@@ -21,7 +20,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from scenes.io import atomic_write_json
+from scenes.capture import CACHE_FILE, read_manifest
+from scenes.io import atomic_write_json, read_json, sha256_file
 
 log = logging.getLogger("uwbench.detect")
 
@@ -34,6 +34,13 @@ _MAX_HALF_WINDOW = 25
 _SUBPIX_CRITERIA = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 200, 1e-5)
 
 
+class CaptureError(ValueError):
+    """A capture folder that cannot be detected as it is; the message names the file and the fix."""
+
+
+SET_NAMES = ("water", "air")
+
+
 @dataclass
 class Detection:
     corners: np.ndarray | None  # (cols*rows, 2) in board order, or None
@@ -44,7 +51,8 @@ def read_linear(path: str | Path) -> np.ndarray:
     """A stored image as float32 in [0, 1] (16-bit or 8-bit PNG, single channel or RGB)."""
     img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if img is None:
-        raise FileNotFoundError(f"cannot read image {path}")
+        why = "missing" if not Path(path).is_file() else "not an image OpenCV can decode"
+        raise CaptureError(f"{path}: cannot read the image ({why}); restore it or re-render the capture")
     if img.ndim == 3:
         img = img[..., :3].mean(axis=2)
     scale = 65535.0 if img.dtype == np.uint16 else 255.0 if img.dtype == np.uint8 else 1.0
@@ -151,6 +159,114 @@ def detect_corners(img: np.ndarray, cols: int, rows: int, blur_sigma_px: float =
     return Detection(refined)
 
 
+def _fail(path: Path, field: str, what: str) -> CaptureError:
+    return CaptureError(f"{path}: {field}: {what}")
+
+
+def load_capture_meta(capture_dir: str | Path) -> dict:
+    """capture.json, checked: board, cameras, priors and sets of relative image paths inside the folder."""
+    capture_dir = Path(capture_dir)
+    path = capture_dir / "capture.json"
+    if not path.is_file():
+        raise CaptureError(f"{capture_dir} is not a capture: capture.json is missing (run `uwbench render` first)")
+    try:
+        meta = read_json(path)
+    except ValueError as exc:
+        raise CaptureError(f"{exc}; re-render the capture or rewrite capture.json") from None
+    if not isinstance(meta, dict):
+        raise _fail(path, "top level", "must be a JSON object")
+    if meta.get("schema", "uwbench.capture/1") != "uwbench.capture/1":
+        raise _fail(path, "schema", f"expected 'uwbench.capture/1', got {meta.get('schema')!r}")
+    board = meta.get("board")
+    if not isinstance(board, dict):
+        raise _fail(path, "board", "required, an object with cols, rows, square_mm")
+    for key in ("cols", "rows"):
+        v = board.get(key)
+        if isinstance(v, bool) or not isinstance(v, int) or v < 2:
+            raise _fail(path, f"board.{key}", f"must be an integer >= 2 (inner corners), got {v!r}")
+    sq = board.get("square_mm")
+    if isinstance(sq, bool) or not isinstance(sq, (int, float)) or not np.isfinite(sq) or sq <= 0:
+        raise _fail(path, "board.square_mm", f"must be a positive number of mm, got {sq!r}")
+    cams = meta.get("cameras")
+    if not isinstance(cams, list) or not cams:
+        raise _fail(path, "cameras", "required, a non-empty list of {name, image_size}")
+    for i, c in enumerate(cams):
+        if not isinstance(c, dict) or not isinstance(c.get("name"), str) or not c["name"]:
+            raise _fail(path, f"cameras[{i}].name", "required, a non-empty string")
+        size = c.get("image_size")
+        if not (isinstance(size, list) and len(size) == 2 and all(isinstance(v, int) and not isinstance(v, bool) and v > 0 for v in size)):
+            raise _fail(path, f"cameras[{i}].image_size", f"must be [width, height] in pixels, got {size!r}")
+    names = [c["name"] for c in cams]
+    if not isinstance(meta.get("priors"), dict):
+        raise _fail(path, "priors", "required, an object with n_air, n_glass, n_water")
+    sets = meta.get("sets")
+    if not isinstance(sets, dict) or not sets:
+        raise _fail(path, "sets", f"required, an object of {list(SET_NAMES)} lists of views")
+    root = capture_dir.resolve()
+    for set_name, views in sets.items():
+        if set_name not in SET_NAMES:
+            raise _fail(path, f"sets.{set_name}", f"unknown set; sets are {list(SET_NAMES)}")
+        if not isinstance(views, list):
+            raise _fail(path, f"sets.{set_name}", "must be a list of views {images: {camera: path}}")
+        for k, v in enumerate(views):
+            imgs = v.get("images") if isinstance(v, dict) else None
+            if not isinstance(imgs, dict) or not imgs:
+                raise _fail(path, f"sets.{set_name}[{k}].images", "required, an object {camera: relative image path}")
+            for cam, rel in imgs.items():
+                where = f"sets.{set_name}[{k}].images.{cam}"
+                if cam not in names:
+                    raise _fail(path, where, f"camera {cam!r} is not in cameras ({names})")
+                if not isinstance(rel, str) or not rel or Path(rel).is_absolute() or not (root / rel).resolve().is_relative_to(root):
+                    raise _fail(path, where, f"must be a path relative to the capture folder, inside it (got {rel!r})")
+    return meta
+
+
+def verify_capture(capture_dir: str | Path, meta: dict) -> str | None:
+    """The capture's key after checking that it is one finished render; None for a user's own photos.
+
+    A rendered capture must have its manifest, marked complete, and capture.json and every image it
+    lists must hash to the manifest's digests: otherwise the folder may mix two renders (a spec
+    changed, the render interrupted) and its corners would silently belong to neither.
+    """
+    capture_dir = Path(capture_dir)
+    finish = f"finish or redo it with `uwbench render SPEC --out {capture_dir}` (SPEC: the spec or preset it was rendered from)"
+    try:
+        manifest = read_manifest(capture_dir)
+    except ValueError as exc:
+        raise CaptureError(f"{exc}; the render cannot be verified: {finish}") from None
+    if manifest is None:
+        # truth.json's existence (never its contents) also says "rendered": captures written before
+        # capture.json carried the flag.
+        if meta.get("rendered") is True or (capture_dir / "truth.json").exists():
+            raise CaptureError(f"{capture_dir}: a rendered capture without its {CACHE_FILE}, so its images cannot be verified; {finish}")
+        return None
+    if not manifest.get("complete"):
+        raise CaptureError(
+            f"{capture_dir}: the render did not finish ({CACHE_FILE} says complete: false), its images may mix two "
+            f"specs; {finish}"
+        )
+    files = manifest["files"]
+    rels = ["capture.json"] + [rel for views in meta["sets"].values() for v in views for rel in v["images"].values()]
+    for rel in rels:
+        if rel not in files:
+            raise CaptureError(f"{capture_dir / rel}: not part of the render recorded in {CACHE_FILE}; {finish}")
+        p = capture_dir / rel
+        if not p.is_file() or sha256_file(p) != files[rel]:
+            raise CaptureError(f"{p}: missing or changed since it was rendered (its hash differs from {CACHE_FILE}); {finish}")
+    return manifest.get("key")
+
+
+def _read_checked(path: Path, cam: dict) -> np.ndarray:
+    img = read_linear(path)
+    w, h = cam["image_size"]
+    if img.shape != (h, w):
+        raise CaptureError(
+            f"{path}: image is {img.shape[1]} x {img.shape[0]} px but capture.json gives camera {cam['name']!r} "
+            f"{w} x {h}; replace the image or correct cameras[].image_size"
+        )
+    return img
+
+
 def detect_capture(capture_dir: str | Path, progress: bool = True, *, intensity_noise_gray: float = 0.0,
                    noise_seed: int = 0, out_name: str = "observations.json") -> dict:
     """Detect every image of a capture and write ``out_name`` (observations.json); returns the observations.
@@ -162,10 +278,9 @@ def detect_capture(capture_dir: str | Path, progress: bool = True, *, intensity_
     from tqdm import tqdm
 
     capture_dir = Path(capture_dir)
-    meta_path = capture_dir / "capture.json"
-    if not meta_path.is_file():
-        raise FileNotFoundError(f"{capture_dir} is not a capture: capture.json is missing (run `uwbench render` first)")
-    meta = json.loads(meta_path.read_text())
+    meta = load_capture_meta(capture_dir)
+    key = verify_capture(capture_dir, meta)
+    cams_by_name = {c["name"]: c for c in meta["cameras"]}
     board = meta["board"]
     cols, rows = int(board["cols"]), int(board["rows"])
     obs = {
@@ -179,11 +294,14 @@ def detect_capture(capture_dir: str | Path, progress: bool = True, *, intensity_
     jobs = [(s, i, cam, rel) for s, views in meta["sets"].items() for i, v in enumerate(views) for cam, rel in v["images"].items()]
     results = {}
     for set_name, i, cam, rel in tqdm(jobs, desc="detect", unit="img", disable=not progress, leave=False):
-        img = read_linear(capture_dir / rel)
+        img = _read_checked(capture_dir / rel, cams_by_name[cam])
         if intensity_noise_gray > 0:
-            rng = np.random.default_rng([noise_seed, ("water", "air").index(set_name), i, [c["name"] for c in meta["cameras"]].index(cam)])
+            rng = np.random.default_rng([noise_seed, SET_NAMES.index(set_name), i, list(cams_by_name).index(cam)])
             img = (img + rng.normal(0.0, intensity_noise_gray / 255.0, img.shape)).astype(np.float32)
-        det = detect_corners(img, cols, rows)
+        try:
+            det = detect_corners(img, cols, rows)
+        except cv2.error as exc:  # an image OpenCV's finder cannot take (degenerate content): a failure, not a crash
+            det = Detection(None, f"OpenCV failed on this image: {exc.err or exc}")
         results[(set_name, i, cam)] = det
         if det.corners is None:
             log.warning("%s: %s", rel, det.reason)
@@ -200,7 +318,7 @@ def detect_capture(capture_dir: str | Path, progress: bool = True, *, intensity_
             for i, v in enumerate(views)
         ]
     obs["source"] = {
-        "capture_key": _capture_key(capture_dir),
+        "capture_key": key,
         "detector_revision": DETECTOR_REVISION,
         "intensity_noise_gray": intensity_noise_gray,
         "noise_seed": noise_seed if intensity_noise_gray > 0 else None,
@@ -210,10 +328,35 @@ def detect_capture(capture_dir: str | Path, progress: bool = True, *, intensity_
 
 
 def _capture_key(capture_dir: Path) -> str | None:
+    """The manifest's key (None without one); CaptureError naming the manifest when it is corrupt."""
     try:
-        return json.loads((capture_dir / ".uwbench-cache.json").read_text()).get("key")
-    except (FileNotFoundError, json.JSONDecodeError):
-        return None
+        manifest = read_manifest(capture_dir)
+    except ValueError as exc:
+        raise CaptureError(f"{exc}; re-render with `uwbench render SPEC --out {capture_dir}`") from None
+    return None if manifest is None else manifest.get("key")
+
+
+def stale_reason(capture_dir: str | Path, obs_path: str | Path) -> str:
+    """Why ``obs_path`` no longer describes the capture's images ("" when it still does).
+
+    Only a rendered capture can tell: its manifest key changes with every re-render. A user's own
+    photos have no key, so their observations are taken as they are.
+    """
+    capture_dir = Path(capture_dir)
+    key = _capture_key(capture_dir)
+    if key is None:
+        return ""
+    try:
+        data = read_json(obs_path)
+    except ValueError:
+        return f"{obs_path} is unreadable"
+    src = data.get("source") if isinstance(data, dict) else None
+    src = src if isinstance(src, dict) else {}
+    if src.get("capture_key") != key:
+        return f"{obs_path} was detected from another render of {capture_dir} (capture key {str(src.get('capture_key'))[:12]}, now {key[:12]})"
+    if src.get("detector_revision") != DETECTOR_REVISION:
+        return f"{obs_path} was made by detector revision {src.get('detector_revision')}, now {DETECTOR_REVISION}"
+    return ""
 
 
 def ensure_observations(capture_dir: str | Path, progress: bool = True, *, intensity_noise_gray: float = 0.0,
@@ -224,11 +367,12 @@ def ensure_observations(capture_dir: str | Path, progress: bool = True, *, inten
     p = capture_dir / name
     want = {"capture_key": _capture_key(capture_dir), "detector_revision": DETECTOR_REVISION,
             "intensity_noise_gray": intensity_noise_gray, "noise_seed": noise_seed if intensity_noise_gray > 0 else None}
-    if p.is_file():
+    if p.is_file() and want["capture_key"] is not None:
         try:
-            if json.loads(p.read_text()).get("source") == want and want["capture_key"] is not None:
-                return p
-        except json.JSONDecodeError:
-            pass
+            data = read_json(p)
+        except ValueError:
+            data = None  # unreadable: detected again below
+        if isinstance(data, dict) and data.get("source") == want:
+            return p
     detect_capture(capture_dir, progress, intensity_noise_gray=intensity_noise_gray, noise_seed=noise_seed, out_name=name)
     return p

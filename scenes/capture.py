@@ -82,15 +82,30 @@ def _encode_png(img01: np.ndarray, bit_depth: int) -> bytes:
     return buf.tobytes()
 
 
+def read_manifest(out: str | Path) -> dict | None:
+    """The capture's cache manifest; None when there is none; ValueError naming it when corrupt.
+
+    Binary garbage (a UTF-8 error), invalid JSON and JSON of the wrong shape all count as corrupt.
+    """
+    path = Path(out) / CACHE_FILE
+    if not path.is_file():
+        return None
+    m = io.read_json(path)
+    if not isinstance(m, dict) or not isinstance(m.get("files", {}), dict) or not isinstance(m.get("key", ""), str):
+        raise ValueError(f"{path}: not a uwbench cache manifest (expected an object with key and files)")
+    if not all(isinstance(k, str) and isinstance(v, str) for k, v in m.get("files", {}).items()):
+        raise ValueError(f"{path}: files must map relative paths to SHA-256 digests")
+    return m
+
+
 def _verify(out: Path, key: str) -> tuple[bool, str]:
     """(is the capture in ``out`` complete and intact for ``key``, why not)."""
-    manifest_path = out / CACHE_FILE
-    if not manifest_path.is_file():
-        return False, "no cache manifest"
     try:
-        manifest = json.loads(manifest_path.read_text())
-    except json.JSONDecodeError:
-        return False, "cache manifest unreadable"
+        manifest = read_manifest(out)
+    except ValueError:
+        return False, "cache manifest corrupt; rebuilding"
+    if manifest is None:
+        return False, "no cache manifest"
     if manifest.get("key") != key:
         return False, "spec or renderer changed"
     if not manifest.get("complete"):
@@ -112,6 +127,8 @@ def render_capture(spec: SceneSpec, out: str | Path, *, force: bool = False, pro
     from .render import Renderer, apply_sensor, select_variant
 
     out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise NotADirectoryError(20, f"{out} is an existing file, not a capture folder; give a folder (new or a capture) as --out", str(out))
     t_start = time.perf_counter()
     variant = select_variant()
     key = cache_key(spec)
@@ -123,14 +140,18 @@ def render_capture(spec: SceneSpec, out: str | Path, *, force: bool = False, pro
     # Images that an interrupted render of the same key left behind, verified, are kept.
     old = {}
     manifest_path = out / CACHE_FILE
-    if manifest_path.is_file() and not force:
+    if not force:
         try:
-            m = json.loads(manifest_path.read_text())
-            if m.get("key") == key:
-                old = m.get("files", {})
-        except json.JSONDecodeError:
-            pass
-    manifest = {"schema": "uwbench.cache/1", "key": key, "complete": False, "files": {}}
+            m = read_manifest(out)
+        except ValueError:
+            m = None  # corrupt: nothing in it can be trusted, everything is rendered again
+        if m is not None and m.get("key") == key:
+            old = m["files"]
+    # Marked incomplete before the first file changes, so that a folder left half old and half new
+    # by an interrupted render is never taken for a finished capture (detection refuses it). The
+    # same key's earlier entries stay listed: a resume still finds them (and re-verifies them).
+    manifest = {"schema": "uwbench.cache/1", "key": key, "complete": False, "files": dict(old)}
+    io.atomic_write_json(manifest_path, manifest)
 
     poses = sample_all_poses(spec)
     jobs = [(s, k, ci) for s in poses for ci in range(len(spec.cameras)) for k in range(len(poses[s]))]
@@ -225,6 +246,9 @@ def capture_record(spec: SceneSpec, truth_sets: dict) -> dict:
         "cameras": [{"name": c.name, "image_size": list(c.image_size)} for c in spec.cameras],
         "priors": spec.priors.to_dict(),
         "sets": {s: [{"images": dict(v["images"])} for v in views] for s, views in truth_sets.items()},
+        # Tells detection that a cache manifest must vouch for these files (a user's own photos
+        # have a capture.json without it, and no manifest).
+        "rendered": True,
     }
 
 
@@ -232,9 +256,10 @@ def load_truth(capture_dir: str | Path) -> dict:
     p = Path(capture_dir) / "truth.json"
     if not p.is_file():
         raise FileNotFoundError(f"{capture_dir}: no truth.json (render the capture with `uwbench render`)")
-    truth = json.loads(p.read_text())
-    if truth.get("schema") != "uwbench.truth/1":
-        raise ValueError(f"{p}: schema {truth.get('schema')!r}, expected 'uwbench.truth/1'")
+    truth = io.read_json(p)
+    if not isinstance(truth, dict) or truth.get("schema") != "uwbench.truth/1":
+        got = truth.get("schema") if isinstance(truth, dict) else type(truth).__name__
+        raise ValueError(f"{p}: schema {got!r}, expected 'uwbench.truth/1'; re-render with `uwbench render`")
     return truth
 
 
