@@ -3,10 +3,60 @@
 from __future__ import annotations
 
 import argparse
+import fnmatch
 import logging
+import math
+import os
 import sys
 import time
 from pathlib import Path
+
+log = logging.getLogger("uwbench.cli")
+
+# Files that belong to a capture (or are its inputs): a calibration written over one loses data.
+_PROTECTED_NAMES = ("truth.json", "capture.json", ".uwbench-cache.json", "observations*.json")
+_IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".exr", ".pgm", ".ppm", ".webp"}
+
+
+class UsageError(Exception):
+    """A bad flag or argument value (exit 2); the message names it and the fix."""
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse with its errors on one line (no usage dump), exit 2."""
+
+    def error(self, message):
+        self.exit(2, f"{self.prog}: error: {message} (see `{self.prog} --help`)\n")
+
+
+def _positive_float(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number; give a positive factor such as 0.25") from None
+    if not math.isfinite(v) or v <= 0:
+        raise argparse.ArgumentTypeError(f"must be a positive finite number such as 0.25 or 2 (got {text})")
+    return v
+
+
+def _non_negative_float(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not math.isfinite(v) or v < 0:
+        raise argparse.ArgumentTypeError(f"must be a finite number >= 0 (got {text})")
+    return v
+
+
+def _positive_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"must be an integer >= 1 (got {text})")
+    return v
 
 
 def _cmd_presets(args) -> int:
@@ -21,12 +71,16 @@ def _cmd_presets(args) -> int:
 
 def _cmd_render(args) -> int:
     from scenes.capture import render_capture
-    from scenes.spec import load_spec, scaled
+    from scenes.spec import load_spec, preset_names, scaled
 
+    if not Path(args.spec).is_file() and args.spec not in preset_names():
+        raise UsageError(f"{args.spec!r} is neither a spec file nor a preset; presets: {', '.join(preset_names())}")
     spec = load_spec(args.spec)
     if args.scale != 1.0:
         spec = scaled(spec, args.scale)
     out = Path(args.out) if args.out else Path("captures") / spec.name
+    if out.exists() and not out.is_dir():
+        raise UsageError(f"--out {out}: is an existing file; give a folder (new, or a capture to update)")
     summary = render_capture(spec, out, force=args.force, progress=not args.quiet)
     if summary["cached"]:
         print(f"{out}: cache hit ({summary['wall_s']:.2f} s, verified)")
@@ -41,6 +95,8 @@ def _cmd_render(args) -> int:
 def _cmd_detect(args) -> int:
     from .detect import detect_capture
 
+    if not Path(args.capture).is_dir():
+        raise UsageError(f"{args.capture}: no such capture folder; give the folder `uwbench render` wrote")
     obs = detect_capture(args.capture, progress=not args.quiet)
     n = sum(1 for views in obs["sets"].values() for v in views for c in v["corners"].values() if c is not None)
     print(f"{Path(args.capture) / 'observations.json'}: {n} images detected, {len(obs['failures'])} failed")
@@ -53,10 +109,56 @@ def _parse_opts(pairs: list[str]) -> dict:
     opts = {}
     for pair in pairs or []:
         if "=" not in pair:
-            raise ValueError(f"--opt {pair!r}: expected key=value, e.g. --opt free=normal,d0")
-        k, v = pair.split("=", 1)
-        opts[k.strip()] = v.strip()
+            raise UsageError(f"--opt {pair!r}: expected key=value, e.g. --opt free=normal,d0")
+        k, v = (x.strip() for x in pair.split("=", 1))
+        if not k:
+            raise UsageError(f"--opt {pair!r}: the key is empty; expected key=value")
+        if k in opts:
+            raise UsageError(f"--opt {k}: given twice ({k}={opts[k]} and {k}={v}); give each option once")
+        opts[k] = v
     return opts
+
+
+def _check_calibration_out(out: Path, inputs: list[Path], method: str):
+    """Refuse an --out that would overwrite an input or a capture's own files."""
+    suggestion = f"calibration_{method}.json"
+    if out.is_dir():
+        raise UsageError(f"--out {out}: is a folder; give a file path such as {out / suggestion}")
+    name = out.name
+    if any(fnmatch.fnmatch(name, pat) for pat in _PROTECTED_NAMES) or out.suffix.lower() in _IMAGE_SUFFIXES:
+        raise UsageError(f"--out {out}: would overwrite a capture's {name}; write the calibration to a new file such as {out.with_name(suggestion)}")
+    for p in inputs:
+        if out.resolve() == p.resolve() or (out.exists() and p.exists() and os.path.samefile(out, p)):
+            raise UsageError(f"--out {out}: is the input {p}; give another file such as {out.with_name(suggestion)}")
+
+
+def _observations_for(src: Path, quiet: bool) -> Path:
+    """The observations file to calibrate from: detected (again) when a capture's are missing or stale."""
+    from scenes.io import read_json
+
+    from .detect import detect_capture, stale_reason
+
+    if src.is_dir():
+        obs_path = src / "observations.json"
+        if not (src / "capture.json").is_file():
+            if obs_path.is_file():
+                return obs_path
+            raise UsageError(f"{src}: neither observations.json nor capture.json here; give a capture folder or an observations.json")
+        if not obs_path.is_file():
+            print(f"{src}: no observations.json yet; detecting corners first", file=sys.stderr)
+            detect_capture(src, progress=not quiet)
+        elif why := stale_reason(src, obs_path):
+            print(f"{why}; detecting corners again", file=sys.stderr)
+            detect_capture(src, progress=not quiet)
+        return obs_path
+    if not src.is_file():
+        raise UsageError(f"{src}: no such file or folder; give a capture folder or an observations.json")
+    data = read_json(src)  # a ValueError naming the file, where json's own would not
+    source = data.get("source") if isinstance(data, dict) else None
+    if isinstance(source, dict) and source.get("capture_key") is not None:
+        if why := stale_reason(src.parent, src):
+            raise ValueError(f"{why}; detect again with `uwbench detect {src.parent}` (or `uwbench calibrate {src.parent}`)")
+    return src
 
 
 def _cmd_calibrate(args) -> int:
@@ -64,27 +166,24 @@ def _cmd_calibrate(args) -> int:
     from methods.base import load_observations
 
     src = Path(args.input)
-    if src.is_dir() and not (src / "observations.json").is_file():
-        if not (src / "capture.json").is_file():
-            raise FileNotFoundError(f"{src}: neither observations.json nor capture.json here; give a capture folder or an observations.json")
-        from .detect import detect_capture
-
-        print(f"{src}: no observations.json yet; detecting corners first", file=sys.stderr)
-        detect_capture(src, progress=not args.quiet)
     try:
         mod = methods.get(args.method)
     except KeyError as exc:
-        raise ValueError(str(exc.args[0])) from None
+        raise UsageError(f"--method: {exc.args[0]}") from None
     opts = _parse_opts(args.opt)
     if args.set is not None:
         if "set" not in mod.OPTIONS:
-            raise ValueError(f"--set: {args.method} always uses both sets (the in-air views are its prior); --set applies to zhang")
+            raise UsageError(f"--set: {args.method} always uses both sets (the in-air views are its prior); --set applies to zhang")
         opts["set"] = args.set
-    obs = load_observations(src)
-    calib = mod.calibrate(obs, **opts)
     base = src if src.is_dir() else src.parent
     out = Path(args.out) if args.out else base / f"calibration_{args.method}.json"
-    calib.save(out)
+    _check_calibration_out(out, [src, src / "observations.json"] if src.is_dir() else [src], args.method)
+    obs = load_observations(_observations_for(src, args.quiet))
+    calib = mod.calibrate(obs, **opts)
+    try:
+        calib.save(out)
+    except OSError as exc:
+        raise type(exc)(exc.errno, f"cannot write {out}: {exc.strerror or exc}", str(out)) from None
     if not calib.converged:
         print(f"{out}: {args.method} did not converge: {calib.reason}", file=sys.stderr)
         return 1
@@ -159,7 +258,7 @@ def _cmd_bench(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="uwbench", description="Rendered benchmark for underwater camera calibration")
+    p = _Parser(prog="uwbench", description="Rendered benchmark for underwater camera calibration")
     p.add_argument("-v", "--verbose", action="store_true", help="log more")
     sub = p.add_subparsers(dest="command", required=True)
 
@@ -169,7 +268,7 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("render", help="render a capture (images + truth.json) from a spec or preset")
     s.add_argument("spec", help="a preset name (see `uwbench presets`) or a scene spec .toml")
     s.add_argument("--out", help="output folder (default captures/NAME)")
-    s.add_argument("--scale", type=float, default=1.0, help="resolution factor, e.g. 0.25 for quick looks")
+    s.add_argument("--scale", type=_positive_float, default=1.0, help="resolution factor, e.g. 0.25 for quick looks")
     s.add_argument("--force", action="store_true", help="re-render even on a cache hit")
     s.add_argument("--quiet", action="store_true", help="no progress bar")
     s.set_defaults(func=_cmd_render)
@@ -194,7 +293,7 @@ def build_parser() -> argparse.ArgumentParser:
     def _runner_args(s):
         s.add_argument("--out", help="report folder (default reports/EXPERIMENT)")
         s.add_argument("--captures", default="captures", help="where captures and cached calibrations live")
-        s.add_argument("--workers", type=int, help="Dask worker processes (default: one per core; 1 = no Dask)")
+        s.add_argument("--workers", type=_positive_int, help="Dask worker processes (default: one per core; 1 = no Dask)")
         s.add_argument("--scheduler", help="a Dask scheduler address (tcp://host:8786) instead of a local cluster")
         s.add_argument("--quiet", action="store_true", help="no progress bars")
 
@@ -212,29 +311,69 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("bench", help="performance benchmarks")
     s.add_argument("what", choices=["render", "methods"], help="render: s/image and corner error of the renderers; "
                    "methods: runtime of every calibrator on one observation set")
-    s.add_argument("--spp", type=int, default=64, help="spp of the brute-force and path-traced references")
-    s.add_argument("--views", type=int, default=3, help="views to average over")
-    s.add_argument("--scale", type=float, default=1.0, help="resolution factor")
+    s.add_argument("--spp", type=_positive_int, default=64, help="spp of the brute-force and path-traced references")
+    s.add_argument("--views", type=_positive_int, default=3, help="views to average over")
+    s.add_argument("--scale", type=_positive_float, default=1.0, help="resolution factor")
     s.add_argument("--preset", default="sun2024", help="methods: the scene whose synthetic corners are used")
-    s.add_argument("--noise", type=float, default=0.2, help="methods: corner noise sigma (px)")
-    s.add_argument("--repeats", type=int, default=3, help="methods: timed runs per method")
+    s.add_argument("--noise", type=_non_negative_float, default=0.2, help="methods: corner noise sigma (px)")
+    s.add_argument("--repeats", type=_positive_int, default=3, help="methods: timed runs per method")
     s.add_argument("--methods", help="methods: comma-separated subset")
     s.add_argument("--json", help="also write the table as JSON here")
     s.set_defaults(func=_cmd_bench)
     return p
 
 
+def _one_line(text: str) -> str:
+    return " ".join(str(text).split())
+
+
+def _os_error_message(exc: OSError) -> str:
+    text = exc.strerror or str(exc)
+    if exc.filename and str(exc.filename) not in text:
+        text = f"{exc.filename}: {text}"
+    if isinstance(exc, PermissionError):
+        text += " (check the folder's permissions, or write elsewhere with --out)"
+    elif getattr(exc, "errno", None) == 28:  # ENOSPC
+        text += " (free some disk space, or write elsewhere with --out)"
+    return text
+
+
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    """Exit 0 on success, 2 for usage errors (bad flags or values), 1 for data errors (bad files,
+    failed runs), 130 when interrupted; every error is one line on stderr, never a traceback."""
+    try:
+        args = build_parser().parse_args(argv)
+    except SystemExit as exc:  # argparse's usage errors (2, already printed) and --help (0): returned like any other
+        return exc.code if isinstance(exc.code, int) else 2
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
-    from methods.base import CalibrationFileError, ObservationsError, OptionError
-    from scenes.spec import SpecError
+
+    def fail(code: int, msg: str) -> int:
+        print(f"uwbench {args.command}: error: {_one_line(msg)}", file=sys.stderr)
+        return code
 
     try:
-        return int(args.func(args) or 0)
-    except (SpecError, FileNotFoundError, ValueError, ObservationsError, OptionError, CalibrationFileError) as exc:
-        print(f"uwbench {args.command}: error: {exc}", file=sys.stderr)
-        return 2
+        from methods.base import OptionError
+        from scenes.spec import ScaleError
+
+        try:
+            return int(args.func(args) or 0)
+        except (UsageError, OptionError, ScaleError) as exc:
+            return fail(2, str(exc))
+    except KeyboardInterrupt:
+        what = "images already rendered are kept" if args.command == "render" else "nothing half-written was kept"
+        print(f"uwbench {args.command}: interrupted; rerun to resume ({what})", file=sys.stderr)
+        return 130
+    except MemoryError:
+        return fail(1, "out of memory; use a smaller --scale or fewer views (or a machine with more memory)")
+    except OSError as exc:
+        return fail(1, _os_error_message(exc))
+    except ValueError as exc:  # SpecError, CaptureError, ObservationsError, JSON and UTF-8 errors: bad data
+        return fail(1, str(exc))
+    except Exception as exc:  # noqa: BLE001 - the CLI's contract is one line, never a traceback
+        if args.verbose:
+            log.error("traceback", exc_info=True)
+        err = getattr(exc, "err", None) or str(exc)  # cv2.error keeps its short reason in .err
+        return fail(1, f"{type(exc).__module__}.{type(exc).__name__}: {err} (rerun with -v for the traceback)")
 
 
 if __name__ == "__main__":

@@ -2,7 +2,6 @@ import dataclasses
 import json
 import os
 
-import pytest
 
 from bench.cli import main
 from bench.detect import detect_capture
@@ -69,9 +68,8 @@ def test_detection_never_reads_truth(tmp_path, variant):
 def test_cli_render_and_bad_spec(tmp_path, capsys, variant):
     bad = tmp_path / "bad.toml"
     bad.write_text('name = "x"\n[board]\ncols = 9\nrows = 6\nsquare_mm = -1\n')
-    assert main(["render", str(bad), "--out", str(tmp_path / "c")]) == 2
+    assert main(["render", str(bad), "--out", str(tmp_path / "c")]) == 1  # a bad file: a data error
     assert "board.square_mm" in capsys.readouterr().err
     assert main(["presets"]) == 0
     assert "sun2024" in capsys.readouterr().out
-    with pytest.raises(SystemExit):
-        main(["render"])
+    assert main(["render"]) == 2  # a missing argument is a usage error

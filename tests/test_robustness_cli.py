@@ -1,0 +1,276 @@
+"""Hostile use of the CLI on tiny real renders (160 x 90): exit codes, one-line messages, no data loss."""
+
+import json
+import os
+import shutil
+import tempfile
+
+import cv2
+import numpy as np
+import pytest
+
+from bench.cli import main
+from scenes import io
+from scenes.capture import CACHE_FILE
+
+TINY = """name = "tiny"
+seed = {seed}
+[board]
+cols = 9
+rows = 6
+square_mm = 25.0
+[[cameras]]
+name = "cam0"
+image_size = [160, 90]
+hfov_deg = 70.0
+[cameras.port]
+d0_mm = 20.0
+t_mm = 10.0
+[views]
+water = {water}
+air = 0
+distance_mm = [500.0, 780.0]
+max_board_tilt_deg = 30.0
+margin_px = 3
+[render]
+edge_spp = 16
+"""
+
+
+def write_spec(folder, seed=3, water=3):
+    p = folder / f"tiny{seed}.toml"
+    p.write_text(TINY.format(seed=seed, water=water))
+    return str(p)
+
+
+def one_line_error(err, command):
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert lines and lines[-1].startswith(f"uwbench {command}: error: "), err
+    assert "Traceback" not in err, err
+    return lines[-1]
+
+
+@pytest.fixture
+def capture(tmp_path, variant, capsys):
+    """A rendered and detected 3-view capture, plus its spec path."""
+    spec = write_spec(tmp_path)
+    cap = tmp_path / "cap"
+    assert main(["render", spec, "--out", str(cap), "--quiet"]) == 0
+    assert main(["detect", str(cap), "--quiet"]) == 0
+    capsys.readouterr()
+    return cap, spec
+
+
+def truth_error_px(cap):
+    truth = json.loads((cap / "truth.json").read_text())
+    obs = json.loads((cap / "observations.json").read_text())
+    errs = [np.linalg.norm(np.array(o["corners"]["cam0"]) - np.array(t["corners"]["cam0"]), axis=1)
+            for o, t in zip(obs["sets"]["water"], truth["sets"]["water"]) if o["corners"]["cam0"] is not None]
+    assert len(errs) >= 2, "too few views detected to compare"
+    return float(np.median(np.concatenate(errs)))  # median: at 160 x 90 a corner or two may be poor
+
+
+# --------------------------------------------------------------------------- data loss
+
+
+def test_calibrate_redetects_observations_of_an_older_render(capture, tmp_path, capsys):
+    cap, _ = capture
+    assert main(["render", write_spec(tmp_path, seed=4), "--out", str(cap), "--quiet"]) == 0
+    assert truth_error_px(cap) > 5  # the old corners no longer fit the new images
+    capsys.readouterr()
+    rc = main(["calibrate", str(cap), "--method", "zhang", "--set", "water", "--quiet"])
+    err = capsys.readouterr().err
+    assert rc in (0, 1) and "detected from another render" in err and "detecting corners again" in err, err
+    manifest = json.loads((cap / CACHE_FILE).read_text())
+    assert json.loads((cap / "observations.json").read_text())["source"]["capture_key"] == manifest["key"]
+    assert truth_error_px(cap) < 0.5
+
+
+def test_calibrate_refuses_a_stale_observations_file(capture, tmp_path, capsys):
+    cap, _ = capture
+    stale = (cap / "observations.json").read_bytes()
+    assert main(["render", write_spec(tmp_path, seed=4), "--out", str(cap), "--quiet"]) == 0
+    capsys.readouterr()
+    assert main(["calibrate", str(cap / "observations.json"), "--method", "zhang", "--set", "water"]) == 1
+    line = one_line_error(capsys.readouterr().err, "calibrate")
+    assert "another render" in line and f"uwbench detect {cap}" in line
+    assert (cap / "observations.json").read_bytes() == stale  # refused, not silently rewritten
+
+
+def test_interrupted_render_of_a_changed_spec_is_refused_then_resumes(capture, tmp_path, capsys, monkeypatch):
+    cap, _ = capture
+    from scenes.render import Renderer
+
+    real, calls = Renderer.render, []
+
+    def render_then_interrupt(self, *a, **k):
+        calls.append(1)
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        return real(self, *a, **k)
+
+    new_spec = write_spec(tmp_path, seed=4)
+    monkeypatch.setattr(Renderer, "render", render_then_interrupt)
+    assert main(["render", new_spec, "--out", str(cap), "--quiet"]) == 130
+    assert "interrupted; rerun to resume" in capsys.readouterr().err
+    monkeypatch.setattr(Renderer, "render", real)
+    # One new image beside two old ones under the old capture.json: detection must refuse it.
+    assert main(["detect", str(cap), "--quiet"]) == 1
+    line = one_line_error(capsys.readouterr().err, "detect")
+    assert "did not finish" in line and "uwbench render" in line
+    assert main(["render", new_spec, "--out", str(cap), "--quiet"]) == 0
+    assert "rendered 2 images" in capsys.readouterr().out  # the finished one was kept
+    assert main(["detect", str(cap), "--quiet"]) == 0
+    assert truth_error_px(cap) < 0.5
+
+
+def test_detect_refuses_images_that_do_not_match_the_render(capture, capsys):
+    cap, _ = capture
+    shutil.copy(cap / "water" / "cam0_001.png", cap / "water" / "cam0_000.png")
+    assert main(["detect", str(cap), "--quiet"]) == 1
+    line = one_line_error(capsys.readouterr().err, "detect")
+    assert "cam0_000.png" in line and "changed since it was rendered" in line
+
+
+def test_detect_refuses_a_rendered_capture_without_manifest_but_takes_own_photos(capture, capsys):
+    cap, _ = capture
+    (cap / CACHE_FILE).unlink()
+    assert main(["detect", str(cap), "--quiet"]) == 1
+    assert CACHE_FILE in one_line_error(capsys.readouterr().err, "detect")
+    # A user's own photos: capture.json without the rendered flag, no truth.json, no manifest.
+    meta = json.loads((cap / "capture.json").read_text())
+    del meta["rendered"]
+    (cap / "capture.json").write_text(json.dumps(meta))
+    (cap / "truth.json").unlink()
+    assert main(["detect", str(cap), "--quiet"]) == 0
+    assert "3 images detected" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("name", ["observations.json", "observations_noise1gray_seed0.json", "truth.json", "capture.json",
+                                  CACHE_FILE, "water/cam0_000.png", "photo.JPG"])
+def test_calibrate_never_writes_over_capture_files(capture, capsys, name):
+    cap, _ = capture
+    target = cap / name
+    before = target.read_bytes() if target.exists() else None
+    assert main(["calibrate", str(cap / "observations.json"), "--method", "zhang", "--set", "water", "--out", str(target)]) == 2
+    assert "--out" in one_line_error(capsys.readouterr().err, "calibrate")
+    assert (target.read_bytes() if target.exists() else None) == before
+
+
+def test_calibrate_out_that_is_the_input_or_a_folder(capture, tmp_path, capsys):
+    cap, _ = capture
+    obs = tmp_path / "obs.json"
+    shutil.copy(cap / "observations.json", obs)
+    before = obs.read_bytes()
+    assert main(["calibrate", str(obs), "--method", "zhang", "--set", "water", "--out", str(obs)]) == 2
+    assert "is the input" in one_line_error(capsys.readouterr().err, "calibrate")
+    assert obs.read_bytes() == before
+    assert main(["calibrate", str(obs), "--method", "zhang", "--set", "water", "--out", str(tmp_path)]) == 2
+    assert "is a folder" in one_line_error(capsys.readouterr().err, "calibrate")
+
+
+# --------------------------------------------------------------------------- tracebacks
+
+
+@pytest.mark.parametrize("scale, words", [("inf", "positive finite"), ("100", "megapixels"), ("0", "positive finite"),
+                                          ("-1", "positive finite"), ("nan", "positive finite"), ("0.001", "usable minimum")])
+def test_render_refuses_bad_scales(tmp_path, capsys, scale, words):
+    assert main(["render", "sun2024", "--scale", scale, "--out", str(tmp_path / "c")]) == 2
+    assert words in one_line_error(capsys.readouterr().err, "render")
+    assert not (tmp_path / "c").exists()
+
+
+def test_render_out_an_existing_file(tmp_path, capsys):
+    f = tmp_path / "file"
+    f.write_text("keep me")
+    assert main(["render", write_spec(tmp_path), "--out", str(f)]) == 2
+    assert "existing file" in one_line_error(capsys.readouterr().err, "render")
+    assert f.read_text() == "keep me"
+
+
+def test_unwritable_folder_is_a_one_line_error(capture, tmp_path, capsys, monkeypatch):
+    # Tests run as root here, where chmod cannot make a folder unwritable: refuse the temp file instead.
+    cap, spec = capture
+
+    def denied(*a, dir=None, **k):
+        raise PermissionError(13, "Permission denied", str(dir))
+
+    monkeypatch.setattr(tempfile, "mkstemp", denied)
+    for argv, cmd in ((["render", spec, "--out", str(tmp_path / "new"), "--quiet"], "render"),
+                      (["detect", str(cap), "--quiet"], "detect"),
+                      (["calibrate", str(cap), "--method", "zhang", "--set", "water", "--quiet"], "calibrate")):
+        assert main(argv) == 1
+        line = one_line_error(capsys.readouterr().err, cmd)
+        assert "Permission denied" in line and "permissions" in line and str(tmp_path) in line
+
+
+def test_wrong_sized_image_in_own_photo_capture_names_the_file(capture, capsys):
+    cap, _ = capture
+    (cap / CACHE_FILE).unlink()
+    (cap / "truth.json").unlink()
+    meta = json.loads((cap / "capture.json").read_text())
+    del meta["rendered"]
+    (cap / "capture.json").write_text(json.dumps(meta))
+    cv2.imwrite(str(cap / "water" / "cam0_001.png"), np.full((10, 10), 128, np.uint8))
+    assert main(["detect", str(cap), "--quiet"]) == 1
+    line = one_line_error(capsys.readouterr().err, "detect")
+    assert "cam0_001.png" in line and "10 x 10" in line and "160 x 90" in line
+
+
+def test_opt_given_twice_names_the_key(capture, capsys):
+    cap, _ = capture
+    assert main(["calibrate", str(cap), "--method", "zhang", "--opt", "held_out=last:1", "--opt", "held_out=0"]) == 2
+    assert "--opt held_out: given twice" in one_line_error(capsys.readouterr().err, "calibrate")
+
+
+@pytest.mark.parametrize("argv", [["calibrate", "CAP", "--method", "nosuch"], ["detect", "/nonexistent/capture"],
+                                  ["render", "nosuch-preset"], ["calibrate", "CAP", "--method", "zhang", "--opt", "noequals"]])
+def test_usage_errors_exit_2(capture, capsys, argv):
+    cap, _ = capture
+    assert main([str(cap) if a == "CAP" else a for a in argv]) == 2
+    one_line_error(capsys.readouterr().err, argv[0])
+
+
+# --------------------------------------------------------------------------- corrupt files
+
+
+def test_garbage_cache_manifest_is_rebuilt_by_render_and_reported_by_detect(capture, capsys):
+    cap, spec = capture
+    garbage = bytes(range(256)) * 4
+    (cap / CACHE_FILE).write_bytes(garbage)
+    assert main(["detect", str(cap), "--quiet"]) == 1
+    line = one_line_error(capsys.readouterr().err, "detect")
+    assert CACHE_FILE in line and "UTF-8" in line
+    assert main(["render", spec, "--out", str(cap), "--quiet"]) == 0
+    assert "corrupt" in capsys.readouterr().out
+    (cap / CACHE_FILE).write_bytes(garbage)
+    assert main(["render", spec, "--out", str(cap), "--force", "--quiet"]) == 0
+    assert main(["detect", str(cap), "--quiet"]) == 0
+
+
+def test_garbage_inputs_name_the_file(capture, tmp_path, capsys):
+    cap, _ = capture
+    bad = tmp_path / "bad.toml"
+    bad.write_bytes(b"\xff\xfe\x00garbage")
+    assert main(["render", str(bad)]) == 1
+    assert str(bad) in one_line_error(capsys.readouterr().err, "render")
+    obs = tmp_path / "obs.json"
+    obs.write_bytes(b"\xff\xfe\x00garbage")
+    assert main(["calibrate", str(obs), "--method", "zhang", "--set", "water"]) == 1
+    assert str(obs) in one_line_error(capsys.readouterr().err, "calibrate")
+    (cap / "capture.json").write_bytes(b"\x89PNG garbage")
+    assert main(["detect", str(cap), "--quiet"]) == 1
+    assert "capture.json" in one_line_error(capsys.readouterr().err, "detect")
+
+
+# --------------------------------------------------------------------------- modes
+
+
+@pytest.mark.parametrize("umask", [0o022, 0o077, 0o002])
+def test_atomic_writes_respect_the_umask(tmp_path, umask):
+    old = os.umask(umask)
+    try:
+        io.atomic_write_bytes(tmp_path / "f.bin", b"x")
+    finally:
+        os.umask(old)
+    assert (tmp_path / "f.bin").stat().st_mode & 0o777 == 0o666 & ~umask
