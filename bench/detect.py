@@ -245,7 +245,7 @@ def verify_capture(capture_dir: str | Path, meta: dict) -> str | None:
             f"{capture_dir}: the render did not finish ({CACHE_FILE} says complete: false), its images may mix two "
             f"specs; {finish}"
         )
-    files = manifest["files"]
+    files = manifest.get("files", {})
     rels = ["capture.json"] + [rel for views in meta["sets"].values() for v in views for rel in v["images"].values()]
     for rel in rels:
         if rel not in files:

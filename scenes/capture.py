@@ -146,7 +146,7 @@ def render_capture(spec: SceneSpec, out: str | Path, *, force: bool = False, pro
         except ValueError:
             m = None  # corrupt: nothing in it can be trusted, everything is rendered again
         if m is not None and m.get("key") == key:
-            old = m["files"]
+            old = m.get("files", {})
     # Marked incomplete before the first file changes, so that a folder left half old and half new
     # by an interrupted render is never taken for a finished capture (detection refuses it). The
     # same key's earlier entries stay listed: a resume still finds them (and re-verifies them).
