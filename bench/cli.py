@@ -245,7 +245,10 @@ def _cmd_regress(args) -> int:
 def _cmd_bench(args) -> int:
     from . import benchmarks
 
-    return benchmarks.run(args.what, args)
+    try:
+        return benchmarks.run(args.what, args)
+    except ValueError as exc:  # the benchmarks parse their list flags (--views 10,30,60): a usage error
+        raise UsageError(str(exc)) from None
 
 
 def build_parser() -> argparse.ArgumentParser:

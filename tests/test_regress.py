@@ -125,6 +125,7 @@ def test_regress_reports_a_bad_baseline_before_running_anything(tmp_path, capsys
 
     bad = _write(tmp_path, [1, 2])
     captures = tmp_path / "captures"
-    assert main(["regress", "--baseline", str(bad), "--captures", str(captures), "--out", str(tmp_path / "ci"), "--quiet"]) == 2
+    # A malformed baseline is bad data: exit 1, like any bad input file.
+    assert main(["regress", "--baseline", str(bad), "--captures", str(captures), "--out", str(tmp_path / "ci"), "--quiet"]) == 1
     err = capsys.readouterr().err
     assert "top level: must be an object" in err and not captures.exists()
