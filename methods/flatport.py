@@ -154,17 +154,21 @@ def air_sine(r_mm, axial_mm, d0_mm, t_mm, n_air, n_glass, n_water):
     hi = np.broadcast_to(s_hi, r.shape).copy()
     # Start from the ray that ignores refraction.
     s = np.clip(r / np.hypot(r, a), lo, hi)
+    # Far points cannot get f below 1e-10 mm in float64: allow a few ulps of the lengths involved.
+    tol = _F_TOL_MM + 8 * np.finfo(float).eps * (np.abs(r) + np.abs(a))
     for _ in range(_MAX_ITER):
         sg, sw = kg * s, kw * s
         f = d0 * _tan_of_sin(s) + t * _tan_of_sin(sg) + water * _tan_of_sin(sw) - r
         df = d0 / (1 - s * s) ** 1.5 + t * kg / (1 - sg * sg) ** 1.5 + water * kw / (1 - sw * sw) ** 1.5
-        if np.max(np.abs(f), initial=0.0) <= _F_TOL_MM:
-            break
+        if np.all(np.abs(f) <= tol):
+            return s
         lo = np.where(f < 0, s, lo)
         hi = np.where(f > 0, s, hi)
         new = s - f / df
         s = np.where((new < lo) | (new > hi), 0.5 * (lo + hi), new)
-    return s
+    bad = ~(np.abs(f) <= tol)
+    raise ModelError(f"flat-port projection did not converge in {_MAX_ITER} iterations for {int(bad.sum())} point(s) "
+                     f"(radius residual up to {np.nanmax(np.abs(np.where(bad, f, 0))):.3g} mm; non-finite inputs?)")
 
 
 def _plane_of_refraction(X: np.ndarray, port: Port):

@@ -45,7 +45,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from . import zhang
-from .base import Calibration, CameraModel, MethodError, Observations, Option, OptionError, estimate_rig_pose, method_entry
+from .base import Calibration, CameraModel, MethodError, ModelError, Observations, Option, OptionError, estimate_rig_pose, method_entry
 from .flatport import Port
 
 NAME = "sun_ga"
@@ -124,12 +124,19 @@ def matrix_to_euler_zyx(R: np.ndarray) -> np.ndarray:
     return Rotation.from_matrix(R).as_euler("ZYX")
 
 
-def solve_r_a(r_w, z, h, t, n_g, n_w, iters: int = _NEWTON_ITERS, tol_mm: float = 1e-9):
-    """Newton on Sun's Eq. 10 from r_a = r_w h / z (all arguments broadcast)."""
+def solve_r_a(r_w, z, h, t, n_g, n_w, iters: int = _NEWTON_ITERS, tol_mm: float = 1e-9, strict: bool = True):
+    """Newton on Sun's Eq. 10 from r_a = r_w h / z (all arguments broadcast).
+
+    Entries that have not converged after ``iters`` steps (non-finite or unimageable inputs) raise
+    ModelError when ``strict``; else they come back NaN, which the GA's fitness scores as a corner
+    the individual cannot image.
+    """
     r_a = r_w * h / z
     ng2h2, nw2h2 = n_g * n_g * h * h, n_w * n_w * h * h
     cg, cw = n_g * n_g - 1, n_w * n_w - 1
     water = z - t - h
+    # The float32 population cannot resolve 1e-9 mm on a 500 mm radius: a few ulps of it is converged.
+    tol = tol_mm + 8 * np.finfo(np.result_type(r_a, np.float32)).eps * np.abs(r_w)
     for _ in range(iters):
         r2 = r_a * r_a
         qg = ng2h2 + cg * r2
@@ -140,14 +147,20 @@ def solve_r_a(r_w, z, h, t, n_g, n_w, iters: int = _NEWTON_ITERS, tol_mm: float 
         step = g / dg
         r_a = r_a - step
         if np.max(np.abs(step)) < tol_mm:
-            break
-    return r_a
+            return r_a
+    bad = ~(np.abs(step) <= tol)
+    if not np.any(bad):
+        return r_a
+    if strict:
+        raise ModelError(f"{NAME}: Sun's Eq. 10 did not converge in {iters} Newton steps for {int(bad.sum())} corner(s)")
+    return np.where(bad, np.nan, r_a)
 
 
-def sun_pixels_xyz(x_w, y_w, z, h, t, n_g, n_w, K: np.ndarray, dist, tol_mm: float = 1e-9) -> tuple[np.ndarray, np.ndarray]:
+def sun_pixels_xyz(x_w, y_w, z, h, t, n_g, n_w, K: np.ndarray, dist, tol_mm: float = 1e-9,
+                   strict: bool = True) -> tuple[np.ndarray, np.ndarray]:
     """(u, v) of camera-frame coordinates by Sun's Eq. 4-15 (everything broadcasts)."""
     r_w = np.sqrt(x_w * x_w + y_w * y_w)
-    r_a = solve_r_a(r_w, z, h, t, n_g, n_w, tol_mm=tol_mm)
+    r_a = solve_r_a(r_w, z, h, t, n_g, n_w, tol_mm=tol_mm, strict=strict)
     # x = x_a / h with x_a = x_w r_a / r_w (Eq. 4: A1 on the ray's azimuth); on the axis r_a / r_w -> h / z.
     on_axis = r_w == 0
     ratio = np.where(on_axis, 1.0 / z, r_a / (np.where(on_axis, 1.0, r_w) * h))
@@ -270,7 +283,7 @@ def _fitness_fn(views_pts: list[np.ndarray], views_uv: list[np.ndarray], K, dist
         y_w = R[:, :, 1, 0] * Px + R[:, :, 1, 1] * Py + tr[:, :, 1]
         z = R[:, :, 2, 0] * Px + R[:, :, 2, 1] * Py + tr[:, :, 2]
         with np.errstate(all="ignore"):
-            u, v = sun_pixels_xyz(x_w, y_w, z, h, t, n_g, n_w, K32, dist32, tol_mm=1e-5)
+            u, v = sun_pixels_xyz(x_w, y_w, z, h, t, n_g, n_w, K32, dist32, tol_mm=1e-5, strict=False)
             du, dv = u - U, v - Vv
             e2 = du * du + dv * dv
             # A corner the model cannot image (not beyond the glass, z <= t + h) counts (1e4 px)^2 plus a

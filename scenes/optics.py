@@ -262,8 +262,8 @@ def solve_inner_radius(r_mm: np.ndarray, axial_mm: np.ndarray, port: FlatPort) -
         done = bool(np.all(np.abs(new - rho) <= _RHO_TOL_MM + 8 * np.finfo(float).eps * r_mm))
         rho = new
         if done:
-            break
-    return rho
+            return rho
+    raise OpticsError(f"flat-port projection did not converge in {_MAX_NEWTON} Newton steps (non-finite inputs?)")
 
 
 def air_directions_to_points(X_cam: np.ndarray, port: FlatPort) -> np.ndarray:

@@ -176,3 +176,28 @@ def test_a_stereo_rig_without_a_baseline_is_warned_about():
     assert any("a stereo rig needs a baseline" in w for w in c.extra["warnings"])
     ok = methods.get("zhang").calibrate(obs, set="air")
     assert not any("baseline" in w for w in ok.extra.get("warnings", []))
+
+
+# --------------------------------------------------------------------------- iterative solvers never return unconverged values
+
+
+def test_newton_loops_raise_instead_of_returning_unconverged_values():
+    from methods import flatport, sun_ga
+    from methods.errors import ModelError
+    from scenes import optics
+
+    port = flatport.Port((0.0, 0.0, 1.0), 20.0, 10.0, 1.0, 1.5, 1.333)
+    r = np.array([10.0, np.nan])
+    a = np.array([500.0, 500.0])
+    with pytest.raises(ModelError, match="did not converge"):
+        flatport.air_sine(r, a, 20.0, 10.0, 1.0, 1.5, 1.333)
+    # A far point still converges (the tolerance follows float64's resolution of its lengths).
+    far = flatport.project(np.array([[3e5, -2e5, 1e6]]), np.eye(3), np.zeros(5), port)
+    assert np.all(np.isfinite(far))
+    tport = optics.FlatPort((0.0, 0.0, 1.0), 20.0, 10.0, 1.0, 1.5, 1.333)
+    with pytest.raises(optics.OpticsError, match="did not converge"):
+        optics.solve_inner_radius(r, a, tport)
+    with pytest.raises(ModelError, match="did not converge"):
+        sun_ga.solve_r_a(r, a, 20.0, 10.0, 1.5, 1.333)
+    lax = sun_ga.solve_r_a(r, a, 20.0, 10.0, 1.5, 1.333, strict=False)
+    assert np.isfinite(lax[0]) and np.isnan(lax[1])
