@@ -13,8 +13,10 @@ turn would make white.
 
 from __future__ import annotations
 
+import hashlib
 import logging
 from dataclasses import dataclass
+from functools import lru_cache
 from pathlib import Path
 
 import cv2
@@ -25,8 +27,20 @@ from scenes.io import atomic_write_json, read_json, sha256_file
 
 log = logging.getLogger("uwbench.detect")
 
-# Bump when a change to detection changes the corners it returns (invalidates cached observations).
-DETECTOR_REVISION = 1
+
+
+@lru_cache(maxsize=1)
+def detector_revision() -> str:
+    """What the detected corners depend on: this module's code, OpenCV and numpy (cache key).
+
+    Replaces a revision number bumped by hand: a change to detection re-detects cached
+    observations, a comment edit does not.
+    """
+    from scenes.io import code_fingerprint
+
+    blob = f"{code_fingerprint([__file__])}|opencv {cv2.__version__}|numpy {np.__version__}"
+    return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
 DETECT_BLUR_SIGMA_PX = 2.0  # measured: sigma 2 px brings a 256-spp render to ~0.01 px
 _FIND_MAX_WIDTH = 1024
 _WINDOW_FRACTION = 0.5
@@ -319,7 +333,7 @@ def detect_capture(capture_dir: str | Path, progress: bool = True, *, intensity_
         ]
     obs["source"] = {
         "capture_key": key,
-        "detector_revision": DETECTOR_REVISION,
+        "detector_revision": detector_revision(),
         "intensity_noise_gray": intensity_noise_gray,
         "noise_seed": noise_seed if intensity_noise_gray > 0 else None,
     }
@@ -354,8 +368,8 @@ def stale_reason(capture_dir: str | Path, obs_path: str | Path) -> str:
     src = src if isinstance(src, dict) else {}
     if src.get("capture_key") != key:
         return f"{obs_path} was detected from another render of {capture_dir} (capture key {str(src.get('capture_key'))[:12]}, now {key[:12]})"
-    if src.get("detector_revision") != DETECTOR_REVISION:
-        return f"{obs_path} was made by detector revision {src.get('detector_revision')}, now {DETECTOR_REVISION}"
+    if src.get("detector_revision") != detector_revision():
+        return f"{obs_path} was made by another detector ({src.get('detector_revision')}; now {detector_revision()})"
     return ""
 
 
@@ -365,7 +379,7 @@ def ensure_observations(capture_dir: str | Path, progress: bool = True, *, inten
     capture_dir = Path(capture_dir)
     name = "observations.json" if intensity_noise_gray == 0 else f"observations_noise{intensity_noise_gray:g}gray_seed{noise_seed}.json"
     p = capture_dir / name
-    want = {"capture_key": _capture_key(capture_dir), "detector_revision": DETECTOR_REVISION,
+    want = {"capture_key": _capture_key(capture_dir), "detector_revision": detector_revision(),
             "intensity_noise_gray": intensity_noise_gray, "noise_seed": noise_seed if intensity_noise_gray > 0 else None}
     if p.is_file() and want["capture_key"] is not None:
         try:

@@ -29,6 +29,7 @@ from .executor import map_jobs
 from .metrics import METRICS, score, summary
 from .oracle import truth_calibration
 from .pipeline import calibrate_cached, prepare, write_observations
+from scenes.capture import load_truth
 
 # The seed papers' own numbers, for the tables beside ours.
 SUN_TABLE3 = [4.2749, 6.8761, 7.3536, 6.5965, 9.1818, 9.9528, 1.7927, 8.0620, 12.3986, 20.9183]
@@ -87,13 +88,13 @@ def _heldout_spec(spec, n_views: int = 5):
 
 def scene(ctx: Context, spec, heldout: bool = False) -> dict:
     cap, obs_path = prepare(spec, ctx.root, ctx.progress)
-    truth = json.loads((cap / "truth.json").read_text())
+    truth = load_truth(cap)
     s = {"spec": spec, "dir": cap, "obs": obs_path, "truth": truth}
     ctx.setups[spec.name] = _setup_record(spec, cap)
     if heldout:
         hs = _heldout_spec(spec)
         hcap, hobs = prepare(hs, ctx.root, ctx.progress)
-        s["heldout"] = (hobs, json.loads((hcap / "truth.json").read_text()))
+        s["heldout"] = (hobs, load_truth(hcap))
         ctx.setups[hs.name] = _setup_record(hs, hcap)
     return s
 

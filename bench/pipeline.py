@@ -23,13 +23,11 @@ from methods.observations import load_observations
 
 @lru_cache(maxsize=1)
 def methods_code_hash() -> str:
+    """Fingerprint of every methods/*.py (comments and docstrings aside): part of the calibration key."""
     import methods
+    from scenes.io import code_fingerprint
 
-    h = hashlib.sha256()
-    for p in sorted(Path(methods.__file__).parent.glob("*.py")):
-        h.update(p.name.encode())
-        h.update(p.read_bytes())
-    return h.hexdigest()
+    return code_fingerprint(Path(methods.__file__).parent.glob("*.py"))
 
 
 def prepare(spec, root: str | Path, progress: bool = True, *, intensity_noise_gray: float = 0.0, noise_seed: int = 0):

@@ -15,23 +15,33 @@ they land, so an interrupted render resumes with the images already verified.
 from __future__ import annotations
 
 import json
-import logging
 import platform
 import time
+from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
 
-from . import io, optics
+from . import io
 from .poses import camera_from_board, sample_poses, true_corners
 from .spec import SceneSpec
 
-log = logging.getLogger("uwbench.capture")
 
-# Bump when a change to the renderer or the capture layout changes the pixels or files.
-RENDERER_REVISION = 1
+# The code that determines a capture's pixels and files; its fingerprint is part of the cache key.
+RENDERER_SOURCES = ("render.py", "optics.py", "poses.py", "capture.py", "spec.py")
+
+
+@lru_cache(maxsize=1)
+def renderer_fingerprint() -> str:
+    return io.code_fingerprint(Path(__file__).parent / name for name in RENDERER_SOURCES)
 SETS = ("water", "air")
 CACHE_FILE = ".uwbench-cache.json"
+
+
+def _opencv_version() -> str:
+    import cv2
+
+    return cv2.__version__
 
 
 def _versions() -> dict:
@@ -40,7 +50,7 @@ def _versions() -> dict:
 
     from .render import mitsuba_versions
 
-    v = {"uwbench_renderer": RENDERER_REVISION, "numpy": np.__version__, "scipy": scipy.__version__}
+    v = {"uwbench_renderer": renderer_fingerprint()[:16], "numpy": np.__version__, "scipy": scipy.__version__}
     v["opencv"] = cv2.__version__
     v["python"] = platform.python_version()
     v.update(mitsuba_versions())
@@ -54,7 +64,8 @@ def cache_key(spec: SceneSpec) -> str:
     # The kernels' ISA changes the pixels' last bits (the vector width does): part of the key.
     isa = {k: m["isa"].get(k) for k in ("backend", "target_cpu", "target_features", "vector_width")}
     blob = json.dumps(
-        {"spec": spec.to_dict(), "renderer": RENDERER_REVISION, "mitsuba": m["mitsuba"], "variant": m["variant"], "isa": isa},
+        {"spec": spec.to_dict(), "renderer": renderer_fingerprint(), "mitsuba": m["mitsuba"], "drjit": m["drjit"],
+         "variant": m["variant"], "isa": isa, "numpy": np.__version__, "opencv": _opencv_version()},
         sort_keys=True,
     )
     return io.sha256_bytes(blob.encode())
@@ -264,6 +275,3 @@ def load_truth(capture_dir: str | Path) -> dict:
         raise ValueError(f"{p}: schema {got!r}, expected 'uwbench.truth/1'; re-render with `uwbench render`")
     return truth
 
-
-def truth_port(camera: dict) -> optics.FlatPort | None:
-    return None if camera.get("port") is None else optics.FlatPort.from_dict(camera["port"])

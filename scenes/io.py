@@ -86,3 +86,24 @@ def sha256_file(path: str | Path) -> str:
         for chunk in iter(lambda: f.read(1 << 20), b""):
             h.update(chunk)
     return h.hexdigest()
+
+
+def code_fingerprint(paths) -> str:
+    """SHA-256 of the code in these Python files, blind to comments and docstrings.
+
+    Cache keys use it instead of a revision number bumped by hand: any change to what the code
+    does invalidates the cache, while editing a comment or a docstring does not.
+    """
+    import ast
+
+    h = hashlib.sha256()
+    for p in sorted(Path(x) for x in paths):
+        tree = ast.parse(p.read_text(encoding="utf-8"))
+        for node in ast.walk(tree):
+            body = getattr(node, "body", None)
+            if (isinstance(node, (ast.Module, ast.ClassDef, ast.FunctionDef, ast.AsyncFunctionDef)) and body
+                    and isinstance(body[0], ast.Expr) and isinstance(body[0].value, ast.Constant)
+                    and isinstance(body[0].value.value, str)):
+                node.body = body[1:] or [ast.Pass()]
+        h.update(p.name.encode() + b"\0" + ast.dump(tree).encode() + b"\0")
+    return h.hexdigest()

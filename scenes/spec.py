@@ -8,8 +8,6 @@ misspelt ``tilt_degs`` must not quietly render an untilted port.
 from __future__ import annotations
 
 import dataclasses
-import hashlib
-import json
 import math
 import re
 import tomllib
@@ -162,10 +160,6 @@ class SceneSpec:
     def to_dict(self) -> dict:
         """The resolved spec as plain JSON-able data (every default filled in)."""
         return _to_jsonable(dataclasses.asdict(self))
-
-    def content_hash(self) -> str:
-        blob = json.dumps(self.to_dict(), sort_keys=True, separators=(",", ":"))
-        return hashlib.sha256(blob.encode()).hexdigest()
 
 
 def _to_jsonable(obj):
