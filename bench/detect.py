@@ -22,7 +22,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from scenes.capture import CACHE_FILE, read_manifest
+from methods.observations import OBS_SCHEMA, SETS
+from scenes.capture import CACHE_FILE, CAPTURE_SCHEMA, read_manifest
 from scenes.io import atomic_write_json, read_json, sha256_file
 
 log = logging.getLogger("uwbench.detect")
@@ -52,7 +53,6 @@ class CaptureError(ValueError):
     """A capture folder that cannot be detected as it is; the message names the file and the fix."""
 
 
-SET_NAMES = ("water", "air")
 
 
 @dataclass
@@ -189,7 +189,7 @@ def load_capture_meta(capture_dir: str | Path) -> dict:
         raise CaptureError(f"{exc}; re-render the capture or rewrite capture.json") from None
     if not isinstance(meta, dict):
         raise _fail(path, "top level", "must be a JSON object")
-    if meta.get("schema", "uwbench.capture/1") != "uwbench.capture/1":
+    if meta.get("schema", CAPTURE_SCHEMA) != CAPTURE_SCHEMA:
         raise _fail(path, "schema", f"expected 'uwbench.capture/1', got {meta.get('schema')!r}")
     board = meta.get("board")
     if not isinstance(board, dict):
@@ -215,11 +215,11 @@ def load_capture_meta(capture_dir: str | Path) -> dict:
         raise _fail(path, "priors", "required, an object with n_air, n_glass, n_water")
     sets = meta.get("sets")
     if not isinstance(sets, dict) or not sets:
-        raise _fail(path, "sets", f"required, an object of {list(SET_NAMES)} lists of views")
+        raise _fail(path, "sets", f"required, an object of {list(SETS)} lists of views")
     root = capture_dir.resolve()
     for set_name, views in sets.items():
-        if set_name not in SET_NAMES:
-            raise _fail(path, f"sets.{set_name}", f"unknown set; sets are {list(SET_NAMES)}")
+        if set_name not in SETS:
+            raise _fail(path, f"sets.{set_name}", f"unknown set; sets are {list(SETS)}")
         if not isinstance(views, list):
             raise _fail(path, f"sets.{set_name}", "must be a list of views {images: {camera: path}}")
         for k, v in enumerate(views):
@@ -298,7 +298,7 @@ def detect_capture(capture_dir: str | Path, progress: bool = True, *, intensity_
     board = meta["board"]
     cols, rows = int(board["cols"]), int(board["rows"])
     obs = {
-        "schema": "uwbench.observations/1",
+        "schema": OBS_SCHEMA,
         "board": {"cols": cols, "rows": rows, "square_mm": float(board["square_mm"])},
         "cameras": [{"name": c["name"], "image_size": list(c["image_size"])} for c in meta["cameras"]],
         "priors": dict(meta["priors"]),
@@ -310,7 +310,7 @@ def detect_capture(capture_dir: str | Path, progress: bool = True, *, intensity_
     for set_name, i, cam, rel in tqdm(jobs, desc="detect", unit="img", disable=not progress, leave=False):
         img = _read_checked(capture_dir / rel, cams_by_name[cam])
         if intensity_noise_gray > 0:
-            rng = np.random.default_rng([noise_seed, SET_NAMES.index(set_name), i, list(cams_by_name).index(cam)])
+            rng = np.random.default_rng([noise_seed, SETS.index(set_name), i, list(cams_by_name).index(cam)])
             img = (img + rng.normal(0.0, intensity_noise_gray / 255.0, img.shape)).astype(np.float32)
         try:
             det = detect_corners(img, cols, rows)

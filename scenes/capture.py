@@ -35,6 +35,9 @@ RENDERER_SOURCES = ("render.py", "optics.py", "poses.py", "capture.py", "spec.py
 def renderer_fingerprint() -> str:
     return io.code_fingerprint(Path(__file__).parent / name for name in RENDERER_SOURCES)
 SETS = ("water", "air")
+TRUTH_SCHEMA = "uwbench.truth/1"
+CAPTURE_SCHEMA = "uwbench.capture/1"
+CACHE_SCHEMA = "uwbench.cache/1"
 CACHE_FILE = ".uwbench-cache.json"
 
 
@@ -163,7 +166,7 @@ def render_capture(spec: SceneSpec, out: str | Path, *, force: bool = False, pro
     # Marked incomplete before the first file changes, so that a folder left half old and half new
     # by an interrupted render is never taken for a finished capture (detection refuses it). The
     # same key's earlier entries stay listed: a resume still finds them (and re-verifies them).
-    manifest = {"schema": "uwbench.cache/1", "key": key, "complete": False, "files": dict(old)}
+    manifest = {"schema": CACHE_SCHEMA, "key": key, "complete": False, "files": dict(old)}
     io.atomic_write_json(manifest_path, manifest)
 
     poses = sample_all_poses(spec)
@@ -236,7 +239,7 @@ def truth_record(spec: SceneSpec, truth_sets: dict, versions: dict | None = None
     cameras = [_camera_truth(c) for c in spec.cameras]
     board = _board_record(spec)
     return {
-        "schema": "uwbench.truth/1",
+        "schema": TRUTH_SCHEMA,
         "scene": spec.name,
         "spec": spec.to_dict(),
         "versions": _versions() if versions is None else versions,
@@ -253,7 +256,7 @@ def truth_record(spec: SceneSpec, truth_sets: dict, versions: dict | None = None
 
 def capture_record(spec: SceneSpec, truth_sets: dict) -> dict:
     return {
-        "schema": "uwbench.capture/1",
+        "schema": CAPTURE_SCHEMA,
         "scene": spec.name,
         "board": _board_record(spec),
         "cameras": [{"name": c.name, "image_size": list(c.image_size)} for c in spec.cameras],
@@ -270,7 +273,7 @@ def load_truth(capture_dir: str | Path) -> dict:
     if not p.is_file():
         raise FileNotFoundError(f"{capture_dir}: no truth.json (render the capture with `uwbench render`)")
     truth = io.read_json(p)
-    if not isinstance(truth, dict) or truth.get("schema") != "uwbench.truth/1":
+    if not isinstance(truth, dict) or truth.get("schema") != TRUTH_SCHEMA:
         got = truth.get("schema") if isinstance(truth, dict) else type(truth).__name__
         raise ValueError(f"{p}: schema {got!r}, expected 'uwbench.truth/1'; re-render with `uwbench render`")
     return truth

@@ -20,6 +20,8 @@ def synthetic_capture(spec: SceneSpec, noise_px: float = 0.0, seed: int = 0) -> 
     truth_sets = truth_views(spec, sample_all_poses(spec))
     truth = truth_record(spec, truth_sets, versions={"synthetic": True})
     obs = capture_record(spec, truth_sets)
+    # The methods' observations contract (methods.observations.OBS_SCHEMA): scenes may not import
+    # methods, and every consumer loads this through load_observations, which checks the schema.
     obs["schema"] = "uwbench.observations/1"
     rng = np.random.default_rng([spec.seed, seed, 17])
     for set_name, views in truth_sets.items():
