@@ -206,9 +206,72 @@ def _run_methods(args) -> int:
     return 0
 
 
+# The benchmark sweep: 40 synthetic tasks, half of them sun_ga (~3 s each here), half refractive_ba.
+BENCH_SWEEP = """
+name = "bench-sweep"
+description = "uwbench bench sweep: 2 methods x 4 corner noise levels x 5 seeds on sun2024 (synthetic)"
+scene = "sun2024"
+source = "synthetic"
+methods = ["sun_ga", "refractive_ba"]
+seeds = 5
+[options]
+all = { held_out = "last:3" }
+[axes]
+"noise.corner_px" = [0.1, 0.25, 0.5, 1.0]
+"""
+
+
+def bench_sweep(worker_counts=(1, 2), progress: bool = False) -> list[dict]:
+    """The same 40-task synthetic sweep run once per worker count, each into a fresh folder, in this process.
+
+    ``wall_s`` is the whole run_sweep call (planning, cluster start, tasks, summary, figures);
+    ``tasks_s`` only the tasks (first submit to last result); ``start_s`` the cluster's start.
+    """
+    import tempfile
+    from pathlib import Path
+
+    from . import sweep as sw
+
+    rows, frames = [], []
+    with tempfile.TemporaryDirectory(prefix="uwbench-bench-sweep-") as tmp:
+        path = Path(tmp) / "bench-sweep.toml"
+        path.write_text(BENCH_SWEEP)
+        for n in worker_counts:
+            timings: dict = {}
+            r = sw.run_sweep(path, Path(tmp) / f"w{n}", workers=n, progress=progress, timings=timings)
+            rows.append({"workers": n, "tasks": len(r.tasks), "wall_s": r.wall_s, "start_s": timings.get("start_s", 0.0),
+                         "tasks_s": timings.get("run_s", math.nan)})
+            frames.append(sw.read_results(r.out).sort_values(["task", "metric", "set", "split", "camera"])
+                          [["task", "metric", "set", "split", "camera", "value"]].reset_index(drop=True))
+    for r in rows:
+        r["speedup_wall"] = rows[0]["wall_s"] / r["wall_s"]
+        r["speedup_tasks"] = rows[0]["tasks_s"] / r["tasks_s"]
+        r["same_rows"] = bool(frames[0].drop(columns="value").equals(frames[rows.index(r)].drop(columns="value")))
+    return rows
+
+
+def _run_sweep(args) -> int:
+    import os
+
+    rows = bench_sweep()
+    print(f"uwbench bench sweep: 40 synthetic tasks (sun_ga + refractive_ba on sun2024), {os.cpu_count()} CPUs; "
+          "wall = the whole sweep, tasks = first submit to last result, start = the cluster's start")
+    print(f"{'workers':>7s} {'tasks':>6s} {'wall s':>8s} {'start s':>8s} {'tasks s':>8s} {'x wall':>7s} {'x tasks':>8s} {'same rows':>10s}")
+    for r in rows:
+        print(f"{r['workers']:7d} {r['tasks']:6d} {r['wall_s']:8.1f} {r['start_s']:8.1f} {r['tasks_s']:8.1f} "
+              f"{r['speedup_wall']:7.2f} {r['speedup_tasks']:8.2f} {str(r['same_rows']):>10s}")
+    if args.json:
+        from scenes.io import atomic_write_json
+
+        atomic_write_json(args.json, {"benchmark": "sweep", "rows": rows})
+    return 0
+
+
 def run(what: str, args) -> int:
     if what == "methods":
         return _run_methods(args)
+    if what == "sweep":
+        return _run_sweep(args)
     if what != "render":
         raise ValueError(f"unknown benchmark {what!r}")
     from scenes.render import mitsuba_versions

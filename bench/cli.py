@@ -242,6 +242,33 @@ def _cmd_regress(args) -> int:
     return code
 
 
+def _cmd_sweep(args) -> int:
+    from . import sweep as sw
+
+    if args.list:
+        for name in sw.builtin_names():
+            print(f"{name:16s} {sw.builtin_summary(name)}")
+        return 0
+    if not args.sweep:
+        raise UsageError("give a sweep file or a built-in sweep's name (`uwbench sweep --list` lists them)")
+    path = sw.resolve_sweep_path(args.sweep)
+    if path is None:
+        raise UsageError(f"{args.sweep!r} is neither a sweep file nor a built-in sweep; built-ins: {', '.join(sw.builtin_names())}")
+    out = Path(args.out) if args.out else None
+    if out is not None and out.exists() and not out.is_dir():
+        raise UsageError(f"--out {out}: is an existing file; give a folder (new, or the sweep's to resume)")
+    r = sw.run_sweep(path, out, captures=args.captures, workers=args.workers, scheduler=args.scheduler,
+                     resume=args.resume, progress=not args.quiet)
+    rows = sw.read_results(r.out)
+    conv = rows[rows["metric"] == "converged"]
+    failed = int((conv["value"] == 0).sum())
+    print(f"{r.out}: sweep {r.sweep.name}: {len(r.tasks)} tasks ({r.ran} run, {r.skipped} already finished) in "
+          f"{r.wall_s:.1f} s; {failed} did not converge")
+    for p in [r.out / "results", r.out / "summary.csv", *r.figures, r.out / "provenance.json"]:
+        print(f"  {p}")
+    return 0
+
+
 def _cmd_bench(args) -> int:
     from . import benchmarks
 
@@ -302,9 +329,21 @@ def build_parser() -> argparse.ArgumentParser:
     _runner_args(s)
     s.set_defaults(func=_cmd_regress)
 
+    s = sub.add_parser("sweep", help="run a sweep: every method over scene keys, method options or noise, with figures")
+    s.add_argument("sweep", nargs="?", help="a sweep .toml or a built-in sweep's name (see --list)")
+    s.add_argument("--list", action="store_true", help="list the built-in sweeps")
+    s.add_argument("--out", help="output folder (default sweeps/NAME)")
+    s.add_argument("--captures", default="captures", help="where renders (source = \"render\") are cached")
+    s.add_argument("--workers", type=_positive_int, help="Dask worker processes (default: one per core; 1 = no Dask)")
+    s.add_argument("--scheduler", help="a Dask scheduler address (tcp://host:8786) instead of a local cluster")
+    s.add_argument("--resume", action="store_true", help="continue the sweep already in --out (it must be the same sweep)")
+    s.add_argument("--quiet", action="store_true", help="no progress bars")
+    s.set_defaults(func=_cmd_sweep)
+
     s = sub.add_parser("bench", help="performance benchmarks")
-    s.add_argument("what", choices=["render", "methods"], help="render: s/image and corner error of the renderers; "
-                   "methods: runtime of every calibrator on one observation set")
+    s.add_argument("what", choices=["render", "methods", "sweep"], help="render: s/image and corner error of the renderers; "
+                   "methods: runtime of every calibrator on one observation set; sweep: a 40-task synthetic sweep "
+                   "on 1 worker vs 2")
     s.add_argument("--spp", type=_positive_int, default=64, help="spp of the brute-force and path-traced references")
     s.add_argument("--views", help="render: views to average over [3]; methods: water views per set, "
                    "comma-separated, e.g. 10,30,60,120 [the preset's]")

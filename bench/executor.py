@@ -1,49 +1,121 @@
-"""Run independent jobs (calibrations of a sweep) on Dask distributed, or in-process.
+"""Run independent jobs (the calibrations of an experiment, the tasks of a sweep) on Dask, or in-process.
 
-Default: a local cluster of one single-threaded worker process per core (numpy in the methods is
-single-threaded, so processes are what scales). ``scheduler`` (or $UWBENCH_SCHEDULER) names a
-running scheduler, e.g. tcp://host:8786, to spread a sweep over a real cluster; its workers need
-uwbench installed. ``workers=1`` runs everything in this process (no Dask). Results come back in
-job order; a progress bar counts finished jobs. Jobs are cached by their callers, so a sweep that
-dies resumes where it stopped.
+Default: a ``LocalCluster`` of one single-threaded worker process per core, BLAS/OpenMP and
+OpenCV pinned to one thread each (the methods' numpy is single-threaded work, so processes are
+what scales, and a threaded BLAS in every process would oversubscribe the cores). ``scheduler``
+(or $UWBENCH_SCHEDULER) names a running scheduler, e.g. tcp://host:8786, to spread the jobs over
+a real cluster; its workers need uwbench installed and the same filesystem for captures and
+results. ``workers=1`` runs everything in this process (no Dask), pinned the same way. Results
+come back in job order; a progress bar with an ETA counts finished jobs. Jobs are cached by their
+callers, so a run that dies resumes where it stopped.
 """
 
 from __future__ import annotations
 
+import contextlib
 import os
 from typing import Any, Callable
 
+# Environment of every local worker process: one thread per BLAS / OpenMP pool (set before numpy loads).
+SINGLE_THREAD_ENV = {k: "1" for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS",
+                                      "VECLIB_MAXIMUM_THREADS", "NUMEXPR_NUM_THREADS")}
+
+
+@contextlib.contextmanager
+def single_threaded():
+    """BLAS/OpenMP (threadpoolctl) and OpenCV limited to one thread inside the block, restored after."""
+    import cv2
+    from threadpoolctl import threadpool_limits
+
+    before = cv2.getNumThreads()
+    cv2.setNumThreads(1)
+    try:
+        with threadpool_limits(limits=1):
+            yield
+    finally:
+        cv2.setNumThreads(before)
+
+
+def _pinned(fn: Callable[..., Any], *args):
+    with single_threaded():
+        return fn(*args)
+
+
+def connect(scheduler: str):
+    """A Dask client of a running scheduler; OSError naming the address when none answers."""
+    from dask.distributed import Client
+
+    try:
+        return Client(scheduler, timeout="20s")
+    except (OSError, TimeoutError, ValueError) as exc:
+        raise OSError(f"--scheduler {scheduler}: no Dask scheduler answered ({' '.join(str(exc).split())[:200]}); "
+                      "start one with `dask scheduler` and workers with `dask worker ADDRESS`, or drop --scheduler") from None
+
 
 def map_jobs(fn: Callable[..., Any], jobs: list[tuple], *, workers: int | None = None, scheduler: str | None = None,
-             desc: str = "jobs", progress: bool = True) -> list[Any]:
+             desc: str = "jobs", progress: bool = True, errors: str = "raise", initial: int = 0,
+             total: int | None = None, timings: dict | None = None) -> list[Any]:
+    """``[fn(*job) for job in jobs]``, in parallel.
+
+    ``errors="return"``: a job whose worker died or that raised gives its exception in place of a
+    result instead of stopping the others. ``initial``/``total``: the progress bar counts jobs
+    finished before this call (a resumed sweep) so its ETA is of the whole. ``timings``, if given,
+    receives ``start_s`` (cluster and client up) and ``run_s`` (first submit to last result).
+    """
+    import time
+
     from tqdm import tqdm
+
+    t0 = time.perf_counter()
+    timings = {} if timings is None else timings
 
     scheduler = scheduler or os.environ.get("UWBENCH_SCHEDULER") or None
     workers = workers or int(os.environ.get("UWBENCH_WORKERS", 0)) or os.cpu_count() or 1
     if not jobs:
         return []
+    bar = tqdm(total=total if total is not None else len(jobs) + initial, initial=initial, desc=desc, unit="job",
+               disable=not progress, leave=False, smoothing=0.1)
     if scheduler is None and (workers == 1 or len(jobs) == 1):
-        return [fn(*job) for job in tqdm(jobs, desc=desc, unit="job", disable=not progress, leave=False)]
+        results: list[Any] = []
+        with single_threaded():
+            for job in jobs:
+                try:
+                    results.append(fn(*job))
+                except Exception as exc:  # noqa: BLE001 - errors="return" hands it to the caller
+                    if errors != "return":
+                        raise
+                    results.append(exc)
+                bar.update()
+        bar.close()
+        timings.update(start_s=0.0, run_s=time.perf_counter() - t0)
+        return results
     import logging
 
     from dask.distributed import Client, LocalCluster, as_completed
 
     logging.getLogger("distributed").setLevel(logging.ERROR)
     if scheduler:
-        client, cluster = Client(scheduler), None
+        client, cluster = connect(scheduler), None
     else:
         cluster = LocalCluster(n_workers=min(workers, len(jobs)), threads_per_worker=1, processes=True,
-                               dashboard_address=None, silence_logs=logging.ERROR)
+                               dashboard_address=None, silence_logs=logging.ERROR, env=SINGLE_THREAD_ENV)
         client = Client(cluster)
     try:
-        futures = [client.submit(fn, *job, pure=False) for job in jobs]
+        t1 = time.perf_counter()
+        timings["start_s"] = t1 - t0
+        futures = [client.submit(_pinned, fn, *job, pure=False) for job in jobs]
         index = {f.key: i for i, f in enumerate(futures)}
-        results: list[Any] = [None] * len(jobs)
-        bar = tqdm(total=len(jobs), desc=desc, unit="job", disable=not progress, leave=False)
+        results = [None] * len(jobs)
         for fut in as_completed(futures):
-            results[index[fut.key]] = fut.result()
+            try:
+                results[index[fut.key]] = fut.result()
+            except Exception as exc:  # noqa: BLE001 - KilledWorker and the job's own errors
+                if errors != "return":
+                    raise
+                results[index[fut.key]] = exc
             bar.update()
         bar.close()
+        timings["run_s"] = time.perf_counter() - t1
         return results
     finally:
         client.close()

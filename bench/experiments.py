@@ -22,7 +22,6 @@ import pandas as pd
 from methods.calibration import Calibration
 from methods.fileio import atomic_write_json
 from methods.observations import load_observations
-from methods.residuals import compute_residuals
 
 from . import report
 from .executor import map_jobs
@@ -107,17 +106,6 @@ def _setup_record(spec, cap: Path) -> dict:
         "board": {"cols": spec.board.cols, "rows": spec.board.rows, "square_mm": spec.board.square_mm},
         "render": {"mode": spec.render.mode, "noise": spec.render.noise},
     }
-
-
-def mono_subset(obs_path: Path, cam: str, out: Path) -> Path:
-    """The observations of one camera of a rig (for monocular methods on a stereo scene)."""
-    obs = json.loads(Path(obs_path).read_text())
-    obs["cameras"] = [c for c in obs["cameras"] if c["name"] == cam]
-    for views in obs["sets"].values():
-        for v in views:
-            v["corners"] = {cam: v["corners"][cam]}
-            v["images"] = {cam: v.get("images", {}).get(cam)}
-    return write_observations(obs, out)
 
 
 # --------------------------------------------------------------------------- the paper
@@ -256,37 +244,34 @@ def liu_table1(ctx: Context, liu: dict) -> dict:
     return runs
 
 
-def liu_fig6(ctx: Context, liu: dict, levels=(0.0, 0.25, 0.5, 0.75, 1.0)) -> pd.DataFrame:
-    from scenes.synthetic import synthetic_capture
+# Liu's Fig. 6 is two built-in sweeps (bench/sweeps/); the paper runs them with its one noise seed.
+LIU_FIG6_SWEEPS = {"corner_px": ("liu-fig6-corner", "noise.corner_px"), "intensity_gray": ("liu-fig6-image", "noise.image_gray")}
+LIU_FIG6_SEEDS = (0,)
 
-    spec = liu["spec"]
-    jobs, where = {}, {}
-    syn = ctx.root / "synthetic"
-    for kind in ("corner_px", "intensity_gray"):
-        for s in levels:
-            if kind == "corner_px":
-                _, obs = synthetic_capture(spec, s, seed=0)
-                p = write_observations(obs, syn / f"{spec.name}_corner{s:g}px.json")
-            else:
-                p = prepare(spec, ctx.root, ctx.progress, intensity_noise_gray=s, noise_seed=0)[1] if s > 0 else liu["obs"]
-            for m in STEREO_METHODS:
-                jobs[(kind, s, m)] = (m, p, {"held_out": "last:4"} | ({"set": "water"} if m == "zhang" else {}))
-            jobs[(kind, s, "sun_ga")] = ("sun_ga", mono_subset(p, "left", syn / f"{p.stem}_{kind}{s:g}_left.json"),
-                                         {"held_out": "last:4"})
-            where[(kind, s)] = p
-    runs = ctx.calibrate(jobs, "liu fig 6 sweeps")
+
+def liu_fig6(ctx: Context, liu: dict, seeds=LIU_FIG6_SEEDS) -> pd.DataFrame:
+    """Held-out re-projection vs corner noise and vs image noise on liu2022-sim, through the sweep machinery."""
+    from . import sweep
+
     rows = []
-    for (kind, s, m), c in runs.items():
-        rows.append({"noise": kind, "sigma": s, "method": m, "converged": c.converged,
-                     "held_out_reprojection_px": c.residuals.get("held_out", {}).get("reprojection_px") if c.converged else None})
-    for (kind, s), p in where.items():
-        tc = truth_calibration(liu["truth"], p)
-        tc.held_out = {"water": [12, 13, 14, 15]}
-        r = compute_residuals(tc, load_observations(p))
-        rows.append({"noise": kind, "sigma": s, "method": "truth", "converged": True,
-                     "held_out_reprojection_px": r["held_out"]["reprojection_px"]})
-    df = pd.DataFrame(rows)
-    df.to_csv(ctx.out / "liu_fig6.csv", index=False)
+    for kind, (name, axis) in LIU_FIG6_SWEEPS.items():
+        sw = sweep.load_sweep(name)
+        if sw.scene != liu["spec"].name or sw.scale != 1.0:
+            raise ValueError(f"built-in sweep {name} runs on {sw.scene}@{sw.scale:g}, the paper's Liu scene is {liu['spec'].name}")
+        sw.seeds = list(seeds)
+        # Results are a cache here: tasks of another code version are deleted, not kept aside.
+        r = sweep.run_sweep(sw, ctx.root / "sweeps" / name, captures=ctx.root, workers=ctx.workers, scheduler=ctx.scheduler,
+                            progress=ctx.progress, stale="delete")
+        df = sweep.read_results(r.out)
+        for task, g in df.groupby("task", sort=False):
+            held = g[(g["metric"] == "reprojection_px") & (g["set"] == "water") & (g["split"] == "held_out")]["value"]
+            rows.append({"noise": kind, "sigma": float(g[axis].iloc[0]), "method": g["method"].iloc[0], "seed": int(g["seed"].iloc[0]),
+                         "converged": bool(g["converged"].iloc[0]),
+                         "held_out_reprojection_px": float(held.iloc[0]) if len(held) and g["converged"].iloc[0] else None})
+    order = {m: i for i, m in enumerate(STEREO_METHODS + ["sun_ga", "truth"])}
+    df = pd.DataFrame(rows).sort_values(["noise", "sigma", "method", "seed"], key=lambda c: c.map(order) if c.name == "method" else c)
+    df = df.reset_index(drop=True)
+    report.write_text(ctx.out / "liu_fig6.csv", df.to_csv(index=False))
     report.plot_noise_curves(df, ctx.out / "liu_fig6.png")
     return df
 
