@@ -347,7 +347,7 @@ def set_path(data: dict, key: str, value, where: str = "") -> None:
 
     def walk(node, toks, trail):
         tok, rest = toks[0], toks[1:]
-        if isinstance(tok, str):
+        if isinstance(tok, str) and tok != "*":
             if not isinstance(node, dict):
                 raise SweepError(f"{where}: {trail or 'the spec'} is not a table, so it has no key {tok!r}")
             if not rest:
@@ -360,11 +360,12 @@ def set_path(data: dict, key: str, value, where: str = "") -> None:
                     node.pop(alt, None)
                 node[tok] = copy.deepcopy(value)
                 return
+            into_list = isinstance(rest[0], int) or rest[0] == "*"
             if tok not in node:
-                if isinstance(rest[0], int) or rest[0] == "*":
+                if into_list:
                     raise SweepError(f"{where}: the spec has no list {trail + tok!r}")
                 node[tok] = {}
-            walk(node[tok], rest, f"{trail}{tok}" if isinstance(rest[0], (int,)) or rest[0] == "*" else f"{trail}{tok}.")
+            walk(node[tok], rest, f"{trail}{tok}" if into_list else f"{trail}{tok}.")
         else:
             if not isinstance(node, list):
                 raise SweepError(f"{where}: {trail} is not a list, so it has no item [{tok}]")
@@ -481,14 +482,19 @@ def plan(sweep: Sweep) -> list[Task]:
     if sweep.source == "render":
         from bench.detect import DETECTOR_REVISION
         from scenes.capture import cache_key as capture_key
-    for combo in _combinations(sweep):
+    combos = _combinations(sweep)
+
+    def spec_edits(combo):
+        return {k: v for k, v in combo.items() if by_key[k].kind == "spec"}
+
+    for combo in combos:  # every scene variant first: a bad spec value is reported before any option
+        vkey = json.dumps(spec_edits(combo), sort_keys=True)
+        if vkey not in variants:
+            variants[vkey] = _variant(sweep, spec_edits(combo), unedited)
+    for combo in combos:
         for method in sweep.methods:
             values = {k: (v if _applies(by_key[k], method) else None) for k, v in combo.items()}
-            edits = {k: v for k, v in combo.items() if by_key[k].kind == "spec"}
-            vkey = json.dumps(edits, sort_keys=True)
-            if vkey not in variants:
-                variants[vkey] = _variant(sweep, edits, unedited)
-            spec, render = variants[vkey]
+            spec, render = variants[json.dumps(spec_edits(combo), sort_keys=True)]
             given = {}
             for m in ("all", method):
                 for opt, v in sweep.options.get(m, {}).items():
@@ -578,6 +584,21 @@ def _mono_subset(obs: dict) -> dict:
     return obs
 
 
+_SYNTHETIC_CACHE: dict[tuple, tuple[dict, dict]] = {}
+
+
+def _synthetic(spec, corner_px: float, seed: int) -> tuple[dict, dict]:
+    """synthetic_capture, remembered per worker process: the methods of one variant and seed share it."""
+    from scenes.synthetic import synthetic_capture
+
+    key = (spec.content_hash(), corner_px, seed)
+    if key not in _SYNTHETIC_CACHE:
+        if len(_SYNTHETIC_CACHE) >= 32:
+            _SYNTHETIC_CACHE.pop(next(iter(_SYNTHETIC_CACHE)))
+        _SYNTHETIC_CACHE[key] = synthetic_capture(spec, corner_px, seed=seed)
+    return copy.deepcopy(_SYNTHETIC_CACHE[key])
+
+
 def _calibrate_and_score(task: Task) -> tuple[pd.DataFrame, object]:
     from methods.entry import held_out_indices
     from methods.residuals import compute_residuals
@@ -586,9 +607,7 @@ def _calibrate_and_score(task: Task) -> tuple[pd.DataFrame, object]:
     from .oracle import truth_calibration
 
     if task.source == "synthetic":
-        from scenes.synthetic import synthetic_capture
-
-        truth, obs = synthetic_capture(task.spec, task.corner_px, seed=task.seed)
+        truth, obs = _synthetic(task.spec, task.corner_px, task.seed)
     else:
         truth = json.loads((Path(task.capture) / "truth.json").read_text())
         obs = json.loads(Path(task.obs_path).read_text())
@@ -713,12 +732,13 @@ class SweepRun:
 
 def run_sweep(sweep: Sweep | str | Path, out: str | Path | None = None, *, captures: str | Path = "captures",
               workers: int | None = None, scheduler: str | None = None, resume: bool = False, progress: bool = True,
-              stale: str = "move", timings: dict | None = None) -> SweepRun:
+              stale: str = "move", timings: dict | None = None, figures: bool = True) -> SweepRun:
     """Run (or resume) a sweep into ``out``: results/, summary.csv, one figure per metric, provenance.json.
 
     Finished tasks (a readable results/KEY.parquet) are skipped. Result files of keys that are not
     tasks of this sweep (the sweep file, the methods' code or the library versions changed) are
     moved to ``out/stale/`` (``stale="move"``) or deleted (``"delete"``, for caches), never mixed in.
+    ``figures=False`` skips the figures (a caller that plots its own).
     """
     from methods.fileio import atomic_write_json
 
@@ -758,7 +778,7 @@ def run_sweep(sweep: Sweep | str | Path, out: str | Path | None = None, *, captu
     rows = read_results(out)
     rows = rows[rows["task"].isin(keys)]
     write_summary(rows, sweep, out / "summary.csv")
-    figures = plot_sweep(rows, sweep, out)
+    figures = plot_sweep(rows, sweep, out) if figures else []
     wall = time.perf_counter() - started
     atomic_write_json(out / "provenance.json", _provenance(sweep, tasks, len(todo), len(done), wall, workers, scheduler, captures))
     return SweepRun(sweep, out, tasks, len(todo), len(done), wall, figures)

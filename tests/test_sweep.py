@@ -1,0 +1,272 @@
+"""Issue 14: `uwbench sweep` — plan validation, tidy Parquet rows, resume after SIGKILL, real Dask processes."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from bench import sweep as sw
+from bench.cli import main
+from tests.conftest import slow_reduced
+
+ROOT = Path(__file__).resolve().parents[1]
+REQUIRED = ["task", "method", "metric", "value", "unit", "seed", "runtime_s", "converged"]
+
+
+def _write(tmp_path: Path, body: str, name: str = "s.toml") -> Path:
+    p = tmp_path / name
+    p.write_text(body)
+    return p
+
+
+def _env() -> dict:
+    return {**os.environ, "PYTHONPATH": str(ROOT)}
+
+
+TINY = """
+scene = "sun2024"
+source = "synthetic"
+methods = ["zhang", "liu_4d", "truth"]
+seeds = 2
+[options]
+all = {{ held_out = "last:2" }}
+[axes]
+"noise.corner_px" = [0.0, 0.5]
+"views.water" = [6]
+"views.air" = [4]
+{extra}
+"""
+
+
+# --------------------------------------------------------------------------- validation before anything runs
+
+
+@pytest.mark.parametrize("body, message", [
+    ('scene = "sun2024"\n[axes]\n"cameras[0].port.tilt_deg" = [0, 70]', "cameras[0].port.tilt_deg: must be <= 60.0 (got 70.0)"),
+    ('scene = "sun2024"\n[axes]\n"cameras[0].port.tilt_degs" = [1]', "unknown key(s) ['tilt_degs']"),
+    ('scene = "sun2024"\n[axes]\n"cameras[1].port.d0_mm" = [10]', "cameras[1] does not exist: the scene has 1"),
+    ('scene = "sun2024"\n[axes]\n"views.water" = [10, -1]', "views.water: must be >= 0 (got -1)"),
+    ('scene = "sun2024"\n[axes]\n"priors.n_water" = [0.9]', "priors.n_water: must be >= 1.0 (got 0.9)"),
+    ('scene = "sun2024"\n[axes]\n"method.sun_ga.population" = [50, 2]', "option population: must be >= 4 (got 2)"),
+    ('scene = "sun2024"\n[axes]\n"method.sun_ga.populaton" = [50]', "sun_ga has no option 'populaton'"),
+    ('scene = "sun2024"\nmethods = ["zhang"]\n[axes]\n"method.sun_ga.population" = [50]', "method 'sun_ga' is not in this sweep's methods"),
+    ('scene = "sun2024"\n[axes]\n"noise.image_gray" = [1]', 'applies to source = "render"'),
+    ('scene = "sun2024"\n[axes]\n"noise.blur" = [1]', "unknown noise key"),
+    ('scene = "sun2024"\n[axes]\n"noise.corner_px" = [-0.1]', "-0.1 is not a noise level"),
+    ('scene = "sun2024"\nmode = "zip"\n[axes]\n"noise.corner_px" = [0, 1]\n"views.water" = [5, 6, 7]', "equal lengths"),
+    ('scene = "sun2024"\nmode = "diagonal"', 'mode: must be one of'),
+    ('scene = "sun2024"\nseed = 3', "unknown key(s) ['seed']"),
+    ('scene = "nowhere"', "neither a preset"),
+    ('scene = "sun2024"\nmethods = ["zang"]', "methods: unknown ['zang']"),
+    ('scene = "sun2024"\n[options]\nall = { held_out = "last:3" }\n[axes]\n"views.water" = [10, 3]',
+     "held_out=last:3: cannot hold out 3 of 3 views"),
+    ('scene = "sun2024"\n[options]\nzhang = { set = "sky" }', "option set: 'sky' is not one of water, air"),
+])
+def test_every_invalid_axis_key_or_value_is_an_error_naming_it(tmp_path, body, message):
+    with pytest.raises(sw.SweepError) as exc:
+        sw.plan(sw.load_sweep(_write(tmp_path, body)))
+    assert message in str(exc.value)
+    assert "\n" not in str(exc.value)
+
+
+def test_dotted_paths_edit_the_spec_data():
+    from scenes.spec import parse_spec
+
+    data, _ = sw._scene_data("liu2022-sim", ROOT, "test")
+    # liu2022-sim states its ports by normal: a tilt axis replaces it, both cameras via [*].
+    sw.set_path(data, "cameras[*].port.tilt_deg", 3.0)
+    sw.set_path(data, "render.psf_sigma_px", 0.7)  # a table the preset does not have
+    spec = parse_spec(data)
+    assert [c.tilt_deg for c in spec.cameras] == pytest.approx([3.0, 3.0])
+    assert np.degrees(np.arccos(spec.cameras[1].port.normal[2])) == pytest.approx(3.0)
+    assert spec.render.psf_sigma_px == 0.7
+
+
+def test_builtin_sweeps_cover_the_issue_and_plan():
+    names = sw.builtin_names()
+    for want in ("corner-noise", "image-noise", "port-tilt", "d0", "glass-thickness", "n-water-prior", "views", "distance",
+                 "liu-fig6-corner", "liu-fig6-image"):
+        assert want in names
+    for n in names:
+        s = sw.load_sweep(n)
+        assert len(s.seeds) >= 5 and s.methods == sw._all_methods(), n
+        tasks = sw.plan(s)
+        assert len({t.key for t in tasks}) == len(tasks) == len(s.methods) * len(s.seeds) * max(len(a.values) for a in s.axes)
+
+
+# --------------------------------------------------------------------------- a tiny sweep, in-process
+
+
+def test_tiny_sweep_rows_resume_and_failures(tmp_path):
+    # liu_4d with init_view 50 cannot run on 10 views: that task must be a converged = false row, not a crash.
+    path = _write(tmp_path, TINY.format(extra='"method.liu_4d.init_view" = [0, 50]'))
+    r = sw.run_sweep(path, tmp_path / "out", workers=1, progress=False)
+    tasks = sw.plan(sw.load_sweep(path))
+    # zhang and truth ignore liu_4d's option: 2 noise x 2 seeds each; liu_4d: x 2 init views.
+    assert len(tasks) == 2 * 2 * (1 + 1 + 2) == r.ran
+    df = pd.read_parquet(tmp_path / "out" / "results")
+    assert set(REQUIRED + ["noise.corner_px", "method.liu_4d.init_view"]) <= set(df.columns)
+    assert set(df["task"]) == {t.key for t in tasks}
+    assert sorted(p.stem for p in (tmp_path / "out" / "results").glob("*.parquet")) == sorted(t.key for t in tasks)
+    assert (df[df["metric"] == "converged"].groupby("task").size() == 1).all()
+    held = df[(df["metric"] == "reprojection_px") & (df["split"] == "held_out") & (df["set"] == "water")]
+    truth = held[held["method"] == "truth"].set_index("noise.corner_px")["value"]
+    assert (truth.loc[0.0] < 1e-6).all() and (truth.loc[0.5] > 0.3).all()  # exact corners vs 0.5 px of noise
+    bad = df[(df["method"] == "liu_4d") & (df["method.liu_4d.init_view"] == 50)]
+    assert not bad["converged"].any() and bad["reason"].str.contains("init_view").all()
+    good = df[(df["method"] == "liu_4d") & (df["method.liu_4d.init_view"] == 0)]
+    assert good["converged"].all()
+    assert df[df["method"] == "zhang"]["method.liu_4d.init_view"].isna().all()
+    # The seeds are the noise draws: two seeds, two different noisy results.
+    z = held[(held["method"] == "zhang") & (held["noise.corner_px"] == 0.5)]["value"]
+    assert z.nunique() == 2
+    summary = pd.read_csv(tmp_path / "out" / "summary.csv")
+    assert set(summary["converged_seeds"]) >= {0, 2}
+    assert {p.name for p in r.figures} >= {"held_out_reprojection.png", "normal_error.png", "d0_error.png"}
+    prov = json.loads((tmp_path / "out" / "provenance.json").read_text())
+    assert prov["schema"] == "uwbench.provenance/1" and prov["tasks"]["total"] == len(tasks)
+    again = sw.run_sweep(path, tmp_path / "out", workers=1, progress=False, resume=True)
+    assert (again.ran, again.skipped) == (0, len(tasks))
+    pd.testing.assert_frame_equal(pd.read_parquet(tmp_path / "out" / "results"), df)
+
+
+def test_results_of_another_sweep_are_set_aside_not_mixed(tmp_path):
+    a = _write(tmp_path, TINY.format(extra="").replace('["zhang", "liu_4d", "truth"]', '["truth"]'), "a.toml")
+    sw.run_sweep(a, tmp_path / "out", workers=1, progress=False, figures=False)
+    b = _write(tmp_path, TINY.format(extra="").replace('["zhang", "liu_4d", "truth"]', '["truth"]').replace("0.5]", "0.25]"), "a.toml")
+    with pytest.raises(sw.SweepError, match="--resume"):
+        sw.run_sweep(b, tmp_path / "out", workers=1, progress=False, resume=True)
+    sw.run_sweep(b, tmp_path / "out", workers=1, progress=False, figures=False)
+    df = pd.read_parquet(tmp_path / "out" / "results")
+    assert set(df["noise.corner_px"]) == {0.0, 0.25}
+    assert len(list((tmp_path / "out" / "stale").rglob("*.parquet"))) == 2  # the 0.5 px tasks, kept aside
+
+
+def test_cli_sweep_list_and_errors(tmp_path, capsys):
+    assert main(["sweep", "--list"]) == 0
+    assert "liu-fig6-corner" in capsys.readouterr().out
+    assert main(["sweep", str(tmp_path / "missing.toml")]) == 2
+    assert main(["sweep", str(_write(tmp_path, 'scene = "sun2024"\n[axes]\n"views.water" = [-1]'))]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[-1].startswith("uwbench sweep: error:") and "views.water" in err[-1]
+
+
+# --------------------------------------------------------------------------- kill and resume
+
+
+KILL = """
+scene = "sun2024"
+source = "synthetic"
+methods = ["refractive_ba"]
+seeds = {seeds}
+[options]
+all = {{ held_out = "last:2" }}
+[axes]
+"noise.corner_px" = [0.1, 0.3]
+"views.water" = [6]
+"views.air" = [4]
+"""
+
+
+def _exactly_once(out: Path, path: Path) -> pd.DataFrame:
+    keys = {t.key for t in sw.plan(sw.load_sweep(path))}
+    df = pd.read_parquet(out / "results")
+    per_task = df[df["metric"] == "converged"].groupby("task").size()
+    assert set(per_task.index) == keys and (per_task == 1).all()
+    # Every task's rows once: no (task, metric, set, split, camera) repeats.
+    assert not df.duplicated(["task", "metric", "set", "split", "camera"]).any()
+    return df
+
+
+def _wait_for_results(out: Path, proc: subprocess.Popen, n: int, timeout: float = 60.0) -> int:
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < timeout:
+        have = len(list((out / "results").glob("*.parquet"))) if (out / "results").is_dir() else 0
+        if have >= n or proc.poll() is not None:
+            return have
+        time.sleep(0.01)
+    raise AssertionError(f"no {n} results in {timeout} s")
+
+
+def test_sigkill_of_the_client_then_resume_gives_every_row_once(tmp_path):
+    path = _write(tmp_path, KILL.format(seeds=6))
+    out = tmp_path / "out"
+    cmd = [sys.executable, "-m", "bench.cli", "sweep", str(path), "--out", str(out), "--workers", "1", "--quiet"]
+    proc = subprocess.Popen(cmd, cwd=ROOT, env=_env(), start_new_session=True, stderr=subprocess.PIPE)
+    _wait_for_results(out, proc, 3)
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    n_before = len(list((out / "results").glob("*.parquet")))
+    assert 3 <= n_before < 12, "the sweep must be killed part-way for this test to mean anything"
+    done = subprocess.run(cmd + ["--resume"], cwd=ROOT, env=_env(), capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert f"({12 - n_before} run, {n_before} already finished)" in done.stdout
+    _exactly_once(out, path)
+
+
+@pytest.mark.slow
+def test_sigkill_of_one_worker_loses_and_duplicates_nothing(tmp_path):
+    import psutil
+
+    path = _write(tmp_path, KILL.format(seeds=4 if slow_reduced() else 10))
+    out = tmp_path / "out"
+    cmd = [sys.executable, "-m", "bench.cli", "sweep", str(path), "--out", str(out), "--workers", "2", "--quiet"]
+    proc = subprocess.Popen(cmd, cwd=ROOT, env=_env(), start_new_session=True, stderr=subprocess.PIPE, text=True)
+    try:
+        _wait_for_results(out, proc, 1, timeout=120)
+        workers = [c for c in psutil.Process(proc.pid).children(recursive=True)
+                   if "spawn_main" in " ".join(c.cmdline()) and "resource_tracker" not in " ".join(c.cmdline())]
+        assert workers, "no Dask worker process found"
+        workers[0].send_signal(signal.SIGKILL)
+        _, err = proc.communicate(timeout=300)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+    assert proc.returncode == 0, err
+    df = _exactly_once(out, path)
+    assert df[df["metric"] == "converged"]["value"].all()  # the killed task ran again elsewhere
+
+
+@pytest.mark.slow
+def test_real_scheduler_and_two_dask_workers_give_the_local_rows(tmp_path):
+    path = _write(tmp_path, KILL.format(seeds=2 if slow_reduced() else 5).replace('["refractive_ba"]', '["zhang", "refractive_ba", "truth"]'))
+    bin_dir = Path(sys.executable).parent
+    sched_file = tmp_path / "scheduler.json"
+    env = {**_env(), "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+    procs = [subprocess.Popen([str(bin_dir / "dask"), "scheduler", "--scheduler-file", str(sched_file), "--port", "0",
+                               "--no-dashboard"], env=env, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)]
+    try:
+        t0 = time.monotonic()
+        while not sched_file.is_file() and time.monotonic() - t0 < 60:
+            time.sleep(0.1)
+        procs += [subprocess.Popen([str(bin_dir / "dask"), "worker", "--scheduler-file", str(sched_file), "--nthreads", "1",
+                                    "--no-dashboard", "--name", f"w{i}"], env=env, cwd=ROOT,
+                                   stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL) for i in range(2)]
+        address = json.loads(sched_file.read_text())["address"]
+        from dask.distributed import Client
+
+        with Client(address, timeout="60s") as c:
+            c.wait_for_workers(2, timeout=120)
+        remote = sw.run_sweep(path, tmp_path / "remote", scheduler=address, progress=False)
+    finally:
+        for p in procs:
+            p.terminate()
+        for p in procs:
+            p.wait(timeout=30)
+    local = sw.run_sweep(path, tmp_path / "local", workers=1, progress=False)
+    assert remote.ran == local.ran == len(local.tasks)
+
+    def rows(out):
+        df = pd.read_parquet(out / "results").drop(columns=["runtime_s"])
+        return df.sort_values(["task", "metric", "set", "split", "camera"]).reset_index(drop=True)
+
+    pd.testing.assert_frame_equal(rows(tmp_path / "remote"), rows(tmp_path / "local"))
