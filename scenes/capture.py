@@ -24,17 +24,19 @@ import numpy as np
 
 from . import io
 from .poses import camera_from_board, sample_poses, true_corners
+from .sphere_bar import sample_postures
 from .spec import SceneSpec
 
 
 # The code that determines a capture's pixels and files; its fingerprint is part of the cache key.
-RENDERER_SOURCES = ("render.py", "optics.py", "poses.py", "capture.py", "spec.py")
+RENDERER_SOURCES = ("render.py", "optics.py", "poses.py", "capture.py", "spec.py", "sphere_bar.py")
 
 
 @lru_cache(maxsize=1)
 def renderer_fingerprint() -> str:
     return io.code_fingerprint(Path(__file__).parent / name for name in RENDERER_SOURCES)
 SETS = ("water", "air")
+SPHEREBAR_SET = "spherebar"  # the ball bar's images, under water, beside the board sets
 CACHE_FILE = ".uwbench-cache.json"
 
 
@@ -169,6 +171,8 @@ def render_capture(spec: SceneSpec, out: str | Path, *, force: bool = False, pro
     poses = sample_all_poses(spec)
     jobs = [(s, k, ci) for s in poses for ci in range(len(spec.cameras)) for k in range(len(poses[s]))]
     truth_sets = truth_views(spec, poses)
+    postures = sample_postures(spec)
+    bar_truth = truth_spherebar(spec, postures)
     renderer, renderer_key = None, None
     bar = tqdm(jobs, desc=f"render {spec.name}", unit="img", disable=not progress, leave=False)
     rendered = 0
@@ -190,9 +194,10 @@ def render_capture(spec: SceneSpec, out: str | Path, *, force: bool = False, pro
         manifest["files"][rel] = io.sha256_bytes(data)
         io.atomic_write_json(manifest_path, manifest)
         rendered += 1
+    rendered += _render_spherebar(spec, out, postures, bar_truth, old, manifest, manifest_path, progress)
 
-    truth = truth_record(spec, truth_sets)
-    capture = capture_record(spec, truth_sets)
+    truth = truth_record(spec, truth_sets, spherebar=bar_truth)
+    capture = capture_record(spec, truth_sets, spherebar=bar_truth)
     for name, obj in (("truth.json", truth), ("capture.json", capture)):
         data = (json.dumps(obj, indent=1) + "\n").encode()
         io.atomic_write_bytes(out / name, data)
@@ -205,6 +210,60 @@ def render_capture(spec: SceneSpec, out: str | Path, *, force: bool = False, pro
         "images": rendered,
         "wall_s": time.perf_counter() - t_start,
         "variant": variant,
+    }
+
+
+def _render_spherebar(spec, out: Path, postures, bar_truth, old: dict, manifest: dict, manifest_path: Path, progress: bool) -> int:
+    """The ball bar's images (after the board sets, so their renders are untouched); returns how many were rendered."""
+    from tqdm import tqdm
+
+    from .render import SphereRenderer, apply_sensor
+
+    if not postures:
+        return 0
+    rendered = 0
+    jobs = [(ci, k) for ci in range(len(spec.cameras)) for k in range(len(postures))]
+    renderer, renderer_ci = None, None
+    for ci, k in tqdm(jobs, desc=f"render {spec.name} sphere bar", unit="img", disable=not progress, leave=False):
+        cam = spec.cameras[ci]
+        rel = bar_truth["postures"][k]["images"][cam.name]
+        p = out / rel
+        if rel in old and p.is_file() and io.sha256_file(p) == old[rel]:
+            manifest["files"][rel] = old[rel]
+            continue
+        if renderer_ci != ci:
+            renderer, renderer_ci = SphereRenderer(cam, spec.render), ci
+        R, t = cam.camera_from_rig
+        seed = [spec.seed, len(SETS), k, ci]  # the set index after water (0) and air (1)
+        img = renderer.render_spheres(postures[k].centres @ R.T + t, postures[k].radii,
+                                      seed=int(np.random.SeedSequence(seed).generate_state(1)[0]))
+        img = apply_sensor(img, spec.render, np.random.default_rng(seed))
+        data = _encode_png(img, spec.render.bit_depth)
+        io.atomic_write_bytes(p, data)
+        manifest["files"][rel] = io.sha256_bytes(data)
+        io.atomic_write_json(manifest_path, manifest)
+        rendered += 1
+    return rendered
+
+
+def truth_spherebar(spec: SceneSpec, postures) -> dict | None:
+    """truth.json's ``spherebar``: the bar's nominal sizes and every posture's true centres and radii (rig frame)."""
+    bar = spec.sphere_bar
+    if bar is None:
+        return None
+    return {
+        "diameters_mm": list(bar.diameters_mm),
+        "spacing_mm": bar.spacing_mm,
+        "medium": "water",
+        "postures": [
+            {
+                "centres_rig_mm": p.centres.tolist(),
+                "radii_mm": p.radii.tolist(),
+                "distance_mm": p.distance_mm,
+                "images": {cam.name: f"{SPHEREBAR_SET}/{cam.name}_{k:03d}.png" for cam in spec.cameras},
+            }
+            for k, p in enumerate(postures)
+        ],
     }
 
 
@@ -232,10 +291,10 @@ def _board_record(spec: SceneSpec) -> dict:
     return {"cols": spec.board.cols, "rows": spec.board.rows, "square_mm": spec.board.square_mm}
 
 
-def truth_record(spec: SceneSpec, truth_sets: dict, versions: dict | None = None) -> dict:
+def truth_record(spec: SceneSpec, truth_sets: dict, versions: dict | None = None, spherebar: dict | None = None) -> dict:
     cameras = [_camera_truth(c) for c in spec.cameras]
     board = _board_record(spec)
-    return {
+    record = {
         "schema": "uwbench.truth/1",
         "scene": spec.name,
         "spec": spec.to_dict(),
@@ -249,10 +308,13 @@ def truth_record(spec: SceneSpec, truth_sets: dict, versions: dict | None = None
         "cameras": cameras,
         "sets": truth_sets,
     }
+    if spherebar is not None:
+        record["spherebar"] = spherebar
+    return record
 
 
-def capture_record(spec: SceneSpec, truth_sets: dict) -> dict:
-    return {
+def capture_record(spec: SceneSpec, truth_sets: dict, spherebar: dict | None = None) -> dict:
+    record = {
         "schema": "uwbench.capture/1",
         "scene": spec.name,
         "board": _board_record(spec),
@@ -263,6 +325,10 @@ def capture_record(spec: SceneSpec, truth_sets: dict) -> dict:
         # have a capture.json without it, and no manifest).
         "rendered": True,
     }
+    if spherebar is not None:
+        # The images only: the bar's sizes and places are what the measurement is scored against.
+        record["spherebar"] = {"postures": [{"images": dict(p["images"])} for p in spherebar["postures"]]}
+    return record
 
 
 def load_truth(capture_dir: str | Path) -> dict:

@@ -1,4 +1,4 @@
-"""Mitsuba 3 renders of a checkerboard seen through a flat port.
+"""Mitsuba 3 renders of a checkerboard (or a ball bar's spheres, :class:`SphereRenderer`) seen through a flat port.
 
 The scene is in millimetres, in the camera's frame (OpenCV axes). It holds the port's two faces as
 Mitsuba ``dielectric`` rectangles (their normals point back at the camera, so the camera side is
@@ -286,6 +286,19 @@ def build_scene(cam: CameraSpec, set_name: str, board: BoardSpec, render: Render
             },
         },
     }
+    port_shapes, n_interfaces = _port_shapes(cam, port)
+    shapes.update(port_shapes)
+    scene = mi.load_dict(shapes)
+    params = mi.traverse(scene)
+    key = next(k for k in params.keys() if k.endswith("to_world") and "board" in k)
+    return _Scene(scene, params, key, n_interfaces)
+
+
+def _port_shapes(cam: CameraSpec, port) -> tuple[dict, int]:
+    """The port's faces as Mitsuba dielectric rectangles, and how many interfaces a ray crosses."""
+    import mitsuba as mi
+
+    shapes = {}
     n_interfaces = 0
     if port is not None:
         n = port.normal_array
@@ -307,10 +320,7 @@ def build_scene(cam: CameraSpec, set_name: str, board: BoardSpec, render: Render
         else:
             # No glass: the single interface is air -> outside medium.
             shapes["port_inner"]["bsdf"] = {"type": "dielectric", "int_ior": port.n_water, "ext_ior": port.n_air}
-    scene = mi.load_dict(shapes)
-    params = mi.traverse(scene)
-    key = next(k for k in params.keys() if k.endswith("to_world") and "board" in k)
-    return _Scene(scene, params, key, n_interfaces)
+    return shapes, n_interfaces
 
 
 def set_board_pose(sc: _Scene, R: np.ndarray, t: np.ndarray, board: BoardSpec):
@@ -532,6 +542,64 @@ class Renderer:
             L = self._trace(dirs, (integrator, sampler))
             acc += L.reshape(k, w * h).sum(axis=0)
         return acc / spp
+
+
+# --------------------------------------------------------------------------- sphere bar
+
+
+def _sphere_transform(centre_cam: np.ndarray, radius_mm: float) -> np.ndarray:
+    M = np.eye(4) * radius_mm
+    M[3, 3] = 1.0
+    M[:3, 3] = centre_cam
+    return M
+
+
+class SphereRenderer(Renderer):
+    """Renders the ball bar's spheres, under water, for one camera; reuse it across postures.
+
+    Each sphere is a uniform ``area`` emitter (a matte sphere under uniform all-round light looks
+    the same) in front of a black background: the outline is a pure silhouette edge, box-filtered
+    by the same adaptive supersampling as the board's squares, at the board's white level.
+    """
+
+    N_SPHERES = 2
+
+    def __init__(self, cam: CameraSpec, render: RenderSpec):
+        import mitsuba as mi
+
+        select_variant()
+        self.cam, self.set_name, self.board, self.render_spec = cam, "water", None, render
+        port = optics.port_for_set(cam.port, "water")
+        shapes = {"type": "scene"}
+        for i in range(self.N_SPHERES):
+            shapes[f"sphere{i}"] = {
+                "type": "sphere",
+                # Placed far behind the camera until the first posture is set.
+                "to_world": mi.ScalarTransform4f(_sphere_transform(np.array([0.0, 0.0, -1e6 * (i + 1)]), 1.0)),
+                "bsdf": {"type": "diffuse", "reflectance": {"type": "rgb", "value": 0.0}},
+                "emitter": {"type": "area", "radiance": {"type": "rgb", "value": 1.0}},
+            }
+        port_shapes, n_interfaces = _port_shapes(cam, port)
+        shapes.update(port_shapes)
+        scene = mi.load_dict(shapes)
+        params = mi.traverse(scene)
+        self._sphere_keys = [f"sphere{i}.to_world" for i in range(self.N_SPHERES)]
+        self.sc = _Scene(scene, params, "", n_interfaces)
+        w, h = cam.image_size
+        v, u = np.mgrid[0:h, 0:w]
+        self._centre_dirs = pixel_directions(cam, u.ravel().astype(np.float64), v.ravel().astype(np.float64))
+        self.white = self._white_radiance(port)
+
+    def render_spheres(self, centres_cam: np.ndarray, radii_mm: np.ndarray, seed: int = 0) -> np.ndarray:
+        """Linear image (h, w) float32, spheres at render.white_level, for sphere centres in this camera's frame."""
+        import mitsuba as mi
+
+        for key, c, r in zip(self._sphere_keys, np.asarray(centres_cam, float), np.asarray(radii_mm, float)):
+            self.sc.params[key] = mi.Transform4f(_sphere_transform(c, float(r)))
+        self.sc.params.update()
+        w, h = self.cam.image_size
+        img = self._render_adaptive(seed) if self.render_spec.mode == "refract" else self._render_path(seed)
+        return (img * (self.render_spec.white_level / self.white)).reshape(h, w).astype(np.float32)
 
 
 # --------------------------------------------------------------------------- sensor effects

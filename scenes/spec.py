@@ -137,6 +137,24 @@ class RenderSpec:
 
 
 @dataclass(frozen=True)
+class SphereBarSpec:
+    """A ball bar (two spheres on a rod) measured under water in ``postures`` seeded placements.
+
+    The rod is not rendered: only the spheres are measured, and a rod would hide parts of their
+    outlines. ``distance_mm`` is the range of the bar centre's distance from the rig origin.
+    """
+
+    diameters_mm: tuple[float, float] = (150.13, 150.13)
+    spacing_mm: float = 497.72
+    postures: int = 10
+    distance_mm: tuple[float, float] = (2800.0, 3200.0)
+    margin_px: float = 20.0  # every sphere outline this far inside every image
+    # The bar makes at least this angle with every camera's line of sight to its centre: a bar
+    # seen end-on would put one sphere behind the other.
+    min_sight_angle_deg: float = 40.0
+
+
+@dataclass(frozen=True)
 class SceneSpec:
     name: str
     seed: int
@@ -146,6 +164,7 @@ class SceneSpec:
     priors: PriorsSpec
     render: RenderSpec
     description: str = ""
+    sphere_bar: SphereBarSpec | None = None
 
     @property
     def is_stereo(self) -> bool:
@@ -158,8 +177,15 @@ class SceneSpec:
         raise KeyError(name)
 
     def to_dict(self) -> dict:
-        """The resolved spec as plain JSON-able data (every default filled in)."""
-        return _to_jsonable(dataclasses.asdict(self))
+        """The resolved spec as plain JSON-able data (every default filled in).
+
+        A spec without a sphere bar has no ``sphere_bar`` key, so its dict (and the capture cache
+        key and truth.json made from it) is what it was before sphere bars existed.
+        """
+        d = _to_jsonable(dataclasses.asdict(self))
+        if self.sphere_bar is None:
+            del d["sphere_bar"]
+        return d
 
 
 def _to_jsonable(obj):
@@ -526,12 +552,84 @@ def _parse_render(t: dict) -> RenderSpec:
     )
 
 
+def _parse_sphere_bar(t: dict) -> SphereBarSpec:
+    w = "sphere_bar"
+    names = {f.name for f in dataclasses.fields(SphereBarSpec)}
+    _check_keys(t, names, w)
+    d = SphereBarSpec()
+    diam = _vec(t, "diameters_mm", w, 2, default=d.diameters_mm)
+    if min(diam) <= 0:
+        raise SpecError(f"{w}.diameters_mm: both diameters must be > 0 mm (got {list(diam)})")
+    spacing = _num(t, "spacing_mm", w, default=d.spacing_mm, lo=0.0, lo_open=True)
+    if spacing <= (diam[0] + diam[1]) / 2:
+        raise SpecError(
+            f"{w}.spacing_mm: {spacing:g} mm is not more than the sum of the radii ({(diam[0] + diam[1]) / 2:g} mm): "
+            "the spheres would overlap; use a larger spacing or smaller diameters"
+        )
+    dist = _vec(t, "distance_mm", w, 2, default=d.distance_mm)
+    if not 0 < dist[0] <= dist[1]:
+        raise SpecError(f"{w}.distance_mm: must be [near, far] with 0 < near <= far (got {list(dist)})")
+    return SphereBarSpec(
+        diameters_mm=diam,
+        spacing_mm=spacing,
+        postures=_int(t, "postures", w, default=d.postures, lo=1, hi=100),
+        distance_mm=dist,
+        margin_px=_num(t, "margin_px", w, default=d.margin_px, lo=0.0),
+        min_sight_angle_deg=_num(t, "min_sight_angle_deg", w, default=d.min_sight_angle_deg, lo=10.0, hi=90.0),
+    )
+
+
+# Outlines narrower than this carry too few edge pixels for a sub-pixel sphere fit.
+MIN_SPHERE_DIAMETER_PX = 16.0
+
+
+def _check_sphere_bar_fits(spec: SceneSpec):
+    """A bar that cannot fit in every image at the near distance, or spheres too small to measure
+    at the far one, are refused before any posture is drawn (paraxially: the port multiplies the
+    focal length by about n_water / n_air, as in _check_board_fits).
+    """
+    bar = spec.sphere_bar
+    if bar is None:
+        return
+    near, far = bar.distance_mm
+    for cam in spec.cameras:
+        if cam.port is None:
+            raise SpecError(f"sphere_bar: {cam.name} has no port; the sphere bar is measured under water, give every camera a [cameras.port]")
+        face = cam.port.d0_mm + cam.port.t_mm
+        if near - bar.spacing_mm / 2 - max(bar.diameters_mm) <= face:
+            raise SpecError(
+                f"sphere_bar.distance_mm: at the near distance {near:g} mm a sphere can reach {cam.name}'s port "
+                f"(outer face at {face:g} mm); use a near distance well beyond spacing_mm / 2 + a diameter"
+            )
+        scale = cam.port.n_water / cam.port.n_air
+        f = min(cam.fx, cam.fy) * scale
+        w, h = cam.image_size
+        small = f * min(bar.diameters_mm) / far
+        if small < MIN_SPHERE_DIAMETER_PX:
+            raise SpecError(
+                f"sphere_bar.diameters_mm: a {min(bar.diameters_mm):g} mm sphere spans only {small:.1f} px in {cam.name} at "
+                f"the far distance {far:g} mm, below the {MIN_SPHERE_DIAMETER_PX:g} px an outline fit needs; use larger "
+                "spheres, a nearer distance_mm or a larger --scale"
+            )
+        # The shortest the bar can look: foreshortened to the smallest angle allowed off the line of
+        # sight, laid along the image diagonal; the near-most posture is drawn close to ``near``.
+        sin_min = math.sin(math.radians(bar.min_sight_angle_deg))
+        extent_px = max(cam.fx, cam.fy) * scale * (bar.spacing_mm * sin_min + max(bar.diameters_mm)) / near
+        room = math.hypot(w, h) - 2 * math.sqrt(2) * bar.margin_px
+        if extent_px > room:
+            raise SpecError(
+                f"sphere_bar.distance_mm: even foreshortened to {bar.min_sight_angle_deg:g} deg off the line of sight, the "
+                f"bar spans about {extent_px:.0f} px at the near distance {near:g} mm, more than {cam.name}'s image diagonal "
+                f"inside sphere_bar.margin_px ({room:.0f} px); increase distance_mm or use a shorter bar"
+            )
+
+
 # --------------------------------------------------------------------------- entry points
 
 
 def parse_spec(data: dict, source: str = "<spec>") -> SceneSpec:
     """Validate a spec's TOML data (a dict) into a SceneSpec."""
-    _check_keys(data, {"name", "seed", "description", "board", "cameras", "views", "priors", "render"}, "spec")
+    _check_keys(data, {"name", "seed", "description", "board", "cameras", "views", "priors", "render", "sphere_bar"}, "spec")
     name = data.get("name")
     if not isinstance(name, str) or not name:
         raise SpecError(f"name: required, a non-empty string ({source})")
@@ -562,8 +660,10 @@ def parse_spec(data: dict, source: str = "<spec>") -> SceneSpec:
                     f"views.distance_mm: the near distance {views.distance_mm[0]} mm puts the board behind or "
                     f"on {cam.name}'s port (outer face at {face} mm); use a near distance well beyond it"
                 )
-    spec = SceneSpec(name, seed, board, cameras, views, priors, render, description)
+    sphere_bar = _parse_sphere_bar(data["sphere_bar"]) if "sphere_bar" in data else None
+    spec = SceneSpec(name, seed, board, cameras, views, priors, render, description, sphere_bar)
     _check_board_fits(spec)
+    _check_sphere_bar_fits(spec)
     return spec
 
 
@@ -672,7 +772,8 @@ def scaled(spec: SceneSpec, factor: float) -> SceneSpec:
             )
         )
     views = dataclasses.replace(spec.views, margin_px=spec.views.margin_px * factor)
-    out = dataclasses.replace(spec, name=f"{spec.name}@{factor:g}", cameras=tuple(cams), views=views)
+    bar = None if spec.sphere_bar is None else dataclasses.replace(spec.sphere_bar, margin_px=spec.sphere_bar.margin_px * factor)
+    out = dataclasses.replace(spec, name=f"{spec.name}@{factor:g}", cameras=tuple(cams), views=views, sphere_bar=bar)
     for cam in out.cameras:
         if not (0 <= cam.cx <= cam.image_size[0] - 1 and 0 <= cam.cy <= cam.image_size[1] - 1):
             raise ScaleError(f"scale: {factor:g} moves {cam.name}'s principal point off the image ({cam.cx:.2f}, {cam.cy:.2f}); use a larger scale")
@@ -681,4 +782,8 @@ def scaled(spec: SceneSpec, factor: float) -> SceneSpec:
         _check_board_fits(out)
     except SpecError as exc:
         raise ScaleError(f"scale: {factor:g} leaves no room for the board ({exc})") from None
+    try:
+        _check_sphere_bar_fits(out)
+    except SpecError as exc:
+        raise ScaleError(f"scale: {factor:g} leaves the sphere bar unmeasurable ({exc})") from None
     return out
