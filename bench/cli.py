@@ -198,6 +198,45 @@ def _cmd_calibrate(args) -> int:
     return 0
 
 
+def _cmd_measure(args) -> int:
+    from methods.calibration import Calibration
+
+    from . import spherebar
+
+    cap = Path(args.capture)
+    if not cap.is_dir():
+        raise UsageError(f"{args.capture}: no such capture folder; give the folder `uwbench render` wrote for a spec with [sphere_bar]")
+    oracle = args.calibration == "truth"
+    if not oracle and not Path(args.calibration).is_file():
+        raise UsageError(f"--calibration {args.calibration}: no such file; give a calibration.json (`uwbench calibrate`) or 'truth'")
+    name = "truth" if oracle else Path(args.calibration).stem
+    out = Path(args.out) if args.out else cap / f"spherebar_{name}.json"
+    if out.is_dir():
+        raise UsageError(f"--out {out}: is a folder; give a file path such as {out / f'spherebar_{name}.json'}")
+    if any(fnmatch.fnmatch(out.name, pat) for pat in _PROTECTED_NAMES) or out.suffix.lower() in _IMAGE_SUFFIXES or (
+        not oracle and out.resolve() == Path(args.calibration).resolve()
+    ):
+        raise UsageError(f"--out {out}: would overwrite an input; write the measurement to a new file such as {out.with_name(f'spherebar_{name}.json')}")
+    if oracle:
+        from scenes.capture import load_truth
+
+        from .oracle import truth_calibration
+
+        calib = truth_calibration(load_truth(cap))
+    else:
+        calib = Calibration.load(args.calibration)
+        if not calib.converged:
+            raise ValueError(f"{args.calibration}: the calibration did not converge ({calib.reason}); nothing to measure with")
+    outlines = spherebar.detect_capture_outlines(cap)
+    result = spherebar.measure(calib, outlines, scene=cap.name, calibration=str(args.calibration))
+    from methods.fileio import atomic_write_json
+
+    atomic_write_json(out, result)
+    print(spherebar.table_text(result), end="")
+    print(f"{out}: written")
+    return 0
+
+
 def _cmd_methods(args) -> int:
     import methods
 
@@ -280,6 +319,12 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", help="calibration.json path (default INPUT/calibration_METHOD.json)")
     s.add_argument("--quiet", action="store_true", help="no progress bar")
     s.set_defaults(func=_cmd_calibrate)
+
+    s = sub.add_parser("measure", help="measure a capture's sphere bar with a calibration -> uwbench.spherebar/1 JSON")
+    s.add_argument("capture", help="a capture folder rendered from a spec with [sphere_bar]")
+    s.add_argument("--calibration", required=True, help="a calibration.json, or 'truth' for the true cameras (the floor)")
+    s.add_argument("--out", help="output JSON (default CAPTURE/spherebar_NAME.json)")
+    s.set_defaults(func=_cmd_measure)
 
     s = sub.add_parser("methods", help="list the calibrators, their assumptions and options")
     s.set_defaults(func=_cmd_methods)

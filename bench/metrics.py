@@ -186,3 +186,72 @@ def summary(df: pd.DataFrame, metric: str, set_name: str | None = None, split: s
     if camera is not None:
         q &= df["camera"] == camera
     return df[q].groupby("method", sort=False)["value"].mean()
+
+
+# --------------------------------------------------------------------------- sphere bar (bench.spherebar)
+
+# Rows: set "spherebar", split "-", view = posture number (1-based) or "all", camera = "sphere1" /
+# "sphere2" for one sphere, "all" for the bar. The posture layout (seeded, scenes.sphere_bar) is
+# this suite's own convention: the VDI/VDE 2634-2 quantities are computed as that guideline
+# defines them, but this is not a conformance test.
+SPHERE_METRICS: dict[str, tuple[str, str]] = {
+    "sphere_diameter_error_mm": ("mm", "sphere bar: fitted - true diameter of one sphere in one posture; view 'all': "
+                                       "the sample SD over postures and spheres"),
+    "sphere_spacing_error_mm": ("mm", "sphere bar: fitted - true centre distance in one posture (view = posture); "
+                                      "view 'all': the sample SD over the postures (VDI/VDE 2634-2 SD)"),
+    "sphere_diameter_error_sd_mm": ("mm", "sphere bar: sample SD (n - 1) of the diameter errors over postures and spheres"),
+    "sphere_diameter_error_rms_mm": ("mm", "sphere bar: sqrt(mean error^2) of the diameter errors; what Liu's Table 4 "
+                                           "calls SD (its 0.8 / 0.6 mm are the RMS of its printed errors)"),
+    "sphere_diameter_error_max_mm": ("mm", "sphere bar: largest |diameter error|"),
+    "sphere_diameter_error_mean_abs_mm": ("mm", "sphere bar: mean |diameter error|"),
+    "sphere_spacing_error_sd_mm": ("mm", "sphere bar: sample SD (n - 1) of the spacing errors over the postures"),
+    "sphere_spacing_error_rms_mm": ("mm", "sphere bar: sqrt(mean error^2) of the spacing errors (Liu's 'SD', 1.2 mm)"),
+    "sphere_spacing_error_max_mm": ("mm", "sphere bar: largest |spacing error|"),
+    "sphere_spacing_error_mean_abs_mm": ("mm", "sphere bar: mean |spacing error|"),
+    "probing_form_mm": ("mm", "VDI/VDE 2634-2 P_F for an outline fit: range (max - min) of the outline rays' distances "
+                              "from the fitted sphere, per sphere and posture; view 'all': the largest"),
+    "probing_size_mm": ("mm", "VDI/VDE 2634-2 P_S: fitted - true diameter, per sphere and posture; view 'all': the "
+                              "largest in magnitude (signed)"),
+    "sphere_postures_measured": ("1", "sphere bar: postures measured (both spheres found in every image and fitted)"),
+}
+METRICS.update(SPHERE_METRICS)
+
+
+def sphere_rows(result: dict, *, scene: str, method: str | None = None) -> pd.DataFrame:
+    """Tidy rows of one ``uwbench.spherebar/1`` measurement with truth (bench.spherebar.measure)."""
+    method = method or result["method"]
+
+    def row(view, camera, metric, value):
+        return _row(method, scene, "spherebar", "-", view, camera, metric, value)
+
+    ok = [p for p in result["postures"] if p.get("ok") and "spacing_error_mm" in p]
+    rows = [row("all", "all", "sphere_postures_measured", len(ok))]
+    d_err, s_err, forms, sizes = [], [], [], []
+    for p in ok:
+        k = p["posture"]
+        for i, key in enumerate(("d1_error_mm", "d2_error_mm")):
+            rows.append(row(k, f"sphere{i + 1}", "sphere_diameter_error_mm", p[key]))
+            rows.append(row(k, f"sphere{i + 1}", "probing_size_mm", p[key]))
+            rows.append(row(k, f"sphere{i + 1}", "probing_form_mm", p["fit"][i]["form_mm"]))
+            d_err.append(p[key])
+            forms.append(p["fit"][i]["form_mm"])
+        rows.append(row(k, "all", "sphere_spacing_error_mm", p["spacing_error_mm"]))
+        s_err.append(p["spacing_error_mm"])
+    if ok:
+        d, s = np.array(d_err), np.array(s_err)
+        sd = lambda v: float(np.std(v, ddof=1)) if len(v) > 1 else math.nan  # noqa: E731
+        rows += [
+            row("all", "all", "sphere_diameter_error_mm", sd(d)),
+            row("all", "all", "sphere_spacing_error_mm", sd(s)),
+            row("all", "all", "sphere_diameter_error_sd_mm", sd(d)),
+            row("all", "all", "sphere_diameter_error_rms_mm", np.sqrt(np.mean(d**2))),
+            row("all", "all", "sphere_diameter_error_max_mm", np.abs(d).max()),
+            row("all", "all", "sphere_diameter_error_mean_abs_mm", np.abs(d).mean()),
+            row("all", "all", "sphere_spacing_error_sd_mm", sd(s)),
+            row("all", "all", "sphere_spacing_error_rms_mm", np.sqrt(np.mean(s**2))),
+            row("all", "all", "sphere_spacing_error_max_mm", np.abs(s).max()),
+            row("all", "all", "sphere_spacing_error_mean_abs_mm", np.abs(s).mean()),
+            row("all", "all", "probing_form_mm", max(forms)),
+            row("all", "all", "probing_size_mm", d[np.argmax(np.abs(d))]),
+        ]
+    return pd.DataFrame(rows)

@@ -141,6 +141,24 @@ def plot_fig8(df: pd.DataFrame, path: Path, sigma_px: float) -> None:
     save_figure(fig, path)
 
 
+def plot_spherebar_spacing(results: dict, path: Path) -> None:
+    """Liu Table 4 as a figure: the ball bar's spacing error per posture, one line per method."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(9, 4.2))
+    for m, r in results.items():
+        ok = [p for p in r["postures"] if p.get("ok") and "spacing_error_mm" in p]
+        ax.plot([p["posture"] for p in ok], [p["spacing_error_mm"] for p in ok], marker="o", label=m,
+                color="k" if m == "truth" else None, ls=":" if m == "truth" else "-")
+    ax.axhline(0.0, color="0.5", lw=0.8)
+    ax.set_yscale("symlog", linthresh=0.05)  # the oracle's ~0.01 mm and a pinhole model's mm on one axis
+    ax.set_xlabel("posture")
+    ax.set_ylabel("spacing error d_is (mm), measured − true")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8, ncol=2)
+    ax.set_title("liu2022-sim ball bar (497.72 mm, ~3 m): spacing error per posture (Liu Table 4)")
+    save_figure(fig, path)
+
+
 def write_paper_index(ctx, t7: dict, f6: pd.DataFrame, f8: pd.DataFrame) -> None:
     import json
 
@@ -162,6 +180,7 @@ def write_paper_index(ctx, t7: dict, f6: pd.DataFrame, f8: pd.DataFrame) -> None
         "| [liu_table1.md](liu_table1.md) | liu_4d on liu2022-sim: normal and d0, truth / initial / optimized, held-out re-projection (Liu Table 1) |",
         "| [liu_fig6.png](liu_fig6.png), [liu_fig6.csv](liu_fig6.csv) | held-out re-projection vs corner noise (px) and vs image noise (grey levels), every method (Liu Fig. 6) |",
         "| [liu_fig8.png](liu_fig8.png), [liu_fig8.csv](liu_fig8.csv) | 3D point X/Y/Z errors, max and SD, σ = 1 px, every stereo method (Liu Fig. 8) |",
+        "| [liu_table4.md](liu_table4.md), [liu_table4_metrics.csv](liu_table4_metrics.csv), [liu_table4_spacing.png](liu_table4_spacing.png) | the ball bar under water, 10 postures: d1, d2, d_is and their errors per method, beside Liu's Table 4; VDI/VDE 2634-2 P_F, P_S |",
         "| [sun_fig15_corner_errors.png](sun_fig15_corner_errors.png) | per-corner error scatter per method (Sun Fig. 15) |",
         "| [sun_ga_convergence.png](sun_ga_convergence.png) | GA best/mean fitness per generation (Sun Figs. 6, 9, 12) |",
         "| [provenance.json](provenance.json) | git SHA, package versions, renderer variant, wall time, every scene's setup and seed |",

@@ -95,8 +95,9 @@ def _edges_along_normals(blurred: np.ndarray, pts: np.ndarray, nrm: np.ndarray) 
     return s[1:-1][i] + frac * _PROFILE_STEP_PX
 
 
-def outline_edges(img: np.ndarray, start_points: np.ndarray, blur_sigma_px: float = EDGE_BLUR_SIGMA_PX) -> Outline:
-    """Sub-pixel, curvature-corrected outline of one bright blob whose contour pixels are ``start_points``."""
+def outline_edges(img: np.ndarray, start_points: np.ndarray, blur_sigma_px: float = EDGE_BLUR_SIGMA_PX,
+                  curvature_correction: bool = True) -> Outline:
+    """Sub-pixel outline of one bright blob whose contour pixels are ``start_points`` (curvature-corrected unless told)."""
     import cv2
 
     blurred = cv2.GaussianBlur(img.astype(np.float64), (0, 0), blur_sigma_px, borderType=cv2.BORDER_REPLICATE)
@@ -107,6 +108,8 @@ def outline_edges(img: np.ndarray, start_points: np.ndarray, blur_sigma_px: floa
         pts, nrm, _ = _ellipse_geometry(t, centre, a, b, ang)
         edges = pts + _edges_along_normals(blurred, pts, nrm)[:, None] * nrm
         centre, (a, b), ang = _fit_ellipse(edges)
+    if not curvature_correction:
+        return Outline(edges, centre, (a, b), ang)
     # Curvature correction along the refitted ellipse's normals (see the module docstring).
     var = blur_sigma_px**2 + 1.0 / 12.0
     rel = edges - centre
@@ -117,7 +120,7 @@ def outline_edges(img: np.ndarray, start_points: np.ndarray, blur_sigma_px: floa
     return Outline(edges, centre, (a, b), ang)
 
 
-def find_outlines(img: np.ndarray, n: int = 2, where: str = "image") -> list[Outline]:
+def find_outlines(img: np.ndarray, n: int = 2, where: str = "image", curvature_correction: bool = True) -> list[Outline]:
     """The ``n`` largest bright blobs' outlines, ordered by blob size (largest first)."""
     import cv2
 
@@ -138,7 +141,7 @@ def find_outlines(img: np.ndarray, n: int = 2, where: str = "image") -> list[Out
             raise MeasureError(f"{where}: a sphere touches the image border; its outline is cut off")
         contours, _ = cv2.findContours((labels == i).astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
         pts = max(contours, key=len).reshape(-1, 2).astype(float)
-        out.append(outline_edges(img, pts))
+        out.append(outline_edges(img, pts, curvature_correction=curvature_correction))
     return out
 
 
@@ -365,3 +368,28 @@ def table_text(result: dict) -> str:
         lines.append(f"SD of errors: d1 {sd(s['d1_error_sd_mm'])}, d2 {sd(s['d2_error_sd_mm'])}, d_is {sd(s['spacing_error_sd_mm'])}; "
                      f"mean |error|: diameter {s['diameter_error_mean_abs_mm']:.3f}, spacing {s['spacing_error_mean_abs_mm']:.3f}")
     return "\n".join(lines) + "\n"
+
+
+def compose_rig(mono: dict, stereo_air, method: str):
+    """A stereo Calibration from per-camera mono calibrations placed by in-air stereo extrinsics.
+
+    ``mono`` maps each camera name to a one-camera Calibration (the mono method on that camera's
+    views alone); ``stereo_air`` is zhang's in-air rig: its rig_from_camera places each camera. This
+    is how a user of a mono method would measure with a stereo rig.
+    """
+    import copy
+
+    from methods.calibration import Calibration
+
+    failed = [f"{c}: {m.reason}" for c, m in mono.items() if not m.converged]
+    if not stereo_air.converged:
+        failed.append(f"in-air stereo extrinsics: {stereo_air.reason}")
+    if failed:
+        return Calibration.failed(method, {}, "; ".join(failed))
+    cams = []
+    for name in [c.name for c in stereo_air.cameras]:
+        cam = copy.deepcopy(mono[name].camera(name))
+        cam.rig_from_camera = stereo_air.camera(name).rig_from_camera
+        cams.append(cam)
+    return Calibration(method, {"composed": "mono per camera + zhang in-air stereo extrinsics"}, cams, {},
+                       extra={"composed_from": {c: m.method for c, m in mono.items()}})

@@ -584,9 +584,9 @@ MIN_SPHERE_DIAMETER_PX = 16.0
 
 
 def _check_sphere_bar_fits(spec: SceneSpec):
-    """A bar that cannot fit in every image at the near distance, or spheres too small to measure
-    at the far one, are refused before any posture is drawn (paraxially: the port multiplies the
-    focal length by about n_water / n_air, as in _check_board_fits).
+    """A bar that cannot fit in every image at the near distance (scenes.sphere_bar.placeable), or
+    spheres too small to measure at the far one (paraxially: the port multiplies the focal length by
+    about n_water / n_air, as in _check_board_fits), are refused before any posture is drawn.
     """
     bar = spec.sphere_bar
     if bar is None:
@@ -603,7 +603,6 @@ def _check_sphere_bar_fits(spec: SceneSpec):
             )
         scale = cam.port.n_water / cam.port.n_air
         f = min(cam.fx, cam.fy) * scale
-        w, h = cam.image_size
         small = f * min(bar.diameters_mm) / far
         if small < MIN_SPHERE_DIAMETER_PX:
             raise SpecError(
@@ -611,17 +610,14 @@ def _check_sphere_bar_fits(spec: SceneSpec):
                 f"the far distance {far:g} mm, below the {MIN_SPHERE_DIAMETER_PX:g} px an outline fit needs; use larger "
                 "spheres, a nearer distance_mm or a larger --scale"
             )
-        # The shortest the bar can look: foreshortened to the smallest angle allowed off the line of
-        # sight, laid along the image diagonal; the near-most posture is drawn close to ``near``.
-        sin_min = math.sin(math.radians(bar.min_sight_angle_deg))
-        extent_px = max(cam.fx, cam.fy) * scale * (bar.spacing_mm * sin_min + max(bar.diameters_mm)) / near
-        room = math.hypot(w, h) - 2 * math.sqrt(2) * bar.margin_px
-        if extent_px > room:
-            raise SpecError(
-                f"sphere_bar.distance_mm: even foreshortened to {bar.min_sight_angle_deg:g} deg off the line of sight, the "
-                f"bar spans about {extent_px:.0f} px at the near distance {near:g} mm, more than {cam.name}'s image diagonal "
-                f"inside sphere_bar.margin_px ({room:.0f} px); increase distance_mm or use a shorter bar"
-            )
+    from .sphere_bar import placeable  # a module of its own: it projects through scenes.optics
+
+    if not placeable(spec, near):
+        raise SpecError(
+            f"sphere_bar.distance_mm: at the near distance {near:g} mm the bar ({bar.spacing_mm:g} mm, spheres "
+            f"{'/'.join(f'{d:g}' for d in bar.diameters_mm)} mm) does not fit, whole and {bar.margin_px:g} px inside, in every "
+            "camera's view; increase distance_mm or use a shorter bar"
+        )
 
 
 # --------------------------------------------------------------------------- entry points

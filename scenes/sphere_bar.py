@@ -124,3 +124,30 @@ def sample_postures(spec: SceneSpec, rng: np.random.Generator | None = None) -> 
             )
         out.append(found)
     return out
+
+
+def placeable(spec: SceneSpec, distance_mm: float) -> bool:
+    """Whether some bar posture at ``distance_mm`` fits (spec-time check; sample_postures draws the real ones).
+
+    Tried: the bar centre on the bisector of the cameras' optical axes, the bar turned in 12 steps
+    about that line of sight, at right angles to it and at the smallest allowed angle. Cheap (it stops
+    at the first fit), and a bar that fails every one of these has no room in the views.
+    """
+    bar = spec.sphere_bar
+    axes = [cam.rig_from_camera[0][:, 2] for cam in spec.cameras]
+    sight = np.sum(axes, axis=0)
+    sight /= np.linalg.norm(sight)
+    mid = spec.cameras[0].rig_from_camera[1] + distance_mm * sight
+    helper = np.array([1.0, 0.0, 0.0]) if abs(sight[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    e1 = np.cross(sight, helper)
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(sight, e1)
+    radii = np.array(bar.diameters_mm) / 2
+    for off_sight in (90.0, max(bar.min_sight_angle_deg + 5.0, 50.0)):
+        a = np.radians(off_sight)
+        for phi in np.linspace(0.0, np.pi, 12, endpoint=False):
+            axis = np.cos(a) * sight + np.sin(a) * (np.cos(phi) * e1 + np.sin(phi) * e2)
+            centres = np.stack([mid - axis * bar.spacing_mm / 2, mid + axis * bar.spacing_mm / 2])
+            if fits(spec, centres, radii):
+                return True
+    return False

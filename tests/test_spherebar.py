@@ -1,0 +1,216 @@
+import dataclasses
+import math
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from bench import regress
+from bench.experiments import gate_values
+from bench.metrics import sphere_rows
+from bench.spherebar import MeasureError, find_outlines, fit_sphere, measure, measure_posture
+from methods.flatport import Port, backproject, project
+from scenes.spec import SpecError, load_spec, parse_spec, scaled
+from scenes.sphere_bar import fits, sample_postures
+
+from .conftest import slow_reduced
+
+
+def _cone_rays(origin, C, R, n=90):
+    """Exact tangent rays from one point to a sphere (a pinhole camera's outline rays)."""
+    axis = C - origin
+    dist = np.linalg.norm(axis)
+    axis /= dist
+    helper = np.array([1.0, 0, 0]) if abs(axis[0]) < 0.9 else np.array([0, 1.0, 0])
+    e1 = np.cross(axis, helper)
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(axis, e1)
+    half = math.asin(R / dist)
+    phi = np.linspace(0, 2 * np.pi, n, endpoint=False)
+    d = math.cos(half) * axis + math.sin(half) * (np.cos(phi)[:, None] * e1 + np.sin(phi)[:, None] * e2)
+    return np.repeat(origin[None], n, axis=0), d
+
+
+def test_fit_recovers_sphere_from_exact_central_tangent_rays():
+    C, R = np.array([150.0, -80.0, 3000.0]), 75.065
+    o1, d1 = _cone_rays(np.zeros(3), C, R)
+    o2, d2 = _cone_rays(np.array([1100.0, 5.0, 250.0]), C, R)
+    start = C + np.array([40.0, -25.0, 120.0])  # a start well off, as an ellipse-centre triangulation can be
+    fit = fit_sphere(np.concatenate([o1, o2]), np.concatenate([d1, d2]), start)
+    np.testing.assert_allclose(fit["centre"], C, atol=1e-7)
+    assert abs(fit["radius"] - R) < 1e-8
+    assert np.abs(fit["residuals"]).max() < 1e-8
+
+
+def _refractive_tangent_rays(K, port, cam_from_rig, C_rig, R, n=48):
+    """Outline rays through a flat port: per image direction, the pixel whose water ray grazes the sphere."""
+    from scipy.optimize import brentq
+
+    Rc, tc = cam_from_rig
+    C = Rc @ C_rig + tc
+    uv_c = project(C[None], K, np.zeros(5), port)[0]  # the centre's image lies inside the outline
+    rig_R, rig_t = Rc.T, -Rc.T @ tc
+    origins, dirs = [], []
+    for phi in np.linspace(0, 2 * np.pi, n, endpoint=False):
+        step = np.array([np.cos(phi), np.sin(phi)])
+
+        def gap(s):
+            o, d = backproject((uv_c + s * step)[None], K, np.zeros(5), port)
+            w = C - o[0]
+            return np.linalg.norm(w - (w @ d[0]) * d[0]) - R
+
+        s = brentq(gap, 0.0, 400.0, xtol=1e-13)
+        o, d = backproject((uv_c + s * step)[None], K, np.zeros(5), port)
+        origins.append(o[0] @ rig_R.T + rig_t)
+        dirs.append(d[0] @ rig_R.T)
+    return np.array(origins), np.array(dirs)
+
+
+def test_fit_recovers_sphere_from_exact_refractive_tangent_rays():
+    from scipy.spatial.transform import Rotation
+
+    K = np.array([[1450.0, 0, 1020.0], [0, 1450.0, 780.0], [0, 0, 1]])
+    C, R = np.array([400.0, 120.0, 2900.0]), 75.065
+    port_l = Port(normal=(0.0, -0.03, math.sqrt(1 - 0.03**2)), d0_mm=21.6, t_mm=8.0, n_glass=1.49, n_water=1.333)
+    port_r = Port(normal=(0.005, 0.0, math.sqrt(1 - 0.005**2)), d0_mm=17.5, t_mm=8.0, n_glass=1.49, n_water=1.333)
+    right = (Rotation.from_rotvec([0.0, 0.45, 0.0]).as_matrix(), np.array([-1147.0, 5.0, 258.0]))
+    o1, d1 = _refractive_tangent_rays(K, port_l, (np.eye(3), np.zeros(3)), C, R)
+    o2, d2 = _refractive_tangent_rays(K, port_r, right, C, R)
+    assert np.ptp(np.linalg.norm(np.cross(o1[1:] - o1[0], d1[0]), axis=1)) > 0.1  # non-central: origins spread off the ray
+    fit = fit_sphere(np.concatenate([o1, o2]), np.concatenate([d1, d2]), C + np.array([30.0, 20.0, -90.0]))
+    np.testing.assert_allclose(fit["centre"], C, atol=1e-6)
+    assert abs(fit["radius"] - R) < 1e-7
+
+
+def _box_filtered_disc(r, centre, size=(180, 200), ss=16, level=0.85):
+    """A uniform disc, box-filtered per pixel (ss x ss stratified samples in the pixels near its edge)."""
+    h, w = size
+    yy, xx = np.mgrid[0:h, 0:w]
+    d = np.hypot(xx - centre[0], yy - centre[1])
+    img = (d < r).astype(float)
+    ys, xs = np.nonzero(np.abs(d - r) < 1.5)
+    off = (np.arange(ss) + 0.5) / ss - 0.5
+    cover = np.zeros(len(ys))
+    for ox in off:
+        for oy in off:
+            cover += np.hypot(xs + ox - centre[0], ys + oy - centre[1]) < r
+    img[ys, xs] = cover / ss**2
+    return img * level
+
+
+@pytest.mark.parametrize("r", [30.0, 40.0])
+def test_edge_detector_bias_is_corrected_on_box_filtered_discs(r):
+    c = np.array([96.37, 88.71])
+    img = _box_filtered_disc(r, c)
+    raw = find_outlines(img, 1, curvature_correction=False)[0]
+    fixed = find_outlines(img, 1)[0]
+    bias_raw = np.linalg.norm(raw.edges - c, axis=1).mean() - r
+    bias = np.linalg.norm(fixed.edges - c, axis=1).mean() - r
+    # The blurred curved edge's derivative peak lies inside (~ s^2 / 2r); the correction removes most of it.
+    assert bias_raw < -0.008
+    assert abs(bias) < min(0.006, abs(bias_raw) / 2)
+    assert np.linalg.norm(fixed.centre - c) < 0.02
+
+
+def test_outline_detection_refuses_a_missing_sphere():
+    img = _box_filtered_disc(30.0, (96.0, 88.0))
+    with pytest.raises(MeasureError, match="found 1 sphere outline"):
+        find_outlines(img, 2, "img.png")
+
+
+def _spec_with_bar(**bar):
+    import tomllib
+
+    from scenes.spec import PRESET_DIR
+
+    data = tomllib.loads((PRESET_DIR / "liu2022-sim.toml").read_text())
+    data["sphere_bar"].update(bar)
+    return parse_spec(data)
+
+
+def test_bar_that_cannot_fit_is_rejected_at_spec_time():
+    # Liu's bar at 1.5 m: each sphere fits an image, but not the whole bar in both views of the toed-in rig.
+    with pytest.raises(SpecError, match=r"sphere_bar\.distance_mm: at the near distance 1500 mm the bar .* does not fit"):
+        _spec_with_bar(distance_mm=[1500.0, 3200.0])
+    with pytest.raises(SpecError, match=r"sphere_bar\.diameters_mm: .* spans only"):
+        _spec_with_bar(diameters_mm=[10.0, 10.0])
+    with pytest.raises(SpecError, match=r"sphere_bar\.spacing_mm"):
+        _spec_with_bar(spacing_mm=100.0)
+    with pytest.raises(SpecError, match=r"sphere_bar: unknown key"):
+        _spec_with_bar(postures_n=3)
+
+
+def test_posture_whose_sphere_leaves_the_image_is_refused():
+    spec = load_spec("liu2022-sim")
+    p = sample_postures(spec)[0]
+    assert fits(spec, p.centres, p.radii)
+    # Moved sideways until the first sphere's outline crosses the left camera's image border.
+    cam = spec.cameras[0]
+    shift = np.array([1.0, 0.0, 0.0]) * (p.centres[0][2] * (cam.image_size[0] / cam.fx) / 1.333)
+    assert not fits(spec, p.centres + shift, p.radii)
+    # And a spec without a sphere bar keeps its resolved dict (and so its capture cache key) unchanged.
+    assert "sphere_bar" not in load_spec("sun2024").to_dict()
+
+
+@pytest.mark.slow
+def test_measurement_on_a_render_with_the_truth_oracle_meets_the_floor(variant):
+    """The whole chain (render, outlines, back-projection, fit) with the true cameras: the floor."""
+    from bench.oracle import truth_cameras
+    from methods.calibration import Calibration
+    from scenes.capture import _camera_truth
+    from scenes.render import SphereRenderer
+
+    scale, n = (0.5, 2) if slow_reduced() else (1.0, 4)
+    spec = scaled(load_spec("liu2022-sim"), scale)
+    postures = sample_postures(spec)[:n]
+    truth_cams = truth_cameras({"cameras": [_camera_truth(c) for c in spec.cameras]})
+    calib = Calibration("truth", {}, truth_cams, {})
+    spacing, diam = [], []
+    for p in postures:
+        outlines = {}
+        for cam in spec.cameras:
+            R, t = cam.camera_from_rig
+            img = SphereRenderer(cam, spec.render).render_spheres(p.centres @ R.T + t, p.radii)
+            outlines[cam.name] = find_outlines(img, 2, cam.name)
+        m = measure_posture(calib, outlines, "water", p.centres)
+        spacing.append(m["spacing_mm"] - np.linalg.norm(p.centres[1] - p.centres[0]))
+        diam += [2 * s["radius"] - 2 * r for s, r in zip(m["spheres"], p.radii)]
+    assert np.mean(np.abs(spacing)) <= 0.05, spacing
+    assert np.mean(np.abs(diam)) <= 0.1, diam
+
+
+def _result(spacing_errors, diameter_errors=0.01):
+    """A spherebar result as bench.spherebar.measure writes it, with the given errors."""
+    posts = []
+    for k, e in enumerate(spacing_errors):
+        posts.append({"posture": k + 1, "ok": True, "d1_mm": 150.13 + diameter_errors, "d2_mm": 150.13 - diameter_errors,
+                      "spacing_mm": 497.72 + e, "d1_error_mm": diameter_errors, "d2_error_mm": -diameter_errors,
+                      "spacing_error_mm": e, "fit": [{"form_mm": 0.1}, {"form_mm": 0.2}]})
+    return {"method": "refractive_ba", "postures": posts}
+
+
+def test_sphere_metrics_and_the_gate_fails_if_the_spacing_error_regresses():
+    good = sphere_rows(_result([0.02, -0.05, 0.03]), scene="liu", method="refractive_ba")
+    g = good[good["view"] == "all"].set_index("metric")["value"]
+    assert g["sphere_spacing_error_sd_mm"] == pytest.approx(np.std([0.02, -0.05, 0.03], ddof=1))
+    assert g["sphere_spacing_error_rms_mm"] == pytest.approx(np.sqrt(np.mean(np.square([0.02, -0.05, 0.03]))))
+    assert g["probing_form_mm"] == pytest.approx(0.2)
+    conv = pd.DataFrame([{"method": "refractive_ba", "scene": "liu", "set": "-", "split": "-", "view": "all", "camera": "all",
+                          "metric": "converged", "value": 1.0, "unit": "bool"}])
+    base = regress.make_baseline(gate_values(pd.concat([conv, good])), {})
+    gated = {b["metric"] for b in base["values"]}
+    assert {"sphere_spacing_error_sd_mm", "sphere_spacing_error_mean_abs_mm"} <= gated
+    bad_now = gate_values(pd.concat([conv, sphere_rows(_result([0.4, -0.5, 0.3]), scene="liu")]))
+    bad, _ = regress.compare(bad_now, base)
+    assert {b["metric"] for b in bad} >= {"sphere_spacing_error_sd_mm", "sphere_spacing_error_mean_abs_mm"}
+    same, _ = regress.compare(gate_values(pd.concat([conv, good])), base)
+    assert same == []
+
+
+def test_measure_cli_refuses_bad_arguments(tmp_path):
+    from bench.cli import main
+
+    assert main(["measure", str(tmp_path / "none"), "--calibration", "truth"]) == 2
+    assert main(["measure", str(tmp_path), "--calibration", str(tmp_path / "missing.json")]) == 2
+    # A folder that is not a sphere-bar capture is a data error (exit 1), named.
+    assert main(["measure", str(tmp_path), "--calibration", "truth"]) == 1
