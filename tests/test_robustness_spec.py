@@ -11,7 +11,7 @@ from hypothesis import strategies as st
 
 from scenes.spec import PRESET_DIR, MAX_IMAGE_PIXELS, ScaleError, SceneSpec, SpecError, load_spec, parse_spec, scaled
 
-SECTIONS = ("name", "seed", "description", "board", "cameras", "views", "priors", "render", "spec")
+SECTIONS = ("name", "seed", "description", "board", "cameras", "views", "priors", "render", "sphere_bar", "spec")
 FIELD = re.compile(r"^(%s)[\w\[\]./]*[ :]" % "|".join(SECTIONS))
 
 
