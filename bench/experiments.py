@@ -402,8 +402,8 @@ def measure_spherebar(sc: dict, calibs: dict, scene_label: str) -> tuple[dict, p
 
 def liu_table4(ctx: Context, liu: dict) -> dict:
     """Liu's Table 4 regenerated: every method measures the rendered ball bar in its 10 postures."""
-    t0 = time.perf_counter()
     calibs = spherebar_calibrations(ctx, liu, "last:4", "liu table 4 calibrations")
+    t0 = time.perf_counter()
     results, df = measure_spherebar(liu, calibs, "liu2022-sim")
     measure_s = time.perf_counter() - t0
     bar = liu["truth"]["spherebar"]
@@ -454,11 +454,11 @@ def liu_table4(ctx: Context, liu: dict) -> dict:
             "so both the RMS and the sample SD (n − 1) are given. P_F: range of the outline rays' distances from the fitted "
             "sphere; P_S: fitted − true diameter.",
             "Stereo methods (zhang on the underwater views, liu_4d, refractive_ba) measure as calibrated; the mono methods "
-            "(li_efl, bashar_linear, sun_ga strategy default) are composed into a rig: each camera's mono calibration plus "
+            "(li_efl, bashar_linear, sun_ga with its default options) are composed into a rig: each camera's mono calibration plus "
             "zhang's in-air stereo extrinsics, as a user of a mono method would use it on a stereo rig. Every method: 12 train "
             "/ 4 held-out views.",
             f"Paper columns: Liu's Table 4 (a real ball bar, ~3 m, point clouds fitted in Polyworks). Measurement wall time "
-            f"(calibrations cached, outline detection included): {measure_s:.1f} s.",
+            f"(outline detection and every method's fit, calibrations excluded): {measure_s:.1f} s.",
         ],
     )
     report.write_text(ctx.out / "liu_table4.md", text + "\n".join(blocks))
