@@ -27,7 +27,7 @@ from . import report
 from .executor import map_jobs
 from .metrics import METRICS, score, summary
 from .oracle import truth_calibration
-from .pipeline import calibrate_cached, prepare, write_observations
+from .pipeline import calibrate_cached, camera_subset, prepare, write_observations
 from scenes.capture import load_truth
 
 # The seed papers' own numbers, for the tables beside ours.
@@ -352,7 +352,8 @@ def spherebar_calibrations(ctx: Context, sc: dict, held_out: str, desc: str, met
     for m in methods:
         if m in SPHERE_MONO_METHODS:
             for cam in [c.name for c in sc["spec"].cameras]:
-                p = mono_subset(obs, cam, ctx.root / "synthetic" / f"{Path(obs).parent.name}_{cam}.json")
+                p = write_observations(camera_subset(json.loads(Path(obs).read_text()), cam),
+                                       ctx.root / "synthetic" / f"{Path(obs).parent.name}_{cam}.json")
                 jobs[(m, cam)] = (m, p, opts)
         else:
             jobs[m] = (m, obs, opts | ({"set": "water"} if m == "zhang" else {}))

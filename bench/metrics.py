@@ -226,7 +226,7 @@ def sphere_rows(result: dict, *, scene: str, method: str | None = None) -> pd.Da
 
     ok = [p for p in result["postures"] if p.get("ok") and "spacing_error_mm" in p]
     rows = [row("all", "all", "sphere_postures_measured", len(ok))]
-    d_err, s_err, forms, sizes = [], [], [], []
+    d_err, s_err, forms = [], [], []
     for p in ok:
         k = p["posture"]
         for i, key in enumerate(("d1_error_mm", "d2_error_mm")):

@@ -79,3 +79,17 @@ def write_observations(obs: dict, path: str | Path) -> Path:
 
     atomic_write_json(path, obs)
     return Path(path)
+
+
+def camera_subset(obs: dict, cam: str) -> dict:
+    """The observations (a dict) of one camera of a rig: what a monocular method gets on a stereo scene."""
+    import copy
+
+    obs = copy.deepcopy(obs)
+    obs["cameras"] = [c for c in obs["cameras"] if c["name"] == cam]
+    for views in obs["sets"].values():
+        for v in views:
+            v["corners"] = {cam: v["corners"].get(cam)}
+            if "images" in v:
+                v["images"] = {cam: v["images"].get(cam)}
+    return obs

@@ -33,6 +33,8 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from .pipeline import camera_subset
+
 log = logging.getLogger("uwbench.sweep")
 
 SWEEP_SCHEMA = "uwbench.sweep/1"
@@ -571,19 +573,6 @@ def _arrow_schema(dtypes: dict[str, str]):
     return pa.schema(fixed + [(k, kinds[t]) for k, t in dtypes.items()])
 
 
-def _mono_subset(obs: dict) -> dict:
-    """The first camera's observations of a rig (for a monocular method on a stereo scene)."""
-    cam = obs["cameras"][0]["name"]
-    obs = copy.deepcopy(obs)
-    obs["cameras"] = obs["cameras"][:1]
-    for views in obs["sets"].values():
-        for v in views:
-            v["corners"] = {cam: v["corners"].get(cam)}
-            if "images" in v:
-                v["images"] = {cam: v["images"].get(cam)}
-    return obs
-
-
 _SYNTHETIC_CACHE: dict[tuple, tuple[dict, dict]] = {}
 
 
@@ -613,7 +602,7 @@ def _calibrate_and_score(task: Task) -> tuple[pd.DataFrame, object]:
         obs = json.loads(Path(task.obs_path).read_text())
         obs["priors"] = task.spec.priors.to_dict()  # the variant's beliefs; the pixels are the base's
     if task.method in MONOCULAR and len(obs["cameras"]) > 1:
-        obs = _mono_subset(obs)
+        obs = camera_subset(obs, obs["cameras"][0]["name"])
     if task.method == TRUTH:
         from methods.observations import load_observations
 

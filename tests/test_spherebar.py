@@ -1,4 +1,3 @@
-import dataclasses
 import math
 
 import numpy as np
@@ -8,7 +7,7 @@ import pytest
 from bench import regress
 from bench.experiments import gate_values
 from bench.metrics import sphere_rows
-from bench.spherebar import MeasureError, find_outlines, fit_sphere, measure, measure_posture
+from bench.spherebar import MeasureError, find_outlines, fit_sphere, measure_posture
 from methods.flatport import Port, backproject, project
 from scenes.spec import SpecError, load_spec, parse_spec, scaled
 from scenes.sphere_bar import fits, sample_postures
