@@ -482,7 +482,7 @@ def plan(sweep: Sweep) -> list[Task]:
     base = _key_base()
     unedited = _unedited(sweep)
     if sweep.source == "render":
-        from bench.detect import DETECTOR_REVISION
+        from bench.detect import detector_revision
         from scenes.capture import cache_key as capture_key
     combos = _combinations(sweep)
 
@@ -520,7 +520,7 @@ def plan(sweep: Sweep) -> list[Task]:
                     if render.name not in render_keys:
                         render_keys[render.name] = capture_key(render)
                     payload["capture_key"] = render_keys[render.name]
-                    payload["detector"] = DETECTOR_REVISION
+                    payload["detector"] = detector_revision()
                 key = _task_key(base, payload)
                 if key in tasks:
                     continue  # an axis this method ignores (another method's option): one task, not one per value

@@ -8,6 +8,8 @@ misspelt ``tilt_degs`` must not quietly render an untilted port.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
+import json
 import math
 import re
 import tomllib
@@ -186,6 +188,11 @@ class SceneSpec:
         if self.sphere_bar is None:
             del d["sphere_bar"]
         return d
+
+    def content_hash(self) -> str:
+        """SHA-256 of the resolved spec: names a sweep's scene variants by their content."""
+        blob = json.dumps(self.to_dict(), sort_keys=True, separators=(",", ":"))
+        return hashlib.sha256(blob.encode()).hexdigest()
 
 
 def _to_jsonable(obj):
