@@ -37,7 +37,7 @@ from . import coplanarity, zhang
 from .base import COMMON_OPTIONS, Calibration, CameraModel, MethodError, Observations, Option, estimate_rig_pose, method_entry
 from .camera import invert
 from .numerics import grouped_jacobian
-from .flatport import Port, unit_normal_from_chart
+from .flatport import ModelError, Port, unit_normal_from_chart
 
 NAME = "liu_4d"
 SUMMARY = "Liu 2022: 4D rays, linear coplanarity normal + linear d0, forward-error refinement; stereo triangulation"
@@ -45,7 +45,11 @@ ASSUMPTIONS = "flat port (any tilt), glass neglected (air layer d0 then water), 
 OPTIONS = {
     # Liu's protocol: 12 views to calibrate, the last 4 held out.
     "held_out": Option("last:4", COMMON_OPTIONS["held_out"].help),
-    "init_view": Option(0, "the training view whose corners give the linear initial values", lo=0),
+    "init": Option("every_view", "linear initial values from every training view, the best refinement kept (every_view), "
+                   "or from init_view alone, as the paper (one_view)", choices=("every_view", "one_view")),
+    "init_view": Option(0, "init=one_view: the training view whose corners give the linear initial values", lo=0),
+    "rig": Option("water", "stereo extrinsics: re-estimated under water with both ports from the in-air ones (water, the "
+                  "paper's R_w, T_w) or kept from cv2.stereoCalibrate in air (air)", choices=("water", "air")),
     "dist_terms": Option(5, "distortion terms of the in-air zhang prior", choices=(0, 1, 2, 4, 5)),
 }
 
@@ -148,7 +152,7 @@ def initial_values(dirs_cam: np.ndarray, board_pts: np.ndarray, n_air: float, n_
     scale = max(np.abs(board_pts).max(), 1e-12)
     P = board_pts / scale
     A = coplanarity.coplanarity_system(dirs_cam, P)  # Eq. 13 rows, planar board
-    h = np.linalg.svd(A)[2][-1]
+    h = np.linalg.svd(A, full_matrices=False)[2][-1]
     e1, e2, s = h[0:3] / scale, h[3:6] / scale, h[6:9]  # undo the board scaling
     rows = np.stack([e1, e2, s])
     _, _, vt2 = np.linalg.svd(rows / np.linalg.norm(rows, axis=1, keepdims=True))
@@ -181,43 +185,140 @@ def initial_values(dirs_cam: np.ndarray, board_pts: np.ndarray, n_air: float, n_
 
 
 def forward_error(dirs_cam: np.ndarray, Pc: np.ndarray, n: np.ndarray, d0: float, n_air: float, n_water: float) -> np.ndarray:
-    """Eq. 24 per corner (mm, 3-vectors): where the ray is at the point's depth minus the point (perp. to n)."""
+    """Eq. 24 per corner (mm, 3-vectors): where the ray is at the point's depth minus the point (perp. to n).
+
+    Any leading axes broadcast (views x corners x 3 evaluates every view at once).
+    """
     cos_a = dirs_cam @ n
     sin_a = np.sqrt(np.maximum(1 - cos_a**2, 0.0))
     tan_a = sin_a / cos_a
     sin_w = n_air / n_water * sin_a
     tan_w = sin_w / np.sqrt(1 - sin_w**2)
-    radial = dirs_cam - cos_a[:, None] * n
-    norm = np.linalg.norm(radial, axis=1, keepdims=True)
+    radial = dirs_cam - cos_a[..., None] * n
+    norm = np.linalg.norm(radial, axis=-1, keepdims=True)
     B = radial / np.where(norm > 0, norm, 1.0)
     depth = Pc @ n
-    ray_perp = (d0 * tan_a + (depth - d0) * tan_w)[:, None] * B
-    return ray_perp - (Pc - depth[:, None] * n)
+    ray_perp = (d0 * tan_a + (depth - d0) * tan_w)[..., None] * B
+    return ray_perp - (Pc - depth[..., None] * n)
+
+
+def _board_in_cameras(x_poses: np.ndarray, board_pts: np.ndarray) -> np.ndarray:
+    """(k, N, 3) camera-frame corners of k views from their (k, 6) [rotvec, t] poses."""
+    R = Rotation.from_rotvec(x_poses[:, :3]).as_matrix()
+    return np.einsum("kij,nj->kni", R, board_pts) + x_poses[:, None, 3:]
+
+
+def _pose_vector(R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    return np.r_[Rotation.from_matrix(R).as_rotvec(), t]
+
+
+def _pose_of(x6: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    return Rotation.from_rotvec(x6[:3]).as_matrix(), np.array(x6[3:])
+
+
+def _least_squares(residual, x0, groups, rows_of, max_nfev=200):
+    return least_squares(residual, x0, jac=lambda x: grouped_jacobian(residual, x, residual(x), groups, rows_of),
+                         method="lm", x_scale="jac", ftol=1e-12, xtol=1e-12, gtol=1e-12, max_nfev=max_nfev)
 
 
 def refine(views: list[tuple[np.ndarray, np.ndarray, np.ndarray]], board_pts: np.ndarray, n0: np.ndarray, d0: float,
-           n_air: float, n_water: float):
-    """Least squares of Eq. 25 over images [(dirs_cam, R0, t0)]: (n, d0, poses, solver result)."""
+           n_air: float, n_water: float, max_nfev: int = 200):
+    """Least squares of Eq. 25 over images [(dirs_cam, R0, t0)]: (n, d0, poses, solver result).
+
+    d0 is refined as log d0: an air layer of zero or negative thickness is not a housing, and an
+    unconstrained d0 walks through zero on noisy real data (the forward error stays finite there).
+    """
+    if not d0 > 0:
+        raise MethodError(f"{NAME}: the refinement needs a start with d0 > 0 (got {d0:.3g} mm)")
     k = len(views)
-    x0 = np.concatenate([[0.0, 0.0, d0]] + [np.r_[Rotation.from_matrix(R).as_rotvec(), t] for _, R, t in views])
+    dirs = np.stack([v[0] for v in views])
+    x0 = np.concatenate([[0.0, 0.0, np.log(d0)]] + [_pose_vector(R, t) for _, R, t in views])
 
     def residual(x):
         n = unit_normal_from_chart(n0, x[:2])
-        out = []
-        for i, (dirs, _, _) in enumerate(views):
-            p = x[3 + 6 * i : 9 + 6 * i]
-            Pc = board_pts @ Rotation.from_rotvec(p[:3]).as_matrix().T + p[3:]
-            out.append(forward_error(dirs, Pc, n, x[2], n_air, n_water).ravel())
-        return np.concatenate(out)
+        Pc = _board_in_cameras(x[3:].reshape(k, 6), board_pts)
+        return forward_error(dirs, Pc, n, np.exp(x[2]), n_air, n_water).ravel()
 
     m = 3 * len(board_pts)
     rows_of = [np.arange(m * k)] * 3 + [np.arange(i * m, (i + 1) * m) for i in range(k) for _ in range(6)]
     groups = [[0], [1], [2]] + [[3 + 6 * i + j for i in range(k)] for j in range(6)]
-    sol = least_squares(residual, x0, jac=lambda x: grouped_jacobian(residual, x, residual(x), groups, rows_of),
-                        method="lm", x_scale="jac", ftol=1e-12, xtol=1e-12, gtol=1e-12, max_nfev=200)
+    sol = _least_squares(residual, x0, groups, rows_of, max_nfev)
     n = unit_normal_from_chart(n0, sol.x[:2])
-    poses = [(Rotation.from_rotvec(sol.x[3 + 6 * i : 6 + 6 * i]).as_matrix(), sol.x[6 + 6 * i : 9 + 6 * i]) for i in range(k)]
-    return n, float(sol.x[2]), poses, sol
+    poses = [_pose_of(sol.x[3 + 6 * i : 9 + 6 * i]) for i in range(k)]
+    return n, float(np.exp(sol.x[2])), poses, sol
+
+
+def refine_rig(ports: list[tuple[np.ndarray, float]], cam_from_ref: list[tuple[np.ndarray, np.ndarray]],
+               views: list[dict[int, np.ndarray]], ref_poses: list[tuple[np.ndarray, np.ndarray]], board_pts: np.ndarray,
+               n_air: float, n_water: float):
+    """Every camera's (n, d0), the rig and the board poses jointly on Eq. 25 (the underwater stereo extrinsics).
+
+    ports[c] = (n, d0) start of camera c; cam_from_ref[c] its camera_from_camera0 start (identity for
+    camera 0, in air from cv2.stereoCalibrate); views[k] = {c: air directions of camera c's corners};
+    ref_poses[k] = camera0_from_board start. The board is one rigid object seen by the whole rig, so
+    each view has one pose, in camera 0's frame. Returns (ports, cam_from_ref, ref_poses, solver result).
+    """
+    nc, k = len(ports), len(views)
+    n_glob = 3 * nc + 6 * (nc - 1)
+    x0 = np.concatenate([[0.0, 0.0, np.log(d0)] for _, d0 in ports] + [_pose_vector(*cam_from_ref[c]) for c in range(1, nc)]
+                        + [_pose_vector(*p) for p in ref_poses])
+    # Residual blocks: one per (camera, view it saw), each 3 N rows.
+    blocks = [(c, i) for c in range(nc) for i in range(k) if c in views[i]]
+    dirs = {c: np.stack([views[i][c] for cc, i in blocks if cc == c]) for c in range(nc)}
+    seen = {c: [i for cc, i in blocks if cc == c] for c in range(nc)}
+
+    def residual(x):
+        P0 = _board_in_cameras(x[n_glob:].reshape(k, 6), board_pts)
+        out = []
+        for c in range(nc):
+            n = unit_normal_from_chart(ports[c][0], x[3 * c : 3 * c + 2])
+            Pc = P0[seen[c]]
+            if c > 0:
+                R, t = _pose_of(x[3 * nc + 6 * (c - 1) : 3 * nc + 6 * c])
+                Pc = Pc @ R.T + t
+            out.append(forward_error(dirs[c], Pc, n, np.exp(x[3 * c + 2]), n_air, n_water).ravel())
+        return np.concatenate(out)
+
+    m = 3 * len(board_pts)
+    block_rows = {}
+    for b, key in enumerate(blocks):
+        block_rows[key] = np.arange(b * m, (b + 1) * m)
+    cam_rows = {c: np.concatenate([block_rows[(c, i)] for i in seen[c]]) for c in range(nc)}
+    rows_of = [cam_rows[c] for c in range(nc) for _ in range(3)] + [cam_rows[c] for c in range(1, nc) for _ in range(6)]
+    rows_of += [np.concatenate([block_rows[(c, i)] for c in range(nc) if c in views[i]]) for i in range(k) for _ in range(6)]
+    groups = [[j] for j in range(n_glob)] + [[n_glob + 6 * i + j for i in range(k)] for j in range(6)]
+    sol = _least_squares(residual, x0, groups, rows_of)
+    ports_out = [(unit_normal_from_chart(ports[c][0], sol.x[3 * c : 3 * c + 2]), float(np.exp(sol.x[3 * c + 2]))) for c in range(nc)]
+    rig_out = [(np.eye(3), np.zeros(3))] + [_pose_of(sol.x[3 * nc + 6 * (c - 1) : 3 * nc + 6 * c]) for c in range(1, nc)]
+    poses_out = [_pose_of(sol.x[n_glob + 6 * i : n_glob + 6 * i + 6]) for i in range(k)]
+    return ports_out, rig_out, poses_out, sol
+
+
+# --------------------------------------------------------------------------- the glass Liu neglects
+
+
+def glass_coefficient(sin_air: np.ndarray, n_air: float, n_glass: float, n_water: float) -> float:
+    """c in D = d0 + c t: the air layer D of Liu's two-media model that replaces d0 of air + t of glass.
+
+    A ray leaving the centre at angle a to the normal is, at depth z beyond the glass, at radius
+    d0 tan a + t tan g + (z - d0 - t) tan w in the true housing, and D tan a + (z + dz - D) tan w
+    in Liu's model, whose fitted board may sit dz deeper along n. The difference,
+    (D - d0) A + dz W - t G with A = tan a - tan w, W = tan w, G = tan g - tan w, does not depend
+    on z: it is the whole of Eq. 24's forward error. Least squares over the rays in (D - d0, dz)
+    gives D - d0 = c t, c the A-coefficient of G regressed on [A, W]. Paraxially A, W and G are
+    all proportional to sin a, so D and dz are degenerate there (the small-angle rule "glass of
+    thickness t acts as air of thickness t n_a/n_g" cannot fix D): c comes from the rays' higher-order
+    terms, about -0.15 for n_g 1.49, n_w 1.333 and a 70° field (the air layer shrinks).
+    This holds with exact intrinsics; an in-air calibration through the same glass biases them and
+    moves d0 further (docs/methods.md#liu_4d).
+    """
+    s = np.asarray(sin_air, float).ravel()
+    tan = lambda x: x / np.sqrt(1 - x**2)  # noqa: E731
+    ta, tg, tw = tan(s), tan(n_air / n_glass * s), tan(n_air / n_water * s)
+    A = np.stack([ta - tw, tw], axis=1)
+    if len(s) < 2 or np.linalg.matrix_rank(A, tol=1e-12 * max(np.abs(A).max(), 1e-300)) < 2:
+        raise MethodError(f"{NAME}: the glass equivalent needs rays at two or more angles to the normal")
+    return float(np.linalg.lstsq(A, tg - tw, rcond=None)[0][0])
 
 
 # --------------------------------------------------------------------------- stereo
@@ -252,52 +353,160 @@ def _stereo_air(obs: Observations, cams: list[CameraModel]) -> None:
         cam.rig_from_camera = invert((R, T))
 
 
+def compose(a: tuple[np.ndarray, np.ndarray], b: tuple[np.ndarray, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """a after b: X -> Ra (Rb X + tb) + ta."""
+    return a[0] @ b[0], a[0] @ b[1] + a[1]
+
+
+def _rig_record(camera_from_ref: tuple[np.ndarray, np.ndarray]) -> dict:
+    """A further camera's pose relative to camera 0 as Liu's Tables 2-3 print it: rotation vector (rad) and T (mm)."""
+    R, t = camera_from_ref
+    return {"rvec": Rotation.from_matrix(R).as_rotvec().tolist(), "T_mm": np.asarray(t, float).tolist()}
+
+
+def _model(cam: CameraModel, n: np.ndarray, d0: float, pr: dict, rig=None) -> CameraModel:
+    port = Port(tuple(n), d0, 0.0, pr["n_air"], pr["n_glass"], pr["n_water"])
+    return CameraModel(cam.name, cam.image_size, cam.K, cam.dist, port, cam.rig_from_camera if rig is None else rig)
+
+
+SCREEN_VIEWS = 4  # views each candidate is refined on before the winner is refined on all
+SCREEN_NFEV = 60
+
+
+def _mean_reprojection(model: CameraModel, poses, corners: dict, idx: list[int], pts: np.ndarray) -> float:
+    """Mean ||e|| (px) of a camera model with its fitted poses over the views idx (inf where it cannot map a corner)."""
+    try:
+        e = [np.linalg.norm(model.project(pts @ R.T + t) - corners[k], axis=1) for k, (R, t) in zip(idx, poses)]
+    except ModelError:
+        return float("inf")
+    return float(np.mean(np.concatenate(e)))
+
+
+def _calibrate_camera(obs: Observations, cam: CameraModel, idx: list[int], init_views: list[int]) -> dict:
+    """Steps (1)-(3) for one camera: every candidate view's linear initial values, refined; the best kept.
+
+    The one-image linear solution is fragile (with 0.1 px of corner noise and a port tilted 2°,
+    some views give no rotation with the board in front and d0 > 0, others a start that refines
+    into a wrong minimum), so every view in ``init_views`` is a candidate and the candidate whose
+    refinement ends with the smallest mean reprojection error over the training views is kept. Not
+    the smallest forward error: Eq. 25 is in mm at the board, and a far too thick air layer (d0
+    ~ 600 mm) can end with a smaller one than the right minimum while missing by pixels.
+    """
+    pr, pts = obs.priors, obs.board.points()
+    corners = {k: obs.views("water")[k][cam.name] for k in idx}
+    dirs = {k: cam.backproject(corners[k], "air")[1] for k in idx}  # air rays, K and dist
+    inits, rejected = {}, {}
+    for k in init_views:
+        try:
+            inits[k] = initial_values(dirs[k], pts, pr["n_air"], pr["n_water"])
+        except (MethodError, np.linalg.LinAlgError) as exc:
+            rejected[k] = str(exc).removeprefix(f"{NAME}: ")
+    if not inits:
+        raise MethodError(f"{NAME}: camera {cam.name}: no training view gives linear initial values "
+                          f"({len(rejected)} tried: {next(iter(rejected.values()), 'none')}); capture views with the board tilted")
+    # Start poses from one model for all candidates, the median of the candidates' (n, d0): a view's
+    # own linear pose fits its own (n, d0), and mixing them leaves the refinement in a wrong minimum.
+    n_med = np.median([v["normal"] for v in inits.values()], axis=0)
+    start_model = _model(cam, n_med / np.linalg.norm(n_med), float(np.median([v["d0_mm"] for v in inits.values()])), pr)
+    start = {k: estimate_rig_pose([start_model], {cam.name: corners[k]}, pts, "water", tol=1e-8)[cam.name] for k in idx}
+    # Screening: every candidate is refined on the same few views spread over the training set (a
+    # full refinement per candidate would cost as much as the rest of the method together); the
+    # winner is then refined on every training view.
+    screen = [idx[i] for i in np.unique(np.linspace(0, len(idx) - 1, min(SCREEN_VIEWS, len(idx))).round().astype(int))]
+    candidates, best = [], None
+    for k, init in inits.items():
+        n, d0, poses, sol = refine([(dirs[j], *start[j]) for j in screen], pts, init["normal"], init["d0_mm"], pr["n_air"],
+                                   pr["n_water"], max_nfev=SCREEN_NFEV)
+        px = _mean_reprojection(_model(cam, n, d0, pr), poses, corners, screen, pts)
+        candidates.append({"view": k, "normal": init["normal"], "d0_mm": init["d0_mm"], "point_to_ray_mm": init["point_to_ray_mm"],
+                           "screened_normal": n, "screened_d0_mm": d0, "screen_reprojection_px": px})
+        if np.isfinite(px) and (best is None or px < best["px"]):
+            best = {"view": k, "init": init, "px": px, "normal": n, "d0_mm": d0}
+    if best is None:
+        raise MethodError(f"{NAME}: camera {cam.name}: the refinement failed from every one of {len(inits)} initial values")
+    n, d0, poses, sol = refine([(dirs[j], *start[j]) for j in idx], pts, best["normal"], best["d0_mm"], pr["n_air"], pr["n_water"])
+    if sol.status <= 0:
+        raise MethodError(f"{NAME}: camera {cam.name}: the refinement did not converge ({sol.message})")
+    best.update(normal=n, d0_mm=d0, poses=dict(zip(idx, poses)), sol=sol,
+                forward_rms_mm=float(np.sqrt(np.mean(np.sum(sol.fun.reshape(-1, 3) ** 2, 1)))))
+    init = best["init"]
+    init_model = _model(cam, init["normal"], init["d0_mm"], pr)
+    init_err = [np.linalg.norm(init_model.project(pts @ R.T + t) - corners[k], axis=1) for k in idx for R, t in
+                [estimate_rig_pose([init_model], {cam.name: corners[k]}, pts, "water", tol=1e-6)[cam.name]]]
+    sin_air = np.sqrt(np.maximum(1 - np.concatenate([dirs[k] @ best["normal"] for k in idx]) ** 2, 0.0))
+    return {
+        "best": best, "dirs": dirs,
+        "initial": {"normal": init["normal"], "d0_mm": init["d0_mm"], "from_view": best["view"],
+                    "point_to_ray_mm": init["point_to_ray_mm"], "mean_reprojection_px": float(np.concatenate(init_err).mean()),
+                    "candidates_tried": len(init_views), "candidates_admissible": len(inits)},
+        "candidates": candidates, "rejected": {str(k): v for k, v in rejected.items()},
+        "glass_coefficient": glass_coefficient(sin_air, pr["n_air"], pr["n_glass"], pr["n_water"]),
+    }
+
+
 @method_entry(NAME, OPTIONS)
-def calibrate(obs: Observations, *, init_view: int = 0, dist_terms: int = 5) -> Calibration:
+def calibrate(obs: Observations, *, init: str = "every_view", init_view: int = 0, rig: str = "water",
+              dist_terms: int = 5) -> Calibration:
     pr = obs.priors
     air_cams, _, _, _ = zhang.calibrate_rig(obs, "air", dist_terms, method=NAME)
     if len(air_cams) > 1:
         _stereo_air(obs, air_cams)
     pts = obs.board.points()
-    out_cams, initial, solver = [], {}, {}
-    poses_out = [{} for _ in obs.views("water")]
+    per_cam, idx_of = {}, {}
     for cam in air_cams:
         idx = obs.require_views("water", cam.name, 2, NAME)
-        if init_view not in idx:
+        if init == "one_view" and init_view not in idx:
             raise MethodError(f"{NAME}: init_view={init_view} has no corners for {cam.name} (usable water views: {idx})")
-        dirs = {k: cam.backproject(obs.views("water")[k][cam.name], "air")[1] for k in idx}  # air rays, K and dist
-        init = initial_values(dirs[init_view], pts, pr["n_air"], pr["n_water"])
-        init_port = Port(tuple(init["normal"]), init["d0_mm"], 0.0, pr["n_air"], pr["n_glass"], pr["n_water"])
-        init_model = CameraModel(cam.name, cam.image_size, cam.K, cam.dist, init_port)
-        # Every training image's starting pose from the initial model (pose-only), as the harness does.
-        start = {}
-        for k in idx:
-            start[k] = (init["R"], init["t"]) if k == init_view else estimate_rig_pose(
-                [init_model], {cam.name: obs.views("water")[k][cam.name]}, pts, "water", tol=1e-8)[cam.name]
-        init_err = [np.linalg.norm(init_model.project(pts @ start[k][0].T + start[k][1]) - obs.views("water")[k][cam.name], axis=1)
-                    for k in idx]
-        n, d0, poses, sol = refine([(dirs[k], *start[k]) for k in idx], pts, init["normal"], init["d0_mm"], pr["n_air"], pr["n_water"])
-        if not d0 > 0:
-            raise MethodError(f"{NAME}: refinement gave d0 = {d0:.3g} mm for {cam.name}")
-        port = Port(tuple(n), d0, 0.0, pr["n_air"], pr["n_glass"], pr["n_water"])
-        out_cams.append(CameraModel(cam.name, cam.image_size, cam.K, cam.dist, port, cam.rig_from_camera))
-        for k, pose in zip(idx, poses):
-            poses_out[k][cam.name] = pose
-        initial[cam.name] = {
-            "normal": init["normal"], "d0_mm": init["d0_mm"], "from_view": init_view,
-            "point_to_ray_mm": init["point_to_ray_mm"],
-            "mean_reprojection_px": float(np.concatenate(init_err).mean()),
-        }
+        idx_of[cam.name] = idx
+        per_cam[cam.name] = _calibrate_camera(obs, cam, idx, [init_view] if init == "one_view" else idx)
+    ports = [(per_cam[c.name]["best"]["normal"], per_cam[c.name]["best"]["d0_mm"]) for c in air_cams]
+    n_views = len(obs.views("water"))
+    poses_out: list[dict] = [{} for _ in range(n_views)]
+    extra_rig: dict = {}
+    if len(air_cams) > 1 and rig == "water":
+        # Liu's Table 3 (R_w, T_w): the stereo extrinsics re-estimated under water, from the in-air ones.
+        ref = air_cams[0]
+        cam_from_ref = [(np.eye(3), np.zeros(3))] + [compose(c.camera_from_rig, ref.rig_from_camera) for c in air_cams[1:]]
+        ks = [k for k in range(n_views) if any(k in idx_of[c.name] for c in air_cams)]
+        views, ref_poses = [], []
+        for k in ks:
+            views.append({c: per_cam[cam.name]["dirs"][k] for c, cam in enumerate(air_cams) if k in idx_of[cam.name]})
+            c = min(views[-1])  # the first camera that saw view k gives its starting pose, moved to camera 0
+            ref_poses.append(compose(invert(cam_from_ref[c]), per_cam[air_cams[c].name]["best"]["poses"][k]))
+        ports, rig_w, ref_poses, sol = refine_rig(ports, cam_from_ref, views, ref_poses, pts, pr["n_air"], pr["n_water"])
+        if sol.status <= 0:
+            raise MethodError(f"{NAME}: the underwater stereo refinement did not converge ({sol.message})")
+        rigs = [compose(ref.rig_from_camera, invert(cr)) for cr in rig_w]
+        for k, p in zip(ks, ref_poses):
+            for c, cam in enumerate(air_cams):
+                if k in idx_of[cam.name]:
+                    poses_out[k][cam.name] = compose(rig_w[c], p)
         fe = sol.fun.reshape(-1, 3)
-        solver[cam.name] = {"status": int(sol.status), "nfev": int(sol.nfev), "message": sol.message,
-                            "forward_rms_mm": float(np.sqrt(np.mean(np.sum(fe**2, 1))))}
-    if len(out_cams) > 1:
-        R, t = out_cams[1].rig_from_camera
-        extra_stereo = {"baseline_mm": float(np.linalg.norm(t)),
-                        "stereo_frame": stereo_frame(out_cams[0].port.normal_array, t).tolist()}
+        extra_rig = {"rig_solver": {"status": int(sol.status), "nfev": int(sol.nfev), "message": sol.message,
+                                    "forward_rms_mm": float(np.sqrt(np.mean(np.sum(fe**2, 1))))},
+                     "stereo_water": _rig_record(rig_w[1]), "stereo_air": _rig_record(cam_from_ref[1])}
     else:
-        extra_stereo = {}
-    extra = {"initial": initial, "solver": solver, **extra_stereo,
-             "glass": "neglected (t_mm = 0): air layer d0, then water", "protocol_default": "held_out=last:4"}
+        rigs = [c.rig_from_camera for c in air_cams]
+        for cam in air_cams:
+            for k, pose in per_cam[cam.name]["best"]["poses"].items():
+                poses_out[k][cam.name] = pose
+    out_cams = [_model(cam, n, d0, pr, rig_c) for cam, (n, d0), rig_c in zip(air_cams, ports, rigs)]
+    solver = {}
+    for cam in air_cams:
+        b = per_cam[cam.name]["best"]
+        solver[cam.name] = {"status": int(b["sol"].status), "nfev": int(b["sol"].nfev), "message": b["sol"].message,
+                            "forward_rms_mm": b["forward_rms_mm"]}
+    t_prior = pr.get("t_mm")
+    glass = {c.name: {"coefficient": per_cam[c.name]["glass_coefficient"]}
+             | ({"t_mm": float(t_prior), "inner_face_d0_mm": c.port.d0_mm - per_cam[c.name]["glass_coefficient"] * float(t_prior)}
+                if t_prior is not None else {}) for c in out_cams}
+    extra = {"initial": {c: per_cam[c]["initial"] for c in per_cam}, "candidates": {c: per_cam[c]["candidates"] for c in per_cam},
+             "rejected_views": {c: per_cam[c]["rejected"] for c in per_cam}, "solver": solver, **extra_rig,
+             "glass": "neglected (t_mm = 0): air layer d0, then water", "glass_equivalent": glass,
+             "protocol_default": "held_out=last:4", "init": init, "rig": rig if len(air_cams) > 1 else "single camera"}
+    if len(out_cams) > 1:
+        R0, t0 = out_cams[0].camera_from_rig
+        baseline = R0 @ out_cams[1].rig_from_camera[1] + t0  # the right centre in the left camera's frame
+        extra["baseline_mm"] = float(np.linalg.norm(baseline))
+        extra["stereo_frame"] = stereo_frame(out_cams[0].port.normal_array, baseline).tolist()
     return Calibration(NAME, {}, out_cams, {"water": poses_out}, extra=extra)
-

@@ -1,11 +1,14 @@
-"""liu_4d (issue 5): 4D rays, the linear initial values, the refinement, stereo triangulation."""
+"""liu_4d (issues 5, 11): 4D rays, the robust initial values, the refinement, the underwater rig, the glass equivalent."""
 
 from __future__ import annotations
+
+import dataclasses
 
 import numpy as np
 import pytest
 
 from methods import base, flatport, liu_4d
+from tests.conftest import slow_reduced
 from tests.synth import observations, spec_with
 
 
@@ -72,8 +75,99 @@ def test_glass_is_absorbed_into_d0(record_property, capsys):
     with capsys.disabled():
         print(f"\nliu_4d with 8 mm glass (misspecified): d0 bias {bias[0]:+.2f} / {bias[1]:+.2f} mm (left/right), "
               f"held-out reprojection {c.residuals['held_out']['reprojection_px']:.4f} px")
-    # Glass of index 1.49 acts paraxially like 8 (1 - 1/1.49) ~ 2.6 mm less air; the estimate must move.
     assert all(abs(b) > 0.5 for b in bias)
+    for cam in c.cameras:  # the prior says t = 8 mm: the inner face the air layer implies is reported
+        g = c.extra["glass_equivalent"][cam.name]
+        assert g["t_mm"] == 8.0 and np.isclose(g["inner_face_d0_mm"], cam.port.d0_mm - g["coefficient"] * 8.0)
+
+
+def _exact_air_rays(truth: dict, cam: str = "left"):
+    """Every water view's air rays through the TRUE intrinsics, with the true poses: Eq. 25's data without calibration error."""
+    tc = next(c for c in truth["cameras"] if c["name"] == cam)
+    model = base.CameraModel(cam, tuple(tc["image_size"]), np.array(tc["K"]), np.array(tc["dist"]))
+    return tc, [(model.backproject(np.array(v["corners"][cam]), "air")[1], np.array(v["camera_from_board"][cam]["R"]),
+                 np.array(v["camera_from_board"][cam]["t"])) for v in truth["sets"]["water"]]
+
+
+def test_glass_equivalent_air_layer_is_what_the_refinement_finds():
+    # With exact intrinsics, Liu's glass-free refinement must land on d0 + c t, c from the rays alone.
+    truth, _ = observations(spec_with("liu2022-sim", tilt_deg=1.0, azimuth_deg=40.0, d0_mm=5.0, t_mm=8.0, water=12))
+    tc, views = _exact_air_rays(truth)
+    n_true = np.array(tc["port"]["normal"])
+    n, d0, _, sol = liu_4d.refine(views, base.Board(14, 11, 60.0).points(), n_true, 5.0, 1.0, 1.333)
+    sin_air = np.sqrt(1 - np.concatenate([d @ n_true for d, _, _ in views]) ** 2)
+    c = liu_4d.glass_coefficient(sin_air, 1.0, 1.49, 1.333)
+    assert -0.3 < c < 0 and sol.status > 0
+    assert abs(d0 - (5.0 + c * 8.0)) < 0.05  # a 1-mm error in the derivation's d0 shows; the paraxial rule (+5.4 mm) fails
+    assert angle_deg(n, n_true) < 0.01
+
+
+def test_refined_air_layer_stays_positive():
+    # 0.5 mm of air and 10 mm of glass: the equivalent air layer is negative (0.5 + c 10 < 0), an unbounded d0 goes there.
+    truth, _ = observations(spec_with("liu2022-sim", tilt_deg=1.0, d0_mm=0.5, t_mm=10.0, water=6))
+    tc, views = _exact_air_rays(truth)
+    n_true = np.array(tc["port"]["normal"])
+    sin_air = np.sqrt(1 - np.concatenate([d @ n_true for d, _, _ in views]) ** 2)
+    assert 0.5 + 10.0 * liu_4d.glass_coefficient(sin_air, 1.0, 1.49, 1.333) < 0
+    _, d0, _, sol = liu_4d.refine(views, base.Board(14, 11, 60.0).points(), n_true, 30.0, 1.0, 1.333)
+    assert 0 < d0 < 0.5 and np.all(np.isfinite(sol.fun))
+    with pytest.raises(base.MethodError, match="d0 > 0"):
+        liu_4d.refine(views, base.Board(14, 11, 60.0).points(), n_true, -1.0, 1.0, 1.333)
+
+
+# --------------------------------------------------------------------------- noisy data, tilted ports (issue 11)
+
+# Liu's hidden case: ports tilted 2°, sigma = 0.1 px corner noise, boards at 1.3-2.3 m. Liu's 60 mm board
+# does not fit both views of this converging rig at 1.3 m; 40 mm squares do.
+NOISY_SEEDS = (0, 1, 2, 3, 4)
+SPLITS = ("last:4", "0,1,2,3", "4,5,6,7", "8,9,10,11")  # every view is in some training set, and held out once
+
+
+def noisy_case(seed: int, water: int = 16):
+    spec = spec_with("liu2022-sim", tilt_deg=2.0, azimuth_deg=70.0 * seed, seed=seed, water=water)
+    spec = dataclasses.replace(spec, views=dataclasses.replace(spec.views, distance_mm=(1300.0, 2300.0)),
+                               board=dataclasses.replace(spec.board, square_mm=40.0))
+    return observations(spec, noise_px=0.1, seed=seed)
+
+
+def check_noisy(truth, c):
+    assert c.converged, c.reason
+    for cam, tc in zip(c.cameras, truth["cameras"]):
+        assert angle_deg(cam.port.normal, tc["port"]["normal"]) <= 0.2, cam.name
+        assert cam.port.d0_mm > 0
+    baseline_true = np.linalg.norm(np.array(truth["cameras"][1]["rig_from_camera"]["t"]))
+    assert abs(c.extra["baseline_mm"] - baseline_true) <= 2.0
+
+
+@pytest.fixture(scope="module")
+def noisy0():
+    truth, obs = noisy_case(0)
+    return truth, obs, liu_4d.calibrate(obs)
+
+
+def test_noisy_tilted_stereo_converges(noisy0):
+    truth, obs, c = noisy0
+    check_noisy(truth, c)
+    assert c.extra["rig"] == "water" and c.extra["rig_solver"]["status"] > 0
+    held = c.residuals["held_out"]["reprojection_px"]
+    assert held < 0.14  # sigma 0.1 px: the held-out floor is 0.125 px (mean norm of the noise)
+
+
+def test_one_image_initialisation_fails_where_every_view_succeeds(noisy0):
+    truth, obs, c = noisy0
+    rejected = c.extra["rejected_views"]["left"]
+    assert rejected, "this case must contain views without admissible linear initial values"
+    bad = int(next(iter(rejected)))
+    one = liu_4d.calibrate(obs, init="one_view", init_view=bad)
+    assert not one.converged and "no training view gives linear initial values" in one.reason
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("seed", NOISY_SEEDS)
+def test_noisy_tilted_stereo_converges_for_every_training_split(seed):
+    truth, obs = noisy_case(seed)
+    for split in SPLITS[:1] if slow_reduced() else SPLITS:
+        check_noisy(truth, liu_4d.calibrate(obs, held_out=split))
 
 
 def test_corner_noise_of_1px(record_property, capsys):
