@@ -2,8 +2,10 @@
 
 One row per (method, scene, set, split, view, camera, metric) with its value and unit. The
 definitions (docs/formats.md#metric-definitions) are in METRICS and are printed in every report. e = observed - predicted
-pixel; "train" views were used to calibrate; "held_out" views were not: their poses are
-re-estimated with the calibrated cameras fixed (methods.residuals.estimate_rig_pose), then scored.
+pixel; "train" views were used to calibrate, scored with the method's own poses; "train_refit" are
+the same views with their poses re-estimated with the calibrated cameras fixed and the rig rigid
+(as a user of the calibration would); "held_out" views were not used: their poses are re-estimated
+the same way (methods.residuals.estimate_rig_pose), then scored.
 """
 
 from __future__ import annotations
@@ -36,12 +38,22 @@ METRICS: dict[str, tuple[str, str]] = {
     "rotation_error_deg": ("deg", "mean over train views of the angle of R_est R_true^T (camera_from_board)"),
     "translation_error_mm": ("mm", "mean over train views of ||t_est - t_true|| (camera_from_board)"),
     "baseline_error_mm": ("mm", "estimated - true distance between the stereo cameras' optical centres"),
-    "points3d_mean_mm": ("mm", "stereo: mean ||X_est - X_true|| of held-out corners triangulated with the method's own backproject"),
+    "points3d_mean_mm": ("mm", "stereo: mean ||X_est - X_true|| of held-out corners triangulated with the method's own backproject, "
+                               "both in the first camera's frame"),
     "points3d_max_mm": ("mm", "stereo: largest ||X_est - X_true|| of those corners"),
     "points3d_rms_mm": ("mm", "stereo: sqrt(mean ||X_est - X_true||^2) of those corners"),
 }
 
 _PIXEL = ("average_px", "reprojection_px", "rmse_px", "max_px")
+
+# The splits of the pixel metrics (docs/formats.md#metric-definitions), printed in every report.
+SPLITS: dict[str, str] = {
+    "train": "the views the method calibrated on, with the method's own poses (GA, linear or per-camera poses as fitted)",
+    "train_refit": "the same views, poses re-estimated with the calibrated cameras fixed and the rig rigid "
+                   "(one board pose per view for all cameras): the model's fit, not its optimiser's",
+    "held_out": "views left out of the fit, poses re-estimated the same way",
+    "held_out_capture": "every view of an independent capture of the same rig, poses re-estimated the same way",
+}
 
 
 def _row(method, scene, set_name, split, view, camera, metric, value):
@@ -61,6 +73,24 @@ def _rot_angle_deg(Ra, Rb) -> float:
 def _errors(calib: Calibration, obs: Observations, set_name: str, view: dict, poses: dict) -> np.ndarray:
     errs = pose_errors(calib, obs.board.points(), set_name, view, poses)
     return np.concatenate(list(errs.values())) if errs else np.zeros((0, 2))
+
+
+def _refit_errors(calib: Calibration, obs: Observations, set_name: str, view: dict, poses: dict) -> np.ndarray:
+    """Errors of one train view with its board pose re-estimated for the whole rig, the cameras fixed.
+
+    Started from the method's own pose of the first camera that saw it (moved into the rig frame),
+    so the re-fit finds the same minimum the method's pose is in, not another one.
+    """
+    seen = [c for c in calib.cameras if view.get(c.name) is not None and c.name in poses]
+    if not seen:
+        return np.zeros((0, 2))
+    Rr, tr = seen[0].rig_from_camera
+    R, t = poses[seen[0].name]
+    try:
+        refit = estimate_rig_pose(calib.cameras, view, obs.board.points(), set_name, init=(Rr @ R, Rr @ t + tr))
+    except (ModelError, ValueError, RuntimeError):
+        return np.full((sum(len(view[c.name]) for c in seen), 2), np.nan)
+    return _errors(calib, obs, set_name, view, refit)
 
 
 def _pixel_rows(method, scene, set_name, split, view, e):
@@ -83,13 +113,18 @@ def score(calib: Calibration, obs, truth: dict, *, scene: str, method: str | Non
     # --- pixel errors, per view and over each split
     for s, poses in calib.views.items():
         held = set(calib.held_out.get(s, []))
-        split_errors = {"train": [], "held_out": []}
+        split_errors = {"train": [], "train_refit": [], "held_out": []}
         for k, pose in enumerate(poses):
             split = "held_out" if k in held else "train"
             e = _errors(calib, obs, s, obs.views(s)[k], pose)
             if len(e):
                 rows += _pixel_rows(method, scene, s, split, k, e)
                 split_errors[split].append(e)
+            if split == "train" and pose:
+                e = _refit_errors(calib, obs, s, obs.views(s)[k], pose)
+                if len(e):
+                    rows += _pixel_rows(method, scene, s, "train_refit", k, e)
+                    split_errors["train_refit"].append(e)
         for split, es in split_errors.items():
             if es:
                 rows += _pixel_rows(method, scene, s, split, "all", np.concatenate(es))
@@ -159,16 +194,23 @@ def score(calib: Calibration, obs, truth: dict, *, scene: str, method: str | Non
 
 
 def points3d_errors(calib: Calibration, pairs: list[tuple[dict, dict]], board_pts: np.ndarray) -> np.ndarray:
-    """||X_est - X_true|| (mm) of every corner seen by the first two cameras in (observed view, truth view) pairs."""
+    """||X_est - X_true|| (mm), in the first camera's frame, of every corner seen by the first two cameras in (observed view, truth view) pairs.
+
+    The truth side is the true camera_from_board of that camera (truth.json), whatever the truth's rig frame.
+    """
     names = [c.name for c in calib.cameras[:2]]
     out = []
     for view, tview in pairs:
         if any(view.get(n) is None for n in names):
             continue
         try:
-            X = calib.triangulate({n: view[n] for n in names})
+            X_rig = calib.triangulate({n: view[n] for n in names})
         except ModelError:
             continue
+        # The calibration's rig frame need not be its first camera's, nor the truth's: both sides
+        # are moved into the first camera's own frame before comparing.
+        R0, t0 = calib.cameras[0].camera_from_rig
+        X = X_rig @ R0.T + t0
         p = tview["camera_from_board"][names[0]]
         X_true = board_pts @ np.array(p["R"]).T + np.array(p["t"])
         out.append(np.linalg.norm(X - X_true, axis=1))

@@ -145,7 +145,7 @@ def write_paper_index(ctx, t7: dict, f6: pd.DataFrame, f8: pd.DataFrame) -> None
     import json
 
     from .experiments import provenance
-    from .metrics import METRICS
+    from .metrics import METRICS, SPLITS
 
     prov = provenance(ctx, "paper")
     t = t7["sun2024"]["table"]
@@ -168,7 +168,8 @@ def write_paper_index(ctx, t7: dict, f6: pd.DataFrame, f8: pd.DataFrame) -> None
         "",
         "## Sun Table 7 on sun2024 (px; train = the 10 calibration images, held-out = 5 more)",
         "",
-        markdown_table(t[["method", "Average Error train", "RMSE train", "Re-projection train", "Re-projection held-out",
+        markdown_table(t[["method", "Average Error train", "RMSE train", "Re-projection train", "Re-projection train (poses re-fit)",
+                          "Re-projection held-out",
                           "paper Avg/RMSE/Reproj", "normal err deg", "d0 err mm", "fx err px"]]),
         "## Metric definitions (e = observed − predicted pixel)",
         "",
@@ -176,6 +177,7 @@ def write_paper_index(ctx, t7: dict, f6: pd.DataFrame, f8: pd.DataFrame) -> None
         "| --- | --- | --- |",
     ]
     lines += [f"| {k} | {u} | {d.replace('|', chr(92) + '|')} |" for k, (u, d) in METRICS.items()]
+    lines += ["", "Splits of the pixel metrics:", ""] + [f"- **{k}**: {d}" for k, d in SPLITS.items()]
     lines += ["", "## Setups and seeds", "", "| scene | seed | cameras | views (water/air) | distance (mm) | board |", "| --- | --- | --- | --- | --- | --- |"]
     for name, s in prov["setups"].items():
         cams = ", ".join(f"{c['name']} {c['image_size'][0]}×{c['image_size'][1]} tilt {c['tilt_deg']:g}°" for c in s["cameras"])
