@@ -26,7 +26,7 @@ from methods.residuals import compute_residuals
 
 from . import report
 from .executor import map_jobs
-from .metrics import METRICS, score, summary
+from .metrics import METRICS, SPLITS, score, summary
 from .oracle import truth_calibration
 from .pipeline import calibrate_cached, prepare, write_observations
 
@@ -38,6 +38,11 @@ SUN_TABLE7 = {"li_efl": (0.1544, 0.4213, 0.2590), "bashar_linear": (0.2047, 0.41
 LIU_TABLE1 = {"normal": {"truth": (0, 0, 1), "initial": (-0.161, -0.109, 0.981), "optimized": (-0.006, -0.013, 0.999)},
               "d0_mm": {"truth": 30, "initial": 38.121, "optimized": 30.191},
               "mean_reprojection_px": {"truth": 0, "initial": 5.889, "optimized": 0.078}}
+# Liu's real rig: in-air stereo extrinsics (Table 2) and the underwater calibration (Table 3); rotation vectors (rad), T (mm).
+LIU_TABLE2_RIG = {"R_a": (-0.046, 0.451, -0.017), "T_a": (-1147.532, 5.206, 257.982)}
+LIU_TABLE3 = {"left": {"normal": (-0.0035, -0.0301, 0.9995), "d0_mm": 21.636},
+              "right": {"normal": (0.0049, -0.0292, 0.9996), "d0_mm": 17.505},
+              "R_w": (-0.045, 0.442, -0.030), "T_w": (-1148.776, 12.644, 252.121)}
 
 MONO_METHODS = ["zhang", "li_efl", "bashar_linear", "sun_ga", "liu_4d", "refractive_ba"]
 STEREO_METHODS = ["zhang", "li_efl", "bashar_linear", "liu_4d", "refractive_ba"]  # sun_ga is monocular
@@ -172,6 +177,8 @@ def _table7(ctx: Context, sc: dict, label: str, paper: bool) -> tuple[pd.DataFra
             row[f"Average Error {tag}"] = g("average_px", split)
             row[f"RMSE {tag}"] = g("rmse_px", split)
             row[f"Re-projection {tag}"] = g("reprojection_px", split)
+            if split == "train":
+                row["Re-projection train (poses re-fit)"] = g("reprojection_px", "train_refit")
         if paper:
             p = SUN_TABLE7.get(m)
             row["paper Avg/RMSE/Reproj"] = "/".join(f"{v:.4f}" for v in p) if p else ""
@@ -214,46 +221,117 @@ def sun_table7(ctx: Context, sun: dict, tilted: dict) -> dict:
     return out
 
 
+def _rig_rvec_t(camera_from_ref) -> tuple:
+    from scipy.spatial.transform import Rotation
+
+    R, t = (np.asarray(v, float) for v in camera_from_ref)
+    return tuple(Rotation.from_matrix(R).as_rotvec()), tuple(t)
+
+
+def _true_camera_from_left(truth: dict, cam: str):
+    """The truth's camera_from_camera (left -> cam), whatever the truth's rig frame."""
+    rig = {c["name"]: (np.array(c["rig_from_camera"]["R"]), np.array(c["rig_from_camera"]["t"])) for c in truth["cameras"]}
+    (Rl, tl), (Rc, tc) = rig["left"], rig[cam]
+    return Rc.T @ Rl, Rc.T @ (tl - tc)
+
+
 def liu_table1(ctx: Context, liu: dict) -> dict:
     obs = liu["obs"]
     runs = ctx.calibrate({"liu_4d": ("liu_4d", obs, {}), "refractive_ba": ("refractive_ba", obs, {"held_out": "last:4"})},
                          "liu table 1")
-    c = runs["liu_4d"]
+    c, rb = runs["liu_4d"], runs["refractive_ba"]
     truth = liu["truth"]
+    df = score(c, obs, truth, scene=liu["spec"].name, method="liu_4d")
+    df_rb = score(rb, obs, truth, scene=liu["spec"].name, method="refractive_ba")
+    tc_all = truth_calibration(truth, obs)
+    tc_all.held_out = {"water": list(c.held_out.get("water", []))}
+    df_truth = score(tc_all, obs, truth, scene=liu["spec"].name, method="truth")
+
+    def g(frame, metric, split, set_name="water"):
+        v = summary(frame, metric, set_name, split)
+        return float(v.iloc[0]) if len(v) else None
+
+    fmt = lambda v: "(" + ", ".join(f"{x:.4f}" for x in v) + ")"  # noqa: E731
+    f3 = lambda v: "—" if v is None else f"{v:.4f}"  # noqa: E731
     rows = []
     for cam in ("left", "right"):
         tc = next(t for t in truth["cameras"] if t["name"] == cam)
         init = c.extra["initial"][cam]
         est = c.camera(cam).port
-        rb = runs["refractive_ba"].camera(cam).port
-        fmt = lambda v: "(" + ", ".join(f"{x:.4f}" for x in v) + ")"  # noqa: E731
+        coef = c.extra["glass_equivalent"][cam]["coefficient"]
+        d0_equiv = tc["port"]["d0_mm"] + coef * tc["port"]["t_mm"]
+        paper3 = LIU_TABLE3[cam]
         rows.append({"camera": cam, "quantity": "normal n", "truth": fmt(tc["port"]["normal"]), "initial": fmt(init["normal"]),
-                     "optimized": fmt(est.normal), "refractive_ba": fmt(rb.normal),
-                     "paper truth/initial/optimized": " / ".join(fmt(LIU_TABLE1["normal"][k]) for k in ("truth", "initial", "optimized"))})
-        rows.append({"camera": cam, "quantity": "d0 (mm)", "truth": f"{tc['port']['d0_mm']:.3f}", "initial": f"{init['d0_mm']:.3f}",
-                     "optimized": f"{est.d0_mm:.3f}", "refractive_ba": f"{rb.d0_mm:.3f}",
-                     "paper truth/initial/optimized": " / ".join(str(LIU_TABLE1["d0_mm"][k]) for k in ("truth", "initial", "optimized"))})
-    held = c.residuals["held_out"]["reprojection_px"]
-    rows.append({"camera": "both", "quantity": "mean reprojection (px)", "truth": f"{truth_calibration(truth, obs).residuals['reprojection_px']:.4f}",
-                 "initial": f"{np.mean([c.extra['initial'][k]['mean_reprojection_px'] for k in ('left', 'right')]):.4f}",
-                 "optimized": f"{held:.4f}", "refractive_ba": f"{runs['refractive_ba'].residuals['held_out']['reprojection_px']:.4f}",
-                 "paper truth/initial/optimized": "0 / 5.889 / 0.078"})
+                     "optimized": fmt(est.normal), "refractive_ba": fmt(rb.camera(cam).port.normal),
+                     "paper (Table 1 truth / initial / optimized; Table 3)": " / ".join(fmt(LIU_TABLE1["normal"][k]) for k in ("truth", "initial", "optimized"))
+                     + f"; {fmt(paper3['normal'])}"})
+        rows.append({"camera": cam, "quantity": "d0 (mm)", "truth": f"{tc['port']['d0_mm']:.3f} (glass t {tc['port']['t_mm']:g} mm: "
+                     f"equivalent air layer {d0_equiv:.3f})", "initial": f"{init['d0_mm']:.3f}",
+                     "optimized": f"{est.d0_mm:.3f}", "refractive_ba": f"{rb.camera(cam).port.d0_mm:.3f}",
+                     "paper (Table 1 truth / initial / optimized; Table 3)": " / ".join(str(LIU_TABLE1["d0_mm"][k]) for k in ("truth", "initial", "optimized"))
+                     + f"; {paper3['d0_mm']}"})
+        rows.append({"camera": cam, "quantity": "initial values from", "truth": "", "initial":
+                     f"train view {init['from_view']} ({init['candidates_admissible']} of {init['candidates_tried']} views admissible)",
+                     "optimized": "", "refractive_ba": "", "paper (Table 1 truth / initial / optimized; Table 3)": "one image"})
+    rv_true, t_true = _rig_rvec_t(_true_camera_from_left(truth, "right"))
+    rv_rb, t_rb = _rig_rvec_t(compose_inv(rb.camera("right").rig_from_camera, rb.camera("left").rig_from_camera))
+    air, water = c.extra["stereo_air"], c.extra["stereo_water"]
+    rows.append({"camera": "right from left", "quantity": "R (rotation vector, rad)", "truth": fmt(rv_true),
+                 "initial": f"in air (R_a): {fmt(air['rvec'])}", "optimized": f"under water (R_w): {fmt(water['rvec'])}",
+                 "refractive_ba": fmt(rv_rb), "paper (Table 1 truth / initial / optimized; Table 3)":
+                 f"R_a {fmt(LIU_TABLE2_RIG['R_a'])}; R_w {fmt(LIU_TABLE3['R_w'])}"})
+    rows.append({"camera": "right from left", "quantity": "T (mm)", "truth": fmt(t_true),
+                 "initial": f"in air (T_a): {fmt(air['T_mm'])}", "optimized": f"under water (T_w): {fmt(water['T_mm'])}",
+                 "refractive_ba": fmt(t_rb), "paper (Table 1 truth / initial / optimized; Table 3)":
+                 f"T_a {fmt(LIU_TABLE2_RIG['T_a'])}; T_w {fmt(LIU_TABLE3['T_w'])}"})
+    b_true = float(np.linalg.norm(t_true))
+    rows.append({"camera": "both", "quantity": "baseline error (mm)", "truth": f"{b_true:.3f} (true baseline)",
+                 "initial": f"{np.linalg.norm(air['T_mm']) - b_true:+.4f}", "optimized": f"{g(df, 'baseline_error_mm', '-', '-'):+.4f}",
+                 "refractive_ba": f"{g(df_rb, 'baseline_error_mm', '-', '-'):+.4f}", "paper (Table 1 truth / initial / optimized; Table 3)": ""})
+    init_px = np.mean([c.extra["initial"][k]["mean_reprojection_px"] for k in ("left", "right")])
+    for split, label in (("train", "mean reprojection, train, own poses (px)"),
+                         ("train_refit", "mean reprojection, train, poses re-fit (px)"),
+                         ("held_out", "mean reprojection, held out (px)")):
+        rows.append({"camera": "both", "quantity": label, "truth": f3(g(df_truth, "reprojection_px", split)),
+                     "initial": f"{init_px:.4f}" if split == "train" else "",
+                     "optimized": f3(g(df, "reprojection_px", split)), "refractive_ba": f3(g(df_rb, "reprojection_px", split)),
+                     "paper (Table 1 truth / initial / optimized; Table 3)": "0 / 5.889 / 0.078" if split == "held_out" else ""})
+    rows.append({"camera": "both", "quantity": "3D points, held out, mean error (mm)", "truth": f3(g(df_truth, "points3d_mean_mm", "held_out")),
+                 "initial": "", "optimized": f3(g(df, "points3d_mean_mm", "held_out")),
+                 "refractive_ba": f3(g(df_rb, "points3d_mean_mm", "held_out")), "paper (Table 1 truth / initial / optimized; Table 3)": ""})
+    opts = c.options
     text = report.header(
-        "Liu et al. 2022, Table 1 — simulation: port normal and air thickness d0, truth / initial / optimized",
+        "Liu et al. 2022, Tables 1 and 3 — simulation: port normal, air thickness d0 and the underwater stereo extrinsics",
         [
             f"Scene `liu2022-sim` (rendered, 2048×1536 stereo, 16 underwater + 12 in-air views at 1.5–2.5 m, detected), seed {liu['spec'].seed}; "
             "true normal (0, 0, 1), d0 30 mm, no glass, n_water 1.333.",
-            "initial: liu_4d's linear coplanarity normal and linear d0 from one image (view 0), as the paper; optimized: after the "
-            "forward-error refinement on 12 views. Mean reprojection: 'initial' = mean ‖e‖ (px) on the 12 train views with the "
-            "initial values (poses re-estimated); 'optimized' = mean ‖e‖ on the 4 held-out views (12–15), poses re-estimated "
-            "with the cameras fixed; 'truth' = the true model on the detected corners (the detection floor).",
+            f"Protocol: liu_4d with init={opts.get('init')}, rig={opts.get('rig')}, held_out={opts.get('held_out')} (12 train, 4 held out). "
+            "initial: the linear coplanarity normal and linear d0 (Eq. 11–19) of the training view whose refinement fitted best "
+            "— every train view is a candidate, screened by a short refinement on 4 views, the winner refined on all 12; the paper "
+            "takes one image. optimized: after the forward-error refinement (Eq. 25) per camera, then jointly with the "
+            "underwater stereo extrinsics (R_w, T_w, started from the in-air R_a, T_a of cv2.stereoCalibrate).",
+            "d0 truth: the true air gap; 'equivalent air layer' = the d0 Liu's glass-free model should find, d0 + c·t with c from "
+            "the camera's training rays (liu_4d.glass_coefficient; here t = 0, so it is the true d0).",
+            "Mean reprojection (mean ‖e‖, px): 'initial' = the 12 train views with the initial values (poses re-estimated); "
+            "train own poses = the method's fitted poses; train poses re-fit = poses re-estimated with the cameras fixed and "
+            "the rig rigid; held out = views 12–15, poses re-estimated the same way; 'truth' = the true model on the detected "
+            "corners (the detection floor). 3D points: held-out corners triangulated, compared in the left camera's frame.",
             "refractive_ba: our joint bundle adjustment on the same 12/4 split (air + water views).",
-            "Paper column: Liu's Table 1 (its simulation added 'σ = 1 background light'; see liu_fig6: that cannot have been "
-            "1 px of corner noise, which gives ~1.5 px here).",
+            "Paper columns: Liu's Table 1 (simulation; it added 'σ = 1 background light'; see liu_fig6: that cannot have been "
+            "1 px of corner noise, which gives ~1.5 px here) and its Table 3 (its real rig under water; R_a, T_a from its Table 2). "
+            "Rotation vectors in rad, T in mm, right camera from left camera (X_right = R X_left + T).",
         ],
     )
     report.write_text(ctx.out / "liu_table1.md", text + report.markdown_table(pd.DataFrame(rows)))
+    df.to_csv(ctx.out / "liu_table1_metrics.csv", index=False)
     return runs
+
+
+def compose_inv(rig_from_b, rig_from_a):
+    """b_from_a from two rig_from_camera poses."""
+    Rb, tb = (np.asarray(v, float) for v in rig_from_b)
+    Ra, ta = (np.asarray(v, float) for v in rig_from_a)
+    return Rb.T @ Ra, Rb.T @ (ta - tb)
 
 
 def liu_fig6(ctx: Context, liu: dict, levels=(0.0, 0.25, 0.5, 0.75, 1.0)) -> pd.DataFrame:
@@ -457,6 +535,7 @@ def provenance(ctx: Context, experiment: str) -> dict:
         "machine": {"platform": platform.platform(), "cpus": __import__("os").cpu_count()},
         "wall_s": time.perf_counter() - ctx.started, "setups": ctx.setups,
         "metric_definitions": {k: {"unit": u, "definition": d} for k, (u, d) in METRICS.items()},
+        "split_definitions": SPLITS,
     }
 
 
