@@ -9,21 +9,31 @@ Following the paper (Liu et al. 2022, Acta Photonica Sinica 51(12), 1211002; doc
 - In air: zhang per camera (intrinsics, distortion) and the stereo extrinsics (cv2.stereoCalibrate
   with the intrinsics fixed).
 - Under water, per camera, with the glass neglected (two media, as the paper):
-  (1) coplanarity (Eq. 11-14): v0^T E P + v0^T s = 0, solved linearly from ONE image (the paper's
-      initial values come from one board image); E's third column is unobservable from a planar
-      board, so R is completed from E's first two columns by the orthonormality constraints (a
-      quadratic in the scale, Agrawal's two solutions, each with a sign); n is E's left null vector.
+  (1) coplanarity (Eq. 11-14): v0^T E P + v0^T s = 0, solved linearly from one image; E's third
+      column is unobservable from a planar board, so R is completed from E's first two columns by
+      the orthonormality constraints (a quadratic in the scale, Agrawal's two solutions, each with
+      a sign); n is E's left null vector.
   (2) d0 from the linear system of Eq. 17-19: every corner's ray reaches the board after d0 in air
       and its own d_n in water; with R and t_perp (from s) known the unknowns are d0 and every d_n.
       The candidate (R, sign) with det R = +1, d0 > 0, the board in front and the smallest
       residual of this system (the point-to-ray error) is kept.
-  (3) nonlinear refinement of n, d0 and every training image's pose on the forward (object-space)
-      error of Eq. 24-25, least squares over the training images.
+      The paper takes one image; that is fragile on noisy data (0.1 px, ports tilted 2°: some views
+      have no admissible candidate, some refine into a wrong minimum), so by default (init=every_view)
+      every training view gives initial values, each is refined briefly on 4 views, and the one
+      with the smallest mean reprojection error is refined on all (init=one_view: the paper's).
+  (3) nonlinear refinement of n, d0 (as log d0: a housing's air layer is positive) and every
+      training image's pose on the forward (object-space) error of Eq. 24-25.
+- Stereo (rig=water, default): Liu's Table 3 reports underwater extrinsics R_w, T_w beside the
+  in-air R_a, T_a; here every camera's n, d0, the rig and one board pose per view are refined
+  jointly on Eq. 25, from the per-camera results and the in-air rig (rig=air keeps the in-air rig).
+- The glass, neglected, is absorbed into d0: ``glass_coefficient`` gives the air layer
+  d0 + c t the model implies for d0 of air and t of glass (extra.glass_equivalent).
 - Stereo 3D points (Eq. 9-10): stack [a]x P = [a]x q for the water ray (origin q on the port,
   direction a) of each camera and solve by SVD (least squares). Any calibration does this the
   same way, so it is shared: ``Calibration.triangulate`` (``methods.numerics.intersect_rays``).
 Protocol default (``held_out=last:4``): 16 views, 12 to calibrate, 4 held out (the paper's).
-The initial values (Table 1's "Initial value" column) are kept under ``extra.initial``.
+The initial values (Table 1's "Initial value" column) are kept under ``extra.initial``, every
+candidate under ``extra.candidates``.
 """
 
 from __future__ import annotations
