@@ -1,14 +1,17 @@
 """Checkerboard corner detection: ``uwbench detect DIR`` -> DIR/observations.json.
 
 It reads the images and DIR/capture.json (board geometry, camera names and sizes, the user's
-priors: what a user knows about their own rig), never truth.json.
+priors: what a user knows about their own rig), never truth.json. The images may be renders
+(16-bit linear PNG) or a user's photos (8- or 16-bit PNG, JPEG, TIFF; grey or colour).
 
-Finding uses OpenCV's findChessboardCorners on a downscaled 8-bit copy (speed and robustness);
-refinement uses cornerSubPix on the full-resolution *linear* image after a Gaussian pre-blur
-(sharp renders alias at edges; the blur turns that into a smooth saddle, see DETECT_BLUR_SIGMA_PX).
+Finding (``detector``): OpenCV's findChessboardCorners on a downscaled 8-bit copy (speed and
+robustness; adaptive thresholds for vignetting and uneven light), findChessboardCornersSB, or the
+first, then the second. Refinement uses cornerSubPix on the full-resolution image after a
+Gaussian pre-blur (sharp renders alias at edges and photos carry noise and JPEG blocks; the blur
+turns both into a smooth saddle, see DETECT_BLUR_SIGMA_PX).
 OpenCV's row-major order may start at either end of the board; the checker colours decide:
-the squares with (a + b) even are black (scenes.render.board_texture), which the 180-degree
-turn would make white.
+capture.json's ``board.first_square`` is the colour of square (0, 0), the one diagonally outside
+corner 0 (the renderer's is black: scenes.render.board_texture), which the 180-degree turn swaps.
 """
 
 from __future__ import annotations
@@ -47,6 +50,9 @@ _FIND_MAX_WIDTH = 1024
 _WINDOW_FRACTION = 0.5
 _MAX_HALF_WINDOW = 25
 _SUBPIX_CRITERIA = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 200, 1e-5)
+DETECTORS = ("auto", "classic", "sb")
+FIRST_SQUARES = ("black", "white", "auto")
+DEFAULT_FIRST_SQUARE = "black"  # the renderer's board (scenes.render.board_texture)
 
 
 class CaptureError(ValueError):
@@ -59,6 +65,7 @@ class CaptureError(ValueError):
 class Detection:
     corners: np.ndarray | None  # (cols*rows, 2) in board order, or None
     reason: str = ""
+    found_by: str = ""  # the finder that found the grid: "classic" or "sb"
 
 
 def read_linear(path: str | Path) -> np.ndarray:
@@ -73,33 +80,43 @@ def read_linear(path: str | Path) -> np.ndarray:
     return img.astype(np.float32) / scale
 
 
+def _square_contrast(grid: np.ndarray, blurred: np.ndarray, cols: int, rows: int) -> float:
+    """Mean of the squares with (a + b) odd minus those with (a + b) even, for one grid order.
+
+    Positive when the even squares are black: square (0, 0) black, the renderer's board.
+    """
+    centres = 0.25 * (grid[:-1, :-1] + grid[1:, :-1] + grid[:-1, 1:] + grid[1:, 1:])  # squares a = 1..cols-1, b = 1..rows-1
+    b, a = np.mgrid[1:rows, 1:cols]
+    vals = cv2.remap(blurred, centres[..., 0].astype(np.float32), centres[..., 1].astype(np.float32), cv2.INTER_LINEAR)
+    return float(vals[(a + b) % 2 == 1].mean() - vals[(a + b) % 2 == 0].mean())
+
+
 def _grid_order(grid: np.ndarray, img: np.ndarray, cols: int, rows: int) -> tuple[np.ndarray | None, str]:
-    """Board order from OpenCV's grid (rows, cols, 2): handedness first, then the square colours."""
-    candidates = [grid, grid[::-1, ::-1], grid[:, ::-1], grid[::-1, :]]
+    """Board order with square (0, 0) black from OpenCV's grid (rows, cols, 2): handedness, then colours.
+
+    Of the four readings of the grid two are right-handed (board x, y and z, away from the camera,
+    appear right-handed in the image: x right, y down); they differ by the 180-degree turn, which
+    with cols + rows odd swaps the square colours. The one whose even squares are dark is returned;
+    a board printed the other way round is the same order turned (turn_board).
+    """
     blurred = cv2.GaussianBlur(img, (0, 0), 1.0)
     best, best_contrast = None, 0.0
-    for g in candidates:
+    for g in (grid, grid[::-1, ::-1], grid[:, ::-1], grid[::-1, :]):
         ex = g[0, 1] - g[0, 0]
         ey = g[1, 0] - g[0, 0]
-        # Board x, y and z (away from the camera) appear right-handed in the image (x right, y down).
         if ex[0] * ey[1] - ex[1] * ey[0] <= 0:
             continue
-        centres = 0.25 * (g[:-1, :-1] + g[1:, :-1] + g[:-1, 1:] + g[1:, 1:])  # squares a = 1..cols-1, b = 1..rows-1
-        b, a = np.mgrid[1:rows, 1:cols]
-        vals = cv2.remap(
-            blurred,
-            centres[..., 0].astype(np.float32),
-            centres[..., 1].astype(np.float32),
-            cv2.INTER_LINEAR,
-        )
-        black = vals[(a + b) % 2 == 0].mean()
-        white = vals[(a + b) % 2 == 1].mean()
-        contrast = white - black
+        contrast = _square_contrast(g, blurred, cols, rows)
         if contrast > best_contrast:
             best, best_contrast = g, contrast
     if best is None:
         return None, "no orientation of the detected grid has the board's colour pattern"
     return best.reshape(-1, 2), ""
+
+
+def turn_board(corners: np.ndarray, cols: int, rows: int) -> np.ndarray:
+    """The same corners in the order of the board turned by 180 degrees (square (0, 0) of the other colour)."""
+    return np.asarray(corners).reshape(rows, cols, 2)[::-1, ::-1].reshape(-1, 2).copy()
 
 
 def _local_square_px(grid: np.ndarray) -> np.ndarray:
@@ -115,45 +132,55 @@ def _local_square_px(grid: np.ndarray) -> np.ndarray:
     return out.ravel()
 
 
-def _find_grid(img: np.ndarray, cols: int, rows: int) -> np.ndarray | None:
-    """Coarse corners (rows, cols, 2) at full-resolution pixel coordinates, in OpenCV's order.
-
-    findChessboardCorners fails on some boards that touch the image border; a grey frame around
-    the image and a few flag sets fix most of those, and the sector-based finder is the last resort.
-    """
+def _finder_image(img: np.ndarray, max_width: int | None) -> tuple[np.ndarray, float]:
+    """An 8-bit copy for OpenCV's finders (they threshold), at most ``max_width`` wide, and its scale."""
     h, w = img.shape
-    scale = min(1.0, _FIND_MAX_WIDTH / w)
+    scale = 1.0 if max_width is None else min(1.0, max_width / w)
     small = img if scale == 1.0 else cv2.resize(img, (round(w * scale), round(h * scale)), interpolation=cv2.INTER_AREA)
     hi = float(np.percentile(small, 99.5)) or 1.0
-    # Display gamma for the finder only: it thresholds, and dark squares need the contrast.
-    small8 = np.clip(255.0 * (np.clip(small, 0, None) / hi) ** (1 / 2.2), 0, 255).astype(np.uint8)
+    # Display gamma for the finder only: it thresholds, and dark squares of a linear render need
+    # the contrast (on a photo, already gamma-encoded, it only brightens the dark squares).
+    return np.clip(255.0 * (np.clip(small, 0, None) / hi) ** (1 / 2.2), 0, 255).astype(np.uint8), scale
+
+
+def _find_classic(img: np.ndarray, cols: int, rows: int) -> np.ndarray | None:
+    """findChessboardCorners' grid (rows, cols, 2) at full-resolution pixel coordinates, or None.
+
+    It fails on some boards that touch the image border; a grey frame around the image and a few
+    flag sets fix most of those. Adaptive thresholding copes with vignetting and uneven light.
+    """
+    small8, scale = _finder_image(img, _FIND_MAX_WIDTH)
     pad = 32
     padded = cv2.copyMakeBorder(small8, pad, pad, pad, pad, cv2.BORDER_CONSTANT, value=128)
     adaptive = cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE
-    attempts = [(padded, pad, adaptive), (small8, 0, adaptive), (padded, pad, 0), (small8, 0, 0)]
-    for image, offset, flags in attempts:
+    for image, offset, flags in [(padded, pad, adaptive), (small8, 0, adaptive), (padded, pad, 0), (small8, 0, 0)]:
         found, corners = cv2.findChessboardCorners(image, (cols, rows), flags=flags)
         if found:
-            break
-    else:
-        found, corners = cv2.findChessboardCornersSB(small8, (cols, rows), flags=cv2.CALIB_CB_EXHAUSTIVE)
-        offset = 0
-        if not found:
-            return None
-    coarse = corners.reshape(rows, cols, 2).astype(np.float64) - offset
-    # The finder works in the resized image's pixel centres; map back to full resolution.
-    return (coarse + 0.5) / scale - 0.5
+            coarse = corners.reshape(rows, cols, 2).astype(np.float64) - offset
+            # The finder works in the resized image's pixel centres; map back to full resolution.
+            return (coarse + 0.5) / scale - 0.5
+    return None
 
 
-def detect_corners(img: np.ndarray, cols: int, rows: int, blur_sigma_px: float = DETECT_BLUR_SIGMA_PX) -> Detection:
-    """Corners of a cols x rows inner-corner board in a linear image (h, w) float, board order."""
+def _find_sb(img: np.ndarray, cols: int, rows: int, max_width: int | None) -> np.ndarray | None:
+    """findChessboardCornersSB's grid (rows, cols, 2) at full-resolution pixel coordinates, or None.
+
+    At full resolution (max_width None) its own sub-pixel fit is the result (``detector="sb"``);
+    downscaled it only finds the grid for cornerSubPix (the fallback of ``detector="auto"``).
+    """
+    small8, scale = _finder_image(img, max_width)
+    # Not CALIB_CB_NORMALIZE_IMAGE: its histogram equalisation loses every board in front of a
+    # large dark background (measured: 0 of 36 JPEG photos found, 36 of 36 without it).
+    flags = cv2.CALIB_CB_EXHAUSTIVE | (cv2.CALIB_CB_ACCURACY if scale == 1.0 else 0)
+    found, corners = cv2.findChessboardCornersSB(small8, (cols, rows), flags=flags)
+    if not found:
+        return None
+    return (corners.reshape(rows, cols, 2).astype(np.float64) + 0.5) / scale - 0.5
+
+
+def _refine(ordered: np.ndarray, img: np.ndarray, cols: int, rows: int, blur_sigma_px: float) -> tuple[np.ndarray | None, str]:
+    """cornerSubPix on the pre-blurred image, per-corner windows; (corners, "") or (None, why)."""
     h, w = img.shape
-    coarse = _find_grid(img, cols, rows)
-    if coarse is None:
-        return Detection(None, "findChessboardCorners found no complete cols x rows grid")
-    ordered, reason = _grid_order(coarse, img, cols, rows)
-    if ordered is None:
-        return Detection(None, reason)
     blurred = cv2.GaussianBlur(img.astype(np.float32), (0, 0), blur_sigma_px)
     # Per-corner windows: half a square (the saddle's own neighbourhood, not its neighbours'),
     # kept inside the image so the border never enters the sums.
@@ -169,8 +196,64 @@ def detect_corners(img: np.ndarray, cols: int, rows: int, blur_sigma_px: float =
     limit = np.maximum(halves, 4.0)
     if np.any(moved > limit):
         k = int(np.argmax(moved - limit))
-        return Detection(None, f"cornerSubPix moved corner {k} by {moved[k]:.1f} px, more than its window: blurred or occluded board")
-    return Detection(refined)
+        return None, f"cornerSubPix moved corner {k} by {moved[k]:.1f} px, more than its window: blurred or occluded board"
+    return refined, ""
+
+
+def _why_not_found(img: np.ndarray, cols: int, rows: int, tried: str) -> str:
+    """The reason for an image without a complete grid, naming the cause when the image shows it.
+
+    findChessboardCornersSB with CALIB_CB_LARGER finds the largest visible piece of a board (any
+    size from 3 x 3, its size in the meta grid): a piece smaller than the board, with corners near
+    the image edge, is a board partly outside the image.
+    """
+    why = f"no complete {cols} x {rows} grid of inner corners found ({tried})"
+    small8, scale = _finder_image(img, _FIND_MAX_WIDTH)
+    found, piece, meta = cv2.findChessboardCornersSBWithMeta(small8, (3, 3), cv2.CALIB_CB_LARGER | cv2.CALIB_CB_EXHAUSTIVE)
+    if found and meta is not None and meta.size < cols * rows:
+        uv = piece.reshape(-1, 2)
+        H, W = small8.shape
+        square = float(np.median(np.linalg.norm(np.diff(uv, axis=0), axis=1)))
+        edge = float(min(uv[:, 0].min(), uv[:, 1].min(), W - 1 - uv[:, 0].max(), H - 1 - uv[:, 1].max()))
+        part = f"only {meta.size} of its {cols * rows} inner corners are visible"
+        if edge < 2.0 * square:
+            return f"{why}: {part}, next to the image edge: the board is partly outside the image; keep every inner corner inside the frame"
+        return f"{why}: {part}: the board is partly occluded or in shadow"
+    return f"{why}: every inner corner must be visible; the board may be outside the image, occluded, too small, too oblique or blurred"
+
+
+def detect_corners(img: np.ndarray, cols: int, rows: int, blur_sigma_px: float = DETECT_BLUR_SIGMA_PX, *,
+                   detector: str = "auto", first_square: str = DEFAULT_FIRST_SQUARE) -> Detection:
+    """Corners of a cols x rows inner-corner board in a linear image (h, w) float, board order.
+
+    ``detector``: ``classic`` (findChessboardCorners, then cornerSubPix), ``sb``
+    (findChessboardCornersSB with its own sub-pixel fit) or ``auto`` (classic; where it finds no
+    grid or its refinement fails, SB's grid refined by the same cornerSubPix, so every corner of a
+    capture has the same refinement). ``first_square``: the colour of square (0, 0), ``black`` (the
+    renderer's) or ``white``; ``auto`` is decided per capture by detect_capture, not per image.
+    """
+    if detector not in DETECTORS:
+        raise ValueError(f"detector: {detector!r} is not one of {list(DETECTORS)}")
+    if first_square not in ("black", "white"):
+        raise ValueError(f"first_square: {first_square!r} must be 'black' or 'white' for one image (auto is per capture: detect_capture)")
+    finders = {"classic": ("classic",), "sb": ("sb",), "auto": ("classic", "sb")}[detector]
+    failures = []
+    for finder in finders:
+        if finder == "classic":
+            grid = _find_classic(img, cols, rows)
+        else:
+            grid = _find_sb(img, cols, rows, None if detector == "sb" else _FIND_MAX_WIDTH)
+        if grid is None:
+            continue
+        ordered, why = _grid_order(grid, img, cols, rows)
+        if ordered is not None:
+            corners, why = (ordered, "") if detector == "sb" else _refine(ordered, img, cols, rows, blur_sigma_px)
+            if corners is not None:
+                return Detection(corners if first_square == "black" else turn_board(corners, cols, rows), "", finder)
+        failures.append(f"{finder}: {why}")
+    if failures:
+        return Detection(None, "; ".join(failures))
+    return Detection(None, _why_not_found(img, cols, rows, " then ".join(finders)))
 
 
 def _fail(path: Path, field: str, what: str) -> CaptureError:
@@ -201,6 +284,13 @@ def load_capture_meta(capture_dir: str | Path) -> dict:
     sq = board.get("square_mm")
     if isinstance(sq, bool) or not isinstance(sq, (int, float)) or not np.isfinite(sq) or sq <= 0:
         raise _fail(path, "board.square_mm", f"must be a positive number of mm, got {sq!r}")
+    if (board["cols"] + board["rows"]) % 2 == 0:
+        raise _fail(path, "board", f"cols + rows must be odd (got {board['cols']} + {board['rows']}): such a board looks the same "
+                    "turned by 180 degrees, so its corners cannot be ordered alike in every view; count the inner corners "
+                    "again, or print a board such as 9 x 6")
+    if board.get("first_square", DEFAULT_FIRST_SQUARE) not in FIRST_SQUARES:
+        raise _fail(path, "board.first_square", f"must be one of {list(FIRST_SQUARES)} (the colour of the square diagonally "
+                    f"outside corner 0), got {board.get('first_square')!r}")
     cams = meta.get("cameras")
     if not isinstance(cams, list) or not cams:
         raise _fail(path, "cameras", "required, a non-empty list of {name, image_size}")
@@ -281,16 +371,45 @@ def _read_checked(path: Path, cam: dict) -> np.ndarray:
     return img
 
 
-def detect_capture(capture_dir: str | Path, progress: bool = True, *, intensity_noise_gray: float = 0.0,
-                   noise_seed: int = 0, out_name: str = "observations.json") -> dict:
+def _resolve_first_square(first_square: str, dets: dict) -> str:
+    """The colour of square (0, 0) for the whole capture; ``auto``: the majority over its images.
+
+    Either colour gives a consistent board frame (cols + rows odd); ``auto`` takes the one that
+    puts corner 0 nearer the image's top-left than the opposite corner in most images, i.e. the
+    board frame the board was mostly held in (x right, y down). Decided once, so every view of
+    the capture uses the same corner 0; a tie keeps the renderer's black.
+    """
+    if first_square != "auto":
+        return first_square
+    votes = [np.sum(d.corners[0]) > np.sum(d.corners[-1]) for d in dets.values() if d.corners is not None]
+    return "white" if 2 * sum(votes) > len(votes) else "black"
+
+
+def observation_source(capture_key: str | None, detector: str, intensity_noise_gray: float, noise_seed: int) -> dict:
+    """What observations.json's ``source`` records about how it was made; equal sources, equal corners."""
+    return {
+        "capture_key": capture_key,
+        "detector_revision": detector_revision(),
+        "detector": detector,
+        "intensity_noise_gray": intensity_noise_gray,
+        "noise_seed": noise_seed if intensity_noise_gray > 0 else None,
+    }
+
+
+def detect_capture(capture_dir: str | Path, progress: bool = True, *, detector: str = "auto",
+                   intensity_noise_gray: float = 0.0, noise_seed: int = 0, out_name: str = "observations.json") -> dict:
     """Detect every image of a capture and write ``out_name`` (observations.json); returns the observations.
 
+    ``detector``: see detect_corners. The board's ``first_square`` in capture.json (default black)
+    orders the corners; ``auto`` is decided once for the capture (_resolve_first_square).
     ``intensity_noise_gray`` > 0 adds i.i.d. Gaussian image noise of that many 8-bit grey levels
     (sigma / 255 of full scale) to every image before detection, seeded per image from
     ``noise_seed``: the image-noise sweeps of the reports, without re-rendering.
     """
     from tqdm import tqdm
 
+    if detector not in DETECTORS:
+        raise ValueError(f"detector: {detector!r} is not one of {list(DETECTORS)}")
     capture_dir = Path(capture_dir)
     meta = load_capture_meta(capture_dir)
     key = verify_capture(capture_dir, meta)
@@ -313,30 +432,29 @@ def detect_capture(capture_dir: str | Path, progress: bool = True, *, intensity_
             rng = np.random.default_rng([noise_seed, SETS.index(set_name), i, list(cams_by_name).index(cam)])
             img = (img + rng.normal(0.0, intensity_noise_gray / 255.0, img.shape)).astype(np.float32)
         try:
-            det = detect_corners(img, cols, rows)
+            det = detect_corners(img, cols, rows, detector=detector)
         except cv2.error as exc:  # an image OpenCV's finder cannot take (degenerate content): a failure, not a crash
             det = Detection(None, f"OpenCV failed on this image: {exc.err or exc}")
         results[(set_name, i, cam)] = det
         if det.corners is None:
             log.warning("%s: %s", rel, det.reason)
             obs["failures"].append({"set": set_name, "view": i, "camera": cam, "image": rel, "reason": det.reason})
+    first_square = _resolve_first_square(board.get("first_square", DEFAULT_FIRST_SQUARE), results)
+    if first_square == "white":
+        for det in results.values():
+            if det.corners is not None:
+                det.corners = turn_board(det.corners, cols, rows)
+    obs["board"]["first_square"] = first_square
     for set_name, views in meta["sets"].items():
-        obs["sets"][set_name] = [
-            {
+        obs["sets"][set_name] = []
+        for i, v in enumerate(views):
+            dets = {cam: results[(set_name, i, cam)] for cam in v["images"]}
+            obs["sets"][set_name].append({
                 "images": dict(v["images"]),
-                "corners": {
-                    cam: (None if results[(set_name, i, cam)].corners is None else results[(set_name, i, cam)].corners.tolist())
-                    for cam in v["images"]
-                },
-            }
-            for i, v in enumerate(views)
-        ]
-    obs["source"] = {
-        "capture_key": key,
-        "detector_revision": detector_revision(),
-        "intensity_noise_gray": intensity_noise_gray,
-        "noise_seed": noise_seed if intensity_noise_gray > 0 else None,
-    }
+                "corners": {cam: None if d.corners is None else d.corners.tolist() for cam, d in dets.items()},
+                "found_by": {cam: d.found_by for cam, d in dets.items() if d.corners is not None},
+            })
+    obs["source"] = observation_source(key, detector, intensity_noise_gray, noise_seed)
     atomic_write_json(capture_dir / out_name, obs)
     return obs
 
@@ -373,14 +491,13 @@ def stale_reason(capture_dir: str | Path, obs_path: str | Path) -> str:
     return ""
 
 
-def ensure_observations(capture_dir: str | Path, progress: bool = True, *, intensity_noise_gray: float = 0.0,
-                        noise_seed: int = 0) -> Path:
+def ensure_observations(capture_dir: str | Path, progress: bool = True, *, detector: str = "auto",
+                        intensity_noise_gray: float = 0.0, noise_seed: int = 0) -> Path:
     """The capture's observations file, detected again only when the capture or the detector changed."""
     capture_dir = Path(capture_dir)
     name = "observations.json" if intensity_noise_gray == 0 else f"observations_noise{intensity_noise_gray:g}gray_seed{noise_seed}.json"
     p = capture_dir / name
-    want = {"capture_key": _capture_key(capture_dir), "detector_revision": detector_revision(),
-            "intensity_noise_gray": intensity_noise_gray, "noise_seed": noise_seed if intensity_noise_gray > 0 else None}
+    want = observation_source(_capture_key(capture_dir), detector, intensity_noise_gray, noise_seed)
     if p.is_file() and want["capture_key"] is not None:
         try:
             data = read_json(p)
@@ -388,5 +505,6 @@ def ensure_observations(capture_dir: str | Path, progress: bool = True, *, inten
             data = None  # unreadable: detected again below
         if isinstance(data, dict) and data.get("source") == want:
             return p
-    detect_capture(capture_dir, progress, intensity_noise_gray=intensity_noise_gray, noise_seed=noise_seed, out_name=name)
+    detect_capture(capture_dir, progress, detector=detector, intensity_noise_gray=intensity_noise_gray,
+                   noise_seed=noise_seed, out_name=name)
     return p
