@@ -96,12 +96,83 @@ def _cmd_detect(args) -> int:
     from .detect import detect_capture
 
     if not Path(args.capture).is_dir():
-        raise UsageError(f"{args.capture}: no such capture folder; give the folder `uwbench render` wrote")
-    obs = detect_capture(args.capture, progress=not args.quiet)
+        raise UsageError(f"{args.capture}: no such capture folder; give the folder `uwbench render` or `uwbench import` wrote")
+    obs = detect_capture(args.capture, progress=not args.quiet, detector=args.detector)
     n = sum(1 for views in obs["sets"].values() for v in views for c in v["corners"].values() if c is not None)
-    print(f"{Path(args.capture) / 'observations.json'}: {n} images detected, {len(obs['failures'])} failed")
+    print(f"{Path(args.capture) / 'observations.json'}: {n} images detected, {len(obs['failures'])} failed "
+          f"(detector {args.detector}; square (0, 0) {obs['board']['first_square']})")
     for f in obs["failures"]:
         print(f"  {f['image']}: {f['reason']}")
+    return 0
+
+
+def _cmd_import(args) -> int:
+    from .importer import import_photos, parse_board, parse_priors
+
+    try:
+        board = parse_board(args.board)
+        priors = parse_priors(args.prior)
+    except ValueError as exc:  # flag values: a usage error
+        raise UsageError(str(exc)) from None
+    if not Path(args.folder).is_dir():
+        raise UsageError(f"{args.folder}: no such folder; give the folder that holds water/<camera>/ (and air/<camera>/)")
+    result = import_photos(args.folder, board, priors, first_square=args.first_square, force=args.force, progress=not args.quiet)
+    cap = result["capture"]
+    cams = ", ".join(f"{c['name']} {c['image_size'][0]} x {c['image_size'][1]}" for c in cap["cameras"])
+    sets = ", ".join(f"{s} {len(v)} views" for s, v in cap["sets"].items())
+    state = "written" if result["written"] else "unchanged"
+    print(f"{result['path']}: {state}; cameras {cams}; {sets}; board {board['cols']} x {board['rows']} inner corners, "
+          f"{board['square_mm']:g} mm squares")
+    for note in result["notes"]:
+        print(f"  note: {note}")
+    print(f"  next: uwbench detect {args.folder}")
+    return 0
+
+
+def _load_calibrations(paths: list[str]) -> list:
+    from methods.calibration import Calibration
+
+    out = []
+    for p in paths:
+        if not Path(p).is_file():
+            raise UsageError(f"{p}: no such calibration file; give a calibration.json written by `uwbench calibrate`")
+        out.append(Calibration.load(p))
+    return out
+
+
+def _cmd_show(args) -> int:
+    from methods.observations import load_observations
+
+    from .show import default_observations, residual_plot, show_text
+
+    (calib,) = _load_calibrations([args.calibration])
+    print(show_text(calib, f"{args.calibration}:"))
+    if args.plot:
+        out = Path(args.plot)
+        if out.suffix.lower() != ".png" or out.is_dir():
+            raise UsageError(f"--plot {out}: give a .png file path, e.g. --plot residuals.png")
+        obs_path = Path(args.observations) if args.observations else default_observations(Path(args.calibration), calib)
+        if not obs_path.is_file():
+            raise UsageError(f"{obs_path}: no observations to plot the residuals of; pass --observations OBS.json "
+                             "(the file the calibration was made from)")
+        obs = load_observations(obs_path)
+        missing = [c.name for c in calib.cameras if c.name not in obs.camera_names]
+        if missing:
+            raise ValueError(f"{obs_path}: has no camera {missing[0]!r} of {args.calibration}; pass the observations it was made from")
+        print(f"{residual_plot(calib, obs, out, f'{Path(args.calibration).name}: {calib.method} residuals')}: residual plot written")
+    return 0
+
+
+def _cmd_compare(args) -> int:
+    from .show import compare_text
+
+    if len(args.calibrations) < 2:
+        raise UsageError("compare needs at least two calibration files; for one, use `uwbench show CAL.json`")
+    calibs = _load_calibrations(args.calibrations)
+    names = [Path(p).stem for p in args.calibrations]
+    if len(set(names)) < len(names):
+        names = [str(p) for p in args.calibrations]
+    print(compare_text(calibs, names))
     return 0
 
 
@@ -161,6 +232,40 @@ def _observations_for(src: Path, quiet: bool) -> Path:
     return src
 
 
+def _views_summary(obs) -> str:
+    sets = ", ".join(f"{len(obs.views(s))} {s}" for s in obs.sets)
+    return f"{sets} views, {len(obs.camera_names)} camera{'s' if len(obs.camera_names) > 1 else ''}"
+
+
+class _elapsed_ticker:
+    """Progress for a long call that reports none itself: after a few seconds, the elapsed time on stderr."""
+
+    def __init__(self, label: str, quiet: bool, first_s: float = 3.0, every_s: float = 10.0):
+        import threading
+
+        self.label, self.quiet, self.first_s, self.every_s = label, quiet, first_s, every_s
+        self.done = threading.Event()
+        self.thread = threading.Thread(target=self._run, daemon=True)
+
+    def _run(self):
+        start = time.perf_counter()
+        wait = self.first_s
+        while not self.done.wait(wait):
+            print(f"{self.label}: {time.perf_counter() - start:.0f} s ...", file=sys.stderr, flush=True)
+            wait = self.every_s
+
+    def __enter__(self):
+        if not self.quiet:
+            self.thread.start()
+        return self
+
+    def __exit__(self, *exc):
+        self.done.set()
+        if self.thread.is_alive():
+            self.thread.join()
+        return False
+
+
 def _cmd_calibrate(args) -> int:
     import methods
     from methods.base import load_observations
@@ -179,7 +284,8 @@ def _cmd_calibrate(args) -> int:
     out = Path(args.out) if args.out else base / f"calibration_{args.method}.json"
     _check_calibration_out(out, [src, src / "observations.json"] if src.is_dir() else [src], args.method)
     obs = load_observations(_observations_for(src, args.quiet))
-    calib = mod.calibrate(obs, **opts)
+    with _elapsed_ticker(f"{args.method}: calibrating on {_views_summary(obs)}", quiet=args.quiet):
+        calib = mod.calibrate(obs, **opts)
     try:
         calib.save(out)
     except OSError as exc:
@@ -269,8 +375,33 @@ def build_parser() -> argparse.ArgumentParser:
 
     s = sub.add_parser("detect", help="detect corners in a capture -> observations.json")
     s.add_argument("capture", help="a capture folder")
+    s.add_argument("--detector", choices=["auto", "classic", "sb"], default="auto",
+                   help="classic: findChessboardCorners + cornerSubPix; sb: findChessboardCornersSB; auto: classic, then SB [auto]")
     s.add_argument("--quiet", action="store_true", help="no progress bar")
     s.set_defaults(func=_cmd_detect)
+
+    s = sub.add_parser("import", help="write capture.json for your own photos in DIR/water/<camera>/ (and DIR/air/<camera>/)")
+    s.add_argument("folder", metavar="DIR", help="the folder holding water/ (and air/)")
+    s.add_argument("--board", required=True, metavar="COLSxROWS:SQUARE_MM",
+                   help="inner corners and square side in mm of the printed board, e.g. 9x6:25")
+    s.add_argument("--prior", action="append", metavar="KEY=VALUE",
+                   help="what you know about the housing: n_air, n_glass, n_water, t_mm, d0_mm; repeatable")
+    s.add_argument("--first-square", choices=["auto", "black", "white"], default="auto",
+                   help="colour of the square diagonally outside corner 0 (auto: corner 0 where the board's top-left "
+                        "mostly is) [auto]")
+    s.add_argument("--force", action="store_true", help="replace a different capture.json")
+    s.add_argument("--quiet", action="store_true", help="no progress bar")
+    s.set_defaults(func=_cmd_import)
+
+    s = sub.add_parser("show", help="a calibration.json in words: cameras, ports, baseline, residuals, warnings")
+    s.add_argument("calibration", metavar="CAL.json")
+    s.add_argument("--plot", metavar="FILE.png", help="also draw the residual vectors and per-view residuals here")
+    s.add_argument("--observations", metavar="OBS.json", help="the observations for --plot [beside CAL.json]")
+    s.set_defaults(func=_cmd_show)
+
+    s = sub.add_parser("compare", help="several calibration.json side by side, with differences from the first")
+    s.add_argument("calibrations", nargs="+", metavar="CAL.json")
+    s.set_defaults(func=_cmd_compare)
 
     s = sub.add_parser("calibrate", help="run one calibrator on a capture or observations.json -> calibration.json")
     s.add_argument("input", help="a capture folder (detected if needed) or an observations.json")

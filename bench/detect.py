@@ -385,10 +385,17 @@ def _resolve_first_square(first_square: str, dets: dict) -> str:
     return "white" if 2 * sum(votes) > len(votes) else "black"
 
 
-def observation_source(capture_key: str | None, detector: str, intensity_noise_gray: float, noise_seed: int) -> dict:
-    """What observations.json's ``source`` records about how it was made; equal sources, equal corners."""
+def observation_source(capture_dir: Path, capture_key: str | None, detector: str, intensity_noise_gray: float,
+                       noise_seed: int) -> dict:
+    """What observations.json's ``source`` records about how it was made; equal sources, equal corners.
+
+    ``capture_json`` (the SHA-256 of capture.json) is what tells a user's own photos, which have no
+    render key, that they were imported again (another board, priors or set of images).
+    """
+    path = capture_dir / "capture.json"
     return {
         "capture_key": capture_key,
+        "capture_json": sha256_file(path) if path.is_file() else None,
         "detector_revision": detector_revision(),
         "detector": detector,
         "intensity_noise_gray": intensity_noise_gray,
@@ -454,7 +461,7 @@ def detect_capture(capture_dir: str | Path, progress: bool = True, *, detector: 
                 "corners": {cam: None if d.corners is None else d.corners.tolist() for cam, d in dets.items()},
                 "found_by": {cam: d.found_by for cam, d in dets.items() if d.corners is not None},
             })
-    obs["source"] = observation_source(key, detector, intensity_noise_gray, noise_seed)
+    obs["source"] = observation_source(capture_dir, key, detector, intensity_noise_gray, noise_seed)
     atomic_write_json(capture_dir / out_name, obs)
     return obs
 
@@ -471,19 +478,24 @@ def _capture_key(capture_dir: Path) -> str | None:
 def stale_reason(capture_dir: str | Path, obs_path: str | Path) -> str:
     """Why ``obs_path`` no longer describes the capture's images ("" when it still does).
 
-    Only a rendered capture can tell: its manifest key changes with every re-render. A user's own
-    photos have no key, so their observations are taken as they are.
+    A rendered capture's manifest key changes with every re-render; a user's own photos have no
+    key, and their observations are stale when capture.json changed (``uwbench import`` again).
+    Photos replaced under the same names are not seen: detect again after replacing any.
     """
     capture_dir = Path(capture_dir)
     key = _capture_key(capture_dir)
-    if key is None:
-        return ""
     try:
         data = read_json(obs_path)
     except ValueError:
         return f"{obs_path} is unreadable"
     src = data.get("source") if isinstance(data, dict) else None
     src = src if isinstance(src, dict) else {}
+    if key is None:
+        meta_path = capture_dir / "capture.json"
+        was = src.get("capture_json")
+        if was is not None and meta_path.is_file() and was != sha256_file(meta_path):
+            return f"{obs_path} was detected from an earlier {meta_path} (imported again since)"
+        return ""
     if src.get("capture_key") != key:
         return f"{obs_path} was detected from another render of {capture_dir} (capture key {str(src.get('capture_key'))[:12]}, now {key[:12]})"
     if src.get("detector_revision") != detector_revision():
@@ -497,7 +509,7 @@ def ensure_observations(capture_dir: str | Path, progress: bool = True, *, detec
     capture_dir = Path(capture_dir)
     name = "observations.json" if intensity_noise_gray == 0 else f"observations_noise{intensity_noise_gray:g}gray_seed{noise_seed}.json"
     p = capture_dir / name
-    want = observation_source(_capture_key(capture_dir), detector, intensity_noise_gray, noise_seed)
+    want = observation_source(capture_dir, _capture_key(capture_dir), detector, intensity_noise_gray, noise_seed)
     if p.is_file() and want["capture_key"] is not None:
         try:
             data = read_json(p)

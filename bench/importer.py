@@ -1,0 +1,209 @@
+"""``uwbench import DIR --board COLSxROWS:SQUARE_MM`` -> DIR/capture.json for a user's own photos.
+
+Layout (docs/formats.md#your-own-photos): ``DIR/water/<camera>/<stem>.<ext>`` and optionally
+``DIR/air/<camera>/...``; a single camera may leave the ``<camera>`` level out (camera ``cam0``).
+One view is one file stem: the images of the cameras with that stem were taken together. Every
+image is decoded once here, so an unreadable file or a size that differs from its camera's other
+images is reported now, naming the file, not halfway through detection.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from methods.observations import SETS
+from scenes.capture import CACHE_FILE, CAPTURE_SCHEMA
+from scenes.io import atomic_write_json, read_json
+
+from .detect import FIRST_SQUARES, CaptureError
+
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff")
+SINGLE_CAMERA = "cam0"
+# What observations.json's priors default to (methods.observations): written out so the user sees them.
+DEFAULT_PRIORS = {"n_air": 1.0, "n_glass": 1.5, "n_water": 1.333}
+PRIOR_KEYS = ("n_air", "n_glass", "n_water", "t_mm", "d0_mm")
+_BOARD_RE = re.compile(r"^\s*(\d+)\s*[xX×]\s*(\d+)\s*:\s*([0-9.eE+-]+)\s*$")
+
+
+def parse_board(text: str) -> dict:
+    """``COLSxROWS:SQUARE_MM`` (inner corners, square side in mm) -> {cols, rows, square_mm}; ValueError if malformed."""
+    m = _BOARD_RE.match(text or "")
+    if not m:
+        raise ValueError(f"--board {text!r}: expected COLSxROWS:SQUARE_MM, inner corners and the square side in mm, e.g. 9x6:25")
+    cols, rows = int(m.group(1)), int(m.group(2))
+    try:
+        square = float(m.group(3))
+    except ValueError:
+        raise ValueError(f"--board {text!r}: {m.group(3)!r} is not a number of mm, e.g. 9x6:25") from None
+    if cols < 2 or rows < 2:
+        raise ValueError(f"--board {text!r}: cols and rows count inner corners (where four squares meet) and must be >= 2")
+    if (cols + rows) % 2 == 0:
+        raise ValueError(f"--board {text!r}: cols + rows must be odd: a {cols} x {rows} board looks the same turned by 180 "
+                         f"degrees, so its corners cannot be ordered alike in every view; count the inner corners again "
+                         f"(a board of 10 x 7 squares has 9 x 6) or print a board such as 9x6")
+    if not math.isfinite(square) or square <= 0:
+        raise ValueError(f"--board {text!r}: the square side must be a positive number of mm (measure the printed board)")
+    return {"cols": cols, "rows": rows, "square_mm": square}
+
+
+def parse_priors(pairs: list[str] | None) -> dict:
+    """``KEY=VALUE`` pairs -> the priors object (defaults filled in); ValueError naming the bad pair."""
+    priors = dict(DEFAULT_PRIORS)
+    given = set()
+    for pair in pairs or []:
+        key, sep, text = (pair or "").partition("=")
+        key = key.strip()
+        if not sep or key not in PRIOR_KEYS:
+            raise ValueError(f"--prior {pair!r}: expected KEY=VALUE with KEY one of {', '.join(PRIOR_KEYS)}, e.g. --prior t_mm=10")
+        if key in given:
+            raise ValueError(f"--prior {key}: given twice; give each prior once")
+        given.add(key)
+        try:
+            value = float(text)
+        except ValueError:
+            raise ValueError(f"--prior {pair!r}: {text.strip()!r} is not a number") from None
+        low, what = (1.0, "a refractive index >= 1") if key.startswith("n_") else (0.0, "a length >= 0 in mm")
+        if not math.isfinite(value) or value < low:
+            raise ValueError(f"--prior {pair!r}: must be {what}")
+        priors[key] = value
+    if priors["n_water"] < priors["n_air"]:
+        raise ValueError(f"--prior n_water={priors['n_water']:g}: less than n_air={priors['n_air']:g}; water is denser than air")
+    return priors
+
+
+def _natural_key(stem: str) -> list:
+    """pair2 before pair10: digit runs compared as numbers."""
+    return [int(part) if part.isdigit() else part.lower() for part in re.split(r"(\d+)", stem)]
+
+
+def _entries(folder: Path) -> list[Path]:
+    return sorted(p for p in folder.iterdir() if not p.name.startswith("."))  # .DS_Store and the like
+
+
+def _camera_folders(root: Path, set_name: str) -> dict[str, Path]:
+    """{camera: folder of its images} for DIR/SET: sub-folders per camera, or the images directly (cam0)."""
+    folder = root / set_name
+    entries = _entries(folder)
+    dirs = [p for p in entries if p.is_dir()]
+    files = [p for p in entries if p.is_file()]
+    if dirs and files:
+        raise CaptureError(
+            f"{folder}: holds both files ({files[0].name}) and camera folders ({dirs[0].name}); put every image in "
+            f"{folder}/<camera>/, or, for a single camera, all images directly in {folder}"
+        )
+    if not dirs and not files:
+        raise CaptureError(f"{folder}: empty; put the {set_name} images in {folder}/<camera>/ (or directly here for one camera)")
+    return {d.name: d for d in dirs} if dirs else {SINGLE_CAMERA: folder}
+
+
+def _images_by_stem(folder: Path) -> dict[str, Path]:
+    out: dict[str, Path] = {}
+    for p in _entries(folder):
+        if p.is_dir():
+            raise CaptureError(f"{p}: a folder inside a camera folder; the layout is SET/<camera>/<stem>.<ext>, move its images up")
+        if p.suffix.lower() not in IMAGE_SUFFIXES:
+            raise CaptureError(f"{p}: not a supported image ({', '.join(IMAGE_SUFFIXES)}); convert it or move it out of {folder}")
+        if p.stem in out:
+            raise CaptureError(f"{p}: same view name {p.stem!r} as {out[p.stem].name}; keep one image per view and camera")
+        out[p.stem] = p
+    if not out:
+        raise CaptureError(f"{folder}: no images; add this camera's images or remove the folder")
+    return out
+
+
+def _image_size(path: Path) -> tuple[int, int]:
+    """[width, height] of an image detection can read, decoding it fully (a truncated file fails here)."""
+    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if img is None or img.size == 0:
+        raise CaptureError(f"{path}: cannot be decoded as an image (truncated or not really {path.suffix}); re-export it or remove it")
+    if img.dtype not in (np.uint8, np.uint16, np.float32):
+        raise CaptureError(f"{path}: {img.dtype} pixels; save it as 8- or 16-bit (or float TIFF)")
+    if img.ndim == 3 and img.shape[2] not in (1, 3, 4):
+        raise CaptureError(f"{path}: {img.shape[2]} channels; save it as grey or colour (RGB)")
+    return int(img.shape[1]), int(img.shape[0])
+
+
+def scan_photos(root: str | Path, progress: bool = False) -> tuple[list[dict], dict[str, list[dict]], list[str]]:
+    """(cameras [{name, image_size}], sets {SET: [{images: {camera: rel path}}]}, notes) from the layout."""
+    from tqdm import tqdm
+
+    root = Path(root)
+    if not root.is_dir():
+        raise CaptureError(f"{root}: no such folder; give the folder that holds water/ (and air/)")
+    unknown = [p.name for p in _entries(root) if p.is_dir() and p.name not in SETS]
+    if not (root / "water").is_dir():
+        extra = f" (found folders: {', '.join(unknown)})" if unknown else ""
+        raise CaptureError(f"{root}: no water/ folder{extra}; put the underwater images in {root}/water/<camera>/ "
+                           f"(and the in-air ones, through the same housing, in {root}/air/<camera>/)")
+    layout: dict[str, dict[str, dict[str, Path]]] = {}
+    for set_name in SETS:
+        if (root / set_name).is_dir():
+            layout[set_name] = {cam: _images_by_stem(f) for cam, f in _camera_folders(root, set_name).items()}
+    names = list(layout["water"])
+    for set_name, cams in layout.items():
+        if set(cams) != set(names):
+            raise CaptureError(f"{root / set_name}: cameras {sorted(cams)} but water/ has {sorted(names)}; use the same camera "
+                               "folder names in every set (a single camera: images directly in the set folder)")
+    jobs = [(cam, p) for cams in layout.values() for cam, imgs in cams.items() for p in imgs.values()]
+    sizes: dict[str, tuple[tuple[int, int], Path]] = {}
+    for cam, p in tqdm(jobs, desc="import", unit="img", disable=not progress, leave=False):
+        size = _image_size(p)
+        if cam not in sizes:
+            sizes[cam] = (size, p)
+        elif size != sizes[cam][0]:
+            (w, h), first = sizes[cam]
+            raise CaptureError(f"{p}: {size[0]} x {size[1]} px, but camera {cam!r}'s {first} is {w} x {h}; every image of a "
+                               "camera must have its size (re-export it uncropped and unrotated, or remove it)")
+    cameras = [{"name": cam, "image_size": list(sizes[cam][0])} for cam in names]
+    sets, notes = {}, []
+    for set_name, cams in layout.items():
+        stems = sorted({s for imgs in cams.values() for s in imgs}, key=_natural_key)
+        sets[set_name] = [{"images": {cam: cams[cam][s].relative_to(root).as_posix() for cam in names if s in cams[cam]}}
+                          for s in stems]
+        for s in stems:
+            missing = [cam for cam in names if s not in cams[cam]]
+            if missing:
+                notes.append(f"{set_name} view {s!r}: no image from {', '.join(missing)}")
+    return cameras, sets, notes
+
+
+def import_photos(root: str | Path, board: dict, priors: dict, *, first_square: str = "auto", force: bool = False,
+                  progress: bool = False) -> dict:
+    """Write ROOT/capture.json for the photos under ROOT; returns {path, capture, notes, written}.
+
+    ``written`` is False when an identical capture.json was already there. A different one is kept
+    unless ``force``: it may be a hand-edited file, and its observations were detected from it.
+    """
+    root = Path(root)
+    if first_square not in FIRST_SQUARES:
+        raise ValueError(f"first_square: {first_square!r} is not one of {list(FIRST_SQUARES)}")
+    if (root / CACHE_FILE).exists() or (root / "truth.json").exists():
+        raise CaptureError(f"{root}: a rendered capture (it has {CACHE_FILE} or truth.json); import is for your own photos: "
+                           "`uwbench detect` reads a render's capture.json as it is")
+    cameras, sets, notes = scan_photos(root, progress)
+    capture = {
+        "schema": CAPTURE_SCHEMA,
+        "scene": root.resolve().name,
+        "board": {**board, "first_square": first_square},
+        "cameras": cameras,
+        "priors": dict(priors),
+        "sets": sets,
+    }
+    path = root / "capture.json"
+    if path.exists():
+        try:
+            old = read_json(path)
+        except ValueError:
+            old = None
+        if old == capture:
+            return {"path": path, "capture": capture, "notes": notes, "written": False}
+        if not force:
+            raise CaptureError(f"{path}: exists and differs from what import would write (board, priors or images changed, "
+                               "or it was edited by hand); pass --force to replace it")
+    atomic_write_json(path, capture)
+    return {"path": path, "capture": capture, "notes": notes, "written": True}
