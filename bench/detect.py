@@ -49,6 +49,7 @@ DETECT_BLUR_SIGMA_PX = 2.0  # measured: sigma 2 px brings a 256-spp render to ~0
 _FIND_MAX_WIDTH = 1024
 _WINDOW_FRACTION = 0.5
 _MAX_HALF_WINDOW = 25
+_OFF_GRID_FRACTION = 0.3  # of a square: a wrong saddle is ~1 square off, distortion bends the grid by a few %
 _SUBPIX_CRITERIA = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 200, 1e-5)
 DETECTORS = ("auto", "classic", "sb")
 FIRST_SQUARES = ("black", "white", "auto")
@@ -197,7 +198,40 @@ def _refine(ordered: np.ndarray, img: np.ndarray, cols: int, rows: int, blur_sig
     if np.any(moved > limit):
         k = int(np.argmax(moved - limit))
         return None, f"cornerSubPix moved corner {k} by {moved[k]:.1f} px, more than its window: blurred or occluded board"
+    off = _off_grid(refined.reshape(rows, cols, 2))
+    if np.any(off > _OFF_GRID_FRACTION):
+        k = int(np.argmax(off))
+        return None, (f"corner {k} lies {off[k]:.0%} of a square off the grid its neighbours predict: a finder error "
+                      "(glare, a crease or noise at that corner)")
     return refined, ""
+
+
+def _off_grid(grid: np.ndarray) -> np.ndarray:
+    """Per corner, its distance from the nearest prediction by two grid neighbours, in local squares.
+
+    Predictions: the midpoint of the two neighbours on either side, or the extrapolation from the
+    next two on one side, along rows and columns. Perspective and lens distortion bend the grid
+    lines by a few % of a square; a corner the finder put on the wrong saddle is off by ~a square,
+    and the best of its predictions (some may use a bad neighbour) still sees it.
+    """
+    rows, cols = grid.shape[:2]
+    best = np.full((rows, cols), np.inf)
+    square = _local_square_px(grid).reshape(rows, cols)
+    for g, b, sq in ((grid, best, square), (grid.transpose(1, 0, 2), best.T, square.T)):
+        n = g.shape[1]
+        preds = []
+        if n >= 3:
+            mid = np.full_like(g, np.nan)
+            mid[:, 1:-1] = 0.5 * (g[:, :-2] + g[:, 2:])
+            left = np.full_like(g, np.nan)
+            left[:, 2:] = 2 * g[:, 1:-1] - g[:, :-2]
+            right = np.full_like(g, np.nan)
+            right[:, :-2] = 2 * g[:, 1:-1] - g[:, 2:]
+            preds = [mid, left, right]
+        for p in preds:
+            d = np.linalg.norm(g - p, axis=2) / sq
+            np.fmin(b, d, out=b)
+    return np.where(np.isfinite(best), best, 0.0).ravel()
 
 
 def _why_not_found(img: np.ndarray, cols: int, rows: int, tried: str) -> str:
