@@ -182,10 +182,13 @@ def _find_sb(img: np.ndarray, cols: int, rows: int, max_width: int | None) -> np
 def _refine(ordered: np.ndarray, img: np.ndarray, cols: int, rows: int, blur_sigma_px: float) -> tuple[np.ndarray | None, str]:
     """cornerSubPix on the pre-blurred image, per-corner windows; (corners, "") or (None, why)."""
     h, w = img.shape
+    square = _local_square_px(ordered.reshape(rows, cols, 2))
+    # The blur may not reach the neighbouring saddles: on squares under 12 px a 2 px blur pulls
+    # corners by up to 1.7 px (measured on 5 px squares; 0.25 px with sigma = square / 6).
+    blur_sigma_px = min(blur_sigma_px, max(0.5, float(np.median(square)) / 6))
     blurred = cv2.GaussianBlur(img.astype(np.float32), (0, 0), blur_sigma_px)
     # Per-corner windows: half a square (the saddle's own neighbourhood, not its neighbours'),
     # kept inside the image so the border never enters the sums.
-    square = _local_square_px(ordered.reshape(rows, cols, 2))
     border = np.minimum.reduce([ordered[:, 0], ordered[:, 1], w - 1 - ordered[:, 0], h - 1 - ordered[:, 1]])
     halves = np.clip(np.minimum(_WINDOW_FRACTION * square, border - 2 * blur_sigma_px - 1), 2, _MAX_HALF_WINDOW)
     refined = np.empty_like(ordered)

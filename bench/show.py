@@ -209,7 +209,7 @@ def residual_plot(calib: Calibration, obs, out: str | Path, title: str = "") -> 
         ax.set_aspect("equal")
         n = sum(len(e) for _, _, e in vectors[cam])
         rms = float(np.sqrt(np.mean(np.concatenate([e for _, _, e in vectors[cam]]) ** 2) * 2)) if n else float("nan")
-        ax.set_title(f"{cam}: residual vectors ×{gain:.3g} ({n} corners, rms {rms:.3g} px)")
+        ax.set_title(f"{cam}: residual vectors ×{gain:.3g}\n{n} corners, rms {rms:.3g} px", fontsize=10)
         ax.set_xlabel("u (px)")
         ax.set_ylabel("v (px)")
         ax.plot([0.04 * w, 0.04 * w + gain * ref_px], [0.05 * h, 0.05 * h], color="k", lw=2)
