@@ -245,7 +245,7 @@ def _why_not_found(img: np.ndarray, cols: int, rows: int, tried: str) -> str:
     the image edge, is a board partly outside the image.
     """
     why = f"no complete {cols} x {rows} grid of inner corners found ({tried})"
-    small8, scale = _finder_image(img, _FIND_MAX_WIDTH)
+    small8, _ = _finder_image(img, _FIND_MAX_WIDTH)
     found, piece, meta = cv2.findChessboardCornersSBWithMeta(small8, (3, 3), cv2.CALIB_CB_LARGER | cv2.CALIB_CB_EXHAUSTIVE)
     if found and meta is not None and meta.size < cols * rows:
         uv = piece.reshape(-1, 2)

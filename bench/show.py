@@ -179,8 +179,8 @@ def residual_plot(calib: Calibration, obs, out: str | Path, title: str = "") -> 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from scenes.io import atomic_write_bytes
     from methods.residuals import view_errors
+    from scenes.io import atomic_write_bytes
 
     cams = [c.name for c in calib.cameras]
     set_colours = {"water": "tab:blue", "air": "tab:orange"}

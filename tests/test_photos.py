@@ -20,7 +20,7 @@ from bench.cli import main
 from bench.detect import detect_capture, detect_corners, read_linear, turn_board
 from bench.importer import import_photos, parse_board, parse_priors
 from bench.oracle import truth_calibration
-from bench.show import calibration_fields, compare_text, normal_tilt_azimuth, residual_plot
+from bench.show import calibration_fields, normal_tilt_azimuth, residual_plot
 from methods.observations import load_observations
 from scenes.capture import render_capture
 from scenes.spec import load_spec
@@ -86,10 +86,10 @@ def photo_jpeg(img_lin, corners, cols, rows, square_mm, *, seed, white=0.85, bla
     g = np.asarray(corners, float).reshape(rows, cols, 2)
     # The squares' outer edges, one square beyond the outer corners, extrapolated along the grid
     # lines (they bend under refraction and distortion, so no homography is exact here).
-    out_row = lambda a, b: 2 * a - b  # noqa: E731
+    out_row = lambda a, b: 2 * a - b
     top, bottom = out_row(g[0], g[1]), out_row(g[-1], g[-2])
     left, right = out_row(g[:, 0], g[:, 1]), out_row(g[:, -1], g[:, -2])
-    corner = lambda c, dr, dc: c + (c - dr) + (c - dc)  # noqa: E731
+    corner = lambda c, dr, dc: c + (c - dr) + (c - dc)
     poly = np.concatenate([
         [corner(g[0, 0], g[1, 0], g[0, 1])], top, [corner(g[0, -1], g[1, -1], g[0, -2])], right,
         [corner(g[-1, -1], g[-2, -1], g[-1, -2])], bottom[::-1], [corner(g[-1, 0], g[-2, 0], g[-1, 1])], left[::-1]])
@@ -150,7 +150,7 @@ def _write_images(folder: Path, names: list[str], size=(48, 32), colour=False):
     folder.mkdir(parents=True, exist_ok=True)
     img = np.full((size[1], size[0], 3) if colour else (size[1], size[0]), 128, np.uint8)
     for n in names:
-        ok, buf = cv2.imencode(Path(n).suffix, img)
+        buf = cv2.imencode(Path(n).suffix, img)[1]
         (folder / n).write_bytes(buf.tobytes())
 
 
@@ -380,12 +380,11 @@ def test_tilt_and_azimuth_of_a_normal():
 def test_show_and_compare_report_the_true_rig(tmp_path, capsys):
     spec = rig_spec(tmp_path, water=4, air=3)
     truth, obs_dict = synthetic_capture(spec, noise_px=0.1, seed=1)
-    obs = load_observations(obs_dict)
     calib = truth_calibration(truth, obs_dict)
     fields = {f.key: f.value for f in calibration_fields(calib)}
     assert fields["left.tilt_deg"] == pytest.approx(2.0) and fields["left.azimuth_deg"] == pytest.approx(30.0)
     assert fields["right.tilt_deg"] == pytest.approx(1.5) and fields["right.azimuth_deg"] == pytest.approx(200.0)
-    R, t = (np.asarray(truth["cameras"][1]["rig_from_camera"][k]) for k in ("R", "t"))
+    t = np.asarray(truth["cameras"][1]["rig_from_camera"]["t"])
     assert fields["left->right.baseline_mm"] == pytest.approx(np.linalg.norm(t))
     assert fields["left->right.baseline_z_mm"] == pytest.approx(t[2])
     assert fields["residual.train.n_corners"] == 7 * 2 * 54
