@@ -107,8 +107,9 @@ def test_builtin_sweeps_cover_the_issue_and_plan():
 
 
 def test_tiny_sweep_rows_resume_and_failures(tmp_path):
-    # liu_4d with init_view 50 cannot run on 10 views: that task must be a converged = false row, not a crash.
-    path = _write(tmp_path, TINY.format(extra='"method.liu_4d.init_view" = [0, 50]'))
+    # liu_4d started from view 50 alone cannot run on 6 views: that task must be a converged = false row, not a crash.
+    path = _write(tmp_path, TINY.format(extra='"method.liu_4d.init_view" = [0, 50]').replace(
+        'all = { held_out = "last:2" }', 'all = { held_out = "last:2" }\nliu_4d = { init = "one_view" }'))
     r = sw.run_sweep(path, tmp_path / "out", workers=1, progress=False)
     tasks = sw.plan(sw.load_sweep(path))
     # zhang and truth ignore liu_4d's option: 2 noise x 2 seeds each; liu_4d: x 2 init views.
