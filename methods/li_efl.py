@@ -1,37 +1,155 @@
-"""li_efl — equivalent focal length (Li, Xie, Zhuang 2018; Lavest et al. 2000).
+"""li_efl — the equivalent focal length model (Li, Xie, Zhuang 2018; Lavest, Rives, Lapresté 2000).
 
-A reconstruction from how the seed papers describe the method (docs/methods.md#li_efl: no public text or
-code was found). The underwater camera is treated as a pinhole whose focal length and distortion
-absorb the refraction: Zhang's calibration on the underwater corners, started from the in-air
-intrinsics with fx, fy scaled by n_water / n_air (the paraxial magnification of a flat port) and
-the in-air distortion. Exact only near the calibration range: the virtual centre moves back by
-about (n_w - 1) d0 and the apparent scale depends on depth, which the held-out views expose.
+A reconstruction: no public text or code of Li et al. (Measurement 122, 275-283, 2018) was found;
+this follows how Sun et al. 2024 (J. Mar. Sci. Eng. 12, 842) and later papers describe it. The
+underwater camera is the in-air camera with the refraction absorbed into an *equivalent focal
+length*; it is NOT Zhang's calibration on the underwater corners (with an intrinsic guess that
+converges to Zhang's own optimum, which is no different method).
+
+Variants (option ``variant``):
+
+- ``centre`` (default): in-air K and distortion (in-air zhang) kept exactly; the refraction is
+  placed at the optical centre, sin(theta_air) = (n_w / n_a) sin(theta_water), so the focal length
+  grows with the viewing angle: f_eq = f tan(theta_a) / tan(theta_w) ~ n_w f (1 + (n_w^2 - 1)/2 r^2 + ...)
+  with r = tan(theta_w) (paraxially f n_w, Lavest 2000). Only the board poses are estimated.
+  The model is written in the calibration.json contract as a flat port with t = 0 and
+  d0 = CENTRE_D0_MM (1e-9 mm; methods.flatport needs d0 > 0): the water ray then starts
+  1e-9 mm x tan(theta_a) from the optical centre, which moves a corner by ~1e-9 px at the
+  benchmark's distances — exact for every harness tool (project, backproject, triangulate), unlike a
+  pinhole whose polynomial distortion can only approximate the tan/sin mapping.
+- ``scaled``: a pinhole; one fitted focal scale s (fx, fy = s x the in-air ones), radial k1_w, k2_w
+  fitted under water, principal point, p1, p2 and k3 kept from air; poses estimated jointly
+  (scipy least squares, started from s = n_w / n_a and the paraxial k1_w, k2_w).
+
+Both ignore d0 and the glass: the real rays leave the port off the optical centre, a parallax that
+the poses absorb only near the calibration distance, so the error grows away from it.
+A stereo rig keeps its in-air rig transform.
 """
 
 from __future__ import annotations
 
+import numpy as np
+from scipy.optimize import least_squares
+from scipy.sparse import lil_matrix
+from scipy.spatial.transform import Rotation
+
 from . import zhang
-from .base import Calibration, Observations, Option, method_entry
+from .base import Calibration, CameraModel, MethodError, ModelError, Observations, Option, estimate_rig_pose, method_entry
+from .flatport import Port
+from .residuals import rig_from_board_to_cameras
 
 NAME = "li_efl"
-SUMMARY = "pinhole with an equivalent focal length under water, started from in-air K x n_water"
-ASSUMPTIONS = "refraction absorbed into focal length and radial distortion (paraxial, perpendicular port)"
+SUMMARY = "equivalent focal length: the in-air camera, refraction at the optical centre (or one fitted focal scale)"
+ASSUMPTIONS = ("in-air intrinsics and distortion hold under water; refraction at the optical centre "
+               "(port distance and glass ignored, perpendicular port)")
 OPTIONS = {
-    "dist_terms": Option(5, "distortion terms estimated under water: 0, 1, 2, 4 or 5", choices=(0, 1, 2, 4, 5)),
+    "variant": Option("centre", "'centre': in-air K and distortion fixed, sin(theta_a) = n_w/n_a sin(theta_w) at the "
+                                "optical centre, poses only; 'scaled': one fitted focal scale + k1_w, k2_w, principal "
+                                "point kept", choices=("centre", "scaled")),
+    "dist_terms": Option(5, "distortion terms of the in-air zhang prior: 0, 1, 2, 4 or 5", choices=(0, 1, 2, 4, 5)),
 }
+
+# The flat-port model's d0 for "refraction at the optical centre": small enough that the ray's
+# offset (d0 tan(theta_a)) is invisible (< 1e-8 px), large enough for float64 Newton.
+CENTRE_D0_MM = 1e-9
+
+
+def _water_poses(cams: list[CameraModel], obs: Observations) -> list[dict]:
+    pts = obs.board.points()
+    views = []
+    for v in obs.views("water"):
+        views.append(estimate_rig_pose(cams, v, pts, "water") if any(c is not None for c in v.values()) else {})
+    return views
+
+
+def _fit_scaled(cams: list[CameraModel], obs: Observations, views: list[dict], n_ratio: float):
+    """Joint least squares of (s, k1_w, k2_w) per camera and one rig pose per view; rig from air fixed."""
+    pts = obs.board.points()
+    seen = [k for k, v in enumerate(views) if v]
+    ref = cams[0].name
+    g0 = []
+    for c in cams:
+        k1, k2 = c.dist[0], c.dist[1]
+        # Paraxial water coefficients of x_a = n x (1 + (n^2 - 1)/2 x^2 + ...) through the in-air lens.
+        g0.append([n_ratio, (n_ratio**2 - 1) / 2 + n_ratio**2 * k1, n_ratio**4 * k2])
+    x0 = [np.ravel(g0)]
+    for k in seen:
+        R, t = views[k][ref]
+        Rr, tr = cams[0].rig_from_camera
+        x0.append(np.r_[Rotation.from_matrix(Rr @ R).as_rotvec(), Rr @ t + tr])
+    x0 = np.concatenate(x0)
+    ng = 3 * len(cams)
+
+    def models(x):
+        out = []
+        for i, c in enumerate(cams):
+            s, k1, k2 = x[3 * i : 3 * i + 3]
+            K = c.K.copy()
+            K[0, 0] *= s
+            K[1, 1] *= s
+            K[0, 1] *= s
+            dist = c.dist.copy()
+            dist[0], dist[1] = k1, k2
+            out.append(CameraModel(c.name, c.image_size, K, dist, None, c.rig_from_camera))
+        return out
+
+    rows = []  # (view position, camera index) blocks of residual rows
+    for j, k in enumerate(seen):
+        for i, c in enumerate(cams):
+            if obs.views("water")[k].get(c.name) is not None:
+                rows.append((j, i, k))
+
+    def residual(x):
+        ms = models(x)
+        res = []
+        for j, i, k in rows:
+            p = x[ng + 6 * j : ng + 6 * j + 6]
+            Rc, tc = rig_from_board_to_cameras([ms[i]], Rotation.from_rotvec(p[:3]).as_matrix(), p[3:])[ms[i].name]
+            try:
+                uv = ms[i].project(pts @ Rc.T + tc, "water")
+            except ModelError:
+                uv = np.full((len(pts), 2), 1e6)
+            res.append((uv - obs.views("water")[k][ms[i].name]).ravel())
+        return np.concatenate(res)
+
+    sparsity = lil_matrix((2 * len(pts) * len(rows), len(x0)), dtype=int)
+    for r, (j, i, _) in enumerate(rows):
+        block = slice(2 * len(pts) * r, 2 * len(pts) * (r + 1))
+        sparsity[block, 3 * i : 3 * i + 3] = 1
+        sparsity[block, ng + 6 * j : ng + 6 * j + 6] = 1
+    sol = least_squares(residual, x0, jac_sparsity=sparsity, method="trf", x_scale="jac", xtol=1e-10, ftol=1e-10,
+                        gtol=1e-10, max_nfev=1000)
+    if not np.all(np.isfinite(sol.x)):
+        raise MethodError(f"{NAME}: the scaled variant's least squares diverged (non-finite parameters)")
+    ms = models(sol.x)
+    out = [{} for _ in views]
+    for j, k in enumerate(seen):
+        p = sol.x[ng + 6 * j : ng + 6 * j + 6]
+        out[k] = rig_from_board_to_cameras(ms, Rotation.from_rotvec(p[:3]).as_matrix(), p[3:])
+    scales = {c.name: {"focal_scale": float(sol.x[3 * i]), "k1_w": float(sol.x[3 * i + 1]), "k2_w": float(sol.x[3 * i + 2])}
+              for i, c in enumerate(cams)}
+    return ms, out, scales, bool(sol.success), sol.message
 
 
 @method_entry(NAME, OPTIONS)
-def calibrate(obs: Observations, *, dist_terms: int = 5) -> Calibration:
+def calibrate(obs: Observations, *, variant: str = "centre", dist_terms: int = 5) -> Calibration:
     pr = obs.priors
-    scale = pr["n_water"] / pr["n_air"]
-    starts, initial = {}, {}
-    for name in obs.camera_names:
-        K_air, dist_air, _, _, _ = zhang.calibrate_camera(obs, "air", name, dist_terms=dist_terms, method=NAME)
-        K0 = K_air.copy()
-        K0[0, 0] *= scale
-        K0[1, 1] *= scale
-        starts[name] = (K0, dist_air)
-        initial[name] = {"K_air": K_air, "K_initial": K0, "n_water_over_n_air": scale}
-    cams, views, std, rms = zhang.calibrate_rig(obs, "water", dist_terms, method=NAME, starts=starts)
-    return Calibration(NAME, {}, cams, {"water": views}, std=std, extra={"initial": initial, "opencv_rms_px": rms})
+    n_ratio = pr["n_water"] / pr["n_air"]
+    air_cams, _, _, _ = zhang.calibrate_rig(obs, "air", dist_terms, method=NAME)
+    obs.require_views("water", air_cams[0].name, 1, NAME)
+    port = Port((0.0, 0.0, 1.0), CENTRE_D0_MM, 0.0, pr["n_air"], pr["n_air"], pr["n_water"])
+    centre = [CameraModel(c.name, c.image_size, c.K, c.dist, port, c.rig_from_camera) for c in air_cams]
+    views = _water_poses(centre, obs)
+    extra = {"variant": variant, "n_water_over_n_air": n_ratio,
+             "K_air": {c.name: c.K for c in air_cams}, "dist_air": {c.name: c.dist for c in air_cams}}
+    if variant == "centre":
+        extra["model"] = (f"flat port with d0 = {CENTRE_D0_MM:g} mm, t = 0, n_water = {pr['n_water']:g}: refraction at "
+                          "the optical centre; K and distortion are the in-air ones")
+        return Calibration(NAME, {}, centre, {"water": views}, extra=extra)
+    cams, views, scaled, ok, msg = _fit_scaled(air_cams, obs, views, n_ratio)
+    extra["model"] = "pinhole: K = in-air K with fx, fy x focal_scale; k1, k2 fitted under water; cx, cy, p1, p2, k3 in-air"
+    extra["scaled"] = scaled
+    calib = Calibration(NAME, {}, cams, {"water": views}, extra=extra)
+    if not ok:
+        calib.converged, calib.reason = False, f"{NAME}: least squares did not converge ({msg})"
+    return calib

@@ -168,9 +168,9 @@ def test_zhang_recovers_in_air_intrinsics():
     assert c.residuals["rmse_px"] < 1e-3
 
 
-def test_li_efl_focal_length_is_about_n_water_times_air():
+def test_li_efl_scaled_focal_length_is_about_n_water_times_air():
     truth, obs = observations(spec_with("sun2024"))
-    c = li_efl.calibrate(obs)
+    c = li_efl.calibrate(obs, variant="scaled")
     fx_air = truth["cameras"][0]["K"][0][0]
     n_w = truth["cameras"][0]["port"]["n_water"]
     assert c.converged and c.cameras[0].port is None
