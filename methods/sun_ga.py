@@ -51,39 +51,65 @@ from .flatport import Port
 NAME = "sun_ga"
 SUMMARY = "Sun 2024: double refraction (perpendicular port) + elitist genetic algorithm, strategies 1/2/3"
 ASSUMPTIONS = "port perpendicular to the optical axis; in-air intrinsics and distortion hold under water"
+OPERATOR_PRESETS = {
+    # geatpy's soea_EGA_templet for real-valued genes: tournament of 2, two-point crossover (Xovdp, XOVR 0.7),
+    # breeder-GA mutation (Mutbga, Pm = 1/genes, MutShrink 0.5, Gradient 20).
+    "paper": {"tournament_k": 2, "crossover_prob": 0.7, "mutation_prob": None},
+    # Ours, tuned on noise-free sun2024: tournament of 8, BLX-alpha, decaying Gaussian mutation.
+    "tuned": {"tournament_k": 8, "crossover_prob": 0.9, "mutation_prob": 0.2},
+}
+BGA_SHRINK = 0.5  # geatpy's Mutbga MutShrink default
+BGA_GRADIENT = 20  # geatpy's Mutbga Gradient default: steps down to 2^-19 of the mutation range
+
+
 OPTIONS = {
     "strategy": Option(3, "1: all images at once; 2: one image at a time; 3: as 2 from zhang's underwater extrinsics",
                        choices=(1, 2, 3)),
     "population": Option(100, "individuals per generation (N)", lo=4, hi=100_000),
     "generations": Option(0, "generations per run (0: the paper's 2000 for strategy 1, 500 for 2 and 3)", lo=0, hi=1_000_000),
     "seed": Option(0, "seed of the GA's random generator", lo=0),
-    "tournament_k": Option(8, "tournament size of the selection (high pressure: the GA must converge finely)", lo=1),
-    "crossover_prob": Option(0.9, "probability that a parent pair is crossed over (BLX-alpha)", lo=0.0, hi=1.0),
-    "blx_alpha": Option(0.5, "BLX-alpha's alpha", lo=0.0, hi=10.0),
-    "mutation_prob": Option(0.2, "probability that a gene is mutated", lo=0.0, hi=1.0),
-    "mutation_scale": Option(0.1, "initial mutation std as a fraction of the gene's bound width", lo=0.0, hi=10.0),
-    "mutation_scale_end": Option(1e-4, "final mutation std fraction (geometric decay)", lo=0.0, hi=10.0),
+    "operators": Option("paper", "GA operators: 'paper' (geatpy's elitist template: tournament 2, two-point crossover "
+                                 "0.7, breeder-GA mutation 1/genes) or 'tuned' (ours: tournament 8, BLX-alpha 0.9, "
+                                 "decaying Gaussian 0.2)", choices=tuple(OPERATOR_PRESETS)),
+    "tournament_k": Option(0, "tournament size of the selection (0: the operators preset's, 2 or 8)", lo=0),
+    "crossover_prob": Option(-1.0, "probability that a parent pair is crossed over (-1: the preset's, 0.7 or 0.9)",
+                             lo=-1.0, hi=1.0),
+    "mutation_prob": Option(-1.0, "probability that a gene is mutated (-1: the preset's, 1/genes or 0.2)", lo=-1.0, hi=1.0),
+    "blx_alpha": Option(0.5, "tuned operators: BLX-alpha's alpha", lo=0.0, hi=10.0),
+    "mutation_scale": Option(0.1, "tuned operators: initial mutation std as a fraction of the gene's bound width", lo=0.0, hi=10.0),
+    "mutation_scale_end": Option(1e-4, "tuned operators: final mutation std fraction (geometric decay)", lo=0.0, hi=10.0),
     "bound_fraction": Option(0.5, "strategy 3: extrinsic bounds x(1 +- f) around zhang's values", lo=0.0, hi=10.0),
     "min_half_width_rad": Option(0.2, "strategy 3: smallest half-width of an angle's bounds", lo=0.0, hi=3.2),
     "min_half_width_mm": Option(50.0, "strategy 3: smallest half-width of a translation's bounds", lo=0.0),
-    "translation_limit_mm": Option(500.0, "strategies 1, 2: translations in [-L, L]", lo=1e-3),
+    "translation_limit_mm": Option(0.0, "strategies 1, 2: translations in [-L, L] (the paper: 500); 0: derived from the "
+                                        "in-air zhang poses, max(500, 1.25 x their largest |t| component)", lo=0.0),
     "h_min_mm": Option(1.0, "lower bound of h (d0)", lo=1e-3),
     "h_max_mm": Option(100.0, "upper bound of h (d0)", lo=1e-3),
     "t_max_mm": Option(30.0, "upper bound of the glass thickness", lo=0.0),
     "n_glass_range": Option("1.40,1.90", "bounds of n_g"),
     "n_water_range": Option("1.30,1.40", "bounds of n_w"),
     "dist_terms": Option(5, "distortion terms of the in-air zhang prior", choices=(0, 1, 2, 4, 5)),
-    "final_extrinsics": Option("ga", "strategies 2, 3: re-fit each image's extrinsics with the final refraction "
-                                     "parameters fixed: 'ga' (same GA, 6 genes), 'lsq' (least squares) or 'none'",
-                               choices=("ga", "lsq", "none")),
+    "final_extrinsics": Option("none", "strategies 2, 3: 'none' = the paper's protocol (each image scored with its own GA "
+                                       "extrinsics and the last image's refraction); ours: re-fit each image's extrinsics "
+                                       "with the final refraction fixed, 'ga' (same GA, 6 genes) or 'lsq' (least squares)",
+                               choices=("none", "ga", "lsq")),
     "final_generations": Option(100, "generations of the final 'ga' extrinsics re-fit", lo=0, hi=1_000_000),
 }
+
+# A derived translation bound covers the farthest in-air board with this margin, and never shrinks
+# below the paper's 500 mm.
+TRANSLATION_MARGIN = 1.25
+PAPER_TRANSLATION_LIMIT_MM = 500.0
 
 
 def check_options(o: dict) -> None:
     """Constraints between options (each option's own range is declared above)."""
-    if o["tournament_k"] > o["population"]:
-        raise OptionError(f"option tournament_k: {o['tournament_k']} is larger than the population ({o['population']}); "
+    for name in ("crossover_prob", "mutation_prob"):
+        if -1.0 < o[name] < 0.0:
+            raise OptionError(f"option {name}: must be in [0, 1], or -1 for the operators preset's value (got {o[name]:g})")
+    k = ga_settings(o)["tournament_k"]
+    if k > o["population"]:
+        raise OptionError(f"option tournament_k: {k} is larger than the population ({o['population']}); "
                           "a tournament draws from the population")
     if not o["h_min_mm"] < o["h_max_mm"]:
         raise OptionError(f"options h_min_mm, h_max_mm: need h_min_mm < h_max_mm (got {o['h_min_mm']:g}, {o['h_max_mm']:g})")
@@ -187,16 +213,66 @@ def sun_project(X_cam: np.ndarray, h, t, n_g, n_w, K: np.ndarray, dist) -> np.nd
 
 
 class GA:
-    """Elitist-reservation GA (Table 2) minimising ``fitness(pop) -> (N,)`` within [lo, hi]."""
+    """Elitist-reservation GA (Table 2) minimising ``fitness(pop) -> (N,)`` within [lo, hi].
 
-    def __init__(self, lo, hi, *, population, generations, rng, tournament_k, crossover_prob, blx_alpha,
-                 mutation_prob, mutation_scale, mutation_scale_end):
+    ``operators`` 'paper': tournament selection, two-point crossover, breeder-GA mutation (the
+    geatpy template); 'tuned': tournament selection, BLX-alpha, decaying Gaussian mutation.
+    ``mutation_prob=None`` is 1 / genes (geatpy's default for Mutbga).
+    """
+
+    def __init__(self, lo, hi, *, population, generations, rng, operators="tuned", tournament_k, crossover_prob,
+                 mutation_prob, blx_alpha=0.5, mutation_scale=0.1, mutation_scale_end=1e-4,
+                 bga_shrink=BGA_SHRINK, bga_gradient=BGA_GRADIENT):
         self.lo, self.hi = np.asarray(lo, float), np.asarray(hi, float)
         if np.any(self.hi < self.lo):
             raise MethodError(f"{NAME}: a gene has upper bound < lower bound")
-        self.n, self.generations, self.rng = population, generations, rng
-        self.k, self.pc, self.alpha, self.pm = tournament_k, crossover_prob, blx_alpha, mutation_prob
+        if operators not in OPERATOR_PRESETS:
+            raise MethodError(f"{NAME}: operators must be one of {', '.join(OPERATOR_PRESETS)} (got {operators!r})")
+        self.n, self.generations, self.rng, self.operators = population, generations, rng, operators
+        self.k, self.pc, self.alpha = tournament_k, crossover_prob, blx_alpha
+        self.pm = 1.0 / len(self.lo) if mutation_prob is None else mutation_prob
         self.s0, self.s1 = mutation_scale, mutation_scale_end
+        self.bga_shrink, self.bga_gradient = bga_shrink, bga_gradient
+
+    def _select(self, finite: np.ndarray, pop: np.ndarray, m: int) -> np.ndarray:
+        cand = self.rng.integers(0, len(pop), size=(m, self.k))
+        return pop[cand[np.arange(m), np.argmin(finite[cand], axis=1)]]
+
+    def _blx(self, parents: np.ndarray) -> np.ndarray:
+        rng, children = self.rng, parents.copy()
+        pairs = len(parents) // 2
+        a, b = parents[0 : 2 * pairs : 2], parents[1 : 2 * pairs : 2]
+        do = rng.random(pairs) < self.pc
+        lo_ab, hi_ab = np.minimum(a, b), np.maximum(a, b)
+        span = hi_ab - lo_ab
+        u1 = rng.uniform(lo_ab - self.alpha * span, hi_ab + self.alpha * span)
+        u2 = rng.uniform(lo_ab - self.alpha * span, hi_ab + self.alpha * span)
+        children[0 : 2 * pairs : 2] = np.where(do[:, None], u1, a)
+        children[1 : 2 * pairs : 2] = np.where(do[:, None], u2, b)
+        return children
+
+    def _two_point(self, parents: np.ndarray) -> np.ndarray:
+        """Xovdp: row i pairs with row i + m/2 (geatpy pairs the halves); with probability pc the pair
+        swaps the genes between two cut points. An odd last row passes unchanged."""
+        rng, children = self.rng, parents.copy()
+        half = len(parents) // 2
+        genes = parents.shape[1]
+        a, b = parents[:half], parents[half : 2 * half]
+        cuts = np.sort(rng.integers(0, genes + 1, size=(half, 2)), axis=1)
+        col = np.arange(genes)
+        swap = (col >= cuts[:, :1]) & (col < cuts[:, 1:]) & (rng.random(half) < self.pc)[:, None]
+        children[:half] = np.where(swap, b, a)
+        children[half : 2 * half] = np.where(swap, a, b)
+        return children
+
+    def _bga_mutation(self, children: np.ndarray) -> np.ndarray:
+        """Breeder-GA mutation: x + s * (0.5 * shrink * width) * sum_i alpha_i 2^-i, s = +-1, alpha_i ~ B(1/m)."""
+        rng, m = self.rng, self.bga_gradient
+        mask = rng.random(children.shape) < self.pm
+        sign = np.where(rng.random(children.shape) < 0.5, -1.0, 1.0)
+        alpha = rng.random(children.shape + (m,)) < 1.0 / m
+        delta = alpha @ (2.0 ** -np.arange(m))
+        return children + mask * sign * delta * (0.5 * self.bga_shrink * (self.hi - self.lo))
 
     def run(self, fitness, init: np.ndarray):
         rng, lo, hi = self.rng, self.lo, self.hi
@@ -204,32 +280,20 @@ class GA:
         width = hi - lo
         best_hist, mean_hist = [], []
         f = fitness(pop)
-        decay = (self.s1 / self.s0) ** (1.0 / max(self.generations - 1, 1))
+        decay = (self.s1 / self.s0) ** (1.0 / max(self.generations - 1, 1)) if self.s0 > 0 else 1.0
         for g in range(self.generations):
             finite = np.where(np.isfinite(f), f, np.inf)
             ib = int(np.argmin(finite))
             best, best_f = pop[ib].copy(), finite[ib]
             best_hist.append(float(best_f))
             mean_hist.append(float(np.mean(finite[np.isfinite(finite)])) if np.any(np.isfinite(finite)) else float("inf"))
-            # Selection: N - 1 tournament winners.
-            m = self.n - 1
-            cand = rng.integers(0, self.n, size=(m, self.k))
-            parents = pop[cand[np.arange(m), np.argmin(finite[cand], axis=1)]]
-            # Crossover: BLX-alpha on consecutive pairs.
-            children = parents.copy()
-            pairs = m // 2
-            a, b = parents[0 : 2 * pairs : 2], parents[1 : 2 * pairs : 2]
-            do = rng.random(pairs) < self.pc
-            lo_ab, hi_ab = np.minimum(a, b), np.maximum(a, b)
-            span = hi_ab - lo_ab
-            u1 = rng.uniform(lo_ab - self.alpha * span, hi_ab + self.alpha * span)
-            u2 = rng.uniform(lo_ab - self.alpha * span, hi_ab + self.alpha * span)
-            children[0 : 2 * pairs : 2] = np.where(do[:, None], u1, a)
-            children[1 : 2 * pairs : 2] = np.where(do[:, None], u2, b)
-            # Mutation: Gaussian, decaying scale.
-            scale = self.s0 * decay**g
-            mask = rng.random(children.shape) < self.pm
-            children = children + mask * rng.normal(0.0, 1.0, children.shape) * (scale * width)
+            parents = self._select(finite, pop, self.n - 1)
+            if self.operators == "paper":
+                children = self._bga_mutation(self._two_point(parents))
+            else:
+                children = self._blx(parents)
+                mask = rng.random(children.shape) < self.pm
+                children = children + mask * rng.normal(0.0, 1.0, children.shape) * (self.s0 * decay**g * width)
             children = np.clip(children, lo, hi)
             # Elitism: the best individual at the first position.
             pop = np.concatenate([best[None], children])
@@ -239,11 +303,20 @@ class GA:
         return pop[ib].copy(), float(finite[ib]), {"best": best_hist, "mean": mean_hist}
 
 
+def ga_settings(o: dict) -> dict:
+    """The operator preset with the options that override it (-1 / 0: the preset's value)."""
+    preset = OPERATOR_PRESETS[o["operators"]]
+    return {
+        "operators": o["operators"],
+        "tournament_k": o["tournament_k"] or preset["tournament_k"],
+        "crossover_prob": preset["crossover_prob"] if o["crossover_prob"] < 0 else o["crossover_prob"],
+        "mutation_prob": preset["mutation_prob"] if o["mutation_prob"] < 0 else o["mutation_prob"],
+        "blx_alpha": o["blx_alpha"], "mutation_scale": o["mutation_scale"], "mutation_scale_end": o["mutation_scale_end"],
+    }
+
+
 def _ga_from(opts, lo, hi, generations, rng) -> GA:
-    return GA(lo, hi, population=opts["population"], generations=generations, rng=rng,
-              tournament_k=opts["tournament_k"], crossover_prob=opts["crossover_prob"], blx_alpha=opts["blx_alpha"],
-              mutation_prob=opts["mutation_prob"], mutation_scale=opts["mutation_scale"],
-              mutation_scale_end=opts["mutation_scale_end"])
+    return GA(lo, hi, population=opts["population"], generations=generations, rng=rng, **ga_settings(opts))
 
 
 def _range(text: str, name: str) -> tuple[float, float]:
@@ -304,6 +377,23 @@ def _image_error(ext6, refraction, pts, uv, K, dist) -> float:
     return float(np.linalg.norm(pred - uv, axis=1).mean())
 
 
+PROTOCOLS = {
+    "none": "paper: each image scored with its own GA extrinsics and the final (last image's) refraction parameters",
+    "ga": "refit (ours): each image's extrinsics re-fitted by the GA with the final refraction parameters fixed",
+    "lsq": "refit (ours): each image's extrinsics re-fitted by least squares with the final refraction parameters fixed",
+}
+
+
+def translation_limit(obs: Observations, cam: str, o: dict, air_poses: dict) -> tuple[float, str]:
+    """(L, how it was chosen) of strategies 1 and 2's translation bounds [-L, L] (mm)."""
+    if o["translation_limit_mm"] > 0:
+        return float(o["translation_limit_mm"]), "option translation_limit_mm"
+    largest = max(float(np.abs(t).max()) for _, t in air_poses.values())
+    L = max(PAPER_TRANSLATION_LIMIT_MM, TRANSLATION_MARGIN * largest)
+    return L, (f"derived: max({PAPER_TRANSLATION_LIMIT_MM:g}, {TRANSLATION_MARGIN:g} x {largest:.1f} mm, the largest |t| "
+               "component of the in-air zhang board poses)")
+
+
 @method_entry(NAME, OPTIONS, check=check_options)
 def calibrate(obs: Observations, **o) -> Calibration:
     strategy = o["strategy"]
@@ -311,7 +401,8 @@ def calibrate(obs: Observations, **o) -> Calibration:
         raise MethodError(f"{NAME}: Sun's method calibrates one camera; these observations have {len(obs.cameras)}")
     generations = o["generations"] or (2000 if strategy == 1 else 500)
     cam = obs.camera_names[0]
-    K, dist, _, _, _ = zhang.calibrate_camera(obs, "air", cam, dist_terms=o["dist_terms"], method=NAME)
+    K, dist, air_poses, _, _ = zhang.calibrate_camera(obs, "air", cam, dist_terms=o["dist_terms"], method=NAME)
+    # The images in the order given: the paper processes its ten images in capture order (its Table 5).
     idx = obs.require_views("water", cam, 1, NAME)
     pts = obs.board.points()
     uv = {k: obs.views("water")[k][cam] for k in idx}
@@ -319,11 +410,15 @@ def calibrate(obs: Observations, **o) -> Calibration:
     nw_lo, nw_hi = _range(o["n_water_range"], "n_water_range")
     ref_lo = np.array([o["h_min_mm"], 0.0, ng_lo, nw_lo])
     ref_hi = np.array([o["h_max_mm"], o["t_max_mm"], ng_hi, nw_hi])
-    L = o["translation_limit_mm"]
+    L, L_source = translation_limit(obs, cam, o, air_poses)
     free_lo = np.array([-np.pi] * 3 + [-L] * 3)
     free_hi = np.array([np.pi] * 3 + [L] * 3)
     rng = np.random.default_rng(o["seed"])
     N = o["population"]
+    settings = ga_settings(o)
+    # The paper's operators seed the prior knowledge as one individual (geatpy's prophet population);
+    # the tuned set also spreads the carried refraction genes over the whole first population.
+    spread_carry = o["operators"] == "tuned"
     history, per_image_at_fit = [], []
 
     if strategy == 3:
@@ -359,8 +454,9 @@ def calibrate(obs: Observations, **o) -> Calibration:
             if strategy == 3:
                 init[0, :6] = zhang_ext[k]
             if refraction is not None:
-                spread = REFRACTION_CARRY_SPREAD * (ref_hi - ref_lo)
-                init[:, 6:] = refraction + rng.normal(0.0, 1.0, (N, 4)) * spread
+                if spread_carry:
+                    spread = REFRACTION_CARRY_SPREAD * (ref_hi - ref_lo)
+                    init[:, 6:] = refraction + rng.normal(0.0, 1.0, (N, 4)) * spread
                 init[0, 6:] = refraction
             fit = _fitness_fn([pts], [uv[k]], K, dist, 1)
             best, best_f, hist = _ga_from(o, lo, hi, generations, rng).run(fit, init)
@@ -371,10 +467,8 @@ def calibrate(obs: Observations, **o) -> Calibration:
 
     h, t, n_g, n_w = (float(v) for v in refraction)
     as_fit = {int(k): _image_error(ext[k], refraction, pts, uv[k], K, dist) for k in idx}
-    mode = o["final_extrinsics"]
-    if mode not in ("ga", "lsq", "none"):
-        raise MethodError(f"{NAME}: final_extrinsics must be 'ga', 'lsq' or 'none' (got {mode!r})")
-    if strategy != 1 and mode == "ga":
+    mode = o["final_extrinsics"] if strategy != 1 else "none"
+    if mode == "ga":
         for k in idx:
             lo, hi = bounds_for(k)
             init = rng.uniform(lo, hi, size=(N, 6))
@@ -385,7 +479,7 @@ def calibrate(obs: Observations, **o) -> Calibration:
             best, _, hist = ga.run(lambda pop: fit6(np.concatenate([pop, fixed[: len(pop)]], axis=1)), init)
             ext[k] = best
             history.append({"images": [int(k)], "final_extrinsics": True, **hist})
-    elif strategy != 1 and mode == "lsq":
+    elif mode == "lsq":
         port = Port((0.0, 0.0, 1.0), h, t, obs.priors["n_air"], n_g, n_w)
         model = CameraModel(cam, obs.image_size(cam), K, dist, port)
         for k in idx:
@@ -404,10 +498,16 @@ def calibrate(obs: Observations, **o) -> Calibration:
     extra = {
         "strategy": strategy,
         "generations": generations,
+        "protocol": PROTOCOLS[mode],
+        "ga": {**settings, "mutation_prob": settings["mutation_prob"] or "1/genes", "population": N, "seed": o["seed"]},
+        "image_order": "as given (the paper processes its images in capture order)",
+        "translation_bounds_mm": {"limit": L if strategy != 3 else None,
+                                  "source": L_source if strategy != 3 else "strategy 3: zhang's underwater t x (1 +- bound_fraction)"},
         "sun_parameters": {"h_mm": h, "t_mm": t, "n_g": n_g, "n_w": n_w},
         "per_image_reprojection_px": per_image,
         "per_image_reprojection_px_as_fit": as_fit,
-        "final_extrinsics": mode if strategy != 1 else "none",
+        "per_image_tz_mm": {int(k): float(ext[k][5]) for k in idx},
+        "final_extrinsics": mode,
         "per_image_rms_at_own_fit_px": per_image_at_fit,
         "fitness_history": history,
         "fitness": "Eq. 23: mean over corners of du^2 + dv^2 (px^2)",

@@ -41,8 +41,8 @@ def test_ga_finds_the_rastrigin_optimum_and_repeats_exactly():
 
     def run(seed):
         ga = sun_ga.GA([-5.12] * 3, [5.12] * 3, population=100, generations=500, rng=np.random.default_rng(seed),
-                       tournament_k=8, crossover_prob=0.9, blx_alpha=0.5, mutation_prob=0.2, mutation_scale=0.1,
-                       mutation_scale_end=1e-4)
+                       operators="tuned", tournament_k=8, crossover_prob=0.9, blx_alpha=0.5, mutation_prob=0.2,
+                       mutation_scale=0.1, mutation_scale_end=1e-4)
         return ga.run(rastrigin, np.random.default_rng(seed + 1).uniform(-5.12, 5.12, (100, 3)))
 
     best, f, hist = run(3)
@@ -52,40 +52,127 @@ def test_ga_finds_the_rastrigin_optimum_and_repeats_exactly():
     assert np.array_equal(best, best2) and f == f2 and hist == hist2
 
 
+def _paper_ga(genes=10, seed=0, **kw):
+    return sun_ga.GA([0.0] * genes, [4.0] * genes, population=kw.pop("population", 100), generations=kw.pop("generations", 1),
+                     rng=np.random.default_rng(seed), operators="paper", tournament_k=2, crossover_prob=0.7,
+                     mutation_prob=None, **kw)
+
+
+def test_two_point_crossover_swaps_one_segment_between_paired_halves():
+    ga = _paper_ga()
+    parents = np.arange(99 * 10, dtype=float).reshape(99, 10)  # every gene value unique
+    children = ga._two_point(parents)
+    half = 49
+    crossed = 0
+    for i in range(half):
+        a, b = parents[i], parents[i + half]
+        from_b = children[i] == b
+        assert np.all(from_b | (children[i] == a)) and np.array_equal(children[i + half], np.where(from_b, a, b))
+        cols = np.flatnonzero(from_b)
+        assert len(cols) == 0 or np.array_equal(cols, np.arange(cols[0], cols[-1] + 1))  # one contiguous segment
+        crossed += len(cols) > 0
+    assert np.array_equal(children[-1], parents[-1])  # the odd one out passes unchanged
+    assert 0.4 * half < crossed <= 0.7 * half + 8  # XOVR 0.7, less the pairs whose two cuts coincide
+
+
+def test_bga_mutation_steps_are_breeder_ga_steps():
+    ga = _paper_ga(genes=10)
+    x = np.full((20000, 10), 2.0)
+    step = ga._bga_mutation(x) - x
+    moved = step != 0
+    m = sun_ga.BGA_GRADIENT
+    assert abs(moved.mean() - 0.1 * (1 - (1 - 1 / m) ** m)) < 0.01  # Pm = 1 / genes, less the draws with delta = 0
+    unit = 0.5 * sun_ga.BGA_SHRINK * 4.0 * 2.0 ** -(sun_ga.BGA_GRADIENT - 1)  # the finest step
+    k = np.abs(step[moved]) / unit
+    assert np.allclose(k, np.round(k), atol=1e-6) and k.max() < 2**sun_ga.BGA_GRADIENT
+    # Small steps are the most frequent (the breeder GA's log-uniform-like step distribution).
+    assert np.median(np.abs(step[moved])) < 0.1 * np.abs(step[moved]).max()
+    assert abs((step[moved] > 0).mean() - 0.5) < 0.03
+
+
+def test_paper_operators_minimise_and_repeat_exactly():
+    sphere = lambda p: ((p - 1.234) ** 2).sum(1)  # noqa: E731
+    best, f, hist = _paper_ga(genes=4, generations=400).run(sphere, np.random.default_rng(9).uniform(0, 4, (100, 4)))
+    assert f < 1e-6 and all(a >= b for a, b in zip(hist["best"], hist["best"][1:]))
+    again = _paper_ga(genes=4, generations=400).run(sphere, np.random.default_rng(9).uniform(0, 4, (100, 4)))
+    assert np.array_equal(best, again[0])
+
+
 @pytest.fixture(scope="module")
 def perpendicular():
     return observations(spec_with("sun2024"))
 
 
-def test_strategy_3_fits_noise_free_data(perpendicular, record_property):
-    truth, obs = perpendicular
-    c = sun_ga.calibrate(obs, strategy=3)
+@pytest.fixture(scope="module")
+def strategy3(perpendicular):
+    return {p: sun_ga.calibrate(perpendicular[1], strategy=3, final_extrinsics=p) for p in ("none", "lsq")}
+
+
+def test_strategy_3_paper_protocol_scores_each_image_with_its_own_ga_extrinsics(strategy3, record_property):
+    c = strategy3["none"]
     assert c.converged, c.reason
-    mean = c.residuals["reprojection_px"]
-    record_property("strategy3_mean_reprojection_px", mean)
-    assert mean < 0.3
+    assert c.extra["protocol"].startswith("paper") and c.extra["ga"]["operators"] == "paper"
     per_image = c.extra["per_image_reprojection_px"]
-    assert len(per_image) == 10 and abs(np.mean(list(per_image.values())) - mean) < 1e-9
+    # What the tables read (extra) is what the harness scores with the calibration's own poses.
+    assert len(per_image) == 10
+    np.testing.assert_allclose(list(per_image.values()), c.residuals["per_view_px"]["water"], rtol=0, atol=1e-9)
+    assert per_image == c.extra["per_image_reprojection_px_as_fit"]
+    record_property("strategy3_paper_protocol_mean_px", c.residuals["reprojection_px"])
     hist = c.extra["fitness_history"]
-    assert len(hist) == 20 and len(hist[0]["best"]) == 500 and len(hist[0]["mean"]) == 500
-    # Same seed, same result; another seed, another run.
-    again = sun_ga.calibrate(obs, strategy=3)
-    assert again.extra["sun_parameters"] == c.extra["sun_parameters"]
-    assert sun_ga.calibrate(obs, strategy=3, seed=5).extra["sun_parameters"] != c.extra["sun_parameters"]
+    assert len(hist) == 10 and len(hist[0]["best"]) == 500 and len(hist[0]["mean"]) == 500
+    # The last image is scored with its own refraction parameters: the others pay for carrying them.
+    assert per_image[9] < np.median(list(per_image.values()))
 
 
-def test_strategies_1_and_2_do_worse_and_the_test_says_by_how_much(perpendicular, record_property, capsys):
+def test_refit_is_ours_and_fits_better(strategy3, perpendicular, record_property):
+    paper, refit = strategy3["none"], strategy3["lsq"]
+    assert refit.extra["protocol"].startswith("refit (ours)")
+    assert refit.extra["sun_parameters"] == paper.extra["sun_parameters"]  # same GA run, only the poses re-fitted
+    record_property("strategy3_refit_mean_px", refit.residuals["reprojection_px"])
+    assert refit.residuals["reprojection_px"] < 0.3 < paper.residuals["reprojection_px"]
+    assert sun_ga.calibrate(perpendicular[1], strategy=3, seed=5).extra["sun_parameters"] != paper.extra["sun_parameters"]
+
+
+def test_strategies_1_and_2_do_worse_and_their_bounds_hold_the_boards(perpendicular, strategy3, record_property, capsys):
     truth, obs = perpendicular
-    s3 = sun_ga.calibrate(obs, strategy=3).residuals["reprojection_px"]
-    s2 = sun_ga.calibrate(obs, strategy=2).residuals["reprojection_px"]
-    s1 = sun_ga.calibrate(obs, strategy=1, generations=500).residuals["reprojection_px"]
+    s3 = strategy3["none"].residuals["reprojection_px"]
+    c2 = sun_ga.calibrate(obs, strategy=2)
+    c1 = sun_ga.calibrate(obs, strategy=1, generations=500)
+    s1, s2 = c1.residuals["reprojection_px"], c2.residuals["reprojection_px"]
     record_property("strategy1_500gen_mean_reprojection_px", s1)
     record_property("strategy2_mean_reprojection_px", s2)
     with capsys.disabled():
-        print(f"\nsun_ga noise-free sun2024 mean reprojection: strategy 1 (500 gen) {s1:.3f} px, "
+        print(f"\nsun_ga noise-free sun2024, paper protocol and operators: strategy 1 (500 gen) {s1:.3f} px, "
               f"strategy 2 {s2:.3f} px, strategy 3 {s3:.3f} px")
     # The paper's point (Tables 3, 4, 6): without zhang's extrinsics the GA does not find the poses.
-    assert s1 > 10 * s3 and s2 > 10 * s3
+    # Strategy 1 with the paper's operators may end on an individual that cannot image every corner: a failure.
+    assert (not c1.converged or s1 > 3 * s3) and s2 > 3 * s3
+    true_tz = max(abs(v["camera_from_board"]["cam0"]["t"][2]) for v in truth["sets"]["water"])
+    limit = c2.extra["translation_bounds_mm"]["limit"]
+    assert true_tz > 500 and limit > true_tz  # the paper's +-500 mm could not hold the farthest board
+    assert sun_ga.calibrate(obs, strategy=1, generations=1, translation_limit_mm=500).extra["translation_bounds_mm"]["limit"] == 500
+
+
+def test_the_tables_show_the_per_image_errors_of_extra():
+    from bench.experiments import sun_ga_jobs, sun_per_image_table
+
+    truth, obs = observations(spec_with("sun2024", water=3, air=4))
+    seeds = (0, 1, 2)
+    jobs = sun_ga_jobs(obs, seeds=seeds)
+    runs = {key: sun_ga.calibrate(o, **{**opts, "generations": 10, "population": 12}) for key, (_, o, opts) in jobs.items()}
+    df = sun_per_image_table(runs, truth, seeds=seeds)
+    for k in (1, 2, 3):
+        # A run whose best individual cannot image every corner did not converge: it is left out of the spread.
+        ok = [s for s in seeds if runs[(k, s)].converged]
+        assert ok
+        for i in range(3):
+            vals = [runs[(k, s)].extra["per_image_reprojection_px"][i] for s in ok]
+            assert df.loc[i, f"S{k} ours"] == f"{np.median(vals):.4f} [{min(vals):.4f}–{max(vals):.4f}]"
+        means = [np.mean(list(runs[(k, s)].extra["per_image_reprojection_px"].values())) for s in ok]
+        assert df.loc[3, f"S{k} ours"].startswith(f"{np.median(means):.4f} [")
+    tz = [runs[(1, s)].extra["per_image_tz_mm"][0] for s in seeds if runs[(1, s)].converged]
+    assert df.loc[0, "S1 GA t_z (mm)"] == f"{np.median(tz):.4f} [{min(tz):.4f}–{max(tz):.4f}]"
+    assert df.loc[0, "t_z true (mm)"] == truth["sets"]["water"][0]["camera_from_board"]["cam0"]["t"][2]
 
 
 def test_tilted_port_runs_and_reports_its_worse_result(record_property):
@@ -104,5 +191,11 @@ def test_bad_options_are_errors_and_bad_data_are_reasons():
         sun_ga.calibrate(obs, strategy=4)
     with pytest.raises(OptionError, match="n_glass_range"):
         sun_ga.calibrate(obs, n_glass_range="1.5")
+    with pytest.raises(OptionError, match=r"crossover_prob: must be in \[0, 1\], or -1"):
+        sun_ga.calibrate(obs, crossover_prob=-0.5)
+    with pytest.raises(OptionError, match="operators: 'geatpy' is not one of paper, tuned"):
+        sun_ga.calibrate(obs, operators="geatpy")
+    with pytest.raises(OptionError, match=r"tournament_k: 8 is larger than the population \(7\)"):
+        sun_ga.calibrate(obs, operators="tuned", population=7)
     _, stereo = observations(spec_with("liu2022-sim", water=2, air=3))
     assert "one camera" in sun_ga.calibrate(stereo).reason
