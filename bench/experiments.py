@@ -41,7 +41,11 @@ LIU_TABLE1 = {"normal": {"truth": (0, 0, 1), "initial": (-0.161, -0.109, 0.981),
 
 MONO_METHODS = ["zhang", "li_efl", "bashar_linear", "sun_ga", "liu_4d", "refractive_ba"]
 STEREO_METHODS = ["zhang", "li_efl", "bashar_linear", "liu_4d", "refractive_ba"]  # sun_ga is monocular
-TABLE7_OPTIONS = {"zhang": {"set": "water"}, "liu_4d": {"held_out": ""}, "sun_ga": {"strategy": 3}}
+TABLE7_OPTIONS = {"zhang": {"set": "water"}, "liu_4d": {"held_out": ""}}
+# sun_ga is a random algorithm: its rows are the median [min–max] over these GA seeds, each run with
+# the paper's protocol and operators (sun_ga's defaults, stated here so the tables say what ran).
+SUN_GA_SEEDS = (0, 1, 2, 3, 4)
+SUN_GA_OPTIONS = {"operators": "paper", "final_extrinsics": "none"}
 
 
 @dataclass
@@ -123,51 +127,128 @@ def mono_subset(obs_path: Path, cam: str, out: Path) -> Path:
 # --------------------------------------------------------------------------- the paper
 
 
-def sun_tables(ctx: Context, sun: dict) -> dict[str, Calibration]:
-    jobs = {f"s{k}": ("sun_ga", sun["obs"], {"strategy": k}) for k in (1, 2, 3)}
-    runs = ctx.calibrate(jobs, "sun_ga strategies")
+def _spread(values) -> str:
+    """'median [min–max]' of a GA row's values over the seeds (— when none); '(n/N seeds)' when some are missing."""
+    values = list(values)
+    v = np.asarray([x for x in values if x is not None and np.isfinite(x)], float)
+    if not len(v):
+        return "—"
+    n = "" if len(v) == len(values) else f" ({len(v)}/{len(values)} seeds)"
+    return f"{np.median(v):.4f} [{v.min():.4f}–{v.max():.4f}]{n}"
+
+
+def _per_image(c: Calibration, key: str = "per_image_reprojection_px") -> dict[int, float]:
+    """sun_ga's per-image numbers from ``extra`` (JSON keys are strings after the cache); none for a run
+    that did not converge (a board placed inside the glass, which Sun's Eq. 10 still solves, scores 1e21 px)."""
+    return {int(k): float(v) for k, v in c.extra.get(key, {}).items() if v is not None} if c.converged else {}
+
+
+def sun_per_image_table(runs: dict, truth: dict | None = None, seeds=SUN_GA_SEEDS) -> pd.DataFrame:
+    """Tables 3, 4, 6 from ``runs[(strategy, seed)]`` (and ``runs[('refit', seed)]``): per image the median
+    [min–max] over the GA seeds of sun_ga's own per-image error (extra), the GA's t_z, beside the paper's."""
+    n = max(len(_per_image(c)) for c in runs.values())
+    true_tz = [v["camera_from_board"]["cam0"]["t"][2] for v in truth["sets"]["water"]] if truth else [None] * n
     rows = []
-    for i in range(10):
-        row = {"image": i + 1}
+    for i in range(n):
+        row = {"image": i + 1, "t_z true (mm)": true_tz[i]}
         for k, paper in ((1, SUN_TABLE3), (2, SUN_TABLE4), (3, SUN_TABLE6)):
-            pv = runs[f"s{k}"].residuals["per_view_px"]["water"]
-            row[f"S{k} ours"] = pv[i] if i < len(pv) else None
-            row[f"S{k} paper"] = paper[i]
+            row[f"S{k} ours"] = _spread(_per_image(runs[(k, s)]).get(i) for s in seeds)
+            if k != 3:
+                row[f"S{k} GA t_z (mm)"] = _spread(_per_image(runs[(k, s)], "per_image_tz_mm").get(i) for s in seeds)
+            row[f"S{k} paper"] = paper[i] if i < len(paper) else None
+        if ("refit", seeds[0]) in runs:
+            row["S3 re-fit (ours)"] = _spread(_per_image(runs[("refit", s)]).get(i) for s in seeds)
         rows.append(row)
-    df = pd.DataFrame(rows)
-    avg = {"image": "Average", **{c: df[c].mean() for c in df.columns if c != "image"}}
-    df = pd.concat([df, pd.DataFrame([avg])], ignore_index=True)
-    times = {k: runs[f"s{k}"].runtime_s for k in (1, 2, 3)}
+    avg = {"image": "Average", "t_z true (mm)": None}
+    for k, paper in ((1, SUN_TABLE3), (2, SUN_TABLE4), (3, SUN_TABLE6)):
+        avg[f"S{k} ours"] = _spread(np.mean(list(_per_image(runs[(k, s)]).values())) if _per_image(runs[(k, s)]) else None
+                                    for s in seeds)
+        if k != 3:
+            avg[f"S{k} GA t_z (mm)"] = None
+        avg[f"S{k} paper"] = float(np.mean(paper))
+    if ("refit", seeds[0]) in runs:
+        avg["S3 re-fit (ours)"] = _spread(np.mean(list(_per_image(runs[("refit", s)]).values())) for s in seeds)
+    return pd.DataFrame(rows + [avg])
+
+
+def sun_ga_jobs(obs, strategies=(1, 2, 3), seeds=SUN_GA_SEEDS, refit: bool = True) -> dict:
+    """The sun_ga runs of Tables 3/4/6/7: SUN_GA_OPTIONS per strategy and seed, plus our S3 re-fit."""
+    jobs = {(k, s): ("sun_ga", obs, {"strategy": k, "seed": s, **SUN_GA_OPTIONS}) for k in strategies for s in seeds}
+    if refit:
+        jobs |= {("refit", s): ("sun_ga", obs, {"strategy": 3, "seed": s, **SUN_GA_OPTIONS, "final_extrinsics": "lsq"})
+                 for s in seeds}
+    return jobs
+
+
+def _sun_ga_settings_note(c: Calibration) -> str:
+    ga = c.extra.get("ga", {})
+    return (f"protocol {c.extra.get('protocol', '?')}; operators '{ga.get('operators')}' (tournament {ga.get('tournament_k')}, "
+            f"crossover p {ga.get('crossover_prob')}, mutation p {ga.get('mutation_prob')}), population {ga.get('population')}")
+
+
+def sun_tables(ctx: Context, sun: dict) -> dict:
+    runs = ctx.calibrate(sun_ga_jobs(sun["obs"]), "sun_ga strategies x GA seeds")
+    df = sun_per_image_table(runs, sun["truth"])
+    times = {k: float(np.median([runs[(k, s)].runtime_s for s in SUN_GA_SEEDS])) for k in (1, 2, 3)}
+    rejected = [f"S{k} seed {s}" for (k, s), c in runs.items() if not c.converged]
+    bounds = runs[(1, SUN_GA_SEEDS[0])].extra.get("translation_bounds_mm", {})
     text = report.header(
         "Sun et al. 2024, Tables 3, 4 and 6 — per-image re-projection error of the GA strategies",
         [
             "Scene `sun2024` (rendered, 1920×1080, 10 underwater images, corners detected by `uwbench detect`); "
-            f"seed {sun['spec'].seed}. Calibrated on all 10 images (train), as the paper.",
-            "Value: mean ‖e‖ over the 54 corners of each image (px), e = detected − predicted, using each "
-            "image's own GA extrinsics and the final refraction parameters (strategies 2, 3: the last image's).",
+            f"seed {sun['spec'].seed}. Calibrated on all 10 images (train), as the paper; images in capture order, as the "
+            "paper (its Table 5: pairs at ~540, ~750, ~720, ~570, ~330 mm, not sorted), `t_z true` is each image's true board depth.",
+            "Value: mean ‖e‖ over the 54 corners of each image (px), e = detected − predicted, under Sun's protocol: each "
+            "image with its own GA extrinsics and the final refraction parameters (strategies 2, 3: the last image's); "
+            "read from sun_ga's `extra.per_image_reprojection_px`.",
+            f"Each cell: median [min–max] over GA seeds {', '.join(map(str, SUN_GA_SEEDS))}; Average: the same over the "
+            "seeds' ten-image means. GA: " + _sun_ga_settings_note(runs[(3, SUN_GA_SEEDS[0])]) + ".",
             "S1: all images at once, 2000 generations; S2: one image at a time, 500 generations; S3: as S2 from "
-            "zhang's underwater extrinsics ×(1 ± 0.5). Population 100, GA seed 0. Paper columns: its Tables 3, 4, 6 (real photos).",
-            "Runtime (s, this machine): " + ", ".join(f"S{k} {t:.1f}" for k, t in times.items()) + ".",
+            "zhang's underwater extrinsics ×(1 ± 0.5). S1, S2 translation bounds ±"
+            f"{bounds.get('limit') or 0:.0f} mm ({bounds.get('source', '?')}; the paper's ±500 mm cannot hold the "
+            "farthest boards), `GA t_z` = the GA's board depth per image. Paper columns: its Tables 3, 4, 6 (real photos).",
+            "S3 re-fit (ours, not the paper's protocol): every image's extrinsics re-fitted by least squares with the final "
+            "refraction parameters fixed (`--opt final_extrinsics=lsq`).",
+            "Runtime (s, median over seeds, this machine): " + ", ".join(f"S{k} {t:.1f}" for k, t in times.items()) + ".",
+            "Runs that did not converge, left out of the spreads ('n/5 seeds'): a corner the flat-port model cannot map "
+            "(a board placed inside the glass, which Sun's Eq. 10 still solves, at up to 1e21 px): "
+            + (", ".join(map(str, rejected)) or "none") + ".",
         ],
     )
     report.write_text(ctx.out / "sun_tables_3_4_6.md", text + report.markdown_table(df, floatfmt=".4f"))
-    report.plot_ga_convergence(runs, ctx.out / "sun_ga_convergence.png")
+    report.plot_ga_convergence({f"s{k}": runs[(k, SUN_GA_SEEDS[0])] for k in (1, 2, 3)}, ctx.out / "sun_ga_convergence.png")
     return runs
 
 
 def _table7(ctx: Context, sc: dict, label: str, paper: bool) -> tuple[pd.DataFrame, dict]:
+    # TODO(liu/metrics): when bench.metrics gains the "train, poses re-fit" split, add its three columns here.
     obs = sc["obs"]
-    jobs = {m: (m, obs, TABLE7_OPTIONS.get(m, {})) for m in MONO_METHODS}
+    jobs = {m: (m, obs, TABLE7_OPTIONS.get(m, {})) for m in MONO_METHODS if m != "sun_ga"}
+    jobs |= {("sun_ga", s): j for (k, s), j in sun_ga_jobs(obs, strategies=(3,), refit=False).items()}
     runs = ctx.calibrate(jobs, f"table 7 {label}")
-    runs["truth"] = truth_calibration(sc["truth"], obs)
-    frames = [score(c, obs, sc["truth"], scene=label, method=m, heldout=sc["heldout"]) for m, c in runs.items()]
-    df = pd.concat(frames, ignore_index=True)
+    truth = truth_calibration(sc["truth"], obs)
+    frames = {m: score(c, obs, sc["truth"], scene=label, method=m, heldout=sc["heldout"])
+              for m, c in runs.items() if isinstance(m, str)}
+    frames["truth"] = score(truth, obs, sc["truth"], scene=label, method="truth", heldout=sc["heldout"])
+    ga_frames = [score(runs[("sun_ga", s)], obs, sc["truth"], scene=label, method="sun_ga", heldout=sc["heldout"])
+                 for s in SUN_GA_SEEDS]
+    df = pd.concat(list(frames.values()) + ga_frames, ignore_index=True)
+    order = [m for m in MONO_METHODS] + ["truth"]
     tab = []
-    for m in list(jobs) + ["truth"]:
+    for m in order:
+        per_seed = ga_frames if m == "sun_ga" else [frames[m]]
+
         def g(metric, split, set_name="water", camera=None):
-            v = summary(df[df["method"] == m], metric, set_name, split, camera)
-            return float(v.iloc[0]) if len(v) else None
-        row = {"method": m, "converged": runs[m].converged}
+            vals = []
+            for f in per_seed:
+                v = summary(f, metric, set_name, split, camera)
+                vals.append(float(v.iloc[0]) if len(v) else None)
+            if m != "sun_ga":
+                return vals[0]
+            return _spread(vals)
+
+        conv = [float(f.loc[f["metric"] == "converged", "value"].iloc[0]) == 1.0 for f in per_seed]
+        row = {"method": "sun_ga (strategy 3)" if m == "sun_ga" else m, "converged": all(conv)}
         for split, tag in (("train", "train"), ("held_out_capture", "held-out")):
             row[f"Average Error {tag}"] = g("average_px", split)
             row[f"RMSE {tag}"] = g("rmse_px", split)
@@ -180,7 +261,10 @@ def _table7(ctx: Context, sc: dict, label: str, paper: bool) -> tuple[pd.DataFra
         row["fx err px"] = g("fx_error_px", None, "-")
         row["pose t err mm"] = g("translation_error_mm", "train", "water")
         tab.append(row)
-    return df, {"table": pd.DataFrame(tab), "runs": runs}
+    named = {m: c for m, c in runs.items() if isinstance(m, str)}
+    named["sun_ga"] = runs[("sun_ga", SUN_GA_SEEDS[0])]
+    named["truth"] = truth
+    return df, {"table": pd.DataFrame(tab), "runs": named}
 
 
 def sun_table7(ctx: Context, sun: dict, tilted: dict) -> dict:
@@ -195,15 +279,19 @@ def sun_table7(ctx: Context, sun: dict, tilted: dict) -> dict:
                 f"true port: tilt {sc['spec'].cameras[0].tilt_deg:g}°, d0 {port.d0_mm:g} mm, t {port.t_mm:g} mm, "
                 f"n_glass {port.n_glass:g}, n_water {port.n_water:g}. Priors given to the methods: n_glass {sc['spec'].priors.n_glass:g}, "
                 f"t {sc['spec'].priors.t_mm} mm.",
-                "train: the 10 underwater images every method calibrated on. held-out: 5 more underwater images of the same "
-                f"rig (capture `{label}-heldout`, seed {sc['spec'].seed + 1}), poses re-estimated with each calibrated camera fixed.",
+                "train: the 10 underwater images every method calibrated on (each with the method's own poses). held-out: 5 "
+                f"more underwater images of the same rig (capture `{label}-heldout`, seed {sc['spec'].seed + 1}), poses "
+                "re-estimated with each calibrated camera fixed.",
                 "Average Error = mean of |e_x| and |e_y|; RMSE = sqrt(mean ‖e‖²); Re-projection = mean ‖e‖; all in px over all "
                 "corners, e = detected − predicted.",
                 "Truth-based (what the paper could not measure): normal err = angle to the true port normal (deg); d0 err = "
                 "estimated − true d0 (mm); fx err = estimated − true fx (px; pinhole methods absorb refraction into fx); "
                 "pose t err = mean ‖t_est − t_true‖ over the train views (mm).",
-                "Methods: zhang = OpenCV on the underwater corners; liu_4d on all 10 (no 12/4 split here); sun_ga strategy 3, "
-                "GA seed 0; truth = the true calibration (the floor set by corner detection).",
+                "Methods: zhang = OpenCV on the underwater corners; li_efl = in-air K and distortion with refraction at the "
+                "optical centre, poses only (its default variant); liu_4d on all 10 (no 12/4 split here); truth = the true "
+                "calibration (the floor set by corner detection).",
+                f"sun_ga: strategy 3, median [min–max] over GA seeds {', '.join(map(str, SUN_GA_SEEDS))}; "
+                + _sun_ga_settings_note(res["runs"]["sun_ga"]) + ".",
             ] + (["Paper column: Sun's Table 7 (real photos, 10 images, train)."] if paper else []),
         )
         report.write_text(ctx.out / name, text + report.markdown_table(res["table"], floatfmt=".4f"))

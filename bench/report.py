@@ -71,7 +71,9 @@ def plot_ga_convergence(runs: dict, path: Path) -> None:
         ax.set_ylabel("fitness, Eq. 23 (px²)")
         ax.grid(alpha=0.3)
     axes[0].legend()
-    fig.suptitle("sun_ga on sun2024: GA convergence (Sun Figs. 6, 9, 12), GA seed 0")
+    ga = runs["s3"].extra.get("ga", {})
+    fig.suptitle(f"sun_ga on sun2024: GA convergence (Sun Figs. 6, 9, 12), GA seed {ga.get('seed', 0)}, "
+                 f"operators '{ga.get('operators', '?')}'")
     save_figure(fig, path)
 
 
@@ -185,7 +187,8 @@ def write_paper_index(ctx, t7: dict, f6: pd.DataFrame, f8: pd.DataFrame) -> None
     lines += [
         "", "Synthetic sweeps (liu_fig6 corner noise, liu_fig8) use the exact corner projections of the same specs plus "
         "seeded Gaussian noise (seed 0); the image-noise sweep adds seeded Gaussian noise (seed 0) to the rendered images "
-        "before detection. GA seed 0 everywhere.",
+        "before detection. sun_ga in Sun's tables: median [min–max] over GA seeds 0–4 (the convergence "
+        "figure: seed 0); GA seed 0 elsewhere.",
         "", "## Provenance", "", "```json",
         json.dumps({k: prov[k] for k in ("git_sha", "git_dirty", "versions", "machine", "wall_s")}, indent=1), "```", "",
     ]

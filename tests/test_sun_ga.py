@@ -150,7 +150,7 @@ def test_strategies_1_and_2_do_worse_and_their_bounds_hold_the_boards(perpendicu
     true_tz = max(abs(v["camera_from_board"]["cam0"]["t"][2]) for v in truth["sets"]["water"])
     limit = c2.extra["translation_bounds_mm"]["limit"]
     assert true_tz > 500 and limit > true_tz  # the paper's +-500 mm could not hold the farthest board
-    assert sun_ga.calibrate(obs, strategy=1, generations=1, translation_limit_mm=500).extra["translation_bounds_mm"]["limit"] == 500
+    assert sun_ga.translation_limit(obs, "cam0", {"translation_limit_mm": 500.0}, {})[0] == 500.0  # the paper's, if asked
 
 
 def test_the_tables_show_the_per_image_errors_of_extra():
@@ -162,16 +162,17 @@ def test_the_tables_show_the_per_image_errors_of_extra():
     runs = {key: sun_ga.calibrate(o, **{**opts, "generations": 10, "population": 12}) for key, (_, o, opts) in jobs.items()}
     df = sun_per_image_table(runs, truth, seeds=seeds)
     for k in (1, 2, 3):
-        # A run whose best individual cannot image every corner did not converge: it is left out of the spread.
+        # A run that did not converge (its best individual cannot image a corner) is left out of the spread.
         ok = [s for s in seeds if runs[(k, s)].converged]
         assert ok
         for i in range(3):
             vals = [runs[(k, s)].extra["per_image_reprojection_px"][i] for s in ok]
-            assert df.loc[i, f"S{k} ours"] == f"{np.median(vals):.4f} [{min(vals):.4f}–{max(vals):.4f}]"
+            assert df.loc[i, f"S{k} ours"].startswith(f"{np.median(vals):.4f} [{min(vals):.4f}–{max(vals):.4f}]")
+            assert df.loc[i, f"S{k} ours"].endswith("]" if len(ok) == len(seeds) else f"({len(ok)}/{len(seeds)} seeds)")
         means = [np.mean(list(runs[(k, s)].extra["per_image_reprojection_px"].values())) for s in ok]
         assert df.loc[3, f"S{k} ours"].startswith(f"{np.median(means):.4f} [")
     tz = [runs[(1, s)].extra["per_image_tz_mm"][0] for s in seeds if runs[(1, s)].converged]
-    assert df.loc[0, "S1 GA t_z (mm)"] == f"{np.median(tz):.4f} [{min(tz):.4f}–{max(tz):.4f}]"
+    assert df.loc[0, "S1 GA t_z (mm)"].startswith(f"{np.median(tz):.4f} [{min(tz):.4f}–{max(tz):.4f}]")
     assert df.loc[0, "t_z true (mm)"] == truth["sets"]["water"][0]["camera_from_board"]["cam0"]["t"][2]
 
 
