@@ -228,7 +228,6 @@ def sun_tables(ctx: Context, sun: dict) -> dict:
 
 
 def _table7(ctx: Context, sc: dict, label: str, paper: bool) -> tuple[pd.DataFrame, dict]:
-    # TODO(liu/metrics): when bench.metrics gains the "train, poses re-fit" split, add its three columns here.
     obs = sc["obs"]
     jobs = {m: (m, obs, TABLE7_OPTIONS.get(m, {})) for m in MONO_METHODS if m != "sun_ga"}
     jobs |= {("sun_ga", s): j for (k, s), j in sun_ga_jobs(obs, strategies=(3,), refit=False).items()}

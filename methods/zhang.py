@@ -37,26 +37,18 @@ _FIX_FLAGS = {  # dist_terms -> OpenCV flags; 4 = (k1, k2, p1, p2), 5 adds k3
 
 
 def calibrate_camera(
-    obs: Observations, set_name: str, cam: str, *, dist_terms: int = 5, K0: np.ndarray | None = None,
-    dist0: np.ndarray | None = None, method: str = NAME,
+    obs: Observations, set_name: str, cam: str, *, dist_terms: int = 5, method: str = NAME,
 ) -> tuple[np.ndarray, np.ndarray, dict[int, tuple[np.ndarray, np.ndarray]], float, np.ndarray]:
-    """(K, dist, {view: camera_from_board}, rms_px, std of (fx, fy, cx, cy, k1, k2, p1, p2, k3)).
-
-    ``K0``/``dist0`` start OpenCV from a guess (CALIB_USE_INTRINSIC_GUESS), as li_efl does.
-    """
+    """(K, dist, {view: camera_from_board}, rms_px, std of (fx, fy, cx, cy, k1, k2, p1, p2, k3))."""
     if dist_terms not in _FIX_FLAGS:
         raise MethodError(f"{method}: dist_terms must be one of {sorted(_FIX_FLAGS)} (got {dist_terms})")
     idx = obs.require_views(set_name, cam, MIN_VIEWS, method)
     pts = obs.board.points().astype(np.float32)
     img_pts = [obs.views(set_name)[k][cam].astype(np.float32).reshape(-1, 1, 2) for k in idx]
     flags = _FIX_FLAGS[dist_terms]
-    K_init = None if K0 is None else np.asarray(K0, float).copy()
-    d_init = None if dist0 is None else np.asarray(dist0, float).copy()
-    if K_init is not None:
-        flags |= cv2.CALIB_USE_INTRINSIC_GUESS
     crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 200, 1e-12)
     rms, K, dist, rvecs, tvecs, std_i, _, _ = cv2.calibrateCameraExtended(
-        [pts] * len(idx), img_pts, obs.image_size(cam), K_init, d_init, flags=flags, criteria=crit
+        [pts] * len(idx), img_pts, obs.image_size(cam), None, None, flags=flags, criteria=crit
     )
     if not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0:
         raise MethodError(f"{method}: calibrateCamera diverged on camera {cam!r} (non-finite or negative focal length)")
@@ -87,17 +79,11 @@ def rig_from_views(poses_ref: dict, poses_cam: dict) -> tuple[np.ndarray, np.nda
     return R, np.median(np.array(ts), axis=0)
 
 
-def calibrate_rig(obs: Observations, set_name: str, dist_terms: int = 5, method: str = NAME,
-                  starts: dict[str, tuple[np.ndarray, np.ndarray]] | None = None):
-    """Per camera calibrateCamera, the rig from the shared views. Returns (cameras, views, std, rms).
-
-    ``starts`` maps a camera name to an initial (K, dist) for OpenCV (CALIB_USE_INTRINSIC_GUESS).
-    """
+def calibrate_rig(obs: Observations, set_name: str, dist_terms: int = 5, method: str = NAME):
+    """Per camera calibrateCamera, the rig from the shared views. Returns (cameras, views, std, rms)."""
     cams, per_cam, std, rms = [], {}, {}, {}
     for c in obs.cameras:
-        K0, dist0 = (starts or {}).get(c["name"], (None, None))
-        K, dist, poses, r, s = calibrate_camera(obs, set_name, c["name"], dist_terms=dist_terms, K0=K0, dist0=dist0,
-                                                method=method)
+        K, dist, poses, r, s = calibrate_camera(obs, set_name, c["name"], dist_terms=dist_terms, method=method)
         per_cam[c["name"]] = poses
         cams.append(CameraModel(c["name"], c["image_size"], K, dist))
         std[c["name"]] = dict(zip(("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2", "k3"), s.tolist()))
