@@ -371,7 +371,7 @@ def _cmd_regress(args) -> int:
     from methods.base import atomic_write_json
 
     from . import regress
-    from .experiments import gate_values, provenance, run
+    from .experiments import gate_values, run
 
     path = Path(args.baseline) if args.baseline else regress.DEFAULT_BASELINE
     # A missing or malformed baseline is reported before minutes of rendering, not after.
@@ -379,7 +379,7 @@ def _cmd_regress(args) -> int:
     ctx, df = run("ci", args.out, args.captures, args.workers, args.scheduler, progress=not args.quiet)
     now = gate_values(df)
     if args.update:
-        atomic_write_json(path, regress.make_baseline(now, provenance(ctx, "ci")))
+        atomic_write_json(path, regress.make_baseline(now, ctx.provenance))
         print(f"{path}: baseline rewritten with {len(now)} values (review the diff before committing)")
         return 0
     code, text = regress.report(*regress.compare(now, baseline), baseline, path)

@@ -10,8 +10,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import platform
-import subprocess
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -28,6 +26,7 @@ from .executor import map_jobs
 from .metrics import METRICS, SPLITS, score, summary
 from .oracle import truth_calibration
 from .pipeline import calibrate_cached, camera_subset, prepare, write_observations
+from .provenance import provenance, setup_record
 from scenes.capture import load_truth
 
 # The seed papers' own numbers, for the tables beside ours.
@@ -75,6 +74,7 @@ class Context:
     progress: bool = True
     started: float = field(default_factory=time.perf_counter)
     setups: dict = field(default_factory=dict)
+    provenance: dict | None = None  # computed once, when the run ends (bench.provenance)
 
     @property
     def cache(self) -> Path:
@@ -111,24 +111,13 @@ def scene(ctx: Context, spec, heldout: bool = False) -> dict:
     cap, obs_path = prepare(spec, ctx.root, ctx.progress)
     truth = load_truth(cap)
     s = {"spec": spec, "dir": cap, "obs": obs_path, "truth": truth}
-    ctx.setups[spec.name] = _setup_record(spec, cap)
+    ctx.setups[spec.name] = setup_record(spec, cap)
     if heldout:
         hs = _heldout_spec(spec)
         hcap, hobs = prepare(hs, ctx.root, ctx.progress)
         s["heldout"] = (hobs, load_truth(hcap))
-        ctx.setups[hs.name] = _setup_record(hs, hcap)
+        ctx.setups[hs.name] = setup_record(hs, hcap)
     return s
-
-
-def _setup_record(spec, cap: Path) -> dict:
-    return {
-        "scene": spec.name, "capture": str(cap), "seed": spec.seed,
-        "cameras": [{"name": c.name, "image_size": list(c.image_size), "tilt_deg": c.tilt_deg,
-                     "port": None if c.port is None else c.port.to_dict()} for c in spec.cameras],
-        "views": {"water": spec.views.water, "air": spec.views.air, "distance_mm": list(spec.views.distance_mm)},
-        "board": {"cols": spec.board.cols, "rows": spec.board.rows, "square_mm": spec.board.square_mm},
-        "render": {"mode": spec.render.mode, "noise": spec.render.noise},
-    }
 
 
 # --------------------------------------------------------------------------- the paper
@@ -628,7 +617,6 @@ def paper(ctx: Context) -> dict:
     f6 = liu_fig6(ctx, liu)
     f8 = liu_fig8(ctx)
     t4 = liu_table4(ctx, liu)
-    report.write_paper_index(ctx, t7, f6, f8)
     return {"table7": t7, "fig6": f6, "fig8": f8, "table4": t4}
 
 
@@ -730,40 +718,71 @@ def gate_values(df: pd.DataFrame) -> list[dict]:
     return out
 
 
-EXPERIMENTS = {"paper": (paper, Path("reports/paper")), "ci": (ci, Path("reports/ci"))}
+def write_paper_index(ctx: Context, result: dict, prov: dict) -> None:
+    """reports/paper/README.md: the index of the paper's files, Table 7, definitions, setups, provenance."""
+
+    t = result["table7"]["sun2024"]["table"]
+    lines = [
+        "# uwbench — the seed papers' tables and figures, regenerated from renders",
+        "",
+        "Regenerate with `uwbench run paper` (renders and calibrations are cached; a warm rerun only rescores).",
+        "",
+        "| file | what |",
+        "| --- | --- |",
+        "| [sun_tables_3_4_6.md](sun_tables_3_4_6.md) | per-image re-projection of sun_ga strategies 1, 2, 3 on sun2024 (Sun Tables 3, 4, 6) |",
+        "| [sun_table7.md](sun_table7.md) | every method on sun2024: Average Error, RMSE, Re-projection, train and held-out, beside Sun's Table 7, plus truth-based errors |",
+        "| [sun_table7_tilted.md](sun_table7_tilted.md) | the same on sun2024-tilted (port tilted 3°): what the axial-port assumption costs |",
+        "| [liu_table1.md](liu_table1.md) | liu_4d on liu2022-sim: normal and d0, truth / initial / optimized, held-out re-projection (Liu Table 1) |",
+        "| [liu_fig6.png](liu_fig6.png), [liu_fig6.csv](liu_fig6.csv) | held-out re-projection vs corner noise (px) and vs image noise (grey levels), every method (Liu Fig. 6) |",
+        "| [liu_fig8.png](liu_fig8.png), [liu_fig8.csv](liu_fig8.csv) | 3D point X/Y/Z errors, max and SD, σ = 1 px, every stereo method (Liu Fig. 8) |",
+        "| [liu_table4.md](liu_table4.md), [liu_table4_metrics.csv](liu_table4_metrics.csv), [liu_table4_spacing.png](liu_table4_spacing.png) | the ball bar under water, 10 postures: d1, d2, d_is and their errors per method, beside Liu's Table 4; VDI/VDE 2634-2 P_F, P_S |",
+        "| [sun_fig15_corner_errors.png](sun_fig15_corner_errors.png) | per-corner error scatter per method (Sun Fig. 15) |",
+        "| [sun_ga_convergence.png](sun_ga_convergence.png) | GA best/mean fitness per generation (Sun Figs. 6, 9, 12) |",
+        "| [provenance.json](provenance.json) | git SHA, package versions, renderer variant, wall time, every scene's setup and seed |",
+        "",
+        "## Sun Table 7 on sun2024 (px; train = the 10 calibration images, held-out = 5 more)",
+        "",
+        report.markdown_table(t[["method", "Average Error train", "RMSE train", "Re-projection train", "Re-projection train (poses re-fit)",
+                          "Re-projection held-out",
+                          "paper Avg/RMSE/Reproj", "normal err deg", "d0 err mm", "fx err px"]]),
+        "## Metric definitions (e = observed − predicted pixel)",
+        "",
+        "| metric | unit | definition |",
+        "| --- | --- | --- |",
+    ]
+    lines += [f"| {k} | {u} | {d.replace('|', chr(92) + '|')} |" for k, (u, d) in METRICS.items()]
+    lines += ["", "Splits of the pixel metrics:", ""] + [f"- **{k}**: {d}" for k, d in SPLITS.items()]
+    lines += ["", "## Setups and seeds", "", "| scene | seed | cameras | views (water/air) | distance (mm) | board |", "| --- | --- | --- | --- | --- | --- |"]
+    for name, s in prov["setups"].items():
+        cams = ", ".join(f"{c['name']} {c['image_size'][0]}×{c['image_size'][1]} tilt {c['tilt_deg']:g}°" for c in s["cameras"])
+        b = s["board"]
+        lines.append(f"| {name} | {s['seed']} | {cams} | {s['views']['water']}/{s['views']['air']} | "
+                     f"{s['views']['distance_mm'][0]:g}–{s['views']['distance_mm'][1]:g} | {b['cols']}×{b['rows']} × {b['square_mm']:g} mm |")
+    lines += [
+        "", "Synthetic sweeps (liu_fig6 corner noise, liu_fig8) use the exact corner projections of the same specs plus "
+        "seeded Gaussian noise (seed 0); the image-noise sweep adds seeded Gaussian noise (seed 0) to the rendered images "
+        "before detection. sun_ga in Sun's tables: median [min–max] over GA seeds 0–4 (the convergence "
+        "figure: seed 0); GA seed 0 elsewhere.",
+        "", "## Provenance", "", "```json",
+        json.dumps({k: prov[k] for k in ("git_sha", "git_dirty", "versions", "machine", "wall_s")}, indent=1), "```", "",
+    ]
+    report.write_text(ctx.out / "README.md", "\n".join(lines))
 
 
-def provenance(ctx: Context, experiment: str) -> dict:
-    import cv2
-    import scipy
-
-    from scenes.render import mitsuba_versions
-
-    try:
-        sha = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True,
-                             cwd=Path(__file__).resolve().parent).stdout.strip()
-        dirty = bool(subprocess.run(["git", "status", "--porcelain"], capture_output=True, text=True,
-                                    cwd=Path(__file__).resolve().parent).stdout.strip())
-    except (subprocess.CalledProcessError, FileNotFoundError):
-        sha, dirty = "unknown (not a git checkout)", None
-    return {
-        "schema": "uwbench.provenance/1", "experiment": experiment, "git_sha": sha, "git_dirty": dirty,
-        "versions": {"python": platform.python_version(), "numpy": np.__version__, "scipy": scipy.__version__,
-                     "opencv": cv2.__version__, "pandas": pd.__version__, **mitsuba_versions()},
-        "machine": {"platform": platform.platform(), "cpus": __import__("os").cpu_count()},
-        "wall_s": time.perf_counter() - ctx.started, "setups": ctx.setups,
-        "metric_definitions": {k: {"unit": u, "definition": d} for k, (u, d) in METRICS.items()},
-        "split_definitions": SPLITS,
-    }
+# name -> (run, default output folder, index writer called with the run's result and provenance, or None)
+EXPERIMENTS = {"paper": (paper, Path("reports/paper"), write_paper_index), "ci": (ci, Path("reports/ci"), None)}
 
 
 def run(experiment: str, out: str | Path | None = None, captures: str | Path = "captures", workers: int | None = None,
         scheduler: str | None = None, progress: bool = True):
     if experiment not in EXPERIMENTS:
         raise ValueError(f"unknown experiment {experiment!r}; experiments: {', '.join(EXPERIMENTS)}")
-    fn, default_out = EXPERIMENTS[experiment]
+    fn, default_out, write_index = EXPERIMENTS[experiment]
     ctx = Context(Path(out) if out else default_out, Path(captures), workers, scheduler, progress)
     ctx.out.mkdir(parents=True, exist_ok=True)
     result = fn(ctx)
-    atomic_write_json(ctx.out / "provenance.json", provenance(ctx, experiment))
+    ctx.provenance = provenance(experiment, ctx.started, ctx.setups)
+    atomic_write_json(ctx.out / "provenance.json", ctx.provenance)
+    if write_index is not None:
+        write_index(ctx, result, ctx.provenance)
     return ctx, result

@@ -894,16 +894,14 @@ def plot_sweep(rows: pd.DataFrame, sweep: Sweep, out: Path) -> list[Path]:
 
 
 def _provenance(sweep: Sweep, tasks: list[Task], ran: int, skipped: int, wall: float, workers, scheduler, captures) -> dict:
-    from .experiments import Context, _setup_record, provenance
+    from .provenance import provenance, setup_record
 
-    ctx = Context(Path("."), Path(captures), workers, scheduler, False)
-    ctx.started = time.perf_counter() - wall
-    seen = {}
+    seen, setups = {}, {}
     for t in tasks:
         seen.setdefault(t.scene, t)
     for name, t in seen.items():
-        ctx.setups[name] = _setup_record(t.spec, Path(t.capture) if t.capture else Path("-"))
-    prov = provenance(ctx, f"sweep {sweep.name}")
+        setups[name] = setup_record(t.spec, Path(t.capture) if t.capture else Path("-"))
+    prov = provenance(f"sweep {sweep.name}", time.perf_counter() - wall, setups)
     prov["sweep"] = sweep.definition() | {"file": sweep.path}
     prov["tasks"] = {"total": len(tasks), "ran": ran, "skipped_finished": skipped}
     prov["execution"] = {"workers": workers, "scheduler": scheduler}

@@ -12,18 +12,21 @@ over each sphere's surface: the outline is the envelope of those projections.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from . import optics
-from .spec import SceneSpec, SpecError
+
+if TYPE_CHECKING:  # spec.py calls placeable() while validating: no import back at run time
+    from .spec import SceneSpec
 
 _BATCH = 64
 _MAX_TRIES = 8192
 _SURFACE_POINTS = 600  # Fibonacci points: their projections' envelope is the outline to ~0.1 % of R
 
 
-class PostureError(SpecError):
+class PostureError(ValueError):
     """No bar posture satisfies the spec's sphere_bar constraints."""
 
 
