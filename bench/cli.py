@@ -64,7 +64,8 @@ def _cmd_presets(args) -> int:
 
     for name in preset_names():
         spec = load_spec(name)
-        kind = "stereo" if spec.is_stereo else "mono"
+        n = len(spec.cameras)
+        kind = "mono" if n == 1 else "stereo" if n == 2 else f"{n} cams"
         print(f"{name:16s} {kind:6s} {preset_summary(name)}")
     return 0
 

@@ -37,11 +37,12 @@ METRICS: dict[str, tuple[str, str]] = {
     "cy_error_px": ("px", "estimated - true cy"),
     "rotation_error_deg": ("deg", "mean over train views of the angle of R_est R_true^T (camera_from_board)"),
     "translation_error_mm": ("mm", "mean over train views of ||t_est - t_true|| (camera_from_board)"),
-    "baseline_error_mm": ("mm", "estimated - true distance between the stereo cameras' optical centres"),
-    "points3d_mean_mm": ("mm", "stereo: mean ||X_est - X_true|| of held-out corners triangulated with the method's own backproject, "
-                               "both in the first camera's frame"),
-    "points3d_max_mm": ("mm", "stereo: largest ||X_est - X_true|| of those corners"),
-    "points3d_rms_mm": ("mm", "stereo: sqrt(mean ||X_est - X_true||^2) of those corners"),
+    "baseline_error_mm": ("mm", "rig: estimated - true distance between the optical centres of the first (reference) camera and "
+                                "this row's camera (one row per further camera)"),
+    "points3d_mean_mm": ("mm", "rig: mean ||X_est - X_true|| of held-out corners triangulated from every camera that saw them "
+                               "with the method's own backproject, both in the first camera's frame"),
+    "points3d_max_mm": ("mm", "rig: largest ||X_est - X_true|| of those corners"),
+    "points3d_rms_mm": ("mm", "rig: sqrt(mean ||X_est - X_true||^2) of those corners"),
 }
 
 _PIXEL = ("average_px", "reprojection_px", "rmse_px", "max_px")
@@ -177,12 +178,16 @@ def score(calib: Calibration, obs, truth: dict, *, scene: str, method: str | Non
             if rot:
                 rows.append(_row(method, scene, s, "train", "all", cam.name, "rotation_error_deg", np.mean(rot)))
                 rows.append(_row(method, scene, s, "train", "all", cam.name, "translation_error_mm", np.mean(tra)))
-    # --- stereo
+    # --- rigs: each further camera's baseline to the reference camera; 3D points from every camera
     if len(calib.cameras) >= 2 and len(truth["cameras"]) >= 2:
-        c0, c1 = calib.cameras[0], calib.cameras[1]
-        b_est = np.linalg.norm(c1.rig_from_camera[1] - c0.rig_from_camera[1])
-        t0, t1 = (np.array(truth["cameras"][i]["rig_from_camera"]["t"]) for i in (0, 1))
-        rows.append(_row(method, scene, "-", "-", "all", "all", "baseline_error_mm", b_est - np.linalg.norm(t1 - t0)))
+        ref = calib.cameras[0]
+        t_ref = np.array(tcams[ref.name]["rig_from_camera"]["t"]) if ref.name in tcams else None
+        for cam in calib.cameras[1:]:
+            if t_ref is None or cam.name not in tcams:
+                continue
+            b_est = np.linalg.norm(cam.rig_from_camera[1] - ref.rig_from_camera[1])
+            b_true = np.linalg.norm(np.array(tcams[cam.name]["rig_from_camera"]["t"]) - t_ref)
+            rows.append(_row(method, scene, "-", "-", "all", cam.name, "baseline_error_mm", b_est - b_true))
         pairs = [(obs.views("water")[k], truth["sets"]["water"][k]) for k in calib.held_out.get("water", [])]
         pairs += ext_views
         err = points3d_errors(calib, pairs, obs.board.points())
@@ -194,24 +199,28 @@ def score(calib: Calibration, obs, truth: dict, *, scene: str, method: str | Non
 
 
 def points3d_errors(calib: Calibration, pairs: list[tuple[dict, dict]], board_pts: np.ndarray) -> np.ndarray:
-    """||X_est - X_true|| (mm), in the first camera's frame, of every corner seen by the first two cameras in (observed view, truth view) pairs.
+    """||X_est - X_true|| (mm), in the first camera's frame, of every corner seen by at least two cameras in (observed view, truth view) pairs.
 
-    The truth side is the true camera_from_board of that camera (truth.json), whatever the truth's rig frame.
+    Each corner is triangulated from every camera that saw it (all cameras of a rig, not a pair).
+    The truth side is the true camera_from_board of the first camera (truth.json), whatever the
+    truth's rig frame.
     """
-    names = [c.name for c in calib.cameras[:2]]
+    names = [c.name for c in calib.cameras]
+    ref = names[0]
     out = []
     for view, tview in pairs:
-        if any(view.get(n) is None for n in names):
+        seen = [n for n in names if view.get(n) is not None]
+        if len(seen) < 2 or ref not in tview["camera_from_board"]:
             continue
         try:
-            X_rig = calib.triangulate({n: view[n] for n in names})
+            X_rig = calib.triangulate({n: view[n] for n in seen})
         except ModelError:
             continue
         # The calibration's rig frame need not be its first camera's, nor the truth's: both sides
         # are moved into the first camera's own frame before comparing.
         R0, t0 = calib.cameras[0].camera_from_rig
         X = X_rig @ R0.T + t0
-        p = tview["camera_from_board"][names[0]]
+        p = tview["camera_from_board"][ref]
         X_true = board_pts @ np.array(p["R"]).T + np.array(p["t"])
         out.append(np.linalg.norm(X - X_true, axis=1))
     return np.concatenate(out) if out else np.zeros(0)

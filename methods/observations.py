@@ -145,6 +145,9 @@ def load_observations(src: str | Path | dict | Observations) -> Observations:
     for key in ("t_mm", "d0_mm"):
         if priors.get(key) is not None and not (_is_number(priors[key]) and priors[key] >= 0):
             raise _obs_error(name, f"priors.{key}", f"must be a length >= 0 in mm, or null if unknown (got {priors[key]!r})")
+    if not isinstance(priors.get("shared_interface", False), bool):
+        raise _obs_error(name, "priors.shared_interface", f"must be true (every camera sees through one air|water plane) or "
+                                                          f"false (got {priors['shared_interface']!r})")
     sets = {}
     if not isinstance(data["sets"], dict):
         raise _obs_error(name, "sets", "must map set names ('air', 'water') to lists of views")

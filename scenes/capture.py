@@ -322,7 +322,8 @@ def capture_record(spec: SceneSpec, truth_sets: dict, spherebar: dict | None = N
         "scene": spec.name,
         "board": _board_record(spec),
         "cameras": [{"name": c.name, "image_size": list(c.image_size)} for c in spec.cameras],
-        "priors": spec.priors.to_dict(),
+        # A shared air|water plane is what the user knows of the rig, like the indices: it is a prior.
+        "priors": spec.priors.to_dict() | ({"shared_interface": True} if spec.shared_interface else {}),
         "sets": {s: [{"images": dict(v["images"])} for v in views] for s, views in truth_sets.items()},
         # Tells detection that a cache manifest must vouch for these files (a user's own photos
         # have a capture.json without it, and no manifest).

@@ -36,6 +36,12 @@ MIN_IMAGE_SIDE_PX = 32
 # larger images exhaust memory (a 100x scale of a 1080p preset asked for 46 GiB).
 MAX_IMAGE_PIXELS = 7680 * 4320
 _BOARD_MAX_CORNERS_PER_SIDE = 200
+# A rig's cameras: every view renders each of them, and every pose must fit all of them.
+MAX_CAMERAS = 16
+# [rig] shared_interface: ports whose planes differ by less than this (deg, mm) are one plane;
+# presets print normals to 9 decimals, far inside it.
+COPLANAR_TOL_DEG = 1e-3
+COPLANAR_TOL_MM = 1e-3
 
 
 class SpecError(ValueError):
@@ -167,9 +173,13 @@ class SceneSpec:
     render: RenderSpec
     description: str = ""
     sphere_bar: SphereBarSpec | None = None
+    # [rig] shared_interface: every camera looks through one air|water plane (no glass), as an
+    # array above a water surface does; the spec is checked to say so (_check_shared_interface).
+    shared_interface: bool = False
 
     @property
     def is_stereo(self) -> bool:
+        """More than one camera (a rig of 2..MAX_CAMERAS)."""
         return len(self.cameras) > 1
 
     def camera(self, name: str) -> CameraSpec:
@@ -187,6 +197,8 @@ class SceneSpec:
         d = _to_jsonable(dataclasses.asdict(self))
         if self.sphere_bar is None:
             del d["sphere_bar"]
+        if not self.shared_interface:  # likewise: specs without [rig] keep their cache keys
+            del d["shared_interface"]
         return d
 
     def content_hash(self) -> str:
@@ -632,7 +644,7 @@ def _check_sphere_bar_fits(spec: SceneSpec):
 
 def parse_spec(data: dict, source: str = "<spec>") -> SceneSpec:
     """Validate a spec's TOML data (a dict) into a SceneSpec."""
-    _check_keys(data, {"name", "seed", "description", "board", "cameras", "views", "priors", "render", "sphere_bar"}, "spec")
+    _check_keys(data, {"name", "seed", "description", "board", "cameras", "views", "priors", "render", "sphere_bar", "rig"}, "spec")
     name = data.get("name")
     if not isinstance(name, str) or not name:
         raise SpecError(f"name: required, a non-empty string ({source})")
@@ -645,8 +657,9 @@ def parse_spec(data: dict, source: str = "<spec>") -> SceneSpec:
         raise SpecError("board: required table [board] with cols, rows, square_mm")
     board = _parse_board(data["board"])
     cams_raw = data.get("cameras")
-    if not isinstance(cams_raw, list) or not 1 <= len(cams_raw) <= 2:
-        raise SpecError("cameras: required, one [[cameras]] table (mono) or two (stereo rig)")
+    if not isinstance(cams_raw, list) or not 1 <= len(cams_raw) <= MAX_CAMERAS:
+        got = f"got {len(cams_raw)}" if isinstance(cams_raw, list) else "missing"
+        raise SpecError(f"cameras: required, one [[cameras]] table (mono) or up to {MAX_CAMERAS} (a rig; {got})")
     cameras = tuple(_parse_camera(c, i) for i, c in enumerate(cams_raw))
     if len({c.name for c in cameras}) != len(cameras):
         raise SpecError("cameras[].name: camera names must be unique")
@@ -664,10 +677,58 @@ def parse_spec(data: dict, source: str = "<spec>") -> SceneSpec:
                     f"on {cam.name}'s port (outer face at {face} mm); use a near distance well beyond it"
                 )
     sphere_bar = _parse_sphere_bar(data["sphere_bar"]) if "sphere_bar" in data else None
-    spec = SceneSpec(name, seed, board, cameras, views, priors, render, description, sphere_bar)
+    shared = _parse_rig(data.get("rig", {}))
+    spec = SceneSpec(name, seed, board, cameras, views, priors, render, description, sphere_bar, shared)
+    _check_shared_interface(spec)
     _check_board_fits(spec)
     _check_sphere_bar_fits(spec)
     return spec
+
+
+def _parse_rig(t: dict) -> bool:
+    _check_keys(t, {"shared_interface"}, "rig")
+    shared = t.get("shared_interface", False)
+    if not isinstance(shared, bool):
+        raise SpecError(f"rig.shared_interface: must be true or false (got {shared!r})")
+    return shared
+
+
+def port_plane_in_rig(cam: CameraSpec) -> tuple[np.ndarray, float]:
+    """(unit normal n, offset D) of the port's inner face in the rig frame: {X : n . X = D}."""
+    R, t = cam.rig_from_camera
+    n = R @ np.asarray(cam.port.normal, float)
+    return n, float(n @ t + cam.port.d0_mm)
+
+
+def _check_shared_interface(spec: SceneSpec):
+    """[rig] shared_interface = true: every port is an air|water plane (t = 0), all one plane of the rig.
+
+    Each camera's normal and d0 are its own (the plane seen from its centre), so a copied
+    per-camera port is the usual mistake: the message gives the d0 and normal that would be right.
+    """
+    if not spec.shared_interface:
+        return
+    if len(spec.cameras) < 2:
+        raise SpecError("rig.shared_interface: needs at least two cameras (one camera always has its own plane)")
+    for i, cam in enumerate(spec.cameras):
+        if cam.port is None:
+            raise SpecError(f"cameras[{i}].port: rig.shared_interface needs every camera behind the shared plane; give it a port")
+        if cam.port.t_mm != 0:
+            raise SpecError(f"cameras[{i}].port.t_mm: rig.shared_interface is one air|water plane, no glass: use t_mm = 0 "
+                            f"(got {cam.port.t_mm:g}), or drop [rig] shared_interface")
+    n0, D0 = port_plane_in_rig(spec.cameras[0])
+    for i, cam in enumerate(spec.cameras[1:], start=1):
+        n, D = port_plane_in_rig(cam)
+        angle = math.degrees(math.atan2(np.linalg.norm(np.cross(n, n0)), n @ n0))
+        R, t = cam.rig_from_camera
+        want_n = R.T @ n0
+        want_d0 = D0 - n0 @ t
+        if angle > COPLANAR_TOL_DEG or abs(D - D0) > COPLANAR_TOL_MM:
+            raise SpecError(
+                f"cameras[{i}].port: rig.shared_interface = true, but {cam.name}'s port plane is {angle:.4g} deg and "
+                f"{D - D0:+.4g} mm off {spec.cameras[0].name}'s; in one plane it needs normal = "
+                f"[{', '.join(f'{v:.9f}' for v in want_n)}] and d0_mm = {want_d0:.6f} (or drop [rig] shared_interface)"
+            )
 
 
 def check_scene_name(name: str, where: str = "name"):
