@@ -18,14 +18,18 @@ REGISTRY = {
     "sun_ga": "methods.sun_ga",
     "liu_4d": "methods.liu_4d",
     "refractive_ba": "methods.refractive_ba",
+    "aquacal": "methods.aquacal",
 }
+# Methods that wrap an optional package (an extra of pyproject.toml): method -> the package.
+# Kept here, not read from the module, so that listing the methods imports none of them.
+REQUIRES = {"aquacal": "aquacal"}
 
 
 def available() -> list[str]:
-    """Names of the methods whose modules exist in this installation."""
+    """Names of the methods whose modules, and the optional packages they wrap, exist in this installation."""
     out = []
     for name, mod in REGISTRY.items():
-        if importlib.util.find_spec(mod) is not None:
+        if importlib.util.find_spec(mod) is not None and (name not in REQUIRES or importlib.util.find_spec(REQUIRES[name]) is not None):
             out.append(name)
     return out
 
