@@ -427,6 +427,8 @@ def liu_fig6(ctx: Context, liu: dict, seeds=LIU_FIG6_SEEDS) -> pd.DataFrame:
         if sw.scene != liu["spec"].name or sw.scale != 1.0:
             raise ValueError(f"built-in sweep {name} runs on {sw.scene}@{sw.scale:g}, the paper's Liu scene is {liu['spec'].name}")
         sw.seeds = list(seeds)
+        # The papers' calibrators (and the truth); a peer that cannot model this scene (aquacal) stays out.
+        sw.methods = [m for m in sw.methods if m in MONO_METHODS + ["truth"]]
         # Results are a cache here: tasks of another code version are deleted, not kept aside.
         r = sweep.run_sweep(sw, ctx.root / "sweeps" / name, captures=ctx.root, workers=ctx.workers, scheduler=ctx.scheduler,
                             progress=ctx.progress, stale="delete")
