@@ -702,6 +702,9 @@ NOT_GATED = {
     ("sun_ga", "d0_error_mm"): "perpendicular-port GA: d0 trades off against t and n_glass (its estimate spans the "
                                "whole search range across seeds)",
     ("sun_ga", "normal_angle_deg"): "perpendicular-port model: the normal is fixed, the angle is the true tilt",
+    ("sun_ga", "reprojection_px@train"): "Sun's protocol scores each image with its own GA extrinsics and the last "
+                                         "image's refraction: the median over seeds moves by 0.9 px between kernel "
+                                         "widths; its held-out error (poses re-fit, cameras fixed) is gated",
 }
 
 

@@ -37,9 +37,9 @@ def test_tolerance_rule_floor_relative_and_ceiling():
     assert regress.default_tolerance("normal_angle_deg", 0.0) == regress.ABS_TOL["deg"]
     assert regress.default_tolerance("d0_error_mm", 1e6) == regress.MAX_TOL["mm"]
     # A random method's measured spread widens its tolerance beyond 10 % of the value.
-    spread = regress.MEASURED_SPREAD["sun_ga/reprojection_px@train"]
-    assert regress.default_tolerance("reprojection_px@train", 0.17, "sun_ga") == pytest.approx(regress.SPREAD_MARGIN * spread)
-    assert regress.default_tolerance("reprojection_px@train", 0.17, "refractive_ba") == pytest.approx(0.017)
+    spread = regress.MEASURED_SPREAD["sun_ga/reprojection_px@held_out"]
+    assert regress.default_tolerance("reprojection_px@held_out", 0.065, "sun_ga") == pytest.approx(regress.SPREAD_MARGIN * spread)
+    assert regress.default_tolerance("reprojection_px@held_out", 0.17, "refractive_ba") == pytest.approx(0.017)
 
 
 def test_compare_flags_worse_dropped_and_missing_but_not_within_tolerance():
