@@ -188,7 +188,8 @@ def render_capture(spec: SceneSpec, out: str | Path, *, force: bool = False, pro
             manifest["files"][rel] = old[rel]
             continue
         if renderer_key != (set_name, ci):  # jobs are grouped by (set, camera): one scene at a time
-            renderer, renderer_key = Renderer(cam, set_name, spec.board, spec.render), (set_name, ci)
+            renderer = Renderer(cam, set_name, spec.board, spec.render, spec.water, spec.lights)
+            renderer_key = (set_name, ci)
         seed = [spec.seed, SETS.index(set_name), k, ci]
         img = renderer.render(R, t, seed=int(np.random.SeedSequence(seed).generate_state(1)[0]))
         img = apply_sensor(img, spec.render, np.random.default_rng(seed))
@@ -235,7 +236,7 @@ def _render_spherebar(spec, out: Path, postures, bar_truth, old: dict, manifest:
             manifest["files"][rel] = old[rel]
             continue
         if renderer_ci != ci:
-            renderer, renderer_ci = SphereRenderer(cam, spec.render), ci
+            renderer, renderer_ci = SphereRenderer(cam, spec.render, spec.water, spec.lights), ci
         R, t = cam.camera_from_rig
         seed = [spec.seed, len(SETS), k, ci]  # the set index after water (0) and air (1)
         img = renderer.render_spheres(postures[k].centres @ R.T + t, postures[k].radii,

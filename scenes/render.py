@@ -29,12 +29,14 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import optics
-from .spec import BoardSpec, CameraSpec, RenderSpec
+from .spec import BoardSpec, CameraSpec, LightSpec, RenderSpec, WaterSpec
 
 _CONTINUE_MM = 1e-3  # step along the ray past an interface (scene in mm; faces >= 1e-3 mm apart)
 _MAX_RAYS = 1 << 23  # rays per wavefront: bounds memory (each ray holds ~200 bytes of state)
 _EDGE_THRESHOLD = 0.01  # a pixel is an edge pixel if its 3x3 neighbourhood spans > 1 % of white
 _EDGE_PROBE_SPP = 16  # first-level samples in edge pixels; only mixed pixels get the rest
+_BACKSCATTER_STEPS = 32  # quadrature nodes along each ray's water path (smooth integrand: ample)
+_WATER_MAX_PATH_MM = 10_000.0  # rays that miss everything: the water beyond 10 m adds < 1e-4 of white
 
 _VARIANT: str | None = None
 
@@ -261,8 +263,12 @@ class _Scene:
     n_interfaces: int
 
 
-def build_scene(cam: CameraSpec, set_name: str, board: BoardSpec, render: RenderSpec) -> _Scene:
-    """The Mitsuba scene for one camera and one set (the board pose is set per view)."""
+def build_scene(cam: CameraSpec, set_name: str, board: BoardSpec, render: RenderSpec, medium=None) -> _Scene:
+    """The Mitsuba scene for one camera and one set (the board pose is set per view).
+
+    ``medium`` (a _Medium) matters in path mode only: the water beyond the port becomes a
+    ``homogeneous`` medium and the lamps point/spot emitters in it (refract mode models both itself).
+    """
     import mitsuba as mi
 
     select_variant()
@@ -286,7 +292,7 @@ def build_scene(cam: CameraSpec, set_name: str, board: BoardSpec, render: Render
             },
         },
     }
-    port_shapes, n_interfaces = _port_shapes(cam, port)
+    port_shapes, n_interfaces = _port_shapes(cam, port, medium if render.mode == "path" else None)
     shapes.update(port_shapes)
     scene = mi.load_dict(shapes)
     params = mi.traverse(scene)
@@ -294,8 +300,47 @@ def build_scene(cam: CameraSpec, set_name: str, board: BoardSpec, render: Render
     return _Scene(scene, params, key, n_interfaces)
 
 
-def _port_shapes(cam: CameraSpec, port) -> tuple[dict, int]:
-    """The port's faces as Mitsuba dielectric rectangles, and how many interfaces a ray crosses."""
+def _mitsuba_water(medium) -> dict:
+    """Mitsuba's homogeneous medium for the water (coefficients per mm: the scene is in mm)."""
+    w = medium.water
+    c = w.attenuation_per_m / 1000.0
+    return {
+        "type": "homogeneous",
+        "sigma_t": {"type": "rgb", "value": c},
+        "albedo": {"type": "rgb", "value": (w.scattering_per_m / w.attenuation_per_m) if c > 0 else 0.0},
+        "phase": {"type": "hg", "g": w.phase_g},
+    }
+
+
+def _mitsuba_lamps(medium) -> dict:
+    """The lamps as point lights, spots where they have a beam: the intensity that gives E = pi at 1 m (LightSpec)."""
+    import mitsuba as mi
+
+    out = {}
+    for i, (pos, intensity, axis, cos_half) in enumerate(medium.lamps_cam):
+        value = intensity * math.pi * 1e6
+        if cos_half <= -1.0:
+            out[f"lamp{i}"] = {"type": "point", "position": [float(v) for v in pos], "intensity": {"type": "rgb", "value": value}}
+        else:
+            half = math.degrees(math.acos(cos_half))
+            up = [0.0, 1.0, 0.0] if abs(axis[1]) < 0.9 else [1.0, 0.0, 0.0]
+            out[f"lamp{i}"] = {
+                "type": "spot",
+                "to_world": mi.ScalarTransform4f().look_at(origin=[float(v) for v in pos],
+                                                           target=[float(p + a) for p, a in zip(pos, axis)], up=up),
+                "intensity": {"type": "rgb", "value": value},
+                "cutoff_angle": half + 1.0,
+                "beam_width": max(half - 1.0, 0.1),
+            }
+    return out
+
+
+def _port_shapes(cam: CameraSpec, port, medium=None) -> tuple[dict, int]:
+    """The port's faces as Mitsuba dielectric rectangles, and how many interfaces a ray crosses.
+
+    With a ``medium`` (path mode), the outermost face's interior (the side away from the camera,
+    its normal pointing back at it) is the water medium, and the lamps are added.
+    """
     import mitsuba as mi
 
     shapes = {}
@@ -320,6 +365,9 @@ def _port_shapes(cam: CameraSpec, port) -> tuple[dict, int]:
         else:
             # No glass: the single interface is air -> outside medium.
             shapes["port_inner"]["bsdf"] = {"type": "dielectric", "int_ior": port.n_water, "ext_ior": port.n_air}
+        if medium is not None:
+            shapes["port_outer" if port.t_mm > 0 else "port_inner"]["interior"] = _mitsuba_water(medium)
+            shapes.update(_mitsuba_lamps(medium))
     return shapes, n_interfaces
 
 
@@ -392,25 +440,167 @@ def _trace_refract(sc: _Scene, d):
     return L
 
 
-def _trace_path(sc: _Scene, d, integrator, sampler):
+
+@dataclass
+class _Medium:
+    """The water set's medium in one camera's frame: coefficients per mm, lamps in camera coordinates."""
+
+    water: WaterSpec
+    lamps_cam: list  # (position (3,), intensity, direction (3,), cos of the beam half-angle)
+
+    @property
+    def c(self) -> float:
+        return self.water.attenuation_per_m / 1000.0
+
+    @property
+    def veil_c(self) -> float:
+        w = self.water
+        return (w.attenuation_per_m if w.veiling_per_m is None else w.veiling_per_m) / 1000.0
+
+
+def _lamp_irradiance(lamp, x):
+    """Irradiance (white-radiance units, see LightSpec) and unit travel direction of a lamp's light at points x."""
+    import drjit as dr
     import mitsuba as mi
 
-    ray = mi.Ray3f(mi.Point3f(0.0), d)
+    pos, intensity, axis, cos_half = lamp
+    delta = x - mi.Point3f(*pos)
+    r2 = dr.squared_norm(delta)
+    r = dr.sqrt(r2)
+    travel = delta / r
+    E = intensity * math.pi * 1e6 / r2  # intensity 1: E = pi at 1000 mm, a white Lambertian radiance of 1
+    if cos_half > -1.0:
+        # A 2-degree soft edge: real spots fall off over a few degrees, and a hard cut would alias.
+        cos_axis = dr.dot(travel, mi.Vector3f(*axis))
+        soft = math.sin(math.radians(2.0))
+        E = E * dr.clip((cos_axis - cos_half) / soft + 0.5, 0.0, 1.0)
+    return E, r, travel
+
+
+def _water_radiance(medium: _Medium, o, d, seg, emitted):
+    """(direct, scattered) radiance reaching the start ``o`` of a water path of length ``seg`` along
+    ``d`` that ends on ``emitted``.
+
+    Direct light attenuated as exp(-c z), ambient veiling light B_inf (1 - exp(-beta_B z))
+    (Akkaynak & Treibitz 2018), and the lamps' single-scattered light, integrated over the path
+    with nodes crowded near its start (s = seg u^2), where the lamps beside the housing are.
+    """
+    import drjit as dr
+
+    w = medium.water
+    direct = emitted * dr.exp(-medium.c * seg)
+    L = dr.zeros(type(seg), dr.width(seg))
+    if w.veiling_light > 0:
+        L += w.veiling_light * (1.0 - dr.exp(-medium.veil_c * seg))
+    b = w.scattering_per_m / 1000.0
+    if b > 0 and medium.lamps_cam:
+        g = w.phase_g
+        n = _BACKSCATTER_STEPS
+        for k in range(n):
+            u = (k + 0.5) / n
+            s = seg * (u * u)
+            ds = seg * (2.0 * u / n)
+            x = o + d * s
+            for lamp in medium.lamps_cam:
+                E, r, travel = _lamp_irradiance(lamp, x)
+                # Scattering angle between the lamp light's travel and the direction to the camera (-d).
+                cos_t = -dr.dot(travel, d)
+                phase = (1 - g * g) / (4 * math.pi * dr.power(1 + g * g - 2 * g * cos_t, 1.5))
+                L += b * phase * E * dr.exp(-medium.c * (r + s)) * ds
+    return direct, L
+
+
+def _trace_refract_thin_lens(sc: _Scene, o, d, medium: _Medium | None, scatter: bool = True):
+    """As _trace_refract, from pupil points ``o``, and through ``medium`` after the last interface.
+
+    Returns (direct, scattered) radiance; the scattered light (veil, backscatter) is smooth across
+    a pixel, so supersampling computes it at the pixel centre only (``scatter`` False skips it).
+    """
+    import drjit as dr
+    import mitsuba as mi
+
+    ctx = mi.BSDFContext(mi.TransportMode.Radiance, mi.BSDFFlags.DeltaTransmission)
+    ray = mi.Ray3f(o, d)
+    weight = mi.Float(1.0)
+    L = mi.Float(0.0)
+    L_scatter = mi.Float(0.0)
+    active = mi.Bool(True)
+    for i in range(sc.n_interfaces + 1):
+        si = sc.scene.ray_intersect(ray, active)
+        in_water = medium is not None and i == sc.n_interfaces
+        if in_water:
+            # The last segment is the water path: it ends on the board (or a sphere) or runs on.
+            hit = active & si.is_valid()
+            emitter = si.emitter(sc.scene, hit)
+            hit_emitter = hit & (emitter != None)  # noqa: E711 - drjit pointer comparison
+            emitted = dr.select(hit_emitter, emitter.eval(si, hit_emitter)[0], 0.0)
+            seg = dr.select(hit, si.t, _WATER_MAX_PATH_MM)
+            if scatter:
+                direct, scattered = _water_radiance(medium, ray.o, ray.d, seg, emitted)
+                L_scatter = dr.select(active, weight * scattered, 0.0)
+            else:
+                direct = emitted * dr.exp(-medium.c * seg)
+            L += dr.select(active, weight * direct, 0.0)
+            break
+        active &= si.is_valid()
+        emitter = si.emitter(sc.scene, active)
+        hit_board = active & (emitter != None)  # noqa: E711 - drjit pointer comparison
+        L += dr.select(hit_board, weight * emitter.eval(si, hit_board)[0], 0.0)
+        active &= ~hit_board
+        bsdf = si.bsdf(ray)
+        bs, w = bsdf.sample(ctx, si, 1.0, mi.Point2f(0.5, 0.5), active)
+        active &= bs.pdf > 0
+        weight *= w[0]
+        d_out = si.to_world(bs.wo)
+        ray = mi.Ray3f(si.p + d_out * _CONTINUE_MM, d_out)
+    return L, L_scatter
+
+def _trace_path(sc: _Scene, d, integrator, sampler, o=None):
+    import mitsuba as mi
+
+    ray = mi.Ray3f(mi.Point3f(0.0) if o is None else o, d)
     spec, _, _ = integrator.sample(sc.scene, sampler, ray, None, True)
     return spec[0]
 
 
-class Renderer:
-    """Renders one camera of one capture set; reuse it across the views of that set."""
+def make_medium(cam: CameraSpec, set_name: str, water: WaterSpec | None, lights: tuple[LightSpec, ...]) -> _Medium | None:
+    """The water set's medium for ``cam`` (lamps moved from the rig frame to the camera's); None when clear or in air."""
+    if set_name != "water" or (water is None and not lights):
+        return None
+    R, t = cam.camera_from_rig
+    lamps = [
+        (tuple(float(v) for v in R @ np.array(l.position_mm) + t), float(l.intensity),
+         tuple(float(v) for v in R @ np.array(l.direction)),
+         -1.0 if l.beam_deg >= 180.0 else math.cos(math.radians(l.beam_deg)))
+        for l in lights
+    ]
+    return _Medium(water or WaterSpec(), lamps)
 
-    def __init__(self, cam: CameraSpec, set_name: str, board: BoardSpec, render: RenderSpec):
+
+class Renderer:
+    """Renders one camera of one capture set; reuse it across the views of that set.
+
+    ``water`` and ``lights`` (the spec's [water] and [[lights]]) act on the ``water`` set only.
+    """
+
+    def __init__(self, cam: CameraSpec, set_name: str, board: BoardSpec, render: RenderSpec,
+                 water: WaterSpec | None = None, lights: tuple[LightSpec, ...] = ()):
         self.cam, self.set_name, self.board, self.render_spec = cam, set_name, board, render
-        self.sc = build_scene(cam, set_name, board, render)
-        w, h = cam.image_size
+        self.medium = make_medium(cam, set_name, water, lights)
+        self.sc = build_scene(cam, set_name, board, render, self.medium)
+        self._init_rays()
+
+    def _init_rays(self):
+        w, h = self.cam.image_size
         v, u = np.mgrid[0:h, 0:w]
-        self._centre_dirs = pixel_directions(cam, u.ravel().astype(np.float64), v.ravel().astype(np.float64))
-        port = optics.port_for_set(cam.port, set_name)
+        self._centre_dirs = pixel_directions(self.cam, u.ravel().astype(np.float64), v.ravel().astype(np.float64))
+        port = optics.port_for_set(self.cam.port, self.set_name)
         self.white = self._white_radiance(port)
+        self._depth_mm = (1.0, 1.0)  # nearest and farthest scene depth: bounds the defocus blur
+
+    @property
+    def thin_lens(self) -> bool:
+        return self.render_spec.aperture_mm > 0
 
     def _white_radiance(self, port) -> float:
         """Radiance of a white square seen head-on: the image is scaled so this is render.white_level."""
@@ -424,16 +614,65 @@ class Renderer:
             value *= (1 - f0) * (n1 / n2) ** 2
         return value
 
-    def _trace(self, d, path_tools=None):
-        """Radiance along rays ``d``: the refract tracer, or (integrator, sampler) path tracing."""
+    def _lens_rays(self, d, lens_uv):
+        """Thin lens: the pinhole ray ``d`` fixes the point in focus (at focus_mm along z, in air);
+        a ray from pupil point ``lens_uv`` (unit square, mapped to the pupil disk) aims at it."""
         import drjit as dr
+        import mitsuba as mi
 
-        L = _trace_refract(self.sc, d) if path_tools is None else _trace_path(self.sc, d, *path_tools)
+        r = self.render_spec.aperture_mm / 2
+        disk = mi.warp.square_to_uniform_disk_concentric(mi.Point2f(mi.Float(lens_uv[0]), mi.Float(lens_uv[1])))
+        o = mi.Point3f(disk.x * r, disk.y * r, 0.0)
+        focus = d * (self.render_spec.focus_mm / d.z)
+        return o, dr.normalize(focus - o)
+
+    def _trace(self, d, path_tools=None, lens_uv=None, scatter=True):
+        """Radiance along rays ``d`` (from the pupil points ``lens_uv`` with a thin lens): the refract
+        tracer, or (integrator, sampler) path tracing. ``scatter`` False: the water's direct light
+        only (see _trace_refract_thin_lens); the scattered part of the last call is in self._scatter."""
+        import drjit as dr
+        import mitsuba as mi
+
+        o = None
+        if lens_uv is not None and self.thin_lens:
+            o, d = self._lens_rays(d, lens_uv)
+        if path_tools is not None:
+            L = _trace_path(self.sc, d, *path_tools, o=o)
+        elif o is None and self.medium is None:
+            L = _trace_refract(self.sc, d)  # the clean pinhole tracer, kernel unchanged
+        else:
+            L, L_scatter = _trace_refract_thin_lens(self.sc, mi.Point3f(0.0) if o is None else o, d, self.medium, scatter)
+            if scatter and self.medium is not None:
+                self._scatter = np.asarray(dr.detach(L_scatter)).astype(np.float64)
+                return np.asarray(dr.detach(L)).astype(np.float64) + self._scatter
         return np.asarray(dr.detach(L)).astype(np.float64)
+
+    def _set_depths(self, points_cam: np.ndarray, pad_mm: float = 0.0):
+        z = points_cam[:, 2]
+        self._depth_mm = (max(1.0, float(z.min()) - pad_mm), float(z.max()) + pad_mm)
+
+    def defocus_radius_px(self) -> int:
+        """A bound on the blur circle's radius over the scene's depths (0 without a thin lens).
+
+        Through the port the lens sees the water's objects nearer, at about n_air / n_water of their
+        distance (paraxially), so the bound spans that virtual depth to the real one.
+        """
+        if not self.thin_lens:
+            return 0
+        port = optics.port_for_set(self.cam.port, self.set_name)
+        shrink = 1.0 if port is None else port.n_air / port.n_water
+        near, far = self._depth_mm[0] * shrink * 0.9, self._depth_mm[1]
+        inv_f = 1.0 / self.render_spec.focus_mm
+        worst = max(abs(inv_f - 1.0 / near), abs(inv_f - 1.0 / far))
+        diameter = max(self.cam.fx, self.cam.fy) * self.render_spec.aperture_mm * worst
+        return math.ceil(diameter / 2 + 1.5)
 
     def render(self, R: np.ndarray, t: np.ndarray, seed: int = 0) -> np.ndarray:
         """Linear image (h, w) float32, white squares at render.white_level, for camera_from_board (R, t)."""
         set_board_pose(self.sc, R, t, self.board)
+        x0, x1, y0, y1 = self.board.extent_mm
+        outline = np.array([[x0, y0, 0], [x1, y0, 0], [x0, y1, 0], [x1, y1, 0]], dtype=float)
+        self._set_depths(outline @ R.T + t)
         w, h = self.cam.image_size
         if self.render_spec.mode == "refract":
             img = self._render_adaptive(seed)
@@ -456,7 +695,8 @@ class Renderer:
             i, j = divmod(s, side)
             ju = (i + rng.uniform(0, 1, u.size)) / side - 0.5
             jv = (j + rng.uniform(0, 1, v.size)) / side - 0.5
-            acc += self._trace(pixel_directions(self.cam, u + ju, v + jv))
+            lens = rng.uniform(0, 1, (2, u.size)) if self.thin_lens else None
+            acc += self._trace(pixel_directions(self.cam, u + ju, v + jv), lens_uv=lens)
         img = acc / spp
         return (img * (self.render_spec.white_level / self.white)).reshape(h, w).astype(np.float32)
 
@@ -465,12 +705,18 @@ class Renderer:
 
         w, h = self.cam.image_size
         base = self._trace(self._centre_dirs)
+        scatter = self._scatter if self.medium is not None else None
         img = base.reshape(h, w).astype(np.float32)
         kernel = np.ones((3, 3), np.uint8)
         # A straight edge crossing a pixel separates the 3x3 neighbourhood's centres (the pixel lies in
         # their convex hull), so a flat neighbourhood means a flat pixel.
         spread = cv2.dilate(img, kernel) - cv2.erode(img, kernel)
-        edge = np.flatnonzero(spread.ravel() > _EDGE_THRESHOLD * self.white)
+        edge_mask = spread > _EDGE_THRESHOLD * self.white
+        blur = self.defocus_radius_px()
+        if blur:
+            # Defocus spreads an edge over the blur circle: every pixel that close to one is mixed.
+            edge_mask = cv2.dilate(edge_mask.astype(np.uint8), cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * blur + 1,) * 2)) > 0
+        edge = np.flatnonzero(edge_mask.ravel())
         n = self.render_spec.edge_spp
         if edge.size == 0 or n == 1:
             return base
@@ -478,29 +724,47 @@ class Renderer:
         # neighbouring pixels, so the detector's smoothing averages it away.
         rng = np.random.default_rng([seed, 0x5EED])
         shift = rng.uniform(0.0, 1.0, (edge.size, 2))
+        lens_shift = rng.uniform(0.0, 1.0, (edge.size, 2)) if self.thin_lens else None
         first = min(n, _EDGE_PROBE_SPP)
-        probe = self._edge_samples(edge, shift, 0, first)  # (first, E)
+        probe = self._edge_samples(edge, shift, 0, first, lens_shift)  # (first, E)
         total = probe.sum(axis=0)
         # Pixels whose probe samples all agree lie on one side of the edge: the probe mean is final.
-        mixed = np.flatnonzero(probe.max(axis=0) - probe.min(axis=0) > _EDGE_THRESHOLD * self.white)
+        # Not so under defocus: a few pupil samples can all miss the far side of a blurred edge.
+        if self.thin_lens:
+            mixed = np.arange(edge.size)
+        else:
+            mixed = np.flatnonzero(probe.max(axis=0) - probe.min(axis=0) > _EDGE_THRESHOLD * self.white)
         if n > first and mixed.size:
-            total[mixed] += self._edge_samples(edge[mixed], shift[mixed], first, n).sum(axis=0)
+            total[mixed] += self._edge_samples(
+                edge[mixed], shift[mixed], first, n, None if lens_shift is None else lens_shift[mixed]
+            ).sum(axis=0)
         counts = np.full(edge.size, float(first))
         counts[mixed] = n
         out = base.copy()
         out[edge] = total / counts
+        if scatter is not None:
+            out[edge] += scatter[edge]
         return out
 
-    def _edge_samples(self, pixels: np.ndarray, shift: np.ndarray, s0: int, s1: int) -> np.ndarray:
-        """Radiance of R2 samples s0..s1-1 (shifted per pixel) inside ``pixels``: (s1 - s0, len(pixels))."""
+    def _edge_samples(self, pixels: np.ndarray, shift: np.ndarray, s0: int, s1: int, lens_shift=None) -> np.ndarray:
+        """Radiance of R2 samples s0..s1-1 (shifted per pixel) inside ``pixels``: (s1 - s0, len(pixels)).
+
+        With a thin lens the samples are 4-D (pixel position and pupil point): the R4 sequence,
+        its own shift per pixel for the pupil's two coordinates.
+        """
         import drjit as dr
         import mitsuba as mi
 
         F64 = dr.float64_array_t(mi.Float)
         U32 = mi.UInt32
         w = self.cam.image_size[0]
-        g = 1.32471795724474602596
-        a1, a2 = 1 / g, 1 / (g * g)
+        if lens_shift is None:
+            g = 1.32471795724474602596
+            alphas = (1 / g, 1 / (g * g))
+        else:
+            g = 1.16730397826141868425  # x^5 = x + 1: Roberts' R_d constant for d = 4
+            alphas = tuple(g ** -(i + 1) for i in range(4))
+        a1, a2 = alphas[0], alphas[1]
         E = pixels.size
         pu, pv = F64((pixels % w).astype(np.float64)), F64((pixels // w).astype(np.float64))
         su, sv = F64(shift[:, 0]), F64(shift[:, 1])
@@ -519,7 +783,14 @@ class Renderer:
             ov = xv - dr.floor(xv) - 0.5
             u = dr.gather(F64, pu, pix) + ou
             v = dr.gather(F64, pv, pix) + ov
-            out[b0 - s0 : b0 - s0 + k] = self._trace(pixel_directions(self.cam, u, v)).reshape(k, E)
+            lens = None
+            if lens_shift is not None:
+                lu = 0.5 + sample * alphas[2] + dr.gather(F64, F64(lens_shift[:, 0]), pix)
+                lv = 0.5 + sample * alphas[3] + dr.gather(F64, F64(lens_shift[:, 1]), pix)
+                lens = (mi.Float(lu - dr.floor(lu)), mi.Float(lv - dr.floor(lv)))
+            # Direct light only: the pixel-centre scattered light is added once (see _render_adaptive).
+            rays = pixel_directions(self.cam, u, v)
+            out[b0 - s0 : b0 - s0 + k] = self._trace(rays, lens_uv=lens, scatter=False).reshape(k, E)
         return out
 
     def _render_path(self, seed: int) -> np.ndarray:
@@ -528,7 +799,9 @@ class Renderer:
         w, h = self.cam.image_size
         spp = self.render_spec.spp
         per_batch = max(1, _MAX_RAYS // (w * h))
-        integrator = mi.load_dict({"type": "path", "max_depth": self.render_spec.max_depth})
+        # Mitsuba's volumetric path tracer where there is water to scatter in; its plain one otherwise.
+        kind = "volpath" if self.medium is not None else "path"
+        integrator = mi.load_dict({"type": kind, "max_depth": self.render_spec.max_depth})
         rng = np.random.default_rng([seed, 0xA7])
         v, u = np.mgrid[0:h, 0:w]
         u, v = u.ravel().astype(np.float64), v.ravel().astype(np.float64)
@@ -539,7 +812,8 @@ class Renderer:
             sampler.seed(int(rng.integers(0, 2**31)), k * w * h)
             jitter = rng.uniform(-0.5, 0.5, (2, k * w * h))
             dirs = pixel_directions(self.cam, np.tile(u, k) + jitter[0], np.tile(v, k) + jitter[1])
-            L = self._trace(dirs, (integrator, sampler))
+            lens = rng.uniform(0, 1, (2, k * w * h)) if self.thin_lens else None
+            L = self._trace(dirs, (integrator, sampler), lens_uv=lens)
             acc += L.reshape(k, w * h).sum(axis=0)
         return acc / spp
 
@@ -564,11 +838,13 @@ class SphereRenderer(Renderer):
 
     N_SPHERES = 2
 
-    def __init__(self, cam: CameraSpec, render: RenderSpec):
+    def __init__(self, cam: CameraSpec, render: RenderSpec, water: WaterSpec | None = None,
+                 lights: tuple[LightSpec, ...] = ()):
         import mitsuba as mi
 
         select_variant()
         self.cam, self.set_name, self.board, self.render_spec = cam, "water", None, render
+        self.medium = make_medium(cam, "water", water, lights)
         port = optics.port_for_set(cam.port, "water")
         shapes = {"type": "scene"}
         for i in range(self.N_SPHERES):
@@ -579,16 +855,13 @@ class SphereRenderer(Renderer):
                 "bsdf": {"type": "diffuse", "reflectance": {"type": "rgb", "value": 0.0}},
                 "emitter": {"type": "area", "radiance": {"type": "rgb", "value": 1.0}},
             }
-        port_shapes, n_interfaces = _port_shapes(cam, port)
+        port_shapes, n_interfaces = _port_shapes(cam, port, self.medium if render.mode == "path" else None)
         shapes.update(port_shapes)
         scene = mi.load_dict(shapes)
         params = mi.traverse(scene)
         self._sphere_keys = [f"sphere{i}.to_world" for i in range(self.N_SPHERES)]
         self.sc = _Scene(scene, params, "", n_interfaces)
-        w, h = cam.image_size
-        v, u = np.mgrid[0:h, 0:w]
-        self._centre_dirs = pixel_directions(cam, u.ravel().astype(np.float64), v.ravel().astype(np.float64))
-        self.white = self._white_radiance(port)
+        self._init_rays()
 
     def render_spheres(self, centres_cam: np.ndarray, radii_mm: np.ndarray, seed: int = 0) -> np.ndarray:
         """Linear image (h, w) float32, spheres at render.white_level, for sphere centres in this camera's frame."""
@@ -597,6 +870,8 @@ class SphereRenderer(Renderer):
         for key, c, r in zip(self._sphere_keys, np.asarray(centres_cam, float), np.asarray(radii_mm, float)):
             self.sc.params[key] = mi.Transform4f(_sphere_transform(c, float(r)))
         self.sc.params.update()
+        centres = np.asarray(centres_cam, float)
+        self._set_depths(centres, float(np.max(radii_mm)))
         w, h = self.cam.image_size
         img = self._render_adaptive(seed) if self.render_spec.mode == "refract" else self._render_path(seed)
         return (img * (self.render_spec.white_level / self.white)).reshape(h, w).astype(np.float32)
@@ -605,17 +880,51 @@ class SphereRenderer(Renderer):
 # --------------------------------------------------------------------------- sensor effects
 
 
+def vignetting_profile(shape: tuple[int, int], strength: float) -> np.ndarray:
+    """Relative illumination 1 - strength (r / r_corner)^2 about the image centre: the even
+    polynomial vignetting model's first term (Goldman 2010, IEEE TPAMI 32(12)), ``strength`` lost at the corners."""
+    h, w = shape
+    v, u = np.mgrid[0:h, 0:w]
+    r2 = ((u - (w - 1) / 2) ** 2 + (v - (h - 1) / 2) ** 2) / (((w - 1) / 2) ** 2 + ((h - 1) / 2) ** 2)
+    return 1.0 - strength * r2
+
+
 def apply_sensor(img: np.ndarray, render: RenderSpec, rng: np.random.Generator) -> np.ndarray:
-    """PSF blur, shot + read noise and quantisation, in that order; returns values in [0, 1]."""
+    """An EMVA 1288-style camera on the linear image; returns stored values in [0, 1].
+
+    In order: vignetting and PSF blur (optics), exposure; photo-electrons (full_well_e per full
+    scale) plus dark signal, with shot noise (Poisson) and read noise (Gaussian) when render.noise;
+    saturation at the full well; gain to digital numbers, i.e. quantisation to bit_depth (the system
+    gain K = (2^bit_depth - 1) / full_well_e DN per electron); then the output encoding (gamma) and
+    a JPEG round trip. Every step is skipped at its off value, so old specs give the same bits.
+    """
     import cv2
 
     out = img.astype(np.float64)
+    if render.vignetting > 0:
+        out = out * vignetting_profile(out.shape, render.vignetting)
     if render.psf_sigma_px > 0:
         out = cv2.GaussianBlur(out, (0, 0), render.psf_sigma_px, borderType=cv2.BORDER_REPLICATE)
+    if render.exposure != 1.0:
+        out = out * render.exposure
     if render.noise:
-        electrons = rng.poisson(np.clip(out, 0, None) * render.full_well_e).astype(np.float64)
+        mean_e = np.clip(out, 0, None) * render.full_well_e
+        if render.dark_signal_e > 0:
+            mean_e = mean_e + render.dark_signal_e
+        electrons = rng.poisson(mean_e).astype(np.float64)
         if render.read_noise_e > 0:
             electrons += rng.normal(0.0, render.read_noise_e, out.shape)
         out = electrons / render.full_well_e
+    elif render.dark_signal_e > 0:
+        out = out + render.dark_signal_e / render.full_well_e
     levels = (1 << render.bit_depth) - 1
-    return np.round(np.clip(out, 0.0, 1.0) * levels) / levels
+    out = np.clip(out, 0.0, 1.0)
+    if render.gamma != 1.0:
+        out = out ** (1.0 / render.gamma)
+    out = np.round(out * levels) / levels
+    if render.jpeg_quality:
+        ok, buf = cv2.imencode(".jpg", np.round(out * 255).astype(np.uint8), [cv2.IMWRITE_JPEG_QUALITY, render.jpeg_quality])
+        if not ok:
+            raise RenderError(f"render.jpeg_quality = {render.jpeg_quality}: OpenCV could not encode the JPEG")
+        out = cv2.imdecode(buf, cv2.IMREAD_GRAYSCALE).astype(np.float64) / 255.0
+    return out

@@ -136,6 +136,53 @@ class RenderSpec:
     bit_depth: int = 16  # quantisation of the stored PNG (8..16)
     white_level: float = 0.85  # stored value of the white squares, fraction of full scale
     black_level: float = 0.05  # radiance of the black squares relative to the white ones
+    # Realism keys (issue 13). Each is off at its default, and to_dict leaves defaults out, so a
+    # spec without them keeps the dict (and cache key) it had before they existed.
+    exposure: float = 1.0  # irradiance multiplier: electrons at white = exposure * white_level * full_well_e
+    dark_signal_e: float = 0.0  # mean dark signal per pixel, electrons (EMVA 1288 mu_d)
+    gamma: float = 1.0  # output encoding: stored = linear ** (1 / gamma) (1: linear)
+    jpeg_quality: int = 0  # 1..100: the image goes through a JPEG at this quality (needs bit_depth 8); 0: off
+    vignetting: float = 0.0  # fraction of light lost at the image corners (radial, quadratic in radius)
+    aperture_mm: float = 0.0  # thin lens: entrance-pupil diameter in mm (0: pinhole, no defocus)
+    focus_mm: float = 1000.0  # thin lens: the lens's focus distance (in air, as on its focus ring), mm
+
+
+# The realism keys and their off values: to_dict omits a key at this value.
+REALISM_RENDER_DEFAULTS = {
+    "exposure": 1.0, "dark_signal_e": 0.0, "gamma": 1.0, "jpeg_quality": 0, "vignetting": 0.0,
+    "aperture_mm": 0.0, "focus_mm": 1000.0,
+}
+
+
+@dataclass(frozen=True)
+class WaterSpec:
+    """The water path's optics for the ``water`` set (one band: the mono sensor's, about 550 nm).
+
+    Image formation (Akkaynak & Treibitz 2018, "A revised underwater image formation model", CVPR):
+    I = J exp(-attenuation z) + veiling_light (1 - exp(-veiling_per_m z)) + lamp backscatter, the
+    last a single-scattering integral of the lamps' light along the ray (Jaffe 1990, IEEE J. Ocean.
+    Eng. 15(2)) with a Henyey-Greenstein phase function of asymmetry ``phase_g``.
+    """
+
+    attenuation_per_m: float = 0.0  # beam attenuation c = a + b, 1/m (Akkaynak's beta_D)
+    scattering_per_m: float = 0.0  # scattering coefficient b <= c, 1/m (lamp backscatter; path: albedo b/c)
+    phase_g: float = 0.9  # Henyey-Greenstein asymmetry (Petzold's turbid-harbour phase function ~ 0.92)
+    veiling_light: float = 0.0  # ambient veiling light B_inf, fraction of the white squares' radiance
+    veiling_per_m: float | None = None  # Akkaynak's beta_B, 1/m [attenuation_per_m]
+
+
+@dataclass(frozen=True)
+class LightSpec:
+    """A lamp in the water, in the rig frame (mm; mono: the camera's): a point source, optionally a spot.
+
+    ``intensity`` 1 lights a white Lambertian surface 1 m away, face-on, in clear water, to the
+    white squares' radiance.
+    """
+
+    position_mm: tuple[float, float, float]
+    intensity: float = 1.0
+    direction: tuple[float, float, float] = (0.0, 0.0, 1.0)
+    beam_deg: float = 180.0  # half-angle of the beam (180: all round)
 
 
 @dataclass(frozen=True)
@@ -167,6 +214,8 @@ class SceneSpec:
     render: RenderSpec
     description: str = ""
     sphere_bar: SphereBarSpec | None = None
+    water: WaterSpec | None = None
+    lights: tuple[LightSpec, ...] = ()
 
     @property
     def is_stereo(self) -> bool:
@@ -181,12 +230,20 @@ class SceneSpec:
     def to_dict(self) -> dict:
         """The resolved spec as plain JSON-able data (every default filled in).
 
-        A spec without a sphere bar has no ``sphere_bar`` key, so its dict (and the capture cache
-        key and truth.json made from it) is what it was before sphere bars existed.
+        A spec without a sphere bar has no ``sphere_bar`` key, and one without water, lights or a
+        realism [render] key has none of those, so its dict (and the capture cache key and
+        truth.json made from it) is what it was before they existed.
         """
         d = _to_jsonable(dataclasses.asdict(self))
         if self.sphere_bar is None:
             del d["sphere_bar"]
+        if self.water is None:
+            del d["water"]
+        if not self.lights:
+            del d["lights"]
+        for key, off in REALISM_RENDER_DEFAULTS.items():
+            if d["render"][key] == off:
+                del d["render"][key]
         return d
 
     def content_hash(self) -> str:
@@ -544,7 +601,7 @@ def _parse_render(t: dict) -> RenderSpec:
     if not isinstance(noise, bool):
         raise SpecError(f"{w}.noise: must be true or false (got {noise!r})")
     d = RenderSpec()
-    return RenderSpec(
+    r = RenderSpec(
         mode=mode,
         edge_spp=_int(t, "edge_spp", w, default=d.edge_spp, lo=1, hi=4096),
         spp=_int(t, "spp", w, default=d.spp, lo=1, hi=65536),
@@ -556,7 +613,56 @@ def _parse_render(t: dict) -> RenderSpec:
         bit_depth=_int(t, "bit_depth", w, default=d.bit_depth, lo=8, hi=16),
         white_level=_num(t, "white_level", w, default=d.white_level, lo=0.0, hi=1.0, lo_open=True),
         black_level=_num(t, "black_level", w, default=d.black_level, lo=0.0, hi=0.9),
+        exposure=_num(t, "exposure", w, default=d.exposure, lo=0.0, lo_open=True, hi=100.0),
+        dark_signal_e=_num(t, "dark_signal_e", w, default=d.dark_signal_e, lo=0.0),
+        gamma=_num(t, "gamma", w, default=d.gamma, lo=0.2, hi=5.0),
+        jpeg_quality=_int(t, "jpeg_quality", w, default=d.jpeg_quality, lo=0, hi=100),
+        vignetting=_num(t, "vignetting", w, default=d.vignetting, lo=0.0, hi=0.95),
+        aperture_mm=_num(t, "aperture_mm", w, default=d.aperture_mm, lo=0.0, hi=200.0),
+        focus_mm=_num(t, "focus_mm", w, default=d.focus_mm, lo=1.0, lo_open=False),
     )
+    if r.jpeg_quality and r.bit_depth != 8:
+        raise SpecError(f"{w}.jpeg_quality: JPEG stores 8 bits; set {w}.bit_depth = 8 (got {r.bit_depth}) or jpeg_quality = 0")
+    return r
+
+
+def _parse_water(t: dict) -> WaterSpec:
+    w = "water"
+    _check_keys(t, {f.name for f in dataclasses.fields(WaterSpec)}, w)
+    d = WaterSpec()
+    c = _num(t, "attenuation_per_m", w, default=d.attenuation_per_m, lo=0.0, hi=50.0)
+    b = _num(t, "scattering_per_m", w, default=d.scattering_per_m, lo=0.0, hi=50.0)
+    if b > c:
+        raise SpecError(
+            f"{w}.scattering_per_m: {b:g} /m exceeds attenuation_per_m {c:g} /m; attenuation is absorption plus "
+            "scattering, so it is at least the scattering coefficient"
+        )
+    return WaterSpec(
+        attenuation_per_m=c,
+        scattering_per_m=b,
+        phase_g=_num(t, "phase_g", w, default=d.phase_g, lo=-0.99, hi=0.99),
+        veiling_light=_num(t, "veiling_light", w, default=d.veiling_light, lo=0.0, hi=1.0),
+        veiling_per_m=_num(t, "veiling_per_m", w, lo=0.0, hi=50.0) if "veiling_per_m" in t else None,
+    )
+
+
+def _parse_lights(raw) -> tuple[LightSpec, ...]:
+    if not isinstance(raw, list) or not all(isinstance(x, dict) for x in raw):
+        raise SpecError("lights: must be an array of tables, one [[lights]] per lamp")
+    lights = []
+    for i, t in enumerate(raw):
+        w = f"lights[{i}]"
+        _check_keys(t, {f.name for f in dataclasses.fields(LightSpec)}, w)
+        direction = np.array(_vec(t, "direction", w, 3, default=(0.0, 0.0, 1.0)))
+        if np.linalg.norm(direction) == 0:
+            raise SpecError(f"{w}.direction: must not be the zero vector")
+        lights.append(LightSpec(
+            position_mm=_vec(t, "position_mm", w, 3),
+            intensity=_num(t, "intensity", w, default=1.0, lo=0.0, hi=1e4),
+            direction=tuple(float(v) for v in direction / np.linalg.norm(direction)),
+            beam_deg=_num(t, "beam_deg", w, default=180.0, lo=1.0, hi=180.0),
+        ))
+    return tuple(lights)
 
 
 def _parse_sphere_bar(t: dict) -> SphereBarSpec:
@@ -632,7 +738,11 @@ def _check_sphere_bar_fits(spec: SceneSpec):
 
 def parse_spec(data: dict, source: str = "<spec>") -> SceneSpec:
     """Validate a spec's TOML data (a dict) into a SceneSpec."""
-    _check_keys(data, {"name", "seed", "description", "board", "cameras", "views", "priors", "render", "sphere_bar"}, "spec")
+    _check_keys(
+        data,
+        {"name", "seed", "description", "board", "cameras", "views", "priors", "render", "sphere_bar", "water", "lights"},
+        "spec",
+    )
     name = data.get("name")
     if not isinstance(name, str) or not name:
         raise SpecError(f"name: required, a non-empty string ({source})")
@@ -664,7 +774,18 @@ def parse_spec(data: dict, source: str = "<spec>") -> SceneSpec:
                     f"on {cam.name}'s port (outer face at {face} mm); use a near distance well beyond it"
                 )
     sphere_bar = _parse_sphere_bar(data["sphere_bar"]) if "sphere_bar" in data else None
-    spec = SceneSpec(name, seed, board, cameras, views, priors, render, description, sphere_bar)
+    water = _parse_water(data["water"]) if "water" in data else None
+    lights = _parse_lights(data["lights"]) if "lights" in data else ()
+    for i, lamp in enumerate(lights):
+        for cam in cameras:
+            Rc, tc = cam.camera_from_rig
+            in_cam = Rc @ np.array(lamp.position_mm) + tc
+            if cam.port is not None and cam.port.normal_array @ in_cam <= cam.port.d0_mm + cam.port.t_mm:
+                raise SpecError(
+                    f"lights[{i}].position_mm: {list(lamp.position_mm)} (rig frame) is not in the water beyond {cam.name}'s port; "
+                    "lamps sit beside the housing, beyond the port's outer face"
+                )
+    spec = SceneSpec(name, seed, board, cameras, views, priors, render, description, sphere_bar, water, lights)
     _check_board_fits(spec)
     _check_sphere_bar_fits(spec)
     return spec
