@@ -198,3 +198,42 @@ def test_water_lamps_and_defocus_do_not_bias_corners(variant):
     off = np.concatenate(offsets)
     assert np.linalg.norm(off.mean(axis=0)) <= BIAS_PX, off.mean(axis=0)
     assert np.linalg.norm(off, axis=1).max() < 0.1
+
+
+def _centre_squares(img, spec, R, t):
+    """Mean of 3x3 pixels at the centres of the four squares around the board's middle (two white, two black)."""
+    from scenes.optics import project
+
+    b, cam = spec.board, spec.cameras[0]
+    i, j = (b.cols - 1) // 2, (b.rows - 1) // 2  # a corner near the middle: squares at +-0.5
+    centres = np.array([[i + di, j + dj, 0.0] for di in (-0.5, 0.5) for dj in (-0.5, 0.5)]) * b.square_mm
+    uv = np.round(project(centres @ R.T + t, cam.K, cam.dist, cam.port)).astype(int)
+    return np.array([img[v - 1 : v + 2, u - 1 : u + 2].mean() for u, v in uv])
+
+
+@pytest.mark.slow
+def test_path_mode_volpath_agrees_with_the_analytic_water(variant):
+    """Mitsuba's homogeneous medium under volpath and the refract mode's analytic model: the
+    squares' modulation (white - black) against distance, relative to clear water, within 10 %."""
+    from tests.conftest import slow_reduced
+
+    spec = _small_spec(0.125)
+    cam, b = spec.cameras[0], spec.board
+    water = WaterSpec(attenuation_per_m=1.5, scattering_per_m=0.75, phase_g=0.9)
+    distances = (1200.0,) if slow_reduced() else (400.0, 800.0, 1200.0)
+    for mode in ("refract", "path"):
+        render = dataclasses.replace(spec.render, mode=mode, spp=128 if slow_reduced() else 256)
+        clear, murky = (Renderer(cam, "water", b, render, water=w) for w in (None, water))
+        for z in distances:
+            R, t = _face_on(spec, z)
+            # White minus black: the two brightest squares' mean less the two darkest's (robust to noise).
+            m = [np.diff(np.sort(_centre_squares(r.render(R, t, seed=1), spec, R, t)).reshape(2, 2).mean(1))[0]
+                 for r in (clear, murky)]
+            ratio = m[1] / m[0]
+            if mode == "refract":
+                expected = math.exp(-water.attenuation_per_m * (z - cam.port.d0_mm - cam.port.t_mm) / 1000)
+                assert ratio == pytest.approx(expected, rel=0.01), (z, ratio)
+            else:
+                # Forward scattering keeps some of the modulation that the analytic exp(-c z) drops.
+                analytic = math.exp(-water.attenuation_per_m * (z - cam.port.d0_mm - cam.port.t_mm) / 1000)
+                assert ratio == pytest.approx(analytic, rel=0.10), (z, ratio, analytic)
