@@ -4,7 +4,9 @@ All three render the same sun2024 views (1920x1080, its distortion set to zero b
 perspective sensor has no lens distortion) in one process:
 - ``default``: the refract tracer with adaptive edge supersampling (what ``uwbench render`` uses);
 - ``uniform``: the same tracer, brute-force jittered-stratified ``--spp`` samples in every pixel;
-- ``mitsuba-path``: Mitsuba's own path integrator and perspective sensor, ``--spp`` samples.
+- ``mitsuba-path``: Mitsuba's own path integrator and perspective sensor, ``--spp`` samples;
+- ``tank``: the default tracer under sun2024-tank's conditions (water, lamps, defocus, bowed
+  board, and its sensor model, included in the time): the issue asks for <= 3x ``default``.
 Corner error = mean / max Euclidean distance (px) between detected corners (bench.detect) and the
 exact projections (scenes.optics), over all corners of the views. Times are the median over views
 after a warm-up render (JIT compilation excluded); ratios are against ``default``.
@@ -68,11 +70,21 @@ def bench_render(spp: int = 64, n_views: int = 3, scale: float = 1.0) -> list[di
         img = mi.render(sc.scene, sensor=sensor, integrator=integrator, spp=spp, seed=seed)
         return np.asarray(img)[..., 0] * gain
 
+    tank = dataclasses.replace(scaled(load_spec("sun2024-tank"), scale), cameras=(cam,))
+    tank_renderer = Renderer(cam, "water", tank.board, tank.render, tank.water, tank.lights)
+
+    def tank_image(R, t, seed):
+        from scenes.render import apply_sensor
+
+        return apply_sensor(tank_renderer.render(R, t, seed=seed), tank.render, np.random.default_rng(seed))
+
     methods = {
         "default": lambda R, t, seed: renderer.render(R, t, seed=seed),
         f"uniform-{spp}spp": lambda R, t, seed: renderer.render_uniform(R, t, spp, seed=seed),
         f"mitsuba-path-{spp}spp": mitsuba_path,
+        "tank": tank_image,
     }
+    truth_spec = {"tank": tank}
     rows = []
     for name, fn in methods.items():
         R0, t0 = camera_from_board(spec, 0, poses[0])
@@ -87,7 +99,7 @@ def bench_render(spp: int = 64, n_views: int = 3, scale: float = 1.0) -> list[di
             if det.corners is None:
                 failed += 1
                 continue
-            errors.append(np.linalg.norm(det.corners - true_corners(spec, 0, "water", R, t), axis=1))
+            errors.append(np.linalg.norm(det.corners - true_corners(truth_spec.get(name, spec), 0, "water", R, t), axis=1))
         e = np.concatenate(errors) if errors else np.array([np.nan])
         rows.append(
             {

@@ -494,8 +494,9 @@ def build_parser() -> argparse.ArgumentParser:
         s.add_argument("--scheduler", help="a Dask scheduler address (tcp://host:8786) instead of a local cluster")
         s.add_argument("--quiet", action="store_true", help="no progress bars")
 
-    s = sub.add_parser("run", help="run an experiment: paper (the seed papers' tables and figures) or ci (the gate's)")
-    s.add_argument("experiment", choices=["paper", "ci"])
+    s = sub.add_parser("run", help="run an experiment: paper (the seed papers' tables and figures), ci (the gate's) "
+                       "or realism (each imaging effect's corner bias and spread, both detectors)")
+    s.add_argument("experiment", choices=["paper", "ci", "realism"])
     _runner_args(s)
     s.set_defaults(func=_cmd_run)
 

@@ -643,7 +643,14 @@ def gate_values(df: pd.DataFrame) -> list[dict]:
     return out
 
 
-EXPERIMENTS = {"paper": (paper, Path("reports/paper")), "ci": (ci, Path("reports/ci"))}
+def _realism(ctx: Context):
+    from .realism import realism
+
+    return realism(ctx)
+
+
+EXPERIMENTS = {"paper": (paper, Path("reports/paper")), "ci": (ci, Path("reports/ci")),
+               "realism": (_realism, Path("reports/realism"))}
 
 
 def provenance(ctx: Context, experiment: str) -> dict:

@@ -16,7 +16,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from . import optics
-from .spec import SceneSpec, SpecError
+from .spec import SceneSpec, SpecError, bowed_points
 
 _BATCH = 64
 _MAX_TRIES = 4096
@@ -41,9 +41,13 @@ def camera_from_board(spec: SceneSpec, cam_index: int, pose: BoardPose) -> tuple
 
 
 def true_corners(spec: SceneSpec, cam_index: int, set_name: str, R: np.ndarray, t: np.ndarray) -> np.ndarray:
-    """Exact pixel projections of the inner corners for camera_from_board (R, t)."""
+    """Exact pixel projections of the inner corners for camera_from_board (R, t), on the real
+    (bowed, render.bow_mm) surface of the board."""
     cam = spec.cameras[cam_index]
-    X = spec.board.corners_board @ R.T + t
+    pts = spec.board.corners_board
+    if spec.render.bow_mm > 0:
+        pts = bowed_points(spec.board, spec.render.bow_mm, pts)
+    X = pts @ R.T + t
     return optics.project(X, cam.K, cam.dist, optics.port_for_set(cam.port, set_name))
 
 

@@ -29,7 +29,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import optics
-from .spec import BoardSpec, CameraSpec, LightSpec, RenderSpec, WaterSpec
+from .spec import BoardSpec, CameraSpec, LightSpec, RenderSpec, WaterSpec, bowed_points
 
 _CONTINUE_MM = 1e-3  # step along the ray past an interface (scene in mm; faces >= 1e-3 mm apart)
 _MAX_RAYS = 1 << 23  # rays per wavefront: bounds memory (each ray holds ~200 bytes of state)
@@ -261,6 +261,45 @@ class _Scene:
     params: object
     board_key: str
     n_interfaces: int
+    board_vertices: np.ndarray | None = None  # a bowed board: its mesh's vertices, board frame (V, 3)
+
+
+_BOW_SUBDIV = 4  # mesh columns per square: every corner is a vertex, the chords stay within 1e-3 mm of the bow
+
+
+def _bowed_board_mesh(board: BoardSpec, bow_mm: float) -> tuple[dict, np.ndarray]:
+    """A bowed board as a Mitsuba ``ply`` mesh (board frame; its dict and vertices): a grid of
+    vertices with the square corners among them (so the truth corners are exact), cylindrical
+    along y so each quad is planar. Texture coordinates are the flat board's.
+
+    Mitsuba builds meshes with emitters from files, so the mesh goes through a temporary PLY.
+    """
+    import tempfile
+
+    x0, x1, y0, y1 = board.extent_mm
+    nx = round((x1 - x0) / board.square_mm) * _BOW_SUBDIV
+    ny = round((y1 - y0) / board.square_mm)
+    gx, gy = np.meshgrid(np.linspace(x0, x1, nx + 1), np.linspace(y0, y1, ny + 1))
+    flat = np.stack([gx.ravel(), gy.ravel(), np.zeros(gx.size)], axis=1)
+    verts = bowed_points(board, bow_mm, flat)
+    uv = np.stack([(gx.ravel() - x0) / (x1 - x0), (y1 - gy.ravel()) / (y1 - y0)], axis=1)  # v down: the texture rows are flipped
+    idx = np.arange(gx.size).reshape(ny + 1, nx + 1)
+    a, b, c, d = idx[:-1, :-1].ravel(), idx[:-1, 1:].ravel(), idx[1:, 1:].ravel(), idx[1:, :-1].ravel()
+    # Wound so the normal is -z_board: the emitting side faces the camera, as the rectangle's does.
+    faces = np.concatenate([np.stack([a, c, b], 1), np.stack([a, d, c], 1)])
+    vdata = np.hstack([verts, uv]).astype("<f4")
+    fdata = np.zeros(len(faces), dtype=[("n", "u1"), ("i", "<i4", (3,))])
+    fdata["n"], fdata["i"] = 3, faces
+    head = (
+        "ply\nformat binary_little_endian 1.0\n"
+        f"element vertex {len(vdata)}\nproperty float x\nproperty float y\nproperty float z\n"
+        "property float u\nproperty float v\n"
+        f"element face {len(faces)}\nproperty list uchar int vertex_indices\nend_header\n"
+    )
+    tmp = tempfile.NamedTemporaryFile(suffix=".ply", delete=False)
+    with tmp:
+        tmp.write(head.encode() + vdata.tobytes() + fdata.tobytes())
+    return {"type": "ply", "filename": tmp.name, "face_normals": True}, verts
 
 
 def build_scene(cam: CameraSpec, set_name: str, board: BoardSpec, render: RenderSpec, medium=None) -> _Scene:
@@ -292,10 +331,23 @@ def build_scene(cam: CameraSpec, set_name: str, board: BoardSpec, render: Render
             },
         },
     }
+    verts = ply = None
+    if render.bow_mm > 0:
+        mesh, verts = _bowed_board_mesh(board, render.bow_mm)
+        ply = mesh["filename"]
+        board_entry = shapes["board"]
+        del board_entry["to_world"]
+        board_entry.update(mesh)
     port_shapes, n_interfaces = _port_shapes(cam, port, medium if render.mode == "path" else None)
     shapes.update(port_shapes)
-    scene = mi.load_dict(shapes)
+    try:
+        scene = mi.load_dict(shapes)
+    finally:
+        if ply is not None:
+            os.unlink(ply)
     params = mi.traverse(scene)
+    if verts is not None:
+        return _Scene(scene, params, "board.vertex_positions", n_interfaces, verts)
     key = next(k for k in params.keys() if k.endswith("to_world") and "board" in k)
     return _Scene(scene, params, key, n_interfaces)
 
@@ -374,6 +426,10 @@ def _port_shapes(cam: CameraSpec, port, medium=None) -> tuple[dict, int]:
 def set_board_pose(sc: _Scene, R: np.ndarray, t: np.ndarray, board: BoardSpec):
     import mitsuba as mi
 
+    if sc.board_vertices is not None:
+        sc.params[sc.board_key] = mi.Float((sc.board_vertices @ R.T + t).astype(np.float32).ravel())
+        sc.params.update()
+        return
     M = np.eye(4)
     M[:3, :3], M[:3, 3] = R, t
     sc.params[sc.board_key] = mi.Transform4f(M @ _board_local_to_board(board))
@@ -892,10 +948,10 @@ def vignetting_profile(shape: tuple[int, int], strength: float) -> np.ndarray:
 def apply_sensor(img: np.ndarray, render: RenderSpec, rng: np.random.Generator) -> np.ndarray:
     """An EMVA 1288-style camera on the linear image; returns stored values in [0, 1].
 
-    In order: vignetting and PSF blur (optics), exposure; photo-electrons (full_well_e per full
-    scale) plus dark signal, with shot noise (Poisson) and read noise (Gaussian) when render.noise;
+    In order: vignetting and PSF blur (optics), exposure; photo-electrons (full_well_e / gain per
+    full scale) plus dark signal, with shot noise (Poisson) and read noise (Gaussian) when render.noise;
     saturation at the full well; gain to digital numbers, i.e. quantisation to bit_depth (the system
-    gain K = (2^bit_depth - 1) / full_well_e DN per electron); then the output encoding (gamma) and
+    gain K = gain (2^bit_depth - 1) / full_well_e DN per electron); then the output encoding (gamma) and
     a JPEG round trip. Every step is skipped at its off value, so old specs give the same bits.
     """
     import cv2
@@ -907,16 +963,18 @@ def apply_sensor(img: np.ndarray, render: RenderSpec, rng: np.random.Generator) 
         out = cv2.GaussianBlur(out, (0, 0), render.psf_sigma_px, borderType=cv2.BORDER_REPLICATE)
     if render.exposure != 1.0:
         out = out * render.exposure
+    # Electrons per full scale: the gain amplifies, so fewer electrons fill the digital range.
+    full_scale_e = render.full_well_e / render.gain if render.gain != 1.0 else render.full_well_e
     if render.noise:
-        mean_e = np.clip(out, 0, None) * render.full_well_e
+        mean_e = np.clip(out, 0, None) * full_scale_e
         if render.dark_signal_e > 0:
             mean_e = mean_e + render.dark_signal_e
         electrons = rng.poisson(mean_e).astype(np.float64)
         if render.read_noise_e > 0:
             electrons += rng.normal(0.0, render.read_noise_e, out.shape)
-        out = electrons / render.full_well_e
+        out = electrons / full_scale_e
     elif render.dark_signal_e > 0:
-        out = out + render.dark_signal_e / render.full_well_e
+        out = out + render.dark_signal_e / full_scale_e
     levels = (1 << render.bit_depth) - 1
     out = np.clip(out, 0.0, 1.0)
     if render.gamma != 1.0:

@@ -140,18 +140,33 @@ class RenderSpec:
     # spec without them keeps the dict (and cache key) it had before they existed.
     exposure: float = 1.0  # irradiance multiplier: electrons at white = exposure * white_level * full_well_e
     dark_signal_e: float = 0.0  # mean dark signal per pixel, electrons (EMVA 1288 mu_d)
+    gain: float = 1.0  # analogue gain (ISO / base ISO): full scale is reached at full_well_e / gain electrons
     gamma: float = 1.0  # output encoding: stored = linear ** (1 / gamma) (1: linear)
     jpeg_quality: int = 0  # 1..100: the image goes through a JPEG at this quality (needs bit_depth 8); 0: off
     vignetting: float = 0.0  # fraction of light lost at the image corners (radial, quadratic in radius)
     aperture_mm: float = 0.0  # thin lens: entrance-pupil diameter in mm (0: pinhole, no defocus)
     focus_mm: float = 1000.0  # thin lens: the lens's focus distance (in air, as on its focus ring), mm
+    # The rendered board's bow: a cylindrical sag (mm) across its width, towards the camera. Here and
+    # not in [board] because [board] is the nominal (flat) geometry the calibrators are told.
+    bow_mm: float = 0.0
 
 
 # The realism keys and their off values: to_dict omits a key at this value.
 REALISM_RENDER_DEFAULTS = {
-    "exposure": 1.0, "dark_signal_e": 0.0, "gamma": 1.0, "jpeg_quality": 0, "vignetting": 0.0,
-    "aperture_mm": 0.0, "focus_mm": 1000.0,
+    "exposure": 1.0, "dark_signal_e": 0.0, "gain": 1.0, "gamma": 1.0, "jpeg_quality": 0, "vignetting": 0.0,
+    "aperture_mm": 0.0, "focus_mm": 1000.0, "bow_mm": 0.0,
 }
+
+
+def bowed_points(board: BoardSpec, bow_mm: float, pts: np.ndarray) -> np.ndarray:
+    """Board-frame points (N, 3) of the flat board moved onto the bowed surface: z = -bow (1 - u^2),
+    u = -1..1 across the printed width (margin included), so the edges stay at z = 0 and the
+    middle comes bow_mm towards the camera (the board's -z side faces it)."""
+    x0, x1, _, _ = board.extent_mm
+    u = (2 * pts[:, 0] - (x0 + x1)) / (x1 - x0)
+    out = np.array(pts, dtype=float)
+    out[:, 2] = -bow_mm * (1 - u * u)
+    return out
 
 
 @dataclass(frozen=True)
@@ -615,11 +630,13 @@ def _parse_render(t: dict) -> RenderSpec:
         black_level=_num(t, "black_level", w, default=d.black_level, lo=0.0, hi=0.9),
         exposure=_num(t, "exposure", w, default=d.exposure, lo=0.0, lo_open=True, hi=100.0),
         dark_signal_e=_num(t, "dark_signal_e", w, default=d.dark_signal_e, lo=0.0),
+        gain=_num(t, "gain", w, default=d.gain, lo=1.0, hi=1000.0),
         gamma=_num(t, "gamma", w, default=d.gamma, lo=0.2, hi=5.0),
         jpeg_quality=_int(t, "jpeg_quality", w, default=d.jpeg_quality, lo=0, hi=100),
         vignetting=_num(t, "vignetting", w, default=d.vignetting, lo=0.0, hi=0.95),
         aperture_mm=_num(t, "aperture_mm", w, default=d.aperture_mm, lo=0.0, hi=200.0),
         focus_mm=_num(t, "focus_mm", w, default=d.focus_mm, lo=1.0, lo_open=False),
+        bow_mm=_num(t, "bow_mm", w, default=d.bow_mm, lo=0.0, hi=50.0),
     )
     if r.jpeg_quality and r.bit_depth != 8:
         raise SpecError(f"{w}.jpeg_quality: JPEG stores 8 bits; set {w}.bit_depth = 8 (got {r.bit_depth}) or jpeg_quality = 0")

@@ -19,6 +19,15 @@ from .conftest import REDUCED_SCALE, slow_reduced
 MEAN_PX, MAX_PX = 0.02, 0.1
 
 
+def optics_only(spec):
+    """The spec with every imaging effect off but the board's bow: the truth (corners on the real
+    surface) is held to the thresholds on these images; the effects' own check is their bias
+    (tests/test_realism.py), since noise and blur spread corners by design."""
+    from bench.realism import clean_of
+
+    return dataclasses.replace(clean_of(spec), render=dataclasses.replace(clean_of(spec).render, bow_mm=spec.render.bow_mm))
+
+
 def corner_errors(capture_dir):
     truth = json.loads((capture_dir / "truth.json").read_text())
     obs = json.loads((capture_dir / "observations.json").read_text())
@@ -41,7 +50,7 @@ def test_every_preset_matches_the_optics(preset, tmp_path, variant):
     The full-resolution check of more views is the slow test below (CI runs it with one view per
     set and camera of every preset).
     """
-    spec = scaled(load_spec(preset), REDUCED_SCALE)
+    spec = optics_only(scaled(load_spec(preset), REDUCED_SCALE))
     spec = dataclasses.replace(spec, views=dataclasses.replace(spec.views, water=2, air=min(2, spec.views.air)))
     render_capture(spec, tmp_path, progress=False)
     detect_capture(tmp_path, progress=False)
@@ -57,7 +66,7 @@ def test_every_preset_matches_the_optics(preset, tmp_path, variant):
 @pytest.mark.slow
 @pytest.mark.parametrize("preset", preset_names())
 def test_full_resolution_matches_the_optics(preset, variant):
-    spec = load_spec(preset)
+    spec = optics_only(load_spec(preset))
     n_views = 1 if slow_reduced() else 3
     for set_name in ("water", "air"):
         poses = sample_poses(spec, set_name, getattr(spec.views, set_name))[:n_views]

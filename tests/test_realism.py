@@ -237,3 +237,30 @@ def test_path_mode_volpath_agrees_with_the_analytic_water(variant):
                 # Forward scattering keeps some of the modulation that the analytic exp(-c z) drops.
                 analytic = math.exp(-water.attenuation_per_m * (z - cam.port.d0_mm - cam.port.t_mm) / 1000)
                 assert ratio == pytest.approx(analytic, rel=0.10), (z, ratio, analytic)
+
+
+def test_bowed_board_truth_is_on_the_real_surface(variant):
+    """A bowed board's corners match the bowed truth (integrity thresholds), and miss the flat one by the bow's effect."""
+    spec = _small_spec(0.5)
+    bowed = dataclasses.replace(spec, render=dataclasses.replace(spec.render, bow_mm=2.0))
+    R, t = camera_from_board(spec, 0, sample_poses(spec, "water", 1)[0])
+    det = detect_corners(Renderer(spec.cameras[0], "water", spec.board, bowed.render).render(R, t), spec.board.cols, spec.board.rows)
+    assert det.corners is not None, det.reason
+    e_bowed = np.linalg.norm(det.corners - true_corners(bowed, 0, "water", R, t), axis=1)
+    e_flat = np.linalg.norm(det.corners - true_corners(spec, 0, "water", R, t), axis=1)
+    assert e_bowed.mean() <= 0.02 and e_bowed.max() <= 0.1, (e_bowed.mean(), e_bowed.max())
+    assert e_flat.max() > 0.3  # the bow moves corners by tenths of a pixel: what the planar calibrators meet
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("preset", ["sun2024-tank", "liu2022-tank"])
+def test_tank_presets_spread_but_do_not_bias_corners(preset, variant):
+    """Every tank effect on (sensor, JPEG, water, lamps, defocus, bow): the mean offset vector stays
+    <= 0.02 px against the exact (bowed) truth, with both detectors."""
+    from bench.realism import measure_condition
+    from tests.conftest import slow_reduced
+
+    spec = scaled(load_spec(preset), 0.5)
+    for row in measure_condition(spec, 1 if slow_reduced() else 3):
+        assert row["failed_images"] == 0
+        assert row["bias_px"] <= BIAS_PX, row

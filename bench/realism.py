@@ -1,0 +1,197 @@
+"""``uwbench run realism``: what each imaging effect does to the detected corners, against the truth.
+
+For every effect (issue 13: distance in turbid water, f-number, exposure, JPEG quality, and the
+whole tank condition) and strength, a few water views of a preset are rendered with the effect
+alone, through the spec's sensor, and detected with both OpenCV detectors (``classic``:
+findChessboardCorners + cornerSubPix; ``sb``: findChessboardCornersSB). Per condition and detector:
+- bias: the mean detected - true offset vector over all corners (its norm must stay <= 0.02 px
+  for an effect that only spreads the corners);
+- spread: the RMS of the offsets about that mean;
+- oracle residual: the truth cameras' held-out residual, i.e. each view's pose re-estimated from
+  the detected corners with the true cameras fixed, then the mean reprojection error (px), which
+  is what a perfect calibrator would show on these images.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+DETECTORS = ("classic", "sb")
+BIAS_LIMIT_PX = 0.02
+
+
+def _truth_models(spec):
+    from methods.camera import CameraModel
+    from scenes.capture import _camera_truth
+
+    return [CameraModel.from_dict(_camera_truth(c), f"{spec.name} camera {c.name}") for c in spec.cameras]
+
+
+def measure_condition(spec, n_views: int, detectors=DETECTORS, views=None) -> list[dict]:
+    """Render ``n_views`` water views of ``spec`` (sensor included), detect, compare with the truth.
+
+    One row per detector: bias (x, y, norm), spread and the oracle's held-out residual, px.
+    """
+    from methods.residuals import estimate_rig_pose
+    from scenes.poses import camera_from_board, sample_poses, true_corners
+    from scenes.render import Renderer, apply_sensor
+
+    from .detect import detect_corners
+
+    poses = views if views is not None else sample_poses(spec, "water", max(n_views, spec.views.water))[:n_views]
+    models = _truth_models(spec)
+    board_pts = spec.board.corners_board
+    offsets = {d: [] for d in detectors}
+    residuals = {d: [] for d in detectors}
+    failed = dict.fromkeys(detectors, 0)
+    renderers = {}
+    for k, pose in enumerate(poses):
+        found = {d: {} for d in detectors}
+        for ci, cam in enumerate(spec.cameras):
+            if ci not in renderers:
+                renderers[ci] = Renderer(cam, "water", spec.board, spec.render, spec.water, spec.lights)
+            R, t = camera_from_board(spec, ci, pose)
+            seed = [spec.seed, 0, k, ci]  # what render_capture uses for water view k
+            img = renderers[ci].render(R, t, seed=int(np.random.SeedSequence(seed).generate_state(1)[0]))
+            img = apply_sensor(img, spec.render, np.random.default_rng(seed)).astype(np.float32)
+            truth = true_corners(spec, ci, "water", R, t)
+            for d in detectors:
+                det = detect_corners(img, spec.board.cols, spec.board.rows, detector=d)
+                found[d][cam.name] = det.corners
+                if det.corners is None:
+                    failed[d] += 1
+                else:
+                    offsets[d].append(det.corners - truth)
+        for d in detectors:
+            if not any(v is not None for v in found[d].values()):
+                continue
+            est = estimate_rig_pose(models, found[d], board_pts, "water")
+            for m in models:
+                if found[d][m.name] is not None:
+                    Rc, tc = est[m.name]
+                    uv = m.project(board_pts @ Rc.T + tc, "water")
+                    residuals[d].append(np.linalg.norm(uv - found[d][m.name], axis=1))
+    rows = []
+    for d in detectors:
+        off = np.concatenate(offsets[d]) if offsets[d] else np.full((1, 2), np.nan)
+        bias = off.mean(axis=0)
+        res = np.concatenate(residuals[d]) if residuals[d] else np.array([np.nan])
+        rows.append({
+            "detector": d,
+            "bias_x_px": float(bias[0]),
+            "bias_y_px": float(bias[1]),
+            "bias_px": float(np.linalg.norm(bias)),
+            "spread_px": float(np.sqrt(np.mean(np.sum((off - bias) ** 2, axis=1)))),
+            "oracle_residual_px": float(res.mean()),
+            "failed_images": failed[d],
+        })
+    return rows
+
+
+def with_effect(spec, render: dict | None = None, water=None, lights=None):
+    """``spec`` with [render] keys replaced and its water / lamps set (None: keep)."""
+    out = dataclasses.replace(spec, render=dataclasses.replace(spec.render, **(render or {})))
+    if water is not None:
+        out = dataclasses.replace(out, water=water)
+    if lights is not None:
+        out = dataclasses.replace(out, lights=tuple(lights))
+    return out
+
+
+def clean_of(spec):
+    """The preset's geometry with every realism effect off (the clean condition)."""
+    from scenes.spec import REALISM_RENDER_DEFAULTS, RenderSpec
+
+    d = RenderSpec()
+    keep = {k: getattr(d, k) for k in ("noise", "full_well_e", "read_noise_e", "bit_depth", "psf_sigma_px", "edge_spp")}
+    return dataclasses.replace(spec, water=None, lights=(),
+                               render=dataclasses.replace(spec.render, **REALISM_RENDER_DEFAULTS, **keep))
+
+
+def effect_sweeps(tank_spec) -> dict[str, list[tuple[float, object]]]:
+    """{effect: [(strength, spec)]}: each effect alone on the clean scene, at the tank's sensor noise where it needs one."""
+    from scenes.spec import WaterSpec
+
+    clean = clean_of(tank_spec)
+    r = tank_spec.render
+    noisy = {"noise": True, "full_well_e": r.full_well_e, "read_noise_e": r.read_noise_e}
+    w = tank_spec.water or WaterSpec(attenuation_per_m=0.4, scattering_per_m=0.22)
+    return {
+        # Turbidity: the tank water's coefficients times a factor (distance in the views is fixed by the preset).
+        "turbidity_x_tank_water": [
+            (f, with_effect(clean, noisy, water=dataclasses.replace(w, attenuation_per_m=w.attenuation_per_m * f,
+                                                                    scattering_per_m=w.scattering_per_m * f),
+                            lights=tank_spec.lights))
+            for f in (0.0, 1.0, 3.0, 6.0)
+        ],
+        "aperture_mm": [(a, with_effect(clean, {"aperture_mm": a, "focus_mm": r.focus_mm, "edge_spp": 64})) for a in (0.0, 1.0, 2.0, 4.0)],
+        "exposure": [(e, with_effect(clean, {**noisy, "exposure": e})) for e in (0.1, 0.3, 1.0, 1.5)],
+        "jpeg_quality": [(q, with_effect(clean, {"bit_depth": 8, "jpeg_quality": q})) for q in (30, 60, 90, 100)],
+        "tank": [(0.0, clean), (1.0, tank_spec)],
+    }
+
+
+def run_effects(tank_spec, n_views: int, progress: bool = False) -> pd.DataFrame:
+    rows = []
+    sweeps = effect_sweeps(tank_spec)
+    for effect, points in sweeps.items():
+        for strength, spec in points:
+            for row in measure_condition(spec, n_views):
+                rows.append({"effect": effect, "strength": strength, **row})
+            if progress:
+                print(f"  {effect} = {strength:g} done", flush=True)
+    return pd.DataFrame(rows)
+
+
+def plot_effects(df: pd.DataFrame, path: Path) -> None:
+    from .report import _plt, save_figure
+
+    plt = _plt()
+    effects = list(dict.fromkeys(df["effect"]))
+    fig, axes = plt.subplots(2, len(effects), figsize=(3.2 * len(effects), 5.5), squeeze=False)
+    for j, eff in enumerate(effects):
+        sub = df[df["effect"] == eff]
+        for d, marker in zip(DETECTORS, "os"):
+            s = sub[sub["detector"] == d].sort_values("strength")
+            axes[0, j].plot(s["strength"], s["bias_px"], marker=marker, label=d)
+            axes[1, j].plot(s["strength"], s["spread_px"], marker=marker, label=d)
+        axes[0, j].axhline(BIAS_LIMIT_PX, color="grey", ls="--", lw=0.8)
+        axes[0, j].set_title(eff, fontsize=9)
+        axes[1, j].set_xlabel(eff)
+    axes[0, 0].set_ylabel("|mean offset| (bias), px")
+    axes[1, 0].set_ylabel("spread (RMS about the mean), px")
+    axes[0, 0].legend(fontsize=8)
+    fig.tight_layout()
+    save_figure(fig, path)
+    plt.close(fig)
+
+
+REALISM_SCALE = 0.5  # the effects' figure: half resolution keeps `uwbench run realism` to minutes on 2 cores
+REALISM_VIEWS = 3
+
+
+def realism(ctx) -> pd.DataFrame:
+    """``uwbench run realism``: the per-effect table and figure (sun2024-tank's effects, one at a time)."""
+    from scenes.spec import load_spec, scaled
+
+    from .report import header, markdown_table, write_text
+
+    tank = scaled(load_spec("sun2024-tank"), REALISM_SCALE)
+    df = run_effects(tank, REALISM_VIEWS, progress=ctx.progress)
+    df.to_csv(ctx.out / "realism.csv", index=False)
+    plot_effects(df, ctx.out / "realism_effects.png")
+    biased = df[df["bias_px"] > BIAS_LIMIT_PX]
+    notes = [
+        (f"sun2024-tank at scale {REALISM_SCALE:g}, {REALISM_VIEWS} water views per condition; each effect alone on the "
+         "clean scene (turbidity and exposure with the tank's sensor noise)."),
+        ("bias = |mean detected - true offset| over all corners (limit 0.02 px); spread = RMS about that mean; "
+         "oracle = the true cameras' held-out residual (poses re-estimated from the detections, planar board model)."),
+        "Conditions over the bias limit: " + (", ".join(f"{r.effect}={r.strength:g} ({r.detector}: {r.bias_px:.4f} px)"
+                                                   for r in biased.itertuples()) or "none") + ".",
+    ]
+    write_text(ctx.out / "realism.md", header("Imaging effects vs detected corners", notes) + markdown_table(df) + "\n")
+    return df
