@@ -35,7 +35,7 @@ _CONTINUE_MM = 1e-3  # step along the ray past an interface (scene in mm; faces 
 _MAX_RAYS = 1 << 23  # rays per wavefront: bounds memory (each ray holds ~200 bytes of state)
 _EDGE_THRESHOLD = 0.01  # a pixel is an edge pixel if its 3x3 neighbourhood spans > 1 % of white
 _EDGE_PROBE_SPP = 16  # first-level samples in edge pixels; only mixed pixels get the rest
-_BACKSCATTER_STEPS = 32  # quadrature nodes along each ray's water path (smooth integrand: ample)
+_BACKSCATTER_STEPS = 12  # quadrature nodes per ray (measured: within 0.002 of full scale of 64 nodes, half an 8-bit step)
 _WATER_MAX_PATH_MM = 10_000.0  # rays that miss everything: the water beyond 10 m adds < 1e-4 of white
 
 _VARIANT: str | None = None
