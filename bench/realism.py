@@ -118,7 +118,8 @@ def effect_sweeps(tank_spec) -> dict[str, list[tuple[float, object]]]:
 
     clean = clean_of(tank_spec)
     r = tank_spec.render
-    noisy = {"noise": True, "full_well_e": r.full_well_e, "read_noise_e": r.read_noise_e}
+    noisy = {"noise": True, "full_well_e": r.full_well_e, "gain": r.gain, "read_noise_e": r.read_noise_e,
+             "dark_signal_e": r.dark_signal_e}
     w = tank_spec.water or WaterSpec(attenuation_per_m=0.4, scattering_per_m=0.22)
     return {
         # Turbidity: the tank water's coefficients times a factor (distance in the views is fixed by the preset).

@@ -65,12 +65,12 @@ def test_bad_realism_keys_name_their_field(patch, field):
 
 
 def test_sensor_follows_the_photon_transfer_curve():
-    """EMVA 1288: mean = K (mu_e + mu_d), variance = K^2 (mu_e + mu_d + sigma_read^2)."""
-    r = RenderSpec(noise=True, full_well_e=2000.0, read_noise_e=6.0, dark_signal_e=40.0, exposure=0.8)
+    """EMVA 1288: mean = K (mu_e + mu_d), variance = K^2 (mu_e + mu_d + sigma_read^2), K = gain / full well."""
+    r = RenderSpec(noise=True, full_well_e=4000.0, gain=2.0, read_noise_e=6.0, dark_signal_e=40.0, exposure=0.8)
     flat = np.full((400, 400), 0.5, np.float32)
     out = apply_sensor(flat, r, np.random.default_rng(1))
-    mu_e = 0.5 * 0.8 * 2000.0
-    K = 1.0 / 2000.0
+    mu_e = 0.5 * 0.8 * 2000.0  # electrons: full scale is 4000 / 2
+    K = 2.0 / 4000.0
     assert out.mean() == pytest.approx(K * (mu_e + 40.0), rel=2e-3)
     assert out.var() == pytest.approx(K * K * (mu_e + 40.0 + 36.0), rel=0.03)
 
