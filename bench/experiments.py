@@ -774,8 +774,18 @@ def write_paper_index(ctx: Context, result: dict, prov: dict) -> None:
     report.write_text(ctx.out / "README.md", "\n".join(lines))
 
 
+def _realism(ctx: Context):
+    from .realism import realism
+
+    return realism(ctx)
+
+
+
+
+
 # name -> (run, default output folder, index writer called with the run's result and provenance, or None)
-EXPERIMENTS = {"paper": (paper, Path("reports/paper"), write_paper_index), "ci": (ci, Path("reports/ci"), None)}
+EXPERIMENTS = {"paper": (paper, Path("reports/paper"), write_paper_index), "ci": (ci, Path("reports/ci"), None),
+               "realism": (_realism, Path("reports/realism"), None)}
 
 
 def run(experiment: str, out: str | Path | None = None, captures: str | Path = "captures", workers: int | None = None,
