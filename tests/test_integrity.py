@@ -43,9 +43,14 @@ def corner_errors(capture_dir):
     return np.concatenate(errors) if errors else np.array([]), missing
 
 
-@pytest.mark.parametrize("preset", preset_names())
+# liu2022-tank is liu2022's rig with a bowed board: sun2024-tank covers the bowed-board truth here,
+# and the full-resolution slow test below checks liu2022-tank itself (CI runs it reduced).
+DEFAULT_RUN_PRESETS = [p for p in preset_names() if p != "liu2022-tank"]
+
+
+@pytest.mark.parametrize("preset", DEFAULT_RUN_PRESETS)
 def test_every_preset_matches_the_optics(preset, tmp_path, variant):
-    """Half resolution, two views per set: every preset's renders against the optics, in every run.
+    """Half resolution, two views per set: every preset (liu2022-tank: see above) against the optics, in every run.
 
     The full-resolution check of more views is the slow test below (CI runs it with one view per
     set and camera of every preset).

@@ -133,6 +133,7 @@ def test_refit_is_ours_and_fits_better(strategy3, perpendicular, record_property
     assert sun_ga.calibrate(perpendicular[1], strategy=3, seed=5).extra["sun_parameters"] != paper.extra["sun_parameters"]
 
 
+@pytest.mark.slow  # full GA runs at the paper's settings (~20 s): CI runs it in the slow pass
 def test_strategies_1_and_2_do_worse_and_their_bounds_hold_the_boards(perpendicular, strategy3, record_property, capsys):
     truth, obs = perpendicular
     s3 = strategy3["none"].residuals["reprojection_px"]
@@ -176,6 +177,7 @@ def test_the_tables_show_the_per_image_errors_of_extra():
     assert df.loc[0, "t_z true (mm)"] == truth["sets"]["water"][0]["camera_from_board"]["cam0"]["t"][2]
 
 
+@pytest.mark.slow  # full GA runs at the paper's settings (~20 s): CI runs it in the slow pass
 def test_tilted_port_runs_and_reports_its_worse_result(record_property):
     truth, obs = observations(spec_with("sun2024-tilted"))
     c = sun_ga.calibrate(obs)
