@@ -135,6 +135,31 @@ def _verify(out: Path, key: str) -> tuple[bool, str]:
     return True, ""
 
 
+def _kept(out: Path, rel: str, old: dict, manifest: dict) -> bool:
+    """Keep an image an interrupted render of the same key left behind, if its hash still matches."""
+    p = out / rel
+    if rel in old and p.is_file() and io.sha256_file(p) == old[rel]:
+        manifest["files"][rel] = old[rel]
+        return True
+    return False
+
+
+def _store(out: Path, rel: str, manifest: dict, manifest_path: Path, render_spec, seed: list[int], render) -> None:
+    """Render one image (``render(sample_seed)``), apply the sensor, write it, record it in the manifest.
+
+    The sample pattern and the sensor noise are both drawn from ``seed`` (set, view, camera), so an
+    image does not depend on which others were rendered before it (a resumed render is the same).
+    """
+    from .render import apply_sensor
+
+    img = render(int(np.random.SeedSequence(seed).generate_state(1)[0]))
+    img = apply_sensor(img, render_spec, np.random.default_rng(seed))
+    data = _encode_png(img, render_spec.bit_depth)
+    io.atomic_write_bytes(out / rel, data)
+    manifest["files"][rel] = io.sha256_bytes(data)
+    io.atomic_write_json(manifest_path, manifest)
+
+
 def render_capture(spec: SceneSpec, out: str | Path, *, force: bool = False, progress: bool = True) -> dict:
     """Render ``spec`` into ``out`` unless an intact capture with the same key is there.
 
@@ -142,7 +167,7 @@ def render_capture(spec: SceneSpec, out: str | Path, *, force: bool = False, pro
     """
     from tqdm import tqdm
 
-    from .render import Renderer, apply_sensor, select_variant
+    from .render import Renderer, select_variant
 
     out = Path(out)
     if out.exists() and not out.is_dir():
@@ -183,20 +208,13 @@ def render_capture(spec: SceneSpec, out: str | Path, *, force: bool = False, pro
         cam = spec.cameras[ci]
         R, t = camera_from_board(spec, ci, poses[set_name][k])
         rel = truth_sets[set_name][k]["images"][cam.name]
-        p = out / rel
-        if rel in old and p.is_file() and io.sha256_file(p) == old[rel]:
-            manifest["files"][rel] = old[rel]
+        if _kept(out, rel, old, manifest):
             continue
         if renderer_key != (set_name, ci):  # jobs are grouped by (set, camera): one scene at a time
             renderer = Renderer(cam, set_name, spec.board, spec.render, spec.water, spec.lights)
             renderer_key = (set_name, ci)
-        seed = [spec.seed, SETS.index(set_name), k, ci]
-        img = renderer.render(R, t, seed=int(np.random.SeedSequence(seed).generate_state(1)[0]))
-        img = apply_sensor(img, spec.render, np.random.default_rng(seed))
-        data = _encode_png(img, spec.render.bit_depth)
-        io.atomic_write_bytes(p, data)
-        manifest["files"][rel] = io.sha256_bytes(data)
-        io.atomic_write_json(manifest_path, manifest)
+        _store(out, rel, manifest, manifest_path, spec.render, [spec.seed, SETS.index(set_name), k, ci],
+               lambda s, R=R, t=t: renderer.render(R, t, seed=s))
         rendered += 1
     rendered += _render_spherebar(spec, out, postures, bar_truth, old, manifest, manifest_path, progress)
 
@@ -221,7 +239,7 @@ def _render_spherebar(spec, out: Path, postures, bar_truth, old: dict, manifest:
     """The ball bar's images (after the board sets, so their renders are untouched); returns how many were rendered."""
     from tqdm import tqdm
 
-    from .render import SphereRenderer, apply_sensor
+    from .render import SphereRenderer
 
     if not postures:
         return 0
@@ -231,21 +249,14 @@ def _render_spherebar(spec, out: Path, postures, bar_truth, old: dict, manifest:
     for ci, k in tqdm(jobs, desc=f"render {spec.name} sphere bar", unit="img", disable=not progress, leave=False):
         cam = spec.cameras[ci]
         rel = bar_truth["postures"][k]["images"][cam.name]
-        p = out / rel
-        if rel in old and p.is_file() and io.sha256_file(p) == old[rel]:
-            manifest["files"][rel] = old[rel]
+        if _kept(out, rel, old, manifest):
             continue
         if renderer_ci != ci:
             renderer, renderer_ci = SphereRenderer(cam, spec.render, spec.water, spec.lights), ci
         R, t = cam.camera_from_rig
-        seed = [spec.seed, len(SETS), k, ci]  # the set index after water (0) and air (1)
-        img = renderer.render_spheres(postures[k].centres @ R.T + t, postures[k].radii,
-                                      seed=int(np.random.SeedSequence(seed).generate_state(1)[0]))
-        img = apply_sensor(img, spec.render, np.random.default_rng(seed))
-        data = _encode_png(img, spec.render.bit_depth)
-        io.atomic_write_bytes(p, data)
-        manifest["files"][rel] = io.sha256_bytes(data)
-        io.atomic_write_json(manifest_path, manifest)
+        # Seeded as a third set, after water (0) and air (1).
+        _store(out, rel, manifest, manifest_path, spec.render, [spec.seed, len(SETS), k, ci],
+               lambda s, c=postures[k].centres @ R.T + t, r=postures[k].radii: renderer.render_spheres(c, r, seed=s))
         rendered += 1
     return rendered
 

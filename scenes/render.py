@@ -470,9 +470,26 @@ def pixel_directions(cam: CameraSpec, u: np.ndarray, v: np.ndarray):
     return mi.Vector3f(mi.Float(x * inv), mi.Float(y * inv), mi.Float(inv))
 
 
+def _board_or_interface(sc, ctx, si, ray, active, weight, L):
+    """One hit of a refract-mode ray: add the board's radiance where it hit the board, else follow
+    the dielectric's transmitted lobe (Fresnel-weighted), stepping along the new direction."""
+    import drjit as dr
+    import mitsuba as mi
+
+    emitter = si.emitter(sc.scene, active)
+    hit_board = active & (emitter != None)  # noqa: E711 - drjit pointer comparison
+    L += dr.select(hit_board, weight * emitter.eval(si, hit_board)[0], 0.0)
+    active &= ~hit_board
+    bsdf = si.bsdf(ray)
+    bs, w = bsdf.sample(ctx, si, 1.0, mi.Point2f(0.5, 0.5), active)
+    active &= bs.pdf > 0
+    weight *= w[0]
+    d_out = si.to_world(bs.wo)
+    return mi.Ray3f(si.p + d_out * _CONTINUE_MM, d_out), active, weight, L
+
+
 def _trace_refract(sc: _Scene, d):
     """Radiance along camera rays with direction ``d``: transmitted lobes only, Fresnel-weighted."""
-    import drjit as dr
     import mitsuba as mi
 
     ctx = mi.BSDFContext(mi.TransportMode.Radiance, mi.BSDFFlags.DeltaTransmission)
@@ -483,16 +500,7 @@ def _trace_refract(sc: _Scene, d):
     for _ in range(sc.n_interfaces + 1):
         si = sc.scene.ray_intersect(ray, active)
         active &= si.is_valid()
-        emitter = si.emitter(sc.scene, active)
-        hit_board = active & (emitter != None)  # noqa: E711 - drjit pointer comparison
-        L += dr.select(hit_board, weight * emitter.eval(si, hit_board)[0], 0.0)
-        active &= ~hit_board
-        bsdf = si.bsdf(ray)
-        bs, w = bsdf.sample(ctx, si, 1.0, mi.Point2f(0.5, 0.5), active)
-        active &= bs.pdf > 0
-        weight *= w[0]
-        d_out = si.to_world(bs.wo)
-        ray = mi.Ray3f(si.p + d_out * _CONTINUE_MM, d_out)
+        ray, active, weight, L = _board_or_interface(sc, ctx, si, ray, active, weight, L)
     return L
 
 
@@ -599,16 +607,7 @@ def _trace_refract_thin_lens(sc: _Scene, o, d, medium: _Medium | None, scatter: 
             L += dr.select(active, weight * direct, 0.0)
             break
         active &= si.is_valid()
-        emitter = si.emitter(sc.scene, active)
-        hit_board = active & (emitter != None)  # noqa: E711 - drjit pointer comparison
-        L += dr.select(hit_board, weight * emitter.eval(si, hit_board)[0], 0.0)
-        active &= ~hit_board
-        bsdf = si.bsdf(ray)
-        bs, w = bsdf.sample(ctx, si, 1.0, mi.Point2f(0.5, 0.5), active)
-        active &= bs.pdf > 0
-        weight *= w[0]
-        d_out = si.to_world(bs.wo)
-        ray = mi.Ray3f(si.p + d_out * _CONTINUE_MM, d_out)
+        ray, active, weight, L = _board_or_interface(sc, ctx, si, ray, active, weight, L)
     return L, L_scatter
 
 def _trace_path(sc: _Scene, d, integrator, sampler, o=None):
