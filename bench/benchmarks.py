@@ -247,13 +247,17 @@ all = { held_out = "last:3" }
 """
 
 
-def bench_sweep(worker_counts=(1, 2), progress: bool = False) -> list[dict]:
-    """The same 40-task synthetic sweep run once per worker count, each into a fresh folder, in this process.
+def bench_sweep(worker_counts=(1, 2), repeats: int = 1, progress: bool = False) -> list[dict]:
+    """The same 40-task synthetic sweep run once per worker count, ``repeats`` times, each run into a
+    fresh folder, in this process.
 
-    ``wall_s`` is the whole run_sweep call (planning, cluster start, tasks, summary, figures);
-    ``tasks_s`` only the tasks (first submit to last result); ``start_s`` the cluster's start.
+    ``wall_s`` is the whole run_sweep call, timed here (planning, cluster start, tasks, summary,
+    figures, the cluster's close); ``tasks_s`` only the tasks (first submit to last result);
+    ``start_s`` the cluster's start. Speed-ups are against the same repeat's first worker count: a
+    repeat's runs follow each other, so a change in the machine's load between repeats cancels out.
     """
     import tempfile
+    import time
     from pathlib import Path
 
     from . import sweep as sw
@@ -262,34 +266,59 @@ def bench_sweep(worker_counts=(1, 2), progress: bool = False) -> list[dict]:
     with tempfile.TemporaryDirectory(prefix="uwbench-bench-sweep-") as tmp:
         path = Path(tmp) / "bench-sweep.toml"
         path.write_text(BENCH_SWEEP)
-        for n in worker_counts:
-            timings: dict = {}
-            r = sw.run_sweep(path, Path(tmp) / f"w{n}", workers=n, progress=progress, timings=timings)
-            rows.append({"workers": n, "tasks": len(r.tasks), "wall_s": r.wall_s, "start_s": timings.get("start_s", 0.0),
-                         "tasks_s": timings.get("run_s", math.nan)})
-            frames.append(sw.read_results(r.out).sort_values(["task", "metric", "set", "split", "camera"])
-                          [["task", "metric", "set", "split", "camera", "value"]].reset_index(drop=True))
-    for r in rows:
-        r["speedup_wall"] = rows[0]["wall_s"] / r["wall_s"]
-        r["speedup_tasks"] = rows[0]["tasks_s"] / r["tasks_s"]
-        r["same_rows"] = bool(frames[0].drop(columns="value").equals(frames[rows.index(r)].drop(columns="value")))
+        for rep in range(repeats):
+            first = None
+            for n in worker_counts:
+                timings: dict = {}
+                t0 = time.perf_counter()
+                r = sw.run_sweep(path, Path(tmp) / f"r{rep}-w{n}", workers=n, progress=progress, timings=timings)
+                row = {"repeat": rep + 1, "workers": n, "tasks": len(r.tasks), "wall_s": time.perf_counter() - t0,
+                       "start_s": timings.get("start_s", 0.0), "tasks_s": timings.get("run_s", math.nan)}
+                first = first or row
+                row["speedup_wall"] = first["wall_s"] / row["wall_s"]
+                row["speedup_tasks"] = first["tasks_s"] / row["tasks_s"]
+                rows.append(row)
+                frames.append(sw.read_results(r.out).sort_values(["task", "metric", "set", "split", "camera"])
+                              [["task", "metric", "set", "split", "camera", "value"]].reset_index(drop=True))
+    for r, f in zip(rows, frames):
+        r["same_rows"] = bool(frames[0].drop(columns="value").equals(f.drop(columns="value")))
     return rows
+
+
+def sweep_speedups(rows: list[dict]) -> dict[int, dict]:
+    """{workers: median and range of the wall and task speed-ups over the repeats}."""
+    import numpy as np
+
+    out = {}
+    for n in sorted({r["workers"] for r in rows}):
+        wall = [r["speedup_wall"] for r in rows if r["workers"] == n]
+        tasks = [r["speedup_tasks"] for r in rows if r["workers"] == n]
+        out[n] = {"wall_median": float(np.median(wall)), "wall_min": min(wall), "wall_max": max(wall),
+                  "tasks_median": float(np.median(tasks)), "repeats": len(wall)}
+    return out
 
 
 def _run_sweep(args) -> int:
     import os
 
-    rows = bench_sweep()
-    print(f"uwbench bench sweep: 40 synthetic tasks (sun_ga + refractive_ba on sun2024), {os.cpu_count()} CPUs; "
-          "wall = the whole sweep, tasks = first submit to last result, start = the cluster's start")
-    print(f"{'workers':>7s} {'tasks':>6s} {'wall s':>8s} {'start s':>8s} {'tasks s':>8s} {'x wall':>7s} {'x tasks':>8s} {'same rows':>10s}")
+    rows = bench_sweep(repeats=args.repeats)
+    print(f"uwbench bench sweep: 40 synthetic tasks (sun_ga + refractive_ba on sun2024), {os.cpu_count()} CPUs, "
+          f"{args.repeats} repeat(s); wall = the whole sweep, tasks = first submit to last result, start = the cluster's start; "
+          "x = against the same repeat's 1-worker run")
+    print(f"{'repeat':>6s} {'workers':>7s} {'tasks':>6s} {'wall s':>8s} {'start s':>8s} {'tasks s':>8s} {'x wall':>7s} "
+          f"{'x tasks':>8s} {'same rows':>10s}")
     for r in rows:
-        print(f"{r['workers']:7d} {r['tasks']:6d} {r['wall_s']:8.1f} {r['start_s']:8.1f} {r['tasks_s']:8.1f} "
+        print(f"{r['repeat']:6d} {r['workers']:7d} {r['tasks']:6d} {r['wall_s']:8.1f} {r['start_s']:8.1f} {r['tasks_s']:8.1f} "
               f"{r['speedup_wall']:7.2f} {r['speedup_tasks']:8.2f} {str(r['same_rows']):>10s}")
+    speedups = sweep_speedups(rows)
+    for n, s in speedups.items():
+        if n != rows[0]["workers"]:
+            print(f"{n} workers: x wall median {s['wall_median']:.2f} (range {s['wall_min']:.2f}-{s['wall_max']:.2f}), "
+                  f"x tasks median {s['tasks_median']:.2f}, over {s['repeats']} repeat(s)")
     if args.json:
         from scenes.io import atomic_write_json
 
-        atomic_write_json(args.json, {"benchmark": "sweep", "rows": rows})
+        atomic_write_json(args.json, {"benchmark": "sweep", "rows": rows, "speedups": {str(k): v for k, v in speedups.items()}})
     return 0
 
 

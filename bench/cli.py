@@ -547,7 +547,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--scale", type=_positive_float, default=1.0, help="resolution factor")
     s.add_argument("--preset", default="sun2024", help="methods: the scene whose synthetic corners are used")
     s.add_argument("--noise", type=_non_negative_float, default=0.2, help="methods: corner noise sigma (px)")
-    s.add_argument("--repeats", type=_positive_int, default=3, help="methods: timed runs per method")
+    s.add_argument("--repeats", type=_positive_int, default=3, help="methods: timed runs per method; sweep: runs of each worker count (the speed-up is their median)")
     s.add_argument("--methods", help="methods: comma-separated subset")
     s.add_argument("--air-fraction", type=_non_negative_float, help="methods, with --views: air views per water view [the preset's ratio]")
     s.add_argument("--board", help="methods: another board size, COLSxROWS inner corners (e.g. 9x6)")

@@ -29,6 +29,35 @@ LOCAL_WORKER_CONFIG = {"distributed.worker.profile.enabled": False, "distributed
                        "distributed.worker.memory.monitor-interval": "1s"}
 
 
+# glibc malloc for the jobs' numpy temporaries: keep blocks up to 32 MiB on the heap and up to
+# 64 MiB of freed heap in the process. With glibc's defaults every temporary over 128 KiB (sun_ga's
+# strategy 1 scores population x 10 images x 54 corners, ~216 KiB per float32 array) can be a fresh
+# mmap whose pages fault in on first touch; Dask's workers are worse, as the MALLOC_TRIM_THRESHOLD_
+# they are spawned with also turns off glibc's adaptive threshold. Strategy 1, 1000 generations, one
+# process: 5.6 s default, 15.3 s with Dask's variable, 3.7 s tuned. Set in every process that runs
+# jobs (local or remote workers, or this one with workers=1) when its first job starts.
+MALLOC_MMAP_THRESHOLD_BYTES = 32 << 20
+MALLOC_TRIM_THRESHOLD_BYTES = 64 << 20
+_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3  # glibc's mallopt parameters (malloc.h)
+_malloc_tuned: bool | None = None  # None: not tried yet in this process
+
+
+def tune_malloc() -> bool:
+    """Apply the malloc thresholds above once per process; True where glibc took them (False elsewhere)."""
+    global _malloc_tuned
+    if _malloc_tuned is None:
+        _malloc_tuned = False
+        try:
+            import ctypes
+
+            libc = ctypes.CDLL("libc.so.6")
+            _malloc_tuned = bool(libc.mallopt(_M_MMAP_THRESHOLD, MALLOC_MMAP_THRESHOLD_BYTES)
+                                 and libc.mallopt(_M_TRIM_THRESHOLD, MALLOC_TRIM_THRESHOLD_BYTES))
+        except (OSError, AttributeError):  # not glibc (macOS, Windows, musl without mallopt)
+            pass
+    return _malloc_tuned
+
+
 @contextlib.contextmanager
 def single_threaded():
     """BLAS/OpenMP (threadpoolctl) and OpenCV limited to one thread inside the block, restored after."""
@@ -45,6 +74,7 @@ def single_threaded():
 
 
 def _pinned(fn: Callable[..., Any], *args):
+    tune_malloc()
     with single_threaded():
         return fn(*args)
 
@@ -95,6 +125,7 @@ class JobPool:
         self.workers, self.scheduler = _resolve(workers, scheduler)
         self._client = self._cluster = None
         self._starting = None  # a Future of (client, cluster) while start() runs in the background
+        self._closing = None  # the thread of close_in_background while it runs
 
     @property
     def in_process(self) -> bool:
@@ -127,7 +158,22 @@ class JobPool:
                 self._client, self._cluster = _start_client(self.workers, self.scheduler)
         return self._client
 
+    def close_in_background(self) -> None:
+        """Begin closing the cluster (workers, scheduler) in a thread: a caller with work of its own left
+        (a sweep's summary and figures) need not wait for the processes to exit; close() joins it."""
+        if self._closing is None and (self._client is not None or self._starting is not None):
+            import threading
+
+            self._closing = threading.Thread(target=self._close, name="uwbench-pool-close", daemon=True)
+            self._closing.start()
+
     def close(self):
+        if self._closing is not None:
+            closing, self._closing = self._closing, None
+            closing.join()
+        self._close()
+
+    def _close(self):
         if self._starting is not None:  # started but never used: wait for it, then close it
             try:
                 self.client()
@@ -178,6 +224,7 @@ def map_jobs(fn: Callable[..., Any], jobs: list[tuple], *, workers: int | None =
                disable=not progress, leave=False, smoothing=0.1)
     if scheduler is None and (workers == 1 or (len(jobs) == 1 and pool is None)):
         results: list[Any] = []
+        tune_malloc()
         with single_threaded():
             for job in jobs:
                 try:

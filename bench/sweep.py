@@ -778,7 +778,7 @@ def _run_planned(sweep, out, definition, captures, pool, own_pool, progress, sta
                        desc=f"sweep {sweep.name}", progress=progress, errors="return", initial=len(done), total=len(tasks),
                        timings=timings, cost=[expected_cost(t.method, t.options) for t in todo], pool=pool)
     if own_pool:
-        pool.close()  # the workers' memory back before the summary and figures
+        pool.close_in_background()  # the workers' memory back while the summary and figures are made
     for t, o in zip(todo, outcome):
         if isinstance(o, BaseException):  # its worker died, repeatedly (Dask's KilledWorker): recorded, not fatal
             reason = f"{type(o).__name__}: {' '.join(str(o).split())[:300]}"

@@ -47,3 +47,26 @@ def test_one_worker_runs_in_this_process_without_a_cluster():
 def test_costs_must_match_the_jobs():
     with JobPool(workers=2) as pool, pytest.raises(ValueError, match="2 costs for 3 jobs"):
         map_jobs(_pid_and_square, [(1,), (2,), (3,)], pool=pool, progress=False, cost=[1, 2])
+
+
+def _malloc_state_in_job(i):
+    from bench import executor
+
+    return executor._malloc_tuned
+
+
+def test_every_job_runs_with_malloc_tuned():
+    # glibc's default (and Dask's MALLOC_TRIM_THRESHOLD_) made sun_ga's strategy 1 3x slower in a worker.
+    with JobPool(workers=2) as pool:
+        on_workers = map_jobs(_malloc_state_in_job, [(i,) for i in range(4)], pool=pool, progress=False)
+    in_process = map_jobs(_malloc_state_in_job, [(0,)], workers=1, progress=False)
+    assert on_workers == [True] * 4 and in_process == [True]
+
+
+def test_sweep_benchmark_speedups_are_medians_over_repeats():
+    from bench.benchmarks import sweep_speedups
+
+    rows = [{"workers": 1, "speedup_wall": 1.0, "speedup_tasks": 1.0}] * 3 + [
+        {"workers": 2, "speedup_wall": w, "speedup_tasks": t} for w, t in ((1.9, 2.0), (1.5, 1.6), (1.8, 1.85))]
+    s = sweep_speedups(rows)[2]
+    assert (s["wall_median"], s["wall_min"], s["wall_max"], s["tasks_median"], s["repeats"]) == (1.8, 1.5, 1.9, 1.85, 3)
