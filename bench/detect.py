@@ -16,6 +16,8 @@ corner 0 (the renderer's is black: scenes.render.board_texture), which the 180-d
 
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
+
 import hashlib
 import logging
 from dataclasses import dataclass
@@ -613,20 +615,30 @@ def detect_capture(capture_dir: str | Path, progress: bool = True, *, detector: 
         "failures": [],
     }
     jobs = [(s, i, cam, rel) for s, views in meta["sets"].items() for i, v in enumerate(views) for cam, rel in v["images"].items()]
-    results = {}
-    for set_name, i, cam, rel in tqdm(jobs, desc="detect", unit="img", disable=not progress, leave=False):
+
+    def detect_one(job) -> Detection:
+        set_name, i, cam, rel = job
         img = _read_checked(capture_dir / rel, cams_by_name[cam])
         if intensity_noise_gray > 0:
             rng = np.random.default_rng([noise_seed, SETS.index(set_name), i, list(cams_by_name).index(cam)])
             img = (img + rng.normal(0.0, intensity_noise_gray / 255.0, img.shape)).astype(np.float32)
         try:
-            det = detect_charuco(img, charuco) if charuco is not None else detect_corners(img, cols, rows, detector=detector)
+            return detect_charuco(img, charuco) if charuco is not None else detect_corners(img, cols, rows, detector=detector)
         except cv2.error as exc:  # an image OpenCV's finder cannot take (degenerate content): a failure, not a crash
-            det = Detection(None, f"OpenCV failed on this image: {exc.err or exc}")
-        results[(set_name, i, cam)] = det
-        if det.corners is None:
-            log.warning("%s: %s", rel, det.reason)
-            obs["failures"].append({"set": set_name, "view": i, "camera": cam, "image": rel, "reason": det.reason})
+            return Detection(None, f"OpenCV failed on this image: {exc.err or exc}")
+
+    # Images are independent and OpenCV's finders release the GIL: one thread per core OpenCV may
+    # use (one inside a pinned worker job). Each image's noise is seeded by its own indices, so the
+    # result does not depend on the thread count or order.
+    results = {}
+    with ThreadPoolExecutor(max_workers=max(1, min(cv2.getNumThreads(), len(jobs)))) as threads:
+        dets = threads.map(detect_one, jobs)
+        for (set_name, i, cam, rel), det in zip(jobs, tqdm(dets, total=len(jobs), desc="detect", unit="img",
+                                                           disable=not progress, leave=False)):
+            results[(set_name, i, cam)] = det
+            if det.corners is None:
+                log.warning("%s: %s", rel, det.reason)
+                obs["failures"].append({"set": set_name, "view": i, "camera": cam, "image": rel, "reason": det.reason})
     if charuco is None:
         first_square = _resolve_first_square(board.get("first_square", DEFAULT_FIRST_SQUARE), results)
         if first_square == "white":
