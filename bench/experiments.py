@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -77,6 +78,7 @@ class Context:
     conditions: tuple[str, ...] = ("clean",)  # the paper experiment's imaging conditions (bench.conditions)
     condition: str = "clean"  # the one being run
     pool: object = None  # bench.executor.JobPool of the run: one cluster for all its batches
+    on_scenes_ready: object = None  # paper_condition calls it once its captures are rendered and detected
     started: float = field(default_factory=time.perf_counter)
     setups: dict = field(default_factory=dict)
     provenance: dict | None = None  # computed once, when the run ends (bench.provenance)
@@ -117,9 +119,10 @@ def _per_image(c: Calibration, key: str = "per_image_reprojection_px") -> dict[i
     return {int(k): float(v) for k, v in c.extra.get(key, {}).items() if v is not None} if c.converged else {}
 
 
-def sun_per_image_table(runs: dict, truth: dict | None = None, seeds=SUN_GA_SEEDS) -> pd.DataFrame:
-    """Tables 3, 4, 6 from ``runs[(strategy, seed)]`` (and ``runs[('refit', seed)]``): per image the median
-    [min–max] over the GA seeds of sun_ga's own per-image error (extra), the GA's t_z, beside the paper's."""
+def sun_per_image_table(runs: dict, truth: dict | None = None, seeds=SUN_GA_SEEDS, refit: dict | None = None) -> pd.DataFrame:
+    """Tables 3, 4, 6 from ``runs[(strategy, seed)]``: per image the median [min–max] over the GA seeds of
+    sun_ga's own per-image error (extra), the GA's t_z, beside the paper's; ``refit[seed]``: strategy 3's
+    per-image errors with the poses re-fitted (sun_ga.refit_per_image), a column of ours."""
     n = max(len(_per_image(c)) for c in runs.values())
     true_tz = [v["camera_from_board"]["cam0"]["t"][2] for v in truth["sets"]["water"]] if truth else [None] * n
     rows = []
@@ -130,8 +133,8 @@ def sun_per_image_table(runs: dict, truth: dict | None = None, seeds=SUN_GA_SEED
             if k != 3:
                 row[f"S{k} GA t_z (mm)"] = _spread(_per_image(runs[(k, s)], "per_image_tz_mm").get(i) for s in seeds)
             row[f"S{k} paper"] = paper[i] if i < len(paper) else None
-        if ("refit", seeds[0]) in runs:
-            row["S3 re-fit (ours)"] = _spread(_per_image(runs[("refit", s)]).get(i) for s in seeds)
+        if refit is not None:
+            row["S3 re-fit (ours)"] = _spread(refit[s].get(i) for s in seeds)
         rows.append(row)
     avg = {"image": "Average", "t_z true (mm)": None}
     for k, paper in ((1, SUN_TABLE3), (2, SUN_TABLE4), (3, SUN_TABLE6)):
@@ -140,18 +143,14 @@ def sun_per_image_table(runs: dict, truth: dict | None = None, seeds=SUN_GA_SEED
         if k != 3:
             avg[f"S{k} GA t_z (mm)"] = None
         avg[f"S{k} paper"] = float(np.mean(paper))
-    if ("refit", seeds[0]) in runs:
-        avg["S3 re-fit (ours)"] = _spread(np.mean(list(_per_image(runs[("refit", s)]).values())) for s in seeds)
+    if refit is not None:
+        avg["S3 re-fit (ours)"] = _spread(np.mean(list(refit[s].values())) if refit[s] else None for s in seeds)
     return pd.DataFrame(rows + [avg])
 
 
-def sun_ga_jobs(obs, strategies=(1, 2, 3), seeds=SUN_GA_SEEDS, refit: bool = True) -> dict:
-    """The sun_ga runs of Tables 3/4/6/7: SUN_GA_OPTIONS per strategy and seed, plus our S3 re-fit."""
-    jobs = {(k, s): ("sun_ga", obs, {"strategy": k, "seed": s, **SUN_GA_OPTIONS}) for k in strategies for s in seeds}
-    if refit:
-        jobs |= {("refit", s): ("sun_ga", obs, {"strategy": 3, "seed": s, **SUN_GA_OPTIONS, "final_extrinsics": "lsq"})
-                 for s in seeds}
-    return jobs
+def sun_ga_jobs(obs, strategies=(1, 2, 3), seeds=SUN_GA_SEEDS) -> dict:
+    """The sun_ga runs of Tables 3/4/6/7: SUN_GA_OPTIONS per strategy and seed."""
+    return {(k, s): ("sun_ga", obs, {"strategy": k, "seed": s, **SUN_GA_OPTIONS}) for k in strategies for s in seeds}
 
 
 def _sun_ga_settings_note(c: Calibration) -> str:
@@ -161,8 +160,14 @@ def _sun_ga_settings_note(c: Calibration) -> str:
 
 
 def sun_tables(ctx: Context, sun: dict) -> dict:
+    from methods.sun_ga import refit_per_image
+
     runs = ctx.calibrate(sun_ga_jobs(sun["obs"]), "sun_ga strategies x GA seeds")
-    df = sun_per_image_table(runs, sun["truth"])
+    # Our re-fit column: the same strategy-3 runs with final_extrinsics=lsq's poses, computed here
+    # (least squares on the GA's result) rather than by running each GA again.
+    obs = load_observations(sun["obs"])
+    refit = {s: refit_per_image(runs[(3, s)], obs) for s in SUN_GA_SEEDS}
+    df = sun_per_image_table(runs, sun["truth"], refit=refit)
     times = {k: float(np.median([runs[(k, s)].runtime_s for s in SUN_GA_SEEDS])) for k in (1, 2, 3)}
     rejected = [f"S{k} seed {s}" for (k, s), c in runs.items() if not c.converged]
     bounds = runs[(1, SUN_GA_SEEDS[0])].extra.get("translation_bounds_mm", {})
@@ -198,7 +203,7 @@ def sun_tables(ctx: Context, sun: dict) -> dict:
 def _table7(ctx: Context, sc: dict, label: str, paper: bool) -> tuple[pd.DataFrame, dict]:
     obs = sc["obs"]
     jobs = {m: (m, obs, TABLE7_OPTIONS.get(m, {})) for m in MONO_METHODS if m != "sun_ga"}
-    jobs |= {("sun_ga", s): j for (k, s), j in sun_ga_jobs(obs, strategies=(3,), refit=False).items()}
+    jobs |= {("sun_ga", s): j for (k, s), j in sun_ga_jobs(obs, strategies=(3,)).items()}
     runs = ctx.calibrate(jobs, f"table 7 {label}")
     truth = truth_calibration(sc["truth"], obs)
     frames = {m: score(c, obs, sc["truth"], scene=label, method=m, heldout=sc["heldout"])
@@ -605,12 +610,26 @@ def _condition_title(ctx: Context) -> str:
     return "" if ctx.condition == "clean" else f" — {ctx.condition} condition"
 
 
+# The paper's scenes: (preset, with its held-out capture).
+PAPER_SCENES = (("sun2024", True), ("sun2024-tilted", True), ("liu2022-sim", False))
+
+
+def paper_captures(root: Path, condition: str) -> None:
+    """Render and detect every capture of the paper under ``condition`` (what paper_condition's scene
+    calls then find in the cache), without progress bars: the background work of :func:`paper`."""
+    for name, heldout in PAPER_SCENES:
+        spec = _spec(name, condition=condition)
+        prepare(spec, root, progress=False)
+        if heldout:
+            prepare(_heldout_spec(spec), root, progress=False)
+
+
 def paper_condition(ctx: Context) -> dict:
     """Every table and figure of the papers under ``ctx.condition``, into ``ctx.out``."""
     cond = ctx.condition
-    sun = scene(ctx, _spec("sun2024", condition=cond), heldout=True)
-    tilted = scene(ctx, _spec("sun2024-tilted", condition=cond), heldout=True)
-    liu = scene(ctx, _spec("liu2022-sim", condition=cond))
+    sun, tilted, liu = (scene(ctx, _spec(name, condition=cond), heldout=heldout) for name, heldout in PAPER_SCENES)
+    if ctx.on_scenes_ready is not None:
+        ctx.on_scenes_ready()
     sun_tables(ctx, sun)
     t7 = sun_table7(ctx, sun, tilted)
     t1 = liu_table1(ctx, liu)
@@ -627,10 +646,41 @@ def condition_out(out: Path, condition: str) -> Path:
 
 
 def paper(ctx: Context) -> dict:
-    """The papers' tables under each of ``ctx.conditions`` (clean and tank by default): {condition: results}."""
+    """The papers' tables under each of ``ctx.conditions`` (clean and tank by default): {condition: results}.
+
+    Once the first condition's captures are ready, the later conditions' captures are rendered and
+    detected in a background thread while the first condition calibrates: the renders take the
+    cores its calibrations leave idle (between batches, during serial scoring and figures). Renders
+    never overlap each other (scenes.capture's lock); every result is the same as in sequence.
+    """
+    import threading
+
     results = {}
-    for cond in ctx.conditions:
-        c = dataclasses.replace(ctx, out=condition_out(ctx.out, cond), condition=cond)
+    later = list(ctx.conditions[1:])
+    background: dict = {}
+
+    def render_later():
+        try:
+            for cond in later:
+                paper_captures(ctx.root, cond)
+        except BaseException as exc:  # noqa: BLE001 - re-raised in the main thread when it needs the captures
+            background["error"] = exc
+
+    def start_background():
+        if later and "thread" not in background:
+            if ctx.progress:
+                print(f"paper: rendering the {', '.join(later)} captures in the background while {ctx.conditions[0]} calibrates",
+                      file=sys.stderr)
+            background["thread"] = threading.Thread(target=render_later, name="uwbench-paper-captures", daemon=True)
+            background["thread"].start()
+
+    for i, cond in enumerate(ctx.conditions):
+        if i == 1 and "thread" in background:
+            background["thread"].join()
+            if "error" in background:
+                raise background["error"]
+        c = dataclasses.replace(ctx, out=condition_out(ctx.out, cond), condition=cond,
+                                on_scenes_ready=start_background if i == 0 else None)
         c.out.mkdir(parents=True, exist_ok=True)
         results[cond] = paper_condition(c)
     return results

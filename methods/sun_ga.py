@@ -47,6 +47,7 @@ from scipy.spatial.transform import Rotation
 from . import zhang
 from .base import Calibration, CameraModel, MethodError, ModelError, Observations, Option, OptionError, estimate_rig_pose, method_entry
 from .flatport import Port
+from .observations import load_observations
 
 NAME = "sun_ga"
 SUMMARY = "Sun 2024: double refraction (perpendicular port) + elitist genetic algorithm, strategies 1/2/3"
@@ -404,6 +405,35 @@ def translation_limit(obs: Observations, cam: str, o: dict, air_poses: dict) -> 
                "component of the in-air zhang board poses)")
 
 
+def lsq_extrinsics(camera: CameraModel, obs: Observations, poses: dict) -> dict:
+    """final_extrinsics 'lsq': {image: Euler extrinsics (psi, theta, phi, t)} of each water image's pose
+    re-fitted by least squares from ``poses[image] = (R, t)`` with ``camera`` (its refraction) fixed."""
+    pts = obs.board.points()
+    out = {}
+    for k, (R0, t0) in poses.items():
+        R, tv = estimate_rig_pose([camera], {camera.name: obs.views("water")[k][camera.name]}, pts, "water", init=(R0, t0))[camera.name]
+        out[k] = np.concatenate([matrix_to_euler_zyx(R), tv])
+    return out
+
+
+def per_image_errors(camera: CameraModel, obs: Observations, ext: dict) -> dict[int, float]:
+    """Sun's per-image error (mean |e|, px; Tables 3, 4, 6) of each water image with its extrinsics ``ext``."""
+    p = camera.port
+    return {int(k): _image_error(e, (p.d0_mm, p.t_mm, p.n_glass, p.n_water), obs.board.points(),
+                                 obs.views("water")[k][camera.name], camera.K, camera.dist) for k, e in ext.items()}
+
+
+def refit_per_image(c: Calibration, obs) -> dict[int, float]:
+    """The per-image errors the same run would report with ``final_extrinsics=lsq``, without rerunning its
+    GA: each image's pose re-fitted with the run's refraction fixed (the paper tables' 'S3 re-fit')."""
+    if not c.converged:
+        return {}
+    obs = load_observations(obs)
+    camera = c.cameras[0]
+    poses = {k: v[camera.name] for k, v in enumerate(c.views["water"]) if camera.name in v}
+    return per_image_errors(camera, obs, lsq_extrinsics(camera, obs, poses))
+
+
 @method_entry(NAME, OPTIONS, check=check_options)
 def calibrate(obs: Observations, **o) -> Calibration:
     strategy = o["strategy"]
@@ -490,22 +520,14 @@ def calibrate(obs: Observations, **o) -> Calibration:
             best, _, hist = ga.run(lambda pop: fit6(np.concatenate([pop, fixed[: len(pop)]], axis=1)), init)
             ext[k] = best
             history.append({"images": [int(k)], "final_extrinsics": True, **hist})
-    elif mode == "lsq":
-        port = Port((0.0, 0.0, 1.0), h, t, obs.priors["n_air"], n_g, n_w)
-        model = CameraModel(cam, obs.image_size(cam), K, dist, port)
-        for k in idx:
-            R0 = euler_zyx_matrix(*ext[k][:3])
-            R, tv = estimate_rig_pose([model], {cam: uv[k]}, pts, "water", init=(R0, ext[k][3:]))[cam]
-            ext[k] = np.concatenate([matrix_to_euler_zyx(R), tv])
-    views = [{} for _ in obs.views("water")]
-    per_image = {}
-    for k in idx:
-        R = euler_zyx_matrix(*ext[k][:3])
-        views[k][cam] = (R, ext[k][3:].copy())
-        pred = sun_project(pts @ R.T + ext[k][3:], h, t, n_g, n_w, K, dist)
-        per_image[int(k)] = float(np.linalg.norm(pred - uv[k], axis=1).mean())
     port = Port((0.0, 0.0, 1.0), h, t, obs.priors["n_air"], n_g, n_w)
     camera = CameraModel(cam, obs.image_size(cam), K, dist, port)
+    if mode == "lsq":
+        ext = lsq_extrinsics(camera, obs, {k: (euler_zyx_matrix(*ext[k][:3]), ext[k][3:]) for k in idx})
+    views = [{} for _ in obs.views("water")]
+    for k in idx:
+        views[k][cam] = (euler_zyx_matrix(*ext[k][:3]), ext[k][3:].copy())
+    per_image = per_image_errors(camera, obs, ext)
     extra = {
         "strategy": strategy,
         "generations": generations,

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import json
 import platform
+import threading
 import time
 from functools import lru_cache
 from pathlib import Path
@@ -30,6 +31,9 @@ from .spec import SceneSpec
 
 # The code that determines a capture's pixels and files; its fingerprint is part of the cache key.
 RENDERER_SOURCES = ("render.py", "optics.py", "poses.py", "capture.py", "spec.py", "sphere_bar.py", "dispersion.py")
+
+
+_RENDER_LOCK = threading.Lock()
 
 
 @lru_cache(maxsize=1)
@@ -178,61 +182,69 @@ def render_capture(spec: SceneSpec, out: str | Path, *, force: bool = False, pro
     ok, reason = _verify(out, key)
     if ok and not force:
         return {"cached": True, "reason": "cache hit", "images": None, "wall_s": time.perf_counter() - t_start, "variant": variant}
-    reason = "forced" if force else reason
+    # One render at a time in a process (Mitsuba's scenes and kernels are not shared across threads:
+    # `uwbench run paper` renders a later condition's captures in a thread while it calibrates);
+    # a thread that waited here re-checks the cache, which the other may just have filled.
+    with _RENDER_LOCK:
+        ok, reason = _verify(out, key)
+        if ok and not force:
+            return {"cached": True, "reason": "cache hit", "images": None, "wall_s": time.perf_counter() - t_start,
+                    "variant": variant}
+        reason = "forced" if force else reason
 
-    # Images that an interrupted render of the same key left behind, verified, are kept.
-    old = {}
-    manifest_path = out / CACHE_FILE
-    if not force:
-        try:
-            m = read_manifest(out)
-        except ValueError:
-            m = None  # corrupt: nothing in it can be trusted, everything is rendered again
-        if m is not None and m.get("key") == key:
-            old = m.get("files", {})
-    # Marked incomplete before the first file changes, so that a folder left half old and half new
-    # by an interrupted render is never taken for a finished capture (detection refuses it). The
-    # same key's earlier entries stay listed: a resume still finds them (and re-verifies them).
-    manifest = {"schema": CACHE_SCHEMA, "key": key, "complete": False, "files": dict(old)}
-    io.atomic_write_json(manifest_path, manifest)
+        # Images that an interrupted render of the same key left behind, verified, are kept.
+        old = {}
+        manifest_path = out / CACHE_FILE
+        if not force:
+            try:
+                m = read_manifest(out)
+            except ValueError:
+                m = None  # corrupt: nothing in it can be trusted, everything is rendered again
+            if m is not None and m.get("key") == key:
+                old = m.get("files", {})
+        # Marked incomplete before the first file changes, so that a folder left half old and half new
+        # by an interrupted render is never taken for a finished capture (detection refuses it). The
+        # same key's earlier entries stay listed: a resume still finds them (and re-verifies them).
+        manifest = {"schema": CACHE_SCHEMA, "key": key, "complete": False, "files": dict(old)}
+        io.atomic_write_json(manifest_path, manifest)
 
-    poses = sample_all_poses(spec)
-    jobs = [(s, k, ci) for s in poses for ci in range(len(spec.cameras)) for k in range(len(poses[s]))]
-    truth_sets = truth_views(spec, poses)
-    postures = sample_postures(spec)
-    bar_truth = truth_spherebar(spec, postures)
-    renderer, renderer_key = None, None
-    bar = tqdm(jobs, desc=f"render {spec.name}", unit="img", disable=not progress, leave=False)
-    rendered = 0
-    for set_name, k, ci in bar:
-        cam = spec.cameras[ci]
-        R, t = camera_from_board(spec, ci, poses[set_name][k])
-        rel = truth_sets[set_name][k]["images"][cam.name]
-        if _kept(out, rel, old, manifest):
-            continue
-        if renderer_key != (set_name, ci):  # jobs are grouped by (set, camera): one scene at a time
-            renderer = Renderer.for_spec(spec, cam, set_name)
-            renderer_key = (set_name, ci)
-        _store(out, rel, manifest, manifest_path, spec.render, [spec.seed, SETS.index(set_name), k, ci],
-               lambda s, R=R, t=t: renderer.render(R, t, seed=s))
-        rendered += 1
-    rendered += _render_spherebar(spec, out, postures, bar_truth, old, manifest, manifest_path, progress)
+        poses = sample_all_poses(spec)
+        jobs = [(s, k, ci) for s in poses for ci in range(len(spec.cameras)) for k in range(len(poses[s]))]
+        truth_sets = truth_views(spec, poses)
+        postures = sample_postures(spec)
+        bar_truth = truth_spherebar(spec, postures)
+        renderer, renderer_key = None, None
+        bar = tqdm(jobs, desc=f"render {spec.name}", unit="img", disable=not progress, leave=False)
+        rendered = 0
+        for set_name, k, ci in bar:
+            cam = spec.cameras[ci]
+            R, t = camera_from_board(spec, ci, poses[set_name][k])
+            rel = truth_sets[set_name][k]["images"][cam.name]
+            if _kept(out, rel, old, manifest):
+                continue
+            if renderer_key != (set_name, ci):  # jobs are grouped by (set, camera): one scene at a time
+                renderer = Renderer.for_spec(spec, cam, set_name)
+                renderer_key = (set_name, ci)
+            _store(out, rel, manifest, manifest_path, spec.render, [spec.seed, SETS.index(set_name), k, ci],
+                   lambda s, R=R, t=t: renderer.render(R, t, seed=s))
+            rendered += 1
+        rendered += _render_spherebar(spec, out, postures, bar_truth, old, manifest, manifest_path, progress)
 
-    truth = truth_record(spec, truth_sets, spherebar=bar_truth)
-    capture = capture_record(spec, truth_sets, spherebar=bar_truth)
-    for name, obj in (("truth.json", truth), ("capture.json", capture)):
-        data = (json.dumps(obj, indent=1) + "\n").encode()
-        io.atomic_write_bytes(out / name, data)
-        manifest["files"][name] = io.sha256_bytes(data)
-    manifest["complete"] = True
-    io.atomic_write_json(manifest_path, manifest)
-    return {
-        "cached": False,
-        "reason": reason,
-        "images": rendered,
-        "wall_s": time.perf_counter() - t_start,
-        "variant": variant,
-    }
+        truth = truth_record(spec, truth_sets, spherebar=bar_truth)
+        capture = capture_record(spec, truth_sets, spherebar=bar_truth)
+        for name, obj in (("truth.json", truth), ("capture.json", capture)):
+            data = (json.dumps(obj, indent=1) + "\n").encode()
+            io.atomic_write_bytes(out / name, data)
+            manifest["files"][name] = io.sha256_bytes(data)
+        manifest["complete"] = True
+        io.atomic_write_json(manifest_path, manifest)
+        return {
+            "cached": False,
+            "reason": reason,
+            "images": rendered,
+            "wall_s": time.perf_counter() - t_start,
+            "variant": variant,
+        }
 
 
 def _render_spherebar(spec, out: Path, postures, bar_truth, old: dict, manifest: dict, manifest_path: Path, progress: bool) -> int:

@@ -128,6 +128,12 @@ def test_refit_is_ours_and_fits_better(strategy3, perpendicular, record_property
     paper, refit = strategy3["none"], strategy3["lsq"]
     assert refit.extra["protocol"].startswith("refit (ours)")
     assert refit.extra["sun_parameters"] == paper.extra["sun_parameters"]  # same GA run, only the poses re-fitted
+    # The tables' re-fit column re-fits a finished run's poses instead of running its GA again: the same numbers,
+    # and from the run as read back from its calibration.json.
+    assert sun_ga.refit_per_image(paper, perpendicular[1]) == refit.extra["per_image_reprojection_px"]
+    from methods.calibration import Calibration
+
+    assert sun_ga.refit_per_image(Calibration.from_dict(paper.to_dict()), perpendicular[1]) == refit.extra["per_image_reprojection_px"]
     record_property("strategy3_refit_mean_px", refit.residuals["reprojection_px"])
     assert refit.residuals["reprojection_px"] < 0.3 < paper.residuals["reprojection_px"]
     assert sun_ga.calibrate(perpendicular[1], strategy=3, seed=5).extra["sun_parameters"] != paper.extra["sun_parameters"]
@@ -161,7 +167,11 @@ def test_the_tables_show_the_per_image_errors_of_extra():
     seeds = (0, 1, 2)
     jobs = sun_ga_jobs(obs, seeds=seeds)
     runs = {key: sun_ga.calibrate(o, **{**opts, "generations": 10, "population": 12}) for key, (_, o, opts) in jobs.items()}
-    df = sun_per_image_table(runs, truth, seeds=seeds)
+    refit = {s: sun_ga.refit_per_image(runs[(3, s)], obs) for s in seeds}
+    df = sun_per_image_table(runs, truth, seeds=seeds, refit=refit)
+    ok = [s for s in seeds if refit[s]]
+    vals = [refit[s][0] for s in ok]
+    assert df.loc[0, "S3 re-fit (ours)"].startswith(f"{np.median(vals):.4f} [{min(vals):.4f}–{max(vals):.4f}]")
     for k in (1, 2, 3):
         # A run that did not converge (its best individual cannot image a corner) is left out of the spread.
         ok = [s for s in seeds if runs[(k, s)].converged]
