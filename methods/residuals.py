@@ -18,7 +18,8 @@ from scipy.spatial.transform import Rotation
 from .calibration import Calibration
 from .camera import CameraModel, Pose
 from .errors import MethodError
-from .flatport import ModelError
+from .flatport import ModelError, project_with_jacobian
+from .numerics import rotvec_left_jacobian, skew
 from .observations import Observations, seen
 
 
@@ -62,7 +63,16 @@ def estimate_rig_pose(
         Rc, tc = initial_pose(c0, corners[c0.name], board_pts, medium)
         Rr, tr = c0.rig_from_camera
         init = (Rr @ Rc, Rr @ tc + tr)
+    residual, jacobian = pose_problem(seen_cams, corners, board_pts, medium)
+    x0 = np.concatenate([Rotation.from_matrix(init[0]).as_rotvec(), init[1]])
+    sol = least_squares(residual, x0, jac=jacobian, method="lm", xtol=tol, ftol=tol)
+    R = Rotation.from_rotvec(sol.x[:3]).as_matrix()
+    return rig_from_board_to_cameras(cameras, R, sol.x[3:])
 
+
+def pose_problem(seen_cams: list[CameraModel], corners: dict, board_pts: np.ndarray, medium: str):
+    """(residual, jacobian) of estimate_rig_pose in x = (rig_from_board rotation vector, translation):
+    predicted - observed pixels of the seen corners of every camera (1e6 where one cannot be mapped)."""
     masks = {c.name: seen(corners[c.name]) for c in seen_cams}
     n_res = 2 * sum(int(m.sum()) for m in masks.values())
 
@@ -78,10 +88,25 @@ def estimate_rig_pose(
             res.append((uv - corners[c][masks[c]]).ravel())
         return np.concatenate(res)
 
-    x0 = np.concatenate([Rotation.from_matrix(init[0]).as_rotvec(), init[1]])
-    sol = least_squares(residual, x0, method="lm", xtol=tol, ftol=tol)
-    R = Rotation.from_rotvec(sol.x[:3]).as_matrix()
-    return rig_from_board_to_cameras(cameras, R, sol.x[3:])
+    def jacobian(x):
+        # Exact derivatives (flatport.project_with_jacobian): one evaluation instead of the six more
+        # projections a finite-difference Jacobian costs; X_cam = R_c (R(w) P + t) + t_c, and
+        # d(R(w) P)/dw = -[R(w) P]x J_l(w).
+        R = Rotation.from_rotvec(x[:3]).as_matrix()
+        J_l = rotvec_left_jacobian(x[:3])
+        blocks = []
+        for cam in seen_cams:
+            Rc, tc = cam.camera_from_rig
+            RP = board_pts[masks[cam.name]] @ R.T
+            try:
+                pj = project_with_jacobian((RP + x[3:]) @ Rc.T + tc, cam.K, cam.dist, cam.port_in(medium))
+            except ModelError:
+                return np.zeros((n_res, 6))
+            d_rig = pj.d_point @ Rc  # d(pixels)/d(point in the rig frame), (N, 2, 3)
+            blocks.append(np.concatenate([d_rig @ (-skew(RP) @ J_l), d_rig], axis=2).reshape(-1, 6))
+        return np.concatenate(blocks)
+
+    return residual, jacobian
 
 
 def residual_stats(errors: np.ndarray) -> dict:

@@ -153,3 +153,27 @@ def test_bench_methods_times_several_view_counts(capsys):
     assert "--views: expected comma-separated positive water view counts" in capsys.readouterr().err
     assert main(["bench", "methods", "--board", "9"]) == 2
     assert "--board: expected COLSxROWS" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("medium", ["water", "air"])
+def test_pose_refit_jacobian_is_exact_and_finds_the_finite_difference_optimum(medium):
+    """estimate_rig_pose's exact Jacobian (a two-camera rig, tilted ports) against central differences of
+    its residual, and its optimum against the one a finite-difference Jacobian reaches."""
+    from bench.oracle import truth_cameras
+    from methods.residuals import estimate_rig_pose, pose_problem, rig_from_board_to_cameras
+
+    truth, obs_dict = observations(spec_with("liu2022-sim", tilt_deg=4.0, azimuth_deg=30.0, water=3, air=3), noise_px=0.3, seed=3)
+    obs = load_observations(obs_dict)
+    cams = truth_cameras(truth)
+    view = obs.views(medium)[1]
+    pts = obs.board.points()
+    residual, jacobian = pose_problem(cams, view, pts, medium)
+    true = truth["sets"][medium][1]["camera_from_board"]["left"]
+    x = np.concatenate([Rotation.from_matrix(np.array(true["R"])).as_rotvec() + 0.01, np.array(true["t"]) + 2.0])
+    assert_derivative(jacobian(x), central_differences(residual, x, [1e-6] * 3 + [1e-4] * 3), rtol=1e-6)
+    exact = estimate_rig_pose(cams, view, pts, medium)
+    numeric = least_squares(residual, x, method="lm", xtol=1e-12, ftol=1e-12)
+    want = rig_from_board_to_cameras(cams, Rotation.from_rotvec(numeric.x[:3]).as_matrix(), numeric.x[3:])
+    for cam in ("left", "right"):
+        np.testing.assert_allclose(exact[cam][0], want[cam][0], atol=1e-9)
+        np.testing.assert_allclose(exact[cam][1], want[cam][1], atol=1e-7)
