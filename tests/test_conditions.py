@@ -64,3 +64,47 @@ def test_table7_side_by_side_puts_conditions_beside_the_paper():
     assert df.loc["zhang", "train reproj px (clean)"] == pytest.approx(0.1)
     assert df.loc["zhang", "train reproj px (tank)"] == pytest.approx(1.0)
     assert df.loc["truth", "held-out reproj px (tank)"] == pytest.approx(0.2)
+
+
+def _paper_with(monkeypatch, tmp_path, fail_background=False):
+    """bench.experiments.paper with its per-condition work replaced by recorders: (events, results)."""
+    import threading
+    import time as _time
+
+    from bench import experiments
+
+    events = []
+
+    def fake_condition(ctx):
+        events.append(("scenes", ctx.condition, ctx.out))
+        if ctx.on_scenes_ready is not None:
+            ctx.on_scenes_ready()
+        _time.sleep(0.02)  # the first condition's tables, while the background renders
+        events.append(("tables", ctx.condition))
+        return ctx.condition
+
+    def fake_captures(root, condition):
+        assert threading.current_thread() is not threading.main_thread()
+        _time.sleep(0.01)
+        if fail_background:
+            raise RuntimeError("render failed")
+        events.append(("background", condition))
+
+    monkeypatch.setattr(experiments, "paper_condition", fake_condition)
+    monkeypatch.setattr(experiments, "paper_captures", fake_captures)
+    ctx = experiments.Context(out=tmp_path, root=tmp_path, progress=False, conditions=("clean", "tank"))
+    return events, experiments.paper(ctx)
+
+
+def test_paper_renders_later_conditions_in_the_background_and_waits_for_them(monkeypatch, tmp_path):
+    events, results = _paper_with(monkeypatch, tmp_path)
+    assert results == {"clean": "clean", "tank": "tank"}
+    order = [e[:2] for e in events]
+    # The tank captures are made while clean's tables run, and tank starts only once they are done.
+    assert order.index(("scenes", "clean")) < order.index(("background", "tank")) < order.index(("scenes", "tank"))
+    assert [e[2] for e in events if e[0] == "scenes"] == [tmp_path, tmp_path / "tank"]
+
+
+def test_a_failed_background_render_stops_the_run(monkeypatch, tmp_path):
+    with pytest.raises(RuntimeError, match="render failed"):
+        _paper_with(monkeypatch, tmp_path, fail_background=True)
