@@ -16,10 +16,9 @@ corner 0 (the renderer's is black: scenes.render.board_texture), which the 180-d
 
 from __future__ import annotations
 
-from concurrent.futures import ThreadPoolExecutor
-
 import hashlib
 import logging
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path

@@ -507,7 +507,9 @@ def calibrate(obs: Observations, **o) -> Calibration:
             history.append({"images": [int(k)], **hist})
 
     h, t, n_g, n_w = (float(v) for v in refraction)
-    as_fit = {int(k): _image_error(ext[k], refraction, pts, uv[k], K, dist) for k in idx}
+    port = Port((0.0, 0.0, 1.0), h, t, obs.priors["n_air"], n_g, n_w)
+    camera = CameraModel(cam, obs.image_size(cam), K, dist, port)
+    as_fit = per_image_errors(camera, obs, ext)
     mode = o["final_extrinsics"] if strategy != 1 else "none"
     if mode == "ga":
         for k in idx:
@@ -520,9 +522,7 @@ def calibrate(obs: Observations, **o) -> Calibration:
             best, _, hist = ga.run(lambda pop: fit6(np.concatenate([pop, fixed[: len(pop)]], axis=1)), init)
             ext[k] = best
             history.append({"images": [int(k)], "final_extrinsics": True, **hist})
-    port = Port((0.0, 0.0, 1.0), h, t, obs.priors["n_air"], n_g, n_w)
-    camera = CameraModel(cam, obs.image_size(cam), K, dist, port)
-    if mode == "lsq":
+    elif mode == "lsq":
         ext = lsq_extrinsics(camera, obs, {k: (euler_zyx_matrix(*ext[k][:3]), ext[k][3:]) for k in idx})
     views = [{} for _ in obs.views("water")]
     for k in idx:
