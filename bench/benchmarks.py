@@ -275,10 +275,15 @@ def bench_sweep(worker_counts=(1, 2), repeats: int = 1, progress: bool = False) 
                 row = {"repeat": rep + 1, "workers": n, "tasks": len(r.tasks), "wall_s": time.perf_counter() - t0,
                        "start_s": timings.get("start_s", 0.0), "tasks_s": timings.get("run_s", math.nan)}
                 first = first or row
+                res = sw.read_results(r.out)
+                # The methods' own runtimes, summed: equal on 1 and 2 workers unless each task ran slower
+                # while the other core was busy (shared caches, memory bandwidth, the host's other guests).
+                row["method_s"] = float(res.groupby("task")["runtime_s"].first().sum())
                 row["speedup_wall"] = first["wall_s"] / row["wall_s"]
                 row["speedup_tasks"] = first["tasks_s"] / row["tasks_s"]
+                row["task_slowdown"] = row["method_s"] / first["method_s"]
                 rows.append(row)
-                frames.append(sw.read_results(r.out).sort_values(["task", "metric", "set", "split", "camera"])
+                frames.append(res.sort_values(["task", "metric", "set", "split", "camera"])
                               [["task", "metric", "set", "split", "camera", "value"]].reset_index(drop=True))
     for r, f in zip(rows, frames):
         r["same_rows"] = bool(frames[0].drop(columns="value").equals(f.drop(columns="value")))
@@ -293,8 +298,10 @@ def sweep_speedups(rows: list[dict]) -> dict[int, dict]:
     for n in sorted({r["workers"] for r in rows}):
         wall = [r["speedup_wall"] for r in rows if r["workers"] == n]
         tasks = [r["speedup_tasks"] for r in rows if r["workers"] == n]
+        slow = [r["task_slowdown"] for r in rows if r["workers"] == n]
         out[n] = {"wall_median": float(np.median(wall)), "wall_min": min(wall), "wall_max": max(wall),
-                  "tasks_median": float(np.median(tasks)), "repeats": len(wall)}
+                  "tasks_median": float(np.median(tasks)), "task_slowdown_median": float(np.median(slow)),
+                  "repeats": len(wall)}
     return out
 
 
@@ -304,17 +311,21 @@ def _run_sweep(args) -> int:
     rows = bench_sweep(repeats=args.repeats)
     print(f"uwbench bench sweep: 40 synthetic tasks (sun_ga + refractive_ba on sun2024), {os.cpu_count()} CPUs, "
           f"{args.repeats} repeat(s); wall = the whole sweep, tasks = first submit to last result, start = the cluster's start; "
-          "x = against the same repeat's 1-worker run")
-    print(f"{'repeat':>6s} {'workers':>7s} {'tasks':>6s} {'wall s':>8s} {'start s':>8s} {'tasks s':>8s} {'x wall':>7s} "
-          f"{'x tasks':>8s} {'same rows':>10s}")
+          "x = against the same repeat's 1-worker run; method s = the methods' own runtimes summed, "
+          "slowdown = that sum against the 1-worker run's (each task slower while the other cores are busy)")
+    print(f"{'repeat':>6s} {'workers':>7s} {'tasks':>6s} {'wall s':>8s} {'start s':>8s} {'tasks s':>8s} {'method s':>9s} "
+          f"{'x wall':>7s} {'x tasks':>8s} {'slowdown':>9s} {'same rows':>10s}")
     for r in rows:
         print(f"{r['repeat']:6d} {r['workers']:7d} {r['tasks']:6d} {r['wall_s']:8.1f} {r['start_s']:8.1f} {r['tasks_s']:8.1f} "
-              f"{r['speedup_wall']:7.2f} {r['speedup_tasks']:8.2f} {str(r['same_rows']):>10s}")
+              f"{r['method_s']:9.1f} {r['speedup_wall']:7.2f} {r['speedup_tasks']:8.2f} {r['task_slowdown']:9.2f} "
+              f"{str(r['same_rows']):>10s}")
     speedups = sweep_speedups(rows)
     for n, s in speedups.items():
         if n != rows[0]["workers"]:
             print(f"{n} workers: x wall median {s['wall_median']:.2f} (range {s['wall_min']:.2f}-{s['wall_max']:.2f}), "
-                  f"x tasks median {s['tasks_median']:.2f}, over {s['repeats']} repeat(s)")
+                  f"x tasks median {s['tasks_median']:.2f}, over {s['repeats']} repeat(s); each task ran "
+                  f"x{s['task_slowdown_median']:.2f} slower (median), so {n} / {s['task_slowdown_median']:.2f} = "
+                  f"{n / s['task_slowdown_median']:.2f} is this machine's bound for x tasks")
     if args.json:
         from scenes.io import atomic_write_json
 

@@ -591,10 +591,24 @@ def detect_capture(capture_dir: str | Path, progress: bool = True, *, detector: 
     (sigma / 255 of full scale) to every image before detection, seeded per image from
     ``noise_seed``: the image-noise sweeps of the reports, without re-rendering.
     """
+    return detect_capture_variants(capture_dir, [(intensity_noise_gray, noise_seed, out_name)], progress, detector=detector)[0]
+
+
+def detect_capture_variants(capture_dir: str | Path, variants: list[tuple[float, int, str]], progress: bool = True, *,
+                            detector: str = "auto") -> list[dict]:
+    """detect_capture for several (intensity_noise_gray, noise_seed, out_name) at once; each variant's
+    file and observations are what detect_capture would give for it alone.
+
+    Each image is read once for all the variants, and its standard-normal noise drawn once per
+    noise seed: a level's noise is that draw times sigma, the same numbers numpy's normal(0, sigma)
+    gives from the same generator, so the levels of a seed differ only in amplitude, as before.
+    """
     from tqdm import tqdm
 
     if detector not in DETECTORS:
         raise ValueError(f"detector: {detector!r} is not one of {list(DETECTORS)}")
+    if not variants:
+        return []
     capture_dir = Path(capture_dir)
     meta = load_capture_meta(capture_dir)
     key = verify_capture(capture_dir, meta)
@@ -605,6 +619,48 @@ def detect_capture(capture_dir: str | Path, progress: bool = True, *, detector: 
     if charuco is not None and detector != "auto":
         raise ValueError(f"detector: {detector!r} finds chessboards; {capture_dir} has a ChArUco board, found by its markers "
                          "(cv2.aruco): use --detector auto")
+    jobs = [(s, i, cam, rel) for s, views in meta["sets"].items() for i, v in enumerate(views) for cam, rel in v["images"].items()]
+
+    def detect(img) -> Detection:
+        try:
+            return detect_charuco(img, charuco) if charuco is not None else detect_corners(img, cols, rows, detector=detector)
+        except cv2.error as exc:  # an image OpenCV's finder cannot take (degenerate content): a failure, not a crash
+            return Detection(None, f"OpenCV failed on this image: {exc.err or exc}")
+
+    def detect_one(job) -> list[Detection]:
+        set_name, i, cam, rel = job
+        img = _read_checked(capture_dir / rel, cams_by_name[cam])
+        unit_noise: dict[int, np.ndarray] = {}
+        dets = []
+        for gray, seed, _ in variants:
+            if gray > 0:
+                if seed not in unit_noise:
+                    rng = np.random.default_rng([seed, SETS.index(set_name), i, list(cams_by_name).index(cam)])
+                    unit_noise[seed] = rng.standard_normal(img.shape)
+                dets.append(detect((img + (gray / 255.0) * unit_noise[seed]).astype(np.float32)))
+            else:
+                dets.append(detect(img))
+        return dets
+
+    # Images are independent and OpenCV's finders release the GIL: one thread per core OpenCV may
+    # use (one inside a pinned worker job). Each image's noise is seeded by its own indices, so the
+    # result does not depend on the thread count or order.
+    results: list[dict] = [{} for _ in variants]
+    with ThreadPoolExecutor(max_workers=max(1, min(cv2.getNumThreads(), len(jobs)))) as threads:
+        per_image = threads.map(detect_one, jobs)
+        for job, dets in zip(jobs, tqdm(per_image, total=len(jobs), desc="detect", unit="img", disable=not progress,
+                                        leave=False)):
+            for res, det in zip(results, dets):
+                res[job[:3]] = det
+    return [_write_observations(capture_dir, meta, key, res, detector, gray, seed, out_name, charuco)
+            for res, (gray, seed, out_name) in zip(results, variants)]
+
+
+def _write_observations(capture_dir: Path, meta: dict, key: str | None, results: dict, detector: str, intensity_noise_gray: float,
+                        noise_seed: int, out_name: str, charuco) -> dict:
+    """observations.json from one variant's detections {(set, view, camera): Detection}."""
+    board = meta["board"]
+    cols, rows = int(board["cols"]), int(board["rows"])
     obs = {
         "schema": OBS_SCHEMA,
         "board": {"cols": cols, "rows": rows, "square_mm": float(board["square_mm"])},
@@ -613,37 +669,18 @@ def detect_capture(capture_dir: str | Path, progress: bool = True, *, detector: 
         "sets": {},
         "failures": [],
     }
-    jobs = [(s, i, cam, rel) for s, views in meta["sets"].items() for i, v in enumerate(views) for cam, rel in v["images"].items()]
-
-    def detect_one(job) -> Detection:
-        set_name, i, cam, rel = job
-        img = _read_checked(capture_dir / rel, cams_by_name[cam])
-        if intensity_noise_gray > 0:
-            rng = np.random.default_rng([noise_seed, SETS.index(set_name), i, list(cams_by_name).index(cam)])
-            img = (img + rng.normal(0.0, intensity_noise_gray / 255.0, img.shape)).astype(np.float32)
-        try:
-            return detect_charuco(img, charuco) if charuco is not None else detect_corners(img, cols, rows, detector=detector)
-        except cv2.error as exc:  # an image OpenCV's finder cannot take (degenerate content): a failure, not a crash
-            return Detection(None, f"OpenCV failed on this image: {exc.err or exc}")
-
-    # Images are independent and OpenCV's finders release the GIL: one thread per core OpenCV may
-    # use (one inside a pinned worker job). Each image's noise is seeded by its own indices, so the
-    # result does not depend on the thread count or order.
-    results = {}
-    with ThreadPoolExecutor(max_workers=max(1, min(cv2.getNumThreads(), len(jobs)))) as threads:
-        dets = threads.map(detect_one, jobs)
-        for (set_name, i, cam, rel), det in zip(jobs, tqdm(dets, total=len(jobs), desc="detect", unit="img",
-                                                           disable=not progress, leave=False)):
-            results[(set_name, i, cam)] = det
-            if det.corners is None:
-                log.warning("%s: %s", rel, det.reason)
-                obs["failures"].append({"set": set_name, "view": i, "camera": cam, "image": rel, "reason": det.reason})
+    for set_name, views in meta["sets"].items():
+        for i, v in enumerate(views):
+            for cam, rel in v["images"].items():
+                det = results[(set_name, i, cam)]
+                if det.corners is None:
+                    log.warning("%s: %s", rel, det.reason)
+                    obs["failures"].append({"set": set_name, "view": i, "camera": cam, "image": rel, "reason": det.reason})
     if charuco is None:
         first_square = _resolve_first_square(board.get("first_square", DEFAULT_FIRST_SQUARE), results)
         if first_square == "white":
-            for det in results.values():
-                if det.corners is not None:
-                    det.corners = turn_board(det.corners, cols, rows)
+            results = {k: Detection(turn_board(d.corners, cols, rows), d.reason, d.found_by) if d.corners is not None else d
+                       for k, d in results.items()}
         obs["board"]["first_square"] = first_square
     else:  # the markers' ids number the corners: no colour decides the order
         obs["board"].update(type="charuco", dictionary=charuco.dictionary, marker_ratio=charuco.marker_ratio)
@@ -699,20 +736,34 @@ def stale_reason(capture_dir: str | Path, obs_path: str | Path) -> str:
     return ""
 
 
+def observations_name(intensity_noise_gray: float, noise_seed: int) -> str:
+    return "observations.json" if intensity_noise_gray == 0 else f"observations_noise{intensity_noise_gray:g}gray_seed{noise_seed}.json"
+
+
 def ensure_observations(capture_dir: str | Path, progress: bool = True, *, detector: str = "auto",
                         intensity_noise_gray: float = 0.0, noise_seed: int = 0) -> Path:
     """The capture's observations file, detected again only when the capture or the detector changed."""
+    return ensure_observations_many(capture_dir, [(intensity_noise_gray, noise_seed)], progress, detector=detector)[0]
+
+
+def ensure_observations_many(capture_dir: str | Path, levels: list[tuple[float, int]], progress: bool = True, *,
+                             detector: str = "auto") -> list[Path]:
+    """ensure_observations for several (intensity_noise_gray, noise_seed): the stale ones detected in one pass."""
     capture_dir = Path(capture_dir)
-    name = "observations.json" if intensity_noise_gray == 0 else f"observations_noise{intensity_noise_gray:g}gray_seed{noise_seed}.json"
-    p = capture_dir / name
-    want = observation_source(capture_dir, _capture_key(capture_dir), detector, intensity_noise_gray, noise_seed)
-    if p.is_file() and want["capture_key"] is not None:
-        try:
-            data = read_json(p)
-        except ValueError:
-            data = None  # unreadable: detected again below
-        if isinstance(data, dict) and data.get("source") == want:
-            return p
-    detect_capture(capture_dir, progress, detector=detector, intensity_noise_gray=intensity_noise_gray,
-                   noise_seed=noise_seed, out_name=name)
-    return p
+    key = _capture_key(capture_dir)
+    paths, stale = [], []
+    for gray, seed in levels:
+        p = capture_dir / observations_name(gray, seed)
+        paths.append(p)
+        want = observation_source(capture_dir, key, detector, gray, seed)
+        if p.is_file() and want["capture_key"] is not None:
+            try:
+                data = read_json(p)
+            except ValueError:
+                data = None  # unreadable: detected again below
+            if isinstance(data, dict) and data.get("source") == want:
+                continue
+        if (gray, seed, p.name) not in stale:
+            stale.append((gray, seed, p.name))
+    detect_capture_variants(capture_dir, stale, progress, detector=detector)
+    return paths

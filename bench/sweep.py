@@ -690,22 +690,28 @@ def finished_keys(results: Path) -> set[str]:
 
 def prepare_inputs(tasks: list[Task], captures: Path, progress: bool) -> None:
     """Render each variant once (the capture cache) and detect each image-noise level once, in this process."""
-    from .detect import ensure_observations
+    from .detect import ensure_observations_many
     from .pipeline import prepare
 
     caps: dict[str, Path] = {}
-    obs_paths: dict[tuple, Path] = {}
+    levels: dict[str, list[tuple[float, int]]] = {}
     for t in tasks:
         if t.source != "render":
             continue
         name = t.render_spec.name
         if name not in caps:
             caps[name] = prepare(t.render_spec, captures, progress)[0]
-        nk = (name, t.image_gray, t.seed if t.image_gray > 0 else None)
-        if nk not in obs_paths:
-            obs_paths[nk] = ensure_observations(caps[name], progress, intensity_noise_gray=t.image_gray,
-                                                noise_seed=t.seed if t.image_gray > 0 else 0)
-        t.capture, t.obs_path = str(caps[name]), str(obs_paths[nk])
+            levels[name] = []
+        level = (t.image_gray, t.seed if t.image_gray > 0 else 0)
+        if level not in levels[name]:
+            levels[name].append(level)
+    # A capture's image-noise levels in one pass: each image is read once for all of them.
+    obs_paths = {(name, *lv): p for name in caps for lv, p in zip(levels[name], ensure_observations_many(caps[name], levels[name],
+                                                                                                        progress))}
+    for t in tasks:
+        if t.source == "render":
+            name = t.render_spec.name
+            t.capture, t.obs_path = str(caps[name]), str(obs_paths[(name, t.image_gray, t.seed if t.image_gray > 0 else 0)])
 
 
 @dataclass

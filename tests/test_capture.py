@@ -73,3 +73,28 @@ def test_cli_render_and_bad_spec(tmp_path, capsys, variant):
     assert main(["presets"]) == 0
     assert "sun2024" in capsys.readouterr().out
     assert main(["render"]) == 2  # a missing argument is a usage error
+
+
+def test_noise_levels_in_one_pass_match_each_alone(tmp_path, variant):
+    """detect_capture_variants reads each image once for all levels; every level's observations are
+    what detect_capture gives for it alone, and its noise is numpy's normal(0, sigma / 255) seeded
+    per image (the documented image-noise model)."""
+    import numpy as np
+
+    from bench.detect import SETS, detect_capture_variants, detect_corners, read_linear
+
+    spec = tiny_spec()
+    render_capture(spec, tmp_path, progress=False)
+    variants = [(0.0, 0, "a.json"), (2.0, 0, "b.json"), (4.0, 0, "c.json"), (4.0, 1, "d.json")]
+    together = detect_capture_variants(tmp_path, variants, progress=False)
+    for (gray, seed, name), obs in zip(variants, together):
+        alone = detect_capture(tmp_path, progress=False, intensity_noise_gray=gray, noise_seed=seed, out_name=f"alone-{name}")
+        assert obs == alone == json.loads((tmp_path / name).read_text())
+    corners = [np.array(o["sets"]["water"][1]["corners"]["cam0"], float) for o in together]
+    assert all(not np.array_equal(corners[0], c) for c in corners[1:])  # the noise reached the detector
+    assert not np.array_equal(corners[2], corners[3])  # another seed, other noise
+
+    img = read_linear(tmp_path / "water" / "cam0_001.png")
+    rng = np.random.default_rng([0, SETS.index("water"), 1, 0])
+    det = detect_corners((img + rng.normal(0.0, 4.0 / 255.0, img.shape)).astype(np.float32), 9, 6)
+    np.testing.assert_array_equal(det.corners, corners[2])

@@ -66,7 +66,9 @@ def test_every_job_runs_with_malloc_tuned():
 def test_sweep_benchmark_speedups_are_medians_over_repeats():
     from bench.benchmarks import sweep_speedups
 
-    rows = [{"workers": 1, "speedup_wall": 1.0, "speedup_tasks": 1.0}] * 3 + [
-        {"workers": 2, "speedup_wall": w, "speedup_tasks": t} for w, t in ((1.9, 2.0), (1.5, 1.6), (1.8, 1.85))]
+    rows = [{"workers": 1, "speedup_wall": 1.0, "speedup_tasks": 1.0, "task_slowdown": 1.0}] * 3 + [
+        {"workers": 2, "speedup_wall": w, "speedup_tasks": t, "task_slowdown": d}
+        for w, t, d in ((1.9, 2.0, 1.0), (1.5, 1.6, 1.2), (1.8, 1.85, 1.05))]
     s = sweep_speedups(rows)[2]
-    assert (s["wall_median"], s["wall_min"], s["wall_max"], s["tasks_median"], s["repeats"]) == (1.8, 1.5, 1.9, 1.85, 3)
+    assert (s["wall_median"], s["wall_min"], s["wall_max"], s["tasks_median"], s["task_slowdown_median"], s["repeats"]) == (
+        1.8, 1.5, 1.9, 1.85, 1.05, 3)
