@@ -706,12 +706,15 @@ def prepare_inputs(tasks: list[Task], captures: Path, progress: bool) -> None:
         if level not in levels[name]:
             levels[name].append(level)
     # A capture's image-noise levels in one pass: each image is read once for all of them.
-    obs_paths = {(name, *lv): p for name in caps for lv, p in zip(levels[name], ensure_observations_many(caps[name], levels[name],
-                                                                                                        progress))}
+    obs_paths = {}
+    for name, cap in caps.items():
+        for level, path in zip(levels[name], ensure_observations_many(cap, levels[name], progress)):
+            obs_paths[(name, level)] = path
     for t in tasks:
         if t.source == "render":
             name = t.render_spec.name
-            t.capture, t.obs_path = str(caps[name]), str(obs_paths[(name, t.image_gray, t.seed if t.image_gray > 0 else 0)])
+            t.capture = str(caps[name])
+            t.obs_path = str(obs_paths[(name, (t.image_gray, t.seed if t.image_gray > 0 else 0))])
 
 
 @dataclass
