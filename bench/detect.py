@@ -763,7 +763,7 @@ def ensure_observations_many(capture_dir: str | Path, levels: list[tuple[float, 
                 data = None  # unreadable: detected again below
             if isinstance(data, dict) and data.get("source") == want:
                 continue
-        if (gray, seed, p.name) not in stale:
+        if all(p.name != name for _, _, name in stale):  # one detection per file (gray 0 ignores the seed)
             stale.append((gray, seed, p.name))
     detect_capture_variants(capture_dir, stale, progress, detector=detector)
     return paths
