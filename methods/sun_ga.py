@@ -44,7 +44,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from . import zhang
+from . import sun_ga_kernel, zhang
 from .base import Calibration, CameraModel, MethodError, ModelError, Observations, Option, OptionError, estimate_rig_pose, method_entry
 from .flatport import Port
 from .observations import load_observations
@@ -123,6 +123,7 @@ def check_options(o: dict) -> None:
 REFRACTION_CARRY_SPREAD = 0.05
 _NEWTON_ITERS = 30
 _INVALID_PX2 = 1e8
+FITNESS_TOL_MM = 1e-5  # Newton's tolerance on r_a in the GA's float32 fitness
 
 
 # --------------------------------------------------------------------------- Sun's model
@@ -341,12 +342,20 @@ def _range(text: str, name: str) -> tuple[float, float]:
     return a, b
 
 
-def _fitness_fn(views_pts: list[np.ndarray], views_uv: list[np.ndarray], K, dist, n_views_in_genes: int):
-    """Eq. 23 for a population: genes = [6 per view..., h, t, n_g, n_w]."""
+def _fitness_fn(views_pts: list[np.ndarray], views_uv: list[np.ndarray], K, dist, n_views_in_genes: int,
+                backend: str | None = None):
+    """Eq. 23 for a population: genes = [6 per view..., h, t, n_g, n_w].
+
+    ``backend``: 'numpy' (below) or 'drjit' (sun_ga_kernel: the same arithmetic compiled, the same
+    numbers bit for bit); default sun_ga_kernel.backend().
+    """
     P = np.stack(views_pts)  # (V, N, 3)
     UV = np.stack(views_uv)  # (V, N, 2)
     if np.any(P[..., 2] != 0):
         raise MethodError(f"{NAME}: board points must be planar (z = 0)")
+    if (backend or sun_ga_kernel.backend()) == "drjit":
+        return sun_ga_kernel.fitness_fn(P, UV, K, dist, n_views_in_genes, euler=euler_zyx_matrix,
+                                        invalid_px2=_INVALID_PX2, iters=_NEWTON_ITERS, tol_mm=FITNESS_TOL_MM)
 
     # The population is scored in float32 (half the memory traffic, ~2x faster; 1e-4 px resolution,
     # far below what the GA reaches); the final calibration is evaluated in float64.
@@ -367,7 +376,7 @@ def _fitness_fn(views_pts: list[np.ndarray], views_uv: list[np.ndarray], K, dist
         y_w = R[:, :, 1, 0] * Px + R[:, :, 1, 1] * Py + tr[:, :, 1]
         z = R[:, :, 2, 0] * Px + R[:, :, 2, 1] * Py + tr[:, :, 2]
         with np.errstate(all="ignore"):
-            u, v = sun_pixels_xyz(x_w, y_w, z, h, t, n_g, n_w, K32, dist32, tol_mm=1e-5, strict=False)
+            u, v = sun_pixels_xyz(x_w, y_w, z, h, t, n_g, n_w, K32, dist32, tol_mm=FITNESS_TOL_MM, strict=False)
             du, dv = u - U, v - Vv
             e2 = du * du + dv * dv
             # A corner the model cannot image (not beyond the glass, z <= t + h) counts (1e4 px)^2 plus a
@@ -436,6 +445,11 @@ def refit_per_image(c: Calibration, obs) -> dict[int, float]:
 
 @method_entry(NAME, OPTIONS, check=check_options)
 def calibrate(obs: Observations, **o) -> Calibration:
+    with sun_ga_kernel.one_thread():
+        return _calibrate(obs, o)
+
+
+def _calibrate(obs: Observations, o: dict) -> Calibration:
     strategy = o["strategy"]
     obs.require_full_views(NAME)  # Sun's per-image errors and fitness are over each image's full grid
     if len(obs.cameras) != 1:
@@ -544,6 +558,7 @@ def calibrate(obs: Observations, **o) -> Calibration:
         "per_image_rms_at_own_fit_px": per_image_at_fit,
         "fitness_history": history,
         "fitness": "Eq. 23: mean over corners of du^2 + dv^2 (px^2)",
+        "fitness_backend": sun_ga_kernel.backend(),  # drjit or numpy: the same numbers bit for bit
         "euler": "R = Rz(psi) Ry(theta) Rx(phi) (Eq. 2 as meant)",
     }
     return Calibration(NAME, {}, [camera], {"water": views}, extra=extra)

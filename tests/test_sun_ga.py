@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from methods import sun_ga
+from methods import sun_ga, sun_ga_kernel
 from scenes import optics
 from tests.synth import observations, spec_with
 
@@ -212,3 +212,84 @@ def test_bad_options_are_errors_and_bad_data_are_reasons():
         sun_ga.calibrate(obs, operators="tuned", population=7)
     _, stereo = observations(spec_with("liu2022-sim", water=2, air=3))
     assert "one camera" in sun_ga.calibrate(stereo).reason
+
+
+needs_kernel = pytest.mark.skipif(sun_ga_kernel.backend() != "drjit" and not sun_ga_kernel._llvm_ready(),
+                                  reason="drjit's LLVM backend is not available")
+
+
+def _fitness_case(n_views: int, seed: int):
+    """A camera, n_views boards and their noisy Sun-model pixels; gene bounds as sun_ga's strategy 1."""
+    rng = np.random.default_rng(seed)
+    K = optics.camera_matrix(1371.0, 1371.0, 959.5, 539.5)
+    dist = np.array([-0.06, 0.02, 0.0005, -0.0003, 0.01])
+    gx, gy = np.meshgrid(np.arange(9) * 30.0 - 120, np.arange(6) * 30.0 - 75)
+    pts = np.c_[gx.ravel(), gy.ravel(), np.zeros(gx.size)]
+    refraction = np.array([20.0, 8.0, 1.49, 1.333])
+    exts, uvs = [], []
+    for _ in range(n_views):
+        ext = np.r_[rng.normal(0, 0.3, 3), rng.normal(0, 80, 2), rng.uniform(400, 1500)]
+        X = pts @ sun_ga.euler_zyx_matrix(*ext[:3]).T + ext[3:]
+        exts.append(ext)
+        uvs.append(sun_ga.sun_project(X, *refraction, K, dist) + rng.normal(0, 0.2, (len(pts), 2)))
+    lo = np.r_[np.tile([-np.pi] * 3 + [-1500.0] * 3, n_views), 1.0, 0.0, 1.4, 1.3]
+    hi = np.r_[np.tile([np.pi] * 3 + [1500.0] * 3, n_views), 100.0, 30.0, 1.9, 1.4]
+    return pts, uvs, K, dist, np.r_[np.concatenate(exts), refraction], lo, hi, rng
+
+
+@needs_kernel
+@pytest.mark.parametrize("n_views", [1, 4])
+def test_the_drjit_fitness_is_the_numpy_fitness_bit_for_bit(n_views):
+    pts, uvs, K, dist, truth, lo, hi, rng = _fitness_case(n_views, seed=n_views)
+    ref = sun_ga._fitness_fn([pts] * n_views, uvs, K, dist, n_views, backend="numpy")
+    jit = sun_ga._fitness_fn([pts] * n_views, uvs, K, dist, n_views, backend="drjit")
+    populations = {
+        "near the truth": truth + rng.normal(0, 1e-3, (100, len(truth))) * (hi - lo),
+        "uniform in the bounds (most corners infeasible)": rng.uniform(lo, hi, (100, len(lo))),
+        "boards inside the housing": np.r_[truth[:-4], truth[-4:]] + np.zeros((37, 1)),
+    }
+    populations["boards inside the housing"][:, 5::6] = rng.uniform(-50, 25, (37, n_views))  # t_z <= t + h
+    # An individual whose corner lies on the optical axis (r_w = 0), and one with a board straddling the glass.
+    axis = truth.copy()
+    axis[:6] = [0.0, 0.0, 0.0, 120.0, 75.0, 800.0]
+    straddle = truth.copy()
+    straddle[:6] = [0.0, 1.4, 0.0, 0.0, 0.0, 60.0]
+    populations["on the axis and straddling"] = np.stack([axis, straddle, truth])
+    for name, pop in populations.items():
+        pop = np.clip(pop, lo, hi)
+        a, b = ref(pop), jit(pop)
+        assert a.dtype == b.dtype == np.float64 and a.shape == b.shape == (len(pop),), name
+        assert np.array_equal(a, b, equal_nan=True), f"{name}: {np.flatnonzero(a != b)[:10]} differ"
+        if name != "near the truth":  # the penalty branch ran: one penalised corner adds 1e8 / corners to the mean
+            assert np.any(a >= sun_ga._INVALID_PX2 / (n_views * len(pts))), name
+    # Newton to its step limit: a tolerance no float32 root meets leaves every corner pending for 30 steps.
+    for backend in ("numpy", "drjit"):
+        with pytest.MonkeyPatch.context() as mp:
+            mp.setattr(sun_ga, "FITNESS_TOL_MM", -1.0)
+            f = sun_ga._fitness_fn([pts] * n_views, uvs, K, dist, n_views, backend=backend)(np.clip(truth[None], lo, hi))
+        if backend == "numpy":
+            limit = f
+    assert np.array_equal(limit, f, equal_nan=True) and np.all(limit >= sun_ga._INVALID_PX2)
+
+
+@needs_kernel
+def test_a_ga_run_is_the_same_with_either_fitness(monkeypatch):
+    _, obs = observations(spec_with("sun2024", water=3, air=4), noise_px=0.2)
+    runs = {}
+    for backend in ("numpy", "drjit"):
+        monkeypatch.setenv("UWBENCH_SUN_FITNESS", backend)
+        runs[backend] = sun_ga.calibrate(obs, strategy=3, generations=60, population=40, seed=2)
+        assert runs[backend].extra["fitness_backend"] == backend
+    a, b = runs["numpy"].extra, runs["drjit"].extra
+    assert a["fitness_history"] == b["fitness_history"] and a["sun_parameters"] == b["sun_parameters"]
+    assert a["per_image_reprojection_px"] == b["per_image_reprojection_px"]
+
+
+def test_the_fitness_backend_is_chosen_by_the_environment(monkeypatch):
+    monkeypatch.setenv("UWBENCH_SUN_FITNESS", "numpy")
+    assert sun_ga_kernel.backend() == "numpy"
+    monkeypatch.setenv("UWBENCH_SUN_FITNESS", "fortran")
+    with pytest.raises(ValueError, match="UWBENCH_SUN_FITNESS='fortran'"):
+        sun_ga_kernel.backend()
+    monkeypatch.delenv("UWBENCH_SUN_FITNESS")
+    assert sun_ga_kernel.backend() == ("drjit" if sun_ga_kernel._llvm_ready() else "numpy")
