@@ -29,6 +29,7 @@ from __future__ import annotations
 import contextlib
 import functools
 import os
+import threading
 
 import numpy as np
 
@@ -65,16 +66,30 @@ def backend() -> str:
     return "numpy"
 
 
+def _sole_drjit_thread() -> bool:
+    """True when no other thread of this process can be launching drjit kernels: the only thread, or
+    the task thread of a one-thread Dask worker (uwbench's workers; the others are Dask's own)."""
+    if threading.active_count() == 1:
+        return True
+    try:
+        from distributed import get_worker
+
+        return get_worker().state.nthreads == 1
+    except (ImportError, ValueError, AttributeError):  # not in a worker (ValueError), or another distributed
+        return False
+
+
 @contextlib.contextmanager
 def one_thread():
-    """drjit's LLVM thread pool at one thread inside the block (restored after), when the kernel backend is used.
+    """drjit's LLVM thread pool at one thread inside the block (restored after), when the kernels are used.
 
-    The fitness kernels are a few thousand corners each: split over the pool's threads they cost
-    more CPU time than they save in wall time (measured on 2 cores: about twice the CPU time of one thread),
-    and the benchmark's workers are one per core already. Set per GA run, not per generation (a
-    change of the pool's size costs about 40 us).
+    The fitness kernels are a few thousand corners each. On the pool's threads they cost about twice
+    the CPU time of one thread (measured on 2 cores), and uwbench runs one worker per core already.
+    The pool's size is the process's, so it changes only where no other thread can be rendering
+    (paper's background renders share the main process): elsewhere the pool stays as it is, with the
+    same results. Set per GA run, not per generation (a change of the pool's size costs about 40 us).
     """
-    if backend() != "drjit":
+    if backend() != "drjit" or not _sole_drjit_thread():
         yield
         return
     import drjit as dr

@@ -293,3 +293,20 @@ def test_the_fitness_backend_is_chosen_by_the_environment(monkeypatch):
         sun_ga_kernel.backend()
     monkeypatch.delenv("UWBENCH_SUN_FITNESS")
     assert sun_ga_kernel.backend() == ("drjit" if sun_ga_kernel._llvm_ready() else "numpy")
+
+
+@needs_kernel
+def test_the_kernels_run_on_one_drjit_thread_only_where_no_other_thread_can_render(monkeypatch):
+    import threading
+
+    import drjit as dr
+
+    monkeypatch.delenv("UWBENCH_SUN_FITNESS", raising=False)
+    before = dr.thread_count()
+    monkeypatch.setattr(threading, "active_count", lambda: 1)  # this process's only thread
+    with sun_ga_kernel.one_thread():
+        assert dr.thread_count() == 1
+    assert dr.thread_count() == before
+    monkeypatch.setattr(threading, "active_count", lambda: 2)  # another thread (e.g. paper's background renders)
+    with sun_ga_kernel.one_thread():
+        assert dr.thread_count() == before
