@@ -152,6 +152,22 @@ def matrix_to_euler_zyx(R: np.ndarray) -> np.ndarray:
     return Rotation.from_matrix(R).as_euler("ZYX")
 
 
+def newton_step(r_a, r_w, water, t, ng2h2, nw2h2, cg, cw, sqrt=np.sqrt):
+    """(r_a, step) after one Newton step on Eq. 10, g(r_a) = r_a (1 + t / sg + water / sw) - r_w.
+
+    Plain arithmetic on numpy or drjit arrays alike: sun_ga_kernel takes the same steps in drjit
+    (``sqrt=drjit.sqrt``), so the two fitnesses agree bit for bit by construction.
+    """
+    r2 = r_a * r_a
+    qg = ng2h2 + cg * r2
+    qw = nw2h2 + cw * r2
+    sg, sw = sqrt(qg), sqrt(qw)
+    g = r_a * (1 + t / sg + water / sw) - r_w
+    dg = 1 + t * ng2h2 / (qg * sg) + water * nw2h2 / (qw * sw)
+    step = g / dg
+    return r_a - step, step
+
+
 def solve_r_a(r_w, z, h, t, n_g, n_w, iters: int = _NEWTON_ITERS, tol_mm: float = 1e-9, strict: bool = True):
     """Newton on Sun's Eq. 10 from its paraxial root (all arguments broadcast).
 
@@ -168,14 +184,7 @@ def solve_r_a(r_w, z, h, t, n_g, n_w, iters: int = _NEWTON_ITERS, tol_mm: float 
     # The float32 population cannot resolve 1e-9 mm on a 500 mm radius: a few ulps of it is converged.
     tol = tol_mm + 8 * np.finfo(np.result_type(r_a, np.float32)).eps * np.abs(r_w)
     for _ in range(iters):
-        r2 = r_a * r_a
-        qg = ng2h2 + cg * r2
-        qw = nw2h2 + cw * r2
-        sg, sw = np.sqrt(qg), np.sqrt(qw)
-        g = r_a * (1 + t / sg + water / sw) - r_w
-        dg = 1 + t * ng2h2 / (qg * sg) + water * nw2h2 / (qw * sw)
-        step = g / dg
-        r_a = r_a - step
+        r_a, step = newton_step(r_a, r_w, water, t, ng2h2, nw2h2, cg, cw)
         # Done when every finite entry has converged (NaN compares False). Without ``strict`` (the GA's
         # population) entries whose board lies inside the housing (water <= 0) do not count: the
         # fitness scores them invalid whatever r_a is, and Newton on them is what took 30 steps.
@@ -354,7 +363,7 @@ def _fitness_fn(views_pts: list[np.ndarray], views_uv: list[np.ndarray], K, dist
     if np.any(P[..., 2] != 0):
         raise MethodError(f"{NAME}: board points must be planar (z = 0)")
     if (backend or sun_ga_kernel.backend()) == "drjit":
-        return sun_ga_kernel.fitness_fn(P, UV, K, dist, n_views_in_genes, euler=euler_zyx_matrix,
+        return sun_ga_kernel.fitness_fn(P, UV, K, dist, n_views_in_genes, euler=euler_zyx_matrix, newton_step=newton_step,
                                         invalid_px2=_INVALID_PX2, iters=_NEWTON_ITERS, tol_mm=FITNESS_TOL_MM)
 
     # The population is scored in float32 (half the memory traffic, ~2x faster; 1e-4 px resolution,

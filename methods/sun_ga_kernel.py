@@ -12,6 +12,7 @@ infeasible populations), so every sun_ga result is the same with either:
   select, written in numpy's order (no fused multiply-add, no reassociation; LLVM keeps both
   without fast-math flags);
 - the rotations' sines and cosines and the float64 mean over the corners stay in numpy;
+- the Newton step itself is sun_ga.newton_step, run on drjit arrays (one function for both);
 - Newton's loop on Eq. 10 keeps numpy's rule: every corner steps until no corner is pending.
   A kernel takes a few steps, keeps each step's result and a bit mask of the corners still pending
   after it; the host picks the first step after which none is (or runs more steps from the last, up
@@ -102,31 +103,25 @@ def one_thread():
         dr.set_thread_count(before)
 
 
-def _newton(r_a, r_w, water, h, t, n_g, n_w, tol, wet, n_steps: int):
-    """sun_ga.solve_r_a's loop body ``n_steps`` times: each step's root and step, and a mask whose bit j
-    says the corner is still pending after step j + 1."""
+def _newton(r_a, r_w, water, h, t, n_g, n_w, tol, wet, n_steps: int, step_fn):
+    """``n_steps`` of sun_ga's Newton step (``step_fn``, with drjit's sqrt): each step's root and step,
+    and a mask whose bit j says the corner is still pending after step j + 1."""
     import drjit as dr
     from drjit.llvm import UInt32
 
+    # solve_r_a's coefficients, in its order.
     ng2h2, nw2h2 = n_g * n_g * h * h, n_w * n_w * h * h
     cg, cw = n_g * n_g - 1, n_w * n_w - 1
     roots, steps, pending = [], [], UInt32(0)
     for j in range(n_steps):
-        r2 = r_a * r_a
-        qg = ng2h2 + cg * r2
-        qw = nw2h2 + cw * r2
-        sg, sw = dr.sqrt(qg), dr.sqrt(qw)
-        g = r_a * (1 + t / sg + water / sw) - r_w
-        dg = 1 + t * ng2h2 / (qg * sg) + water * nw2h2 / (qw * sw)
-        step = g / dg
-        r_a = r_a - step
+        r_a, step = step_fn(r_a, r_w, water, t, ng2h2, nw2h2, cg, cw, sqrt=dr.sqrt)
         pending = pending | dr.select((dr.abs(step) > tol) & wet, UInt32(1 << j), UInt32(0))
         roots.append(r_a)
         steps.append(step)
     return roots, steps, pending
 
 
-def _start(genes, board_x, board_y, tol_mm, eps8, n_steps: int):
+def _start(genes, board_x, board_y, tol_mm, eps8, n_steps: int, step_fn):
     """_fitness_fn's board -> camera transform, solve_r_a's paraxial start and its first ``n_steps``."""
     import drjit as dr
 
@@ -140,7 +135,7 @@ def _start(genes, board_x, board_y, tol_mm, eps8, n_steps: int):
     tol = tol_mm + eps8 * dr.abs(r_w)
     wet = water > 0
     state = (x_w, y_w, z, r_w, water, h, t, n_g, n_w, tol, wet)
-    return state, *_newton(r_a, r_w, water, h, t, n_g, n_w, tol, wet, n_steps)
+    return state, *_newton(r_a, r_w, water, h, t, n_g, n_w, tol, wet, n_steps, step_fn)
 
 
 def _finish(state, r_a, step, u_obs, v_obs, intrinsics, invalid_px2):
@@ -168,9 +163,10 @@ def _finish(state, r_a, step, u_obs, v_obs, intrinsics, invalid_px2):
     return dr.select(invalid, invalid_px2 + 1e3 * (excess * excess), e2)
 
 
-def fitness_fn(P: np.ndarray, UV: np.ndarray, K: np.ndarray, dist, n_views_in_genes: int, *, euler, invalid_px2: float,
-               iters: int, tol_mm: float):
-    """Eq. 23 for a population (genes = [6 per view..., h, t, n_g, n_w]); P (V, N, 3), UV (V, N, 2) as in sun_ga."""
+def fitness_fn(P: np.ndarray, UV: np.ndarray, K: np.ndarray, dist, n_views_in_genes: int, *, euler, newton_step,
+               invalid_px2: float, iters: int, tol_mm: float):
+    """Eq. 23 for a population (genes = [6 per view..., h, t, n_g, n_w]); P (V, N, 3), UV (V, N, 2) as in sun_ga;
+    ``euler`` and ``newton_step`` are sun_ga's rotation matrix and Newton step (run here on drjit arrays)."""
     import drjit as dr
     from drjit.llvm import Float
 
@@ -205,7 +201,8 @@ def fitness_fn(P: np.ndarray, UV: np.ndarray, K: np.ndarray, dist, n_views_in_ge
         # Newton: as many steps in the first kernel as the last generation needed, then MORE_NEWTON_STEPS
         # per kernel until numpy's loop would break (no corner pending) or reach ``iters`` steps.
         first_steps = min(hint["steps"], iters)
-        state, roots, steps, pending = _start([Float(g) for g in genes_np], board_x, board_y, tol_mm32, eps8, first_steps)
+        state, roots, steps, pending = _start([Float(g) for g in genes_np], board_x, board_y, tol_mm32, eps8, first_steps,
+                                              newton_step)
         dr.eval(state, roots, steps, pending)  # one kernel; the host then reads the mask
         done = 0
         while True:
@@ -219,7 +216,7 @@ def fitness_fn(P: np.ndarray, UV: np.ndarray, K: np.ndarray, dist, n_views_in_ge
             done += len(roots)
             x_w, y_w, z, r_w, water, h, t, n_g, n_w, tol, wet = state
             more = min(MORE_NEWTON_STEPS, iters - done)
-            roots, steps, pending = _newton(roots[-1], r_w, water, h, t, n_g, n_w, tol, wet, more)
+            roots, steps, pending = _newton(roots[-1], r_w, water, h, t, n_g, n_w, tol, wet, more, newton_step)
             dr.eval(roots, steps, pending)
         e2 = _finish(state, r_a, step, u_obs, v_obs, intrinsics, invalid32).numpy()
         del genes_np  # the kernels have finished with it (numpy() waited for them)
