@@ -185,8 +185,11 @@ def bench_methods(preset: str = "sun2024", noise_px: float = 0.2, repeats: int =
         for r in set_rows:
             r["time_ratio_vs_zhang"] = r["s_median"] / ref
         rows += set_rows
+    from methods import sun_ga_kernel
+
     setup = {
         "preset": preset, "noise_px": noise_px, "seed": seed, "repeats": repeats, "sets": sets,
+        "sun_ga_fitness": sun_ga_kernel.backend(),
         "corners_per_view": spec.board.cols * spec.board.rows, "board": [spec.board.cols, spec.board.rows],
         "cameras": len(spec.cameras),
     }
@@ -219,7 +222,8 @@ def _run_methods(args) -> int:
         f"({setup['board'][0]}x{setup['board'][1]}) x {setup['cameras']} camera(s), noise {setup['noise_px']} px (seed {setup['seed']})"
     )
     print(f"time = median of {setup['repeats']} runs in one process (after a warm-up); per view = over water + air views; "
-          "reprojection = mean |e| over train views (px)")
+          f"reprojection = mean |e| over train views (px); sun_ga's fitness: {setup['sun_ga_fitness']} "
+          "(UWBENCH_SUN_FITNESS=numpy|drjit picks one; the same results bit for bit)")
     print(f"{'method':16s} {'water':>6s} {'air':>5s} {'s':>8s} {'ms/view':>8s} {'x zhang':>8s} {'converged':>10s} {'reproj px':>10s}")
     for r in rows:
         rp = "-" if r["reprojection_px"] is None else f"{r['reprojection_px']:.4f}"

@@ -148,6 +148,7 @@ def test_bench_methods_times_several_view_counts(capsys):
     rows, setup = bench_methods("sun2024", 0.2, 1, ["refractive_ba"], water_views=[3, 5], air_fraction=1.0, board=(5, 4))
     assert [(r["water_views"], r["air_views"]) for r in rows] == [(3, 3), (5, 5)]
     assert setup["board"] == [5, 4] and setup["corners_per_view"] == 20
+    assert setup["sun_ga_fitness"] in ("drjit", "numpy")
     assert all(r["converged"] and r["s_per_view"] == pytest.approx(r["s_median"] / (2 * r["water_views"])) for r in rows)
     assert main(["bench", "methods", "--views", "3,zero"]) == 2
     assert "--views: expected comma-separated positive water view counts" in capsys.readouterr().err
