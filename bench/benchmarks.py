@@ -156,6 +156,7 @@ def bench_methods(preset: str = "sun2024", noise_px: float = 0.2, repeats: int =
     view (water + air) too, with its ratio to zhang's on the same set. Returns (rows, setup).
     """
     import methods
+    from methods import sun_ga_kernel
     from scenes.synthetic import synthetic_capture
 
     sizes = water_views or [None]
@@ -185,8 +186,6 @@ def bench_methods(preset: str = "sun2024", noise_px: float = 0.2, repeats: int =
         for r in set_rows:
             r["time_ratio_vs_zhang"] = r["s_median"] / ref
         rows += set_rows
-    from methods import sun_ga_kernel
-
     setup = {
         "preset": preset, "noise_px": noise_px, "seed": seed, "repeats": repeats, "sets": sets,
         "sun_ga_fitness": sun_ga_kernel.backend(),

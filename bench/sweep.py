@@ -693,28 +693,29 @@ def prepare_inputs(tasks: list[Task], captures: Path, progress: bool) -> None:
     from .detect import ensure_observations_many
     from .pipeline import prepare
 
+    rendered = [t for t in tasks if t.source == "render"]
     caps: dict[str, Path] = {}
     levels: dict[str, list[tuple[float, int]]] = {}
-    for t in tasks:
-        if t.source != "render":
-            continue
+    for t in rendered:
         name = t.render_spec.name
         if name not in caps:
             caps[name] = prepare(t.render_spec, captures, progress)[0]
             levels[name] = []
-        level = (t.image_gray, t.seed if t.image_gray > 0 else 0)
-        if level not in levels[name]:
-            levels[name].append(level)
+        if _noise_level(t) not in levels[name]:
+            levels[name].append(_noise_level(t))
     # A capture's image-noise levels in one pass: each image is read once for all of them.
     obs_paths = {}
     for name, cap in caps.items():
         for level, path in zip(levels[name], ensure_observations_many(cap, levels[name], progress)):
             obs_paths[(name, level)] = path
-    for t in tasks:
-        if t.source == "render":
-            name = t.render_spec.name
-            t.capture = str(caps[name])
-            t.obs_path = str(obs_paths[(name, (t.image_gray, t.seed if t.image_gray > 0 else 0))])
+    for t in rendered:
+        t.capture = str(caps[t.render_spec.name])
+        t.obs_path = str(obs_paths[(t.render_spec.name, _noise_level(t))])
+
+
+def _noise_level(t) -> tuple[float, int]:
+    """(grey sigma, noise seed) of a task's observations; noise-free images ignore the seed."""
+    return t.image_gray, t.seed if t.image_gray > 0 else 0
 
 
 @dataclass

@@ -211,14 +211,22 @@ def sun_pixels_xyz(x_w, y_w, z, h, t, n_g, n_w, K: np.ndarray, dist, tol_mm: flo
     # x = x_a / h with x_a = x_w r_a / r_w (Eq. 4: A1 on the ray's azimuth); on the axis r_a / r_w -> h / z.
     on_axis = r_w == 0
     ratio = np.where(on_axis, 1.0 / z, r_a / (np.where(on_axis, 1.0, r_w) * h))
-    x, y = x_w * ratio, y_w * ratio
-    k1, k2, p1, p2, k3 = dist
+    return distorted_pixels(x_w * ratio, y_w * ratio, (K[0, 0], K[0, 1], K[0, 2], K[1, 1], K[1, 2], *dist))
+
+
+def distorted_pixels(x, y, intrinsics):
+    """(u, v) of pinhole coordinates x = X/Z, y = Y/Z: Eq. 14 (OpenCV's k1, k2, p1, p2, k3) and Eq. 15.
+
+    ``intrinsics`` = (fx, skew, cx, fy, cy, k1, k2, p1, p2, k3). Plain arithmetic on numpy or drjit
+    arrays alike (sun_ga_kernel runs it in drjit).
+    """
+    fx, skew, cx, fy, cy, k1, k2, p1, p2, k3 = intrinsics
     r2 = x * x + y * y
     radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
     xy2 = 2 * x * y
     xc = x * radial + p1 * xy2 + p2 * (r2 + 2 * x * x)
     yc = y * radial + p1 * (r2 + 2 * y * y) + p2 * xy2
-    return K[0, 0] * xc + K[0, 1] * yc + K[0, 2], K[1, 1] * yc + K[1, 2]
+    return fx * xc + skew * yc + cx, fy * yc + cy
 
 
 def sun_pixels(X_cam: np.ndarray, h, t, n_g, n_w, K: np.ndarray, dist) -> tuple[np.ndarray, np.ndarray]:
@@ -364,6 +372,7 @@ def _fitness_fn(views_pts: list[np.ndarray], views_uv: list[np.ndarray], K, dist
         raise MethodError(f"{NAME}: board points must be planar (z = 0)")
     if (backend or sun_ga_kernel.backend()) == "drjit":
         return sun_ga_kernel.fitness_fn(P, UV, K, dist, n_views_in_genes, euler=euler_zyx_matrix, newton_step=newton_step,
+                                        pixels=distorted_pixels,
                                         invalid_px2=_INVALID_PX2, iters=_NEWTON_ITERS, tol_mm=FITNESS_TOL_MM)
 
     # The population is scored in float32 (half the memory traffic, ~2x faster; 1e-4 px resolution,

@@ -12,7 +12,8 @@ infeasible populations), so every sun_ga result is the same with either:
   select, written in numpy's order (no fused multiply-add, no reassociation; LLVM keeps both
   without fast-math flags);
 - the rotations' sines and cosines and the float64 mean over the corners stay in numpy;
-- the Newton step itself is sun_ga.newton_step, run on drjit arrays (one function for both);
+- the Newton step and the distortion to pixels are sun_ga.newton_step and sun_ga.distorted_pixels,
+  run on drjit arrays (one function each for both);
 - Newton's loop on Eq. 10 keeps numpy's rule: every corner steps until no corner is pending.
   A kernel takes a few steps, keeps each step's result and a bit mask of the corners still pending
   after it; the host picks the first step after which none is (or runs more steps from the last, up
@@ -138,24 +139,18 @@ def _start(genes, board_x, board_y, tol_mm, eps8, n_steps: int, step_fn):
     return state, *_newton(r_a, r_w, water, h, t, n_g, n_w, tol, wet, n_steps, step_fn)
 
 
-def _finish(state, r_a, step, u_obs, v_obs, intrinsics, invalid_px2):
-    """sun_pixels_xyz after Newton (strict=False) and _fitness_fn's squared error with its penalty."""
+def _finish(state, r_a, step, u_obs, v_obs, intrinsics, invalid_px2, pixels_fn):
+    """sun_pixels_xyz after Newton (strict=False; ``pixels_fn`` its distortion and pixels) and
+    _fitness_fn's squared error with its penalty."""
     import drjit as dr
 
     x_w, y_w, z, r_w, water, h, t, n_g, n_w, tol, wet = state
-    fx, skew, cx, fy, cy, k1, k2, p1, p2, k3 = intrinsics
     bad = ~(dr.abs(step) <= tol) | ~wet
     r_a = dr.select(bad, dr.nan, r_a)
     on_axis = r_w == 0
     ratio = dr.select(on_axis, 1.0 / z, r_a / (dr.select(on_axis, 1.0, r_w) * h))
-    x, y = x_w * ratio, y_w * ratio
-    r2 = x * x + y * y
-    radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
-    xy2 = 2 * x * y
-    xc = x * radial + p1 * xy2 + p2 * (r2 + 2 * x * x)
-    yc = y * radial + p1 * (r2 + 2 * y * y) + p2 * xy2
-    du = (fx * xc + skew * yc + cx) - u_obs
-    dv = (fy * yc + cy) - v_obs
+    u, v = pixels_fn(x_w * ratio, y_w * ratio, intrinsics)
+    du, dv = u - u_obs, v - v_obs
     e2 = du * du + dv * dv
     violation = (t + h + 1.0) - z
     invalid = (violation > 0) | ~dr.isfinite(e2)
@@ -163,10 +158,11 @@ def _finish(state, r_a, step, u_obs, v_obs, intrinsics, invalid_px2):
     return dr.select(invalid, invalid_px2 + 1e3 * (excess * excess), e2)
 
 
-def fitness_fn(P: np.ndarray, UV: np.ndarray, K: np.ndarray, dist, n_views_in_genes: int, *, euler, newton_step,
+def fitness_fn(P: np.ndarray, UV: np.ndarray, K: np.ndarray, dist, n_views_in_genes: int, *, euler, newton_step, pixels,
                invalid_px2: float, iters: int, tol_mm: float):
     """Eq. 23 for a population (genes = [6 per view..., h, t, n_g, n_w]); P (V, N, 3), UV (V, N, 2) as in sun_ga;
-    ``euler`` and ``newton_step`` are sun_ga's rotation matrix and Newton step (run here on drjit arrays)."""
+    ``euler``, ``newton_step`` and ``pixels`` are sun_ga's rotation matrix, Newton step and distortion
+    to pixels (the last two run here on drjit arrays)."""
     import drjit as dr
     from drjit.llvm import Float
 
@@ -177,7 +173,7 @@ def fitness_fn(P: np.ndarray, UV: np.ndarray, K: np.ndarray, dist, n_views_in_ge
     tol_mm32, eps8 = dr.opaque(Float, float(f32(tol_mm))), dr.opaque(Float, float(8 * np.finfo(f32).eps))
     invalid32 = dr.opaque(Float, float(f32(invalid_px2)))
     corners = {}  # population size -> the board and observed corners repeated per individual (kernel inputs)
-    hint = {"steps": FIRST_NEWTON_STEPS}  # Newton steps the last generation took
+    last_steps = FIRST_NEWTON_STEPS  # Newton steps the last generation took
 
     def tiled(M):
         if M not in corners:
@@ -186,6 +182,7 @@ def fitness_fn(P: np.ndarray, UV: np.ndarray, K: np.ndarray, dist, n_views_in_ge
         return corners[M]
 
     def fitness(pop: np.ndarray) -> np.ndarray:
+        nonlocal last_steps
         M, Vg = len(pop), n_views_in_genes
         pop = pop.astype(f32)
         ext = pop[:, : 6 * Vg].reshape(M, Vg, 6)
@@ -195,12 +192,13 @@ def fitness_fn(P: np.ndarray, UV: np.ndarray, K: np.ndarray, dist, n_views_in_ge
         per_view[6:9] = ext[..., 3:6].transpose(2, 0, 1)
         per_view[9:13] = pop[:, 6 * Vg : 6 * Vg + 4].T[:, :, None]
         # Every gene repeated over its view's corners: the kernels then read their inputs without gathers
-        # (a gather per gene costs more than this copy).
+        # (a gather per gene costs more than this copy). drjit maps these rows without copying and keeps
+        # genes_np alive until its kernels have run.
         genes_np = np.repeat(per_view.reshape(13, M * Vg), N, axis=1)
         board_x, board_y, u_obs, v_obs = tiled(M)
         # Newton: as many steps in the first kernel as the last generation needed, then MORE_NEWTON_STEPS
         # per kernel until numpy's loop would break (no corner pending) or reach ``iters`` steps.
-        first_steps = min(hint["steps"], iters)
+        first_steps = min(last_steps, iters)
         state, roots, steps, pending = _start([Float(g) for g in genes_np], board_x, board_y, tol_mm32, eps8, first_steps,
                                               newton_step)
         dr.eval(state, roots, steps, pending)  # one kernel; the host then reads the mask
@@ -211,15 +209,14 @@ def fitness_fn(P: np.ndarray, UV: np.ndarray, K: np.ndarray, dist, n_views_in_ge
             if first is not None or done + len(roots) == iters:
                 last = len(roots) - 1 if first is None else first
                 r_a, step = roots[last], steps[last]
-                hint["steps"] = min(done + last + 1, MAX_FIRST_NEWTON_STEPS)
+                last_steps = min(done + last + 1, MAX_FIRST_NEWTON_STEPS)
                 break
             done += len(roots)
             x_w, y_w, z, r_w, water, h, t, n_g, n_w, tol, wet = state
             more = min(MORE_NEWTON_STEPS, iters - done)
             roots, steps, pending = _newton(roots[-1], r_w, water, h, t, n_g, n_w, tol, wet, more, newton_step)
             dr.eval(roots, steps, pending)
-        e2 = _finish(state, r_a, step, u_obs, v_obs, intrinsics, invalid32).numpy()
-        del genes_np  # the kernels have finished with it (numpy() waited for them)
+        e2 = _finish(state, r_a, step, u_obs, v_obs, intrinsics, invalid32, pixels).numpy()
         return e2.reshape(M, V, N).mean(axis=(1, 2), dtype=np.float64)
 
     return fitness
