@@ -6,7 +6,9 @@ priors: what a user knows about their own rig), never truth.json. The images may
 
 Finding (``detector``): OpenCV's findChessboardCorners on a downscaled 8-bit copy (speed and
 robustness; adaptive thresholds for vignetting and uneven light), findChessboardCornersSB, or the
-first, then the second. Refinement uses cornerSubPix on the full-resolution image after a
+first, then the second (``auto``). findChessboardCorners runs first with OpenCV's fast check, which
+rejects in milliseconds an image its full search would spend seconds failing on, and in full only
+where nothing else found the grid (see detect_corners). Refinement uses cornerSubPix on the full-resolution image after a
 Gaussian pre-blur (sharp renders alias at edges and photos carry noise and JPEG blocks; the blur
 turns both into a smooth saddle, see DETECT_BLUR_SIGMA_PX).
 OpenCV's row-major order may start at either end of the board; the checker colours decide:
@@ -145,18 +147,21 @@ def _finder_image(img: np.ndarray, max_width: int | None) -> tuple[np.ndarray, f
     return np.clip(255.0 * (np.clip(small, 0, None) / hi) ** (1 / 2.2), 0, 255).astype(np.uint8), scale
 
 
-def _find_classic(img: np.ndarray, cols: int, rows: int) -> np.ndarray | None:
+def _find_classic(img: np.ndarray, cols: int, rows: int, fast_check: bool = False) -> np.ndarray | None:
     """findChessboardCorners' grid (rows, cols, 2) at full-resolution pixel coordinates, or None.
 
     It fails on some boards that touch the image border; a grey frame around the image and a few
     flag sets fix most of those. Adaptive thresholding copes with vignetting and uneven light.
+    ``fast_check``: each flag set with CALIB_CB_FAST_CHECK, which only ever adds an early "not
+    found" (a grid it lets through is the full search's grid, corner for corner).
     """
     small8, scale = _finder_image(img, _FIND_MAX_WIDTH)
     pad = 32
     padded = cv2.copyMakeBorder(small8, pad, pad, pad, pad, cv2.BORDER_CONSTANT, value=128)
     adaptive = cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE
+    check = cv2.CALIB_CB_FAST_CHECK if fast_check else 0
     for image, offset, flags in [(padded, pad, adaptive), (small8, 0, adaptive), (padded, pad, 0), (small8, 0, 0)]:
-        found, corners = cv2.findChessboardCorners(image, (cols, rows), flags=flags)
+        found, corners = cv2.findChessboardCorners(image, (cols, rows), flags=flags | check)
         if found:
             coarse = corners.reshape(rows, cols, 2).astype(np.float64) - offset
             # The finder works in the resized image's pixel centres; map back to full resolution.
@@ -274,11 +279,18 @@ def detect_corners(img: np.ndarray, cols: int, rows: int, blur_sigma_px: float =
         raise ValueError(f"detector: {detector!r} is not one of {list(DETECTORS)}")
     if first_square not in ("black", "white"):
         raise ValueError(f"first_square: {first_square!r} must be 'black' or 'white' for one image (auto is per capture: detect_capture)")
-    finders = {"classic": ("classic",), "sb": ("sb",), "auto": ("classic", "sb")}[detector]
+    # The fast check first: where the full search fails, it fails slowly (1-2 s per flag set on a noisy
+    # tank image, against milliseconds for a find), and the fast check rejects most of those images
+    # at once. It also rejects some boards the full search finds, so the full search stays, last.
+    # On the paper's tank captures this cut detection from 90 to 38 CPU-s (liu2022-sim-tank, 56
+    # images x 5 noise levels); 4 of those 280 detections moved, by at most 0.035 px (another flag
+    # set's grid, refined by the same cornerSubPix), none of the clean or sun2024 captures' moved.
+    finders = {"classic": ("classic-fast", "classic"), "sb": ("sb",), "auto": ("classic-fast", "sb", "classic")}[detector]
     failures = []
     for finder in finders:
-        if finder == "classic":
-            grid = _find_classic(img, cols, rows)
+        if finder.startswith("classic"):
+            grid = _find_classic(img, cols, rows, fast_check=finder == "classic-fast")
+            finder = "classic"
         else:
             grid = _find_sb(img, cols, rows, None if detector == "sb" else _FIND_MAX_WIDTH)
         if grid is None:
@@ -288,10 +300,11 @@ def detect_corners(img: np.ndarray, cols: int, rows: int, blur_sigma_px: float =
             corners, why = (ordered, "") if detector == "sb" else _refine(ordered, img, cols, rows, blur_sigma_px)
             if corners is not None:
                 return Detection(corners if first_square == "black" else turn_board(corners, cols, rows), "", finder)
-        failures.append(f"{finder}: {why}")
+        if f"{finder}: {why}" not in failures:  # the full search often refinds the fast check's grid
+            failures.append(f"{finder}: {why}")
     if failures:
         return Detection(None, "; ".join(failures))
-    return Detection(None, _why_not_found(img, cols, rows, " then ".join(finders)))
+    return Detection(None, _why_not_found(img, cols, rows, " then ".join(dict.fromkeys(f.removesuffix("-fast") for f in finders))))
 
 
 # ChArUco refinement: the chessboard's own (cornerSubPix on the pre-blurred image, half-square

@@ -426,8 +426,9 @@ def liu_fig6(ctx: Context, liu: dict, seeds=LIU_FIG6_SEEDS) -> pd.DataFrame:
         # The papers' calibrators (and the truth); a peer that cannot model this scene (aquacal) stays out.
         sw.methods = [m for m in sw.methods if m in MONO_METHODS + ["truth"]]
         # Results are a cache here: tasks of another code version are deleted, not kept aside.
+        # No sweep figures: this sweep lives in the captures cache, and the paper draws its own Fig. 6.
         r = sweep.run_sweep(sw, ctx.root / "sweeps" / sw.name, captures=ctx.root, workers=ctx.workers, scheduler=ctx.scheduler,
-                            progress=ctx.progress, stale="delete", pool=ctx.pool)
+                            progress=ctx.progress, stale="delete", pool=ctx.pool, figures=False)
         df = sweep.read_results(r.out)
         for task, g in df.groupby("task", sort=False):
             held = g[(g["metric"] == "reprojection_px") & (g["set"] == "water") & (g["split"] == "held_out")]["value"]

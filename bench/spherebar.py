@@ -79,13 +79,35 @@ def _fit_ellipse(points: np.ndarray) -> tuple[np.ndarray, tuple[float, float], f
     return np.array([cx, cy], float), (w / 2.0, h / 2.0), math.radians(deg)
 
 
-def _edges_along_normals(blurred: np.ndarray, pts: np.ndarray, nrm: np.ndarray) -> np.ndarray:
-    """Signed offset (px) of the derivative maximum along each normal (bright inside: derivative < 0)."""
+# map_coordinates' own prefilter (order 3, mode "nearest") pads the image by 12 px of edge values and
+# spline-filters the whole of it on every call. Done once per image here, with the same padding, it
+# gives the same coefficients and so the same samples bit for bit (tests/test_spherebar.py).
+_SPLINE_PAD_PX = 12
+
+
+def _spline_coefficients(blurred: np.ndarray) -> np.ndarray:
+    """Cubic-spline coefficients of ``blurred`` for map_coordinates(prefilter=False), padded by _SPLINE_PAD_PX."""
+    from scipy.ndimage import spline_filter
+
+    return spline_filter(np.pad(blurred, _SPLINE_PAD_PX, mode="edge"), 3, output=np.float64, mode="nearest")
+
+
+def _blurred_coefficients(img: np.ndarray, blur_sigma_px: float) -> np.ndarray:
+    import cv2
+
+    return _spline_coefficients(cv2.GaussianBlur(img.astype(np.float64), (0, 0), blur_sigma_px, borderType=cv2.BORDER_REPLICATE))
+
+
+def _edges_along_normals(coefficients: np.ndarray, pts: np.ndarray, nrm: np.ndarray) -> np.ndarray:
+    """Signed offset (px) of the derivative maximum along each normal (bright inside: derivative < 0), on the
+    blurred image whose _spline_coefficients are given."""
     from scipy.ndimage import map_coordinates
 
     s = np.arange(-_PROFILE_HALF_PX, _PROFILE_HALF_PX + 1e-9, _PROFILE_STEP_PX)
     xy = pts[:, None, :] + s[None, :, None] * nrm[:, None, :]
-    prof = map_coordinates(blurred, [xy[..., 1].ravel(), xy[..., 0].ravel()], order=3, mode="nearest").reshape(xy.shape[:2])
+    pad = _SPLINE_PAD_PX
+    prof = map_coordinates(coefficients, [xy[..., 1].ravel() + pad, xy[..., 0].ravel() + pad], order=3, mode="nearest",
+                           prefilter=False).reshape(xy.shape[:2])
     d = -(prof[:, 2:] - prof[:, :-2])  # central differences at s[1:-1]: brightness falls going out
     i = np.clip(np.argmax(d, axis=1), 1, d.shape[1] - 2)
     rows = np.arange(len(d))
@@ -96,17 +118,19 @@ def _edges_along_normals(blurred: np.ndarray, pts: np.ndarray, nrm: np.ndarray) 
 
 
 def outline_edges(img: np.ndarray, start_points: np.ndarray, blur_sigma_px: float = EDGE_BLUR_SIGMA_PX,
-                  curvature_correction: bool = True) -> Outline:
-    """Sub-pixel outline of one bright blob whose contour pixels are ``start_points`` (curvature-corrected unless told)."""
-    import cv2
+                  curvature_correction: bool = True, *, coefficients: np.ndarray | None = None) -> Outline:
+    """Sub-pixel outline of one bright blob whose contour pixels are ``start_points`` (curvature-corrected unless told).
 
-    blurred = cv2.GaussianBlur(img.astype(np.float64), (0, 0), blur_sigma_px, borderType=cv2.BORDER_REPLICATE)
+    ``coefficients``: _blurred_coefficients(img, blur_sigma_px), when the caller has them (one image, several blobs).
+    """
+    if coefficients is None:
+        coefficients = _blurred_coefficients(img, blur_sigma_px)
     centre, (a, b), ang = _fit_ellipse(start_points)
     for _ in range(2):
         n = max(64, int(math.ceil(math.pi * (a + b))))  # about one point per pixel of perimeter
         t = np.linspace(0.0, 2 * math.pi, n, endpoint=False)
         pts, nrm, _ = _ellipse_geometry(t, centre, a, b, ang)
-        edges = pts + _edges_along_normals(blurred, pts, nrm)[:, None] * nrm
+        edges = pts + _edges_along_normals(coefficients, pts, nrm)[:, None] * nrm
         centre, (a, b), ang = _fit_ellipse(edges)
     if not curvature_correction:
         return Outline(edges, centre, (a, b), ang)
@@ -135,13 +159,14 @@ def find_outlines(img: np.ndarray, n: int = 2, where: str = "image", curvature_c
         raise MeasureError(f"{where}: found {len(blobs)} sphere outline(s), expected {n}; both spheres must be in the image, apart")
     h, w = img.shape
     out = []
+    coefficients = _blurred_coefficients(img, EDGE_BLUR_SIGMA_PX)
     for i in blobs:
         x, y, bw, bh = (stats[i, k] for k in (cv2.CC_STAT_LEFT, cv2.CC_STAT_TOP, cv2.CC_STAT_WIDTH, cv2.CC_STAT_HEIGHT))
         if x <= 2 or y <= 2 or x + bw >= w - 2 or y + bh >= h - 2:
             raise MeasureError(f"{where}: a sphere touches the image border; its outline is cut off")
         contours, _ = cv2.findContours((labels == i).astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
         pts = max(contours, key=len).reshape(-1, 2).astype(float)
-        out.append(outline_edges(img, pts, curvature_correction=curvature_correction))
+        out.append(outline_edges(img, pts, curvature_correction=curvature_correction, coefficients=coefficients))
     return out
 
 

@@ -836,7 +836,11 @@ def write_summary(rows: pd.DataFrame, sweep: Sweep, path: Path) -> pd.DataFrame:
     keys = ["method"] + _axis_columns(sweep) + ["metric", "unit", "set", "split", "camera"]
     conv = rows[rows["metric"] == "converged"].groupby(keys[: 1 + len(sweep.axes)], dropna=False, sort=False)["value"]
     vals = rows[rows["metric"] != "converged"].groupby(keys, dropna=False, sort=False)["value"]
-    s = vals.agg(n="count", median="median", p10=lambda v: v.quantile(0.1), p90=lambda v: v.quantile(0.9), mean="mean")
+    # pandas' grouped quantile (linear interpolation, as Series.quantile), not one Series.quantile per
+    # group: ~2 s for a 35-task sweep's 1355 groups that way. Its interpolation may differ from
+    # Series.quantile's in the last bit (measured: at most 2e-16 relative).
+    s = vals.agg(["count", "median"]).set_axis(["n", "median"], axis=1)
+    s["p10"], s["p90"], s["mean"] = vals.quantile(0.1), vals.quantile(0.9), vals.mean()
     s = s.reset_index()
     c = conv.agg(seeds="count", converged_seeds="sum").reset_index()
     c["converged_seeds"] = c["converged_seeds"].astype(int)

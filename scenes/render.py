@@ -23,6 +23,7 @@ Continuation rays start a small step along their own direction, not along the su
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import os
 from dataclasses import dataclass
@@ -1232,13 +1233,20 @@ class SphereRenderer(Renderer):
 # --------------------------------------------------------------------------- sensor effects
 
 
+@functools.lru_cache(maxsize=2)
 def vignetting_profile(shape: tuple[int, int], strength: float) -> np.ndarray:
     """Relative illumination 1 - strength (r / r_corner)^2 about the image centre: the even
-    polynomial vignetting model's first term (Goldman 2010, IEEE TPAMI 32(12)), ``strength`` lost at the corners."""
+    polynomial vignetting model's first term (Goldman 2010, IEEE TPAMI 32(12)), ``strength`` lost at the corners.
+
+    Remembered (read-only) for the last two image sizes: a capture's images share it, and building
+    it anew cost 0.1-0.2 s a 3-megapixel image, a third of the tank sensor's time.
+    """
     h, w = shape
     v, u = np.mgrid[0:h, 0:w]
     r2 = ((u - (w - 1) / 2) ** 2 + (v - (h - 1) / 2) ** 2) / (((w - 1) / 2) ** 2 + ((h - 1) / 2) ** 2)
-    return 1.0 - strength * r2
+    profile = 1.0 - strength * r2
+    profile.setflags(write=False)
+    return profile
 
 
 def apply_sensor(img: np.ndarray, render: RenderSpec, rng: np.random.Generator) -> np.ndarray:

@@ -7,17 +7,35 @@ cameras and truth are the same as a render of the spec would have (``truth.json`
 
 from __future__ import annotations
 
+import pickle
+
 import numpy as np
 
 from .capture import capture_record, sample_all_poses, truth_record, truth_views
 from .spec import SceneSpec
+
+# The noise-free views of the last few specs, by content hash, pickled (each call gets its own copy).
+# Sampling the poses is most of a synthetic capture's cost (0.2-1 s a spec), and a sweep asks for the
+# same spec's views once per noise level and seed.
+_VIEWS_CACHE: dict[str, bytes] = {}
+_VIEWS_CACHE_SIZE = 8
+
+
+def exact_views(spec: SceneSpec) -> dict[str, list[dict]]:
+    """truth_views(spec, sample_all_poses(spec)): the spec's poses and exact corners, a fresh copy per call."""
+    key = spec.content_hash()
+    if key not in _VIEWS_CACHE:
+        if len(_VIEWS_CACHE) >= _VIEWS_CACHE_SIZE:
+            _VIEWS_CACHE.pop(next(iter(_VIEWS_CACHE)))
+        _VIEWS_CACHE[key] = pickle.dumps(truth_views(spec, sample_all_poses(spec)), protocol=pickle.HIGHEST_PROTOCOL)
+    return pickle.loads(_VIEWS_CACHE[key])
 
 
 def synthetic_capture(spec: SceneSpec, noise_px: float = 0.0, seed: int = 0) -> tuple[dict, dict]:
     """(truth, observations) dicts for ``spec``; corners get i.i.d. N(0, noise_px^2) per coordinate."""
     if noise_px < 0:
         raise ValueError(f"noise_px must be >= 0 (got {noise_px})")
-    truth_sets = truth_views(spec, sample_all_poses(spec))
+    truth_sets = exact_views(spec)
     truth = truth_record(spec, truth_sets, versions={"synthetic": True})
     obs = capture_record(spec, truth_sets)
     # The methods' observations contract (methods.observations.OBS_SCHEMA): scenes may not import

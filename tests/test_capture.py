@@ -98,3 +98,31 @@ def test_noise_levels_in_one_pass_match_each_alone(tmp_path, variant):
     rng = np.random.default_rng([0, SETS.index("water"), 1, 0])
     det = detect_corners((img + rng.normal(0.0, 4.0 / 255.0, img.shape)).astype(np.float32), 9, 6)
     np.testing.assert_array_equal(det.corners, corners[2])
+
+
+def test_synthetic_views_are_sampled_once_per_spec_and_copied_each_time(monkeypatch):
+    """synthetic_capture remembers a spec's exact views (by content): the same capture as sampling
+    anew, each call its own copy, and a changed spec samples its own."""
+    import scenes.synthetic as synthetic
+    from scenes.capture import sample_all_poses, truth_views
+
+    spec = scaled(load_spec("sun2024"), 0.25)
+    fresh = truth_views(spec, sample_all_poses(spec))
+    sampled = []
+    real = synthetic.sample_all_poses
+
+    def counting(s):
+        sampled.append(s.name)
+        return real(s)
+
+    monkeypatch.setattr(synthetic, "sample_all_poses", counting)
+    monkeypatch.setattr(synthetic, "_VIEWS_CACHE", {})
+    first = synthetic.exact_views(spec)
+    assert first == fresh
+    first["water"][0]["corners"][spec.cameras[0].name][0][0] += 1.0  # a caller's edit stays its own
+    truth, obs = synthetic.synthetic_capture(spec, 0.0)
+    assert truth["sets"]["water"][0]["corners"] == fresh["water"][0]["corners"] and sampled == [spec.name]
+    synthetic.synthetic_capture(spec, 0.5, seed=3)
+    assert sampled == [spec.name]
+    other = dataclasses.replace(spec, seed=spec.seed + 1)
+    assert synthetic.exact_views(other) != fresh and sampled == [spec.name, other.name]

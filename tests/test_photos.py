@@ -484,3 +484,43 @@ def test_own_photos_end_to_end_recover_port_and_baseline(tmp_path, capsys):
     assert pin_err > 3 * ba_err and abs(baseline(pin)[2] - true_b[2]) > 0.5 * pin_err, (ba_err, pin_err)
     assert "left port tilt" in out and "baseline left->right" in out and "(Δ" in out
     assert cv2.imread(str(rig / "residuals.png")) is not None
+
+
+def test_the_fast_check_goes_first_and_the_full_search_stays_last(small_rig, monkeypatch):
+    """auto: findChessboardCorners with the fast check, then SB, then the full search; each only if
+    the ones before found nothing. A grid the fast check lets through is the full search's grid."""
+    import bench.detect as D
+
+    root, truth = small_rig
+    img = read_linear(root / "photos" / "water" / "left" / "pair0.jpg")
+    # The property the order relies on: the fast check only adds an early "not found".
+    fast, full = D._find_classic(img, 9, 6, fast_check=True), D._find_classic(img, 9, 6, fast_check=False)
+    assert fast is not None and np.array_equal(fast, full)
+
+    calls = []
+    real_classic, real_sb = D._find_classic, D._find_sb
+
+    def classic(img, cols, rows, fast_check=False):
+        calls.append("classic-fast" if fast_check else "classic")
+        return None if fast_check else real_classic(img, cols, rows, fast_check=False)
+
+    def sb(*args):
+        calls.append("sb")
+        return found_by_sb[0] and real_sb(*args)
+
+    monkeypatch.setattr(D, "_find_classic", classic)
+    monkeypatch.setattr(D, "_find_sb", sb)
+    found_by_sb = [True]
+    det = detect_corners(img, 9, 6, first_square="white")
+    assert calls == ["classic-fast", "sb"] and det.found_by == "sb"
+    # Neither the fast check nor SB: the full search still finds the board.
+    calls.clear()
+    found_by_sb = [None]
+    det = detect_corners(img, 9, 6, first_square="white")
+    assert calls == ["classic-fast", "sb", "classic"] and det.found_by == "classic", det.reason
+    err = np.linalg.norm(det.corners - np.asarray(truth["sets"]["water"][0]["corners"]["left"]), axis=1)
+    assert err.max() < 0.6
+    # detector="classic": the fast check, then the full search; never SB.
+    calls.clear()
+    det = detect_corners(img, 9, 6, detector="classic", first_square="white")
+    assert calls == ["classic-fast", "classic"] and det.found_by == "classic"

@@ -97,6 +97,23 @@ def _box_filtered_disc(r, centre, size=(180, 200), ss=16, level=0.85):
     return img * level
 
 
+def test_spline_coefficients_once_per_image_sample_as_map_coordinates_does():
+    """The outline's profiles use the blurred image's spline coefficients, computed once per image:
+    the same samples bit for bit as map_coordinates' own prefilter, inside and past the border."""
+    import cv2
+    from scipy.ndimage import map_coordinates
+
+    from bench.spherebar import _SPLINE_PAD_PX, _spline_coefficients
+
+    rng = np.random.default_rng(3)
+    blurred = cv2.GaussianBlur(rng.random((120, 170)), (0, 0), 1.5)
+    xy = np.c_[rng.uniform(-6, 176, 4000), rng.uniform(-6, 126, 4000)]
+    plain = map_coordinates(blurred, [xy[:, 1], xy[:, 0]], order=3, mode="nearest")
+    once = map_coordinates(_spline_coefficients(blurred), [xy[:, 1] + _SPLINE_PAD_PX, xy[:, 0] + _SPLINE_PAD_PX], order=3,
+                           mode="nearest", prefilter=False)
+    assert np.array_equal(plain, once)
+
+
 @pytest.mark.parametrize("r", [30.0, 40.0])
 def test_edge_detector_bias_is_corrected_on_box_filtered_discs(r):
     c = np.array([96.37, 88.71])
