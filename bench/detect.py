@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import hashlib
 import logging
+import threading
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from functools import lru_cache
@@ -759,10 +760,27 @@ def ensure_observations(capture_dir: str | Path, progress: bool = True, *, detec
     return ensure_observations_many(capture_dir, [(intensity_noise_gray, noise_seed)], progress, detector=detector)[0]
 
 
+# One detection of a capture at a time in a process (`uwbench run paper` detects captures in a
+# background thread that the main thread may ask for too): the second caller waits, then finds the
+# first's files fresh instead of detecting them again.
+_DETECT_LOCKS: dict[str, threading.Lock] = {}
+_DETECT_LOCKS_GUARD = threading.Lock()
+
+
+def _detect_lock(capture_dir: Path) -> threading.Lock:
+    with _DETECT_LOCKS_GUARD:
+        return _DETECT_LOCKS.setdefault(str(capture_dir.resolve()), threading.Lock())
+
+
 def ensure_observations_many(capture_dir: str | Path, levels: list[tuple[float, int]], progress: bool = True, *,
                              detector: str = "auto") -> list[Path]:
     """ensure_observations for several (intensity_noise_gray, noise_seed): the stale ones detected in one pass."""
     capture_dir = Path(capture_dir)
+    with _detect_lock(capture_dir):
+        return _ensure_observations_many(capture_dir, levels, progress, detector)
+
+
+def _ensure_observations_many(capture_dir: Path, levels: list[tuple[float, int]], progress: bool, detector: str) -> list[Path]:
     key = _capture_key(capture_dir)
     paths, stale = [], []
     for gray, seed in levels:

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import logging
 import sys
 import time
 from dataclasses import dataclass, field
@@ -78,7 +79,8 @@ class Context:
     conditions: tuple[str, ...] = ("clean",)  # the paper experiment's imaging conditions (bench.conditions)
     condition: str = "clean"  # the one being run
     pool: object = None  # bench.executor.JobPool of the run: one cluster for all its batches
-    on_scenes_ready: object = None  # paper_condition calls it once its captures are rendered and detected
+    on_scenes_ready: object = None  # paper_condition calls it once its first scene is rendered and detected
+    before_scenes: object = None  # paper_condition calls it before it asks for captures (paper: a background failure raises)
     started: float = field(default_factory=time.perf_counter)
     setups: dict = field(default_factory=dict)
     provenance: dict | None = None  # computed once, when the run ends (bench.provenance)
@@ -493,8 +495,9 @@ def spherebar_calibrations(ctx: Context, sc: dict, held_out: str, desc: str, met
     """{method: a rig Calibration} for the sphere bar: stereo methods as calibrated, mono methods composed.
 
     Mono methods run on each camera's views alone (mono_subset) and are placed in the rig by zhang's
-    in-air stereo calibration (bench.spherebar.compose_rig). The options match liu_fig6's, so the
-    calibrations are shared through the cache.
+    in-air stereo calibration (bench.spherebar.compose_rig). refractive_ba's options match
+    liu_table1's, so that calibration is shared through the cache (liu_fig6's sweep tasks keep no
+    calibrations, only their rows).
     """
     from .spherebar import compose_rig
 
@@ -611,14 +614,15 @@ def _condition_title(ctx: Context) -> str:
     return "" if ctx.condition == "clean" else f" — {ctx.condition} condition"
 
 
-# The paper's scenes: (preset, with its held-out capture).
+# The paper's scenes: (preset, with its held-out capture), in the order the tables need them:
+# Sun's Tables 3/4/6 the first, his Table 7 the second too, Liu's tables the third.
 PAPER_SCENES = (("sun2024", True), ("sun2024-tilted", True), ("liu2022-sim", False))
 
 
-def paper_captures(root: Path, condition: str) -> None:
-    """Render and detect every capture of the paper under ``condition`` (what paper_condition's scene
+def paper_captures(root: Path, condition: str, scenes=PAPER_SCENES) -> None:
+    """Render and detect ``scenes`` of the paper under ``condition`` (what paper_condition's scene
     calls then find in the cache), without progress bars: the background work of :func:`paper`."""
-    for name, heldout in PAPER_SCENES:
+    for name, heldout in scenes:
         spec = _spec(name, condition=condition)
         prepare(spec, root, progress=False)
         if heldout:
@@ -626,13 +630,26 @@ def paper_captures(root: Path, condition: str) -> None:
 
 
 def paper_condition(ctx: Context) -> dict:
-    """Every table and figure of the papers under ``ctx.condition``, into ``ctx.out``."""
+    """Every table and figure of the papers under ``ctx.condition``, into ``ctx.out``.
+
+    Each scene is asked for just before the first table that needs it: if :func:`paper`'s
+    background thread is rendering it, scene() waits for that render (scenes.capture's lock) and
+    takes it from the cache.
+    """
     cond = ctx.condition
-    sun, tilted, liu = (scene(ctx, _spec(name, condition=cond), heldout=heldout) for name, heldout in PAPER_SCENES)
+
+    def ask(name, heldout):
+        if ctx.before_scenes is not None:
+            ctx.before_scenes()
+        return scene(ctx, _spec(name, condition=cond), heldout=heldout)
+
+    (sun_name, sun_heldout), (tilted_name, tilted_heldout), (liu_name, liu_heldout) = PAPER_SCENES
+    sun = ask(sun_name, sun_heldout)
     if ctx.on_scenes_ready is not None:
         ctx.on_scenes_ready()
     sun_tables(ctx, sun)
-    t7 = sun_table7(ctx, sun, tilted)
+    t7 = sun_table7(ctx, sun, ask(tilted_name, tilted_heldout))
+    liu = ask(liu_name, liu_heldout)
     t1 = liu_table1(ctx, liu)
     f6 = liu_fig6(ctx, liu)
     # Fig. 8 triangulates synthetic points (no images): the same under every condition, so run once.
@@ -649,41 +666,52 @@ def condition_out(out: Path, condition: str) -> Path:
 def paper(ctx: Context) -> dict:
     """The papers' tables under each of ``ctx.conditions`` (clean and tank by default): {condition: results}.
 
-    Once the first condition's captures are ready, the later conditions' captures are rendered and
-    detected in a background thread while the first condition calibrates: the renders take the
-    cores its calibrations leave idle (between batches, during serial scoring and figures). Renders
-    never overlap each other (scenes.capture's lock); every result is the same as in sequence.
+    Once the first condition's first scene is ready, a background thread renders and detects the
+    rest, in the order the tables need them: the first condition's other scenes, then every later
+    condition's. It takes the cores the calibrations leave idle (between batches, during
+    serial scoring and figures), and a condition never waits for captures it does not need yet.
+    Renders never overlap each other (scenes.capture's lock), nor detections of one capture
+    (bench.detect's); every result is the same as in sequence. A failure in the thread stops the
+    run the next time a condition asks for captures; one the main thread no longer waited for (it
+    rendered that capture itself, where the thread had stopped) is logged at the end.
     """
     import threading
 
     results = {}
-    later = list(ctx.conditions[1:])
+    work = [(ctx.conditions[0], PAPER_SCENES[1:])] + [(cond, PAPER_SCENES) for cond in ctx.conditions[1:]]
     background: dict = {}
 
-    def render_later():
+    def render_ahead():
         try:
-            for cond in later:
-                paper_captures(ctx.root, cond)
-        except BaseException as exc:  # noqa: BLE001 - re-raised in the main thread when it needs the captures
+            for cond, scenes in work:
+                paper_captures(ctx.root, cond, scenes)
+        except BaseException as exc:  # noqa: BLE001 - raised in the main thread at the end
             background["error"] = exc
 
     def start_background():
-        if later and "thread" not in background:
+        if "thread" not in background:
             if ctx.progress:
-                print(f"paper: rendering the {', '.join(later)} captures in the background while {ctx.conditions[0]} calibrates",
-                      file=sys.stderr)
-            background["thread"] = threading.Thread(target=render_later, name="uwbench-paper-captures", daemon=True)
+                what = ", ".join(f"{cond} {'+'.join(n for n, _ in scenes)}" for cond, scenes in work)
+                print(f"paper: rendering the captures still to come ({what}) in the background while "
+                      f"{ctx.conditions[0]} calibrates", file=sys.stderr)
+            background["thread"] = threading.Thread(target=render_ahead, name="uwbench-paper-captures", daemon=True)
             background["thread"].start()
 
+    def raise_background_error():
+        if "error" in background:
+            raise background["error"]
+
     for i, cond in enumerate(ctx.conditions):
-        if i == 1 and "thread" in background:
-            background["thread"].join()
-            if "error" in background:
-                raise background["error"]
         c = dataclasses.replace(ctx, out=condition_out(ctx.out, cond), condition=cond,
-                                on_scenes_ready=start_background if i == 0 else None)
+                                on_scenes_ready=start_background if i == 0 else None, before_scenes=raise_background_error)
         c.out.mkdir(parents=True, exist_ok=True)
         results[cond] = paper_condition(c)
+    if "thread" in background:
+        background["thread"].join()
+        if "error" in background:
+            exc = background["error"]
+            logging.getLogger("uwbench.paper").warning(
+                "the background render failed (%s: %s); the main thread rendered what it needed itself", type(exc).__name__, exc)
     return results
 
 

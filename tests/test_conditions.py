@@ -76,19 +76,21 @@ def _paper_with(monkeypatch, tmp_path, fail_background=False):
     events = []
 
     def fake_condition(ctx):
+        ctx.before_scenes()
         events.append(("scenes", ctx.condition, ctx.out))
         if ctx.on_scenes_ready is not None:
             ctx.on_scenes_ready()
-        _time.sleep(0.02)  # the first condition's tables, while the background renders
-        events.append(("tables", ctx.condition))
+        _time.sleep(0.05)  # the first condition's first tables, while the background renders
+        ctx.before_scenes()
+        events.append(("later scenes", ctx.condition))
         return ctx.condition
 
-    def fake_captures(root, condition):
+    def fake_captures(root, condition, scenes):
         assert threading.current_thread() is not threading.main_thread()
         _time.sleep(0.01)
         if fail_background:
             raise RuntimeError("render failed")
-        events.append(("background", condition))
+        events.append(("background", condition, tuple(name for name, _ in scenes)))
 
     monkeypatch.setattr(experiments, "paper_condition", fake_condition)
     monkeypatch.setattr(experiments, "paper_captures", fake_captures)
@@ -96,12 +98,14 @@ def _paper_with(monkeypatch, tmp_path, fail_background=False):
     return events, experiments.paper(ctx)
 
 
-def test_paper_renders_later_conditions_in_the_background_and_waits_for_them(monkeypatch, tmp_path):
+def test_paper_renders_the_captures_still_to_come_in_the_background(monkeypatch, tmp_path):
     events, results = _paper_with(monkeypatch, tmp_path)
     assert results == {"clean": "clean", "tank": "tank"}
+    background = [e[1:] for e in events if e[0] == "background"]
+    # Started once clean's first scene is there: clean's other scenes first, then every tank scene.
+    assert background == [("clean", ("sun2024-tilted", "liu2022-sim")), ("tank", ("sun2024", "sun2024-tilted", "liu2022-sim"))]
     order = [e[:2] for e in events]
-    # The tank captures are made while clean's tables run, and tank starts only once they are done.
-    assert order.index(("scenes", "clean")) < order.index(("background", "tank")) < order.index(("scenes", "tank"))
+    assert order.index(("scenes", "clean")) < order.index(("background", "clean"))
     assert [e[2] for e in events if e[0] == "scenes"] == [tmp_path, tmp_path / "tank"]
 
 
