@@ -429,8 +429,10 @@ def liu_fig6(ctx: Context, liu: dict, seeds=LIU_FIG6_SEEDS) -> pd.DataFrame:
         sw.methods = [m for m in sw.methods if m in MONO_METHODS + ["truth"]]
         # Results are a cache here: tasks of another code version are deleted, not kept aside.
         # No sweep figures: this sweep lives in the captures cache, and the paper draws its own Fig. 6.
+        # Its rendered tasks calibrate through the paper's cache: at zero noise, four of them are
+        # liu_table4's calibrations (zhang, liu_4d, refractive_ba, sun_ga on the left camera).
         r = sweep.run_sweep(sw, ctx.root / "sweeps" / sw.name, captures=ctx.root, workers=ctx.workers, scheduler=ctx.scheduler,
-                            progress=ctx.progress, stale="delete", pool=ctx.pool, figures=False)
+                            progress=ctx.progress, stale="delete", pool=ctx.pool, figures=False, calibrations=ctx.cache)
         df = sweep.read_results(r.out)
         for task, g in df.groupby("task", sort=False):
             held = g[(g["metric"] == "reprojection_px") & (g["set"] == "water") & (g["split"] == "held_out")]["value"]
@@ -495,9 +497,9 @@ def spherebar_calibrations(ctx: Context, sc: dict, held_out: str, desc: str, met
     """{method: a rig Calibration} for the sphere bar: stereo methods as calibrated, mono methods composed.
 
     Mono methods run on each camera's views alone (mono_subset) and are placed in the rig by zhang's
-    in-air stereo calibration (bench.spherebar.compose_rig). refractive_ba's options match
-    liu_table1's, so that calibration is shared through the cache (liu_fig6's sweep tasks keep no
-    calibrations, only their rows).
+    in-air stereo calibration (bench.spherebar.compose_rig). The options match liu_fig6's, so the
+    calibrations it shares with Fig. 6's zero-noise tasks (the sweep calibrates through the same
+    cache) and with liu_table1 (refractive_ba) run once.
     """
     from .spherebar import compose_rig
 

@@ -3,10 +3,14 @@
 - :func:`prepare` renders a spec into ``root/NAME`` (scenes.capture's verified cache) and detects
   it (bench.detect.ensure_observations: redone only when the capture or the detector changed).
 - :func:`calibrate_cached` runs one method on one observations file, cached under
-  ``root/.calibrations/`` by SHA-256 of (observations file bytes, method, options, the source of
-  every methods/*.py file, and the versions of the libraries the methods call: Python, numpy,
-  scipy, OpenCV — a new LAPACK or OpenCV can move an optimum). A cached file is used only if it loads, passes the schema check and
-  carries the same key; anything else is recomputed. Atomic writes, so a killed sweep resumes.
+  ``root/.calibrations/`` by SHA-256 of (the observations' content as canonical JSON, the method,
+  its resolved options, the source of every methods/*.py file, and the versions of the libraries
+  the methods call: Python, numpy, scipy, OpenCV — a new LAPACK or OpenCV can move an optimum).
+  Content, not file bytes, and resolved options, not the ones given: the same calibration asked
+  for from a file or from memory (a sweep task, :func:`calibrate_cached_obs`), with an option
+  given or left at its default, is one entry. A cached file is used only if it loads, passes the
+  schema check and carries the same key; anything else is recomputed. Atomic writes, so a killed
+  sweep resumes.
 """
 
 from __future__ import annotations
@@ -41,19 +45,46 @@ def prepare(spec, root: str | Path, progress: bool = True, *, intensity_noise_gr
     return out, ensure_observations(out, progress, intensity_noise_gray=intensity_noise_gray, noise_seed=noise_seed)
 
 
-def cache_key(obs_path: str | Path, method: str, options: dict) -> str:
+def _resolved_options(method: str, options: dict) -> dict:
+    """The options the method will run with (its defaults filled in); as given if it refuses them
+    (the calibration then reports the bad option)."""
+    import methods
+    from methods.entry import resolve_options
+    from methods.errors import OptionError
+
+    try:
+        return resolve_options(method, dict(methods.get(method).calibrate.OPTIONS), options)
+    except (OptionError, KeyError, AttributeError, ValueError):
+        return dict(options)
+
+
+def cache_key(obs: str | Path | dict, method: str, options: dict) -> str:
+    """The calibration cache key of ``method`` on observations ``obs`` (a file or its parsed dict)."""
     from methods.fileio import versions
 
-    blob = json.dumps({"method": method, "options": options, "code": methods_code_hash(), "versions": versions()},
-                      sort_keys=True).encode()
-    return hashlib.sha256(Path(obs_path).read_bytes() + b"\0" + blob).hexdigest()
+    if not isinstance(obs, dict):
+        obs = json.loads(Path(obs).read_text())
+    content = json.dumps(obs, sort_keys=True, separators=(",", ":")).encode()
+    blob = json.dumps({"method": method, "options": _resolved_options(method, options), "code": methods_code_hash(),
+                       "versions": versions()}, sort_keys=True, default=str).encode()
+    return hashlib.sha256(content + b"\0" + blob).hexdigest()
 
 
 def calibrate_cached(method: str, obs_path: str | Path, options: dict, cache_dir: str | Path) -> dict:
     """calibration.json (as a dict) of ``method`` on ``obs_path``; computed once per content key."""
+    return _cached(method, json.loads(Path(obs_path).read_text()), obs_path, options, cache_dir, str(obs_path))
+
+
+def calibrate_cached_obs(method: str, obs: dict, options: dict, cache_dir: str | Path, *, source: str) -> dict:
+    """calibrate_cached for observations already in memory (``obs``, parsed; ``source`` says where
+    they come from, recorded in the calibration's ``extra.observations``)."""
+    return _cached(method, obs, obs, options, cache_dir, source)
+
+
+def _cached(method: str, obs: dict, load_from, options: dict, cache_dir: str | Path, source: str) -> dict:
     import methods
 
-    key = cache_key(obs_path, method, options)
+    key = cache_key(obs, method, options)
     path = Path(cache_dir) / f"{method}-{key[:20]}.json"
     if path.is_file():
         try:
@@ -63,9 +94,9 @@ def calibrate_cached(method: str, obs_path: str | Path, options: dict, cache_dir
                 return data
         except (json.JSONDecodeError, CalibrationFileError):
             pass
-    calib = methods.get(method).calibrate(load_observations(obs_path), **options)
+    calib = methods.get(method).calibrate(load_observations(load_from), **options)
     calib.extra["cache_key"] = key
-    calib.extra["observations"] = str(obs_path)
+    calib.extra["observations"] = source
     calib.save(path)
     return calib.to_dict()
 

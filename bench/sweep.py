@@ -588,7 +588,7 @@ def _synthetic(spec, corner_px: float, seed: int) -> tuple[dict, dict]:
     return copy.deepcopy(_SYNTHETIC_CACHE[key])
 
 
-def _calibrate_and_score(task: Task) -> tuple[pd.DataFrame, object]:
+def _calibrate_and_score(task: Task, calibrations: str | None = None) -> tuple[pd.DataFrame, object]:
     from methods.entry import held_out_indices
     from methods.residuals import compute_residuals
 
@@ -612,6 +612,15 @@ def _calibrate_and_score(task: Task) -> tuple[pd.DataFrame, object]:
         calib.held_out = {"water": held_out_indices(task.options["held_out"], len(o.views("water")))}
         calib.residuals = compute_residuals(calib, o)
         calib.runtime_s = time.perf_counter() - t0
+    elif calibrations is not None and task.source == "render":
+        # Through the calibration cache (bench.pipeline): a task that is also one of an experiment's
+        # calibrations (the paper's Fig. 6 and Table 4 at zero noise) runs once for both.
+        from methods.calibration import Calibration
+
+        from .pipeline import calibrate_cached_obs
+
+        source = f"{task.obs_path}" + (f" ({obs['cameras'][0]['name']} only)" if task.method in MONOCULAR else "")
+        calib = Calibration.from_dict(calibrate_cached_obs(task.method, obs, task.options, calibrations, source=source))
     else:
         import methods
 
@@ -637,11 +646,11 @@ def failure_rows(task: Task, dtypes: dict[str, str], reason: str, runtime: float
     return _with_task_columns(df, task, dtypes, runtime, False, reason)
 
 
-def task_rows(task: Task, dtypes: dict[str, str]) -> pd.DataFrame:
+def task_rows(task: Task, dtypes: dict[str, str], calibrations: str | None = None) -> pd.DataFrame:
     """The task's tidy rows (view 'all' only); a failure of any kind is one converged = false row."""
     t0 = time.perf_counter()
     try:
-        df, calib = _calibrate_and_score(task)
+        df, calib = _calibrate_and_score(task, calibrations)
     except Exception as exc:  # noqa: BLE001 - a task never kills the sweep: its failure is a row
         msg = str(exc).strip().splitlines()[-1] if str(exc).strip() else ""
         return failure_rows(task, dtypes, f"{type(exc).__name__}: {msg}", time.perf_counter() - t0)
@@ -663,9 +672,12 @@ def write_rows(df: pd.DataFrame, path: Path, dtypes: dict[str, str]) -> None:
     atomic_write_bytes(path, buf.getvalue())
 
 
-def run_task(task: Task, results_dir: str, dtypes: dict[str, str]) -> dict:
-    """Run one task and store its rows as results_dir/KEY.parquet (atomically); a short summary back."""
-    df = task_rows(task, dtypes)
+def run_task(task: Task, results_dir: str, dtypes: dict[str, str], calibrations: str | None = None) -> dict:
+    """Run one task and store its rows as results_dir/KEY.parquet (atomically); a short summary back.
+
+    ``calibrations``: a calibration cache folder (bench.pipeline) for the rendered tasks' calibrations.
+    """
+    df = task_rows(task, dtypes, calibrations)
     write_rows(df, Path(results_dir) / f"{task.key}.parquet", dtypes)
     return {"task": task.key, "converged": bool(df["converged"].iloc[0]), "rows": len(df)}
 
@@ -731,7 +743,8 @@ class SweepRun:
 
 def run_sweep(sweep: Sweep | str | Path, out: str | Path | None = None, *, captures: str | Path = "captures",
               workers: int | None = None, scheduler: str | None = None, resume: bool = False, progress: bool = True,
-              stale: str = "move", timings: dict | None = None, figures: bool = True, pool=None) -> SweepRun:
+              stale: str = "move", timings: dict | None = None, figures: bool = True, pool=None,
+              calibrations: str | Path | None = None) -> SweepRun:
     """Run (or resume) a sweep into ``out``: results/, summary.csv, one figure per metric, provenance.json.
 
     Finished tasks (a readable results/KEY.parquet) are skipped. Result files of keys that are not
@@ -739,6 +752,9 @@ def run_sweep(sweep: Sweep | str | Path, out: str | Path | None = None, *, captu
     moved to ``out/stale/`` (``stale="move"``) or deleted (``"delete"``, for caches), never mixed in.
     ``figures=False`` skips the figures (a caller that plots its own). ``pool``: a
     bench.executor.JobPool to run on (a caller's cluster, kept open) instead of this run's own.
+    ``calibrations``: a calibration cache folder (bench.pipeline's) that rendered tasks calibrate
+    through, shared with other calibrations of the same observations (the paper's); the rows are the
+    same either way.
     """
     from .executor import JobPool
 
@@ -757,14 +773,14 @@ def run_sweep(sweep: Sweep | str | Path, out: str | Path | None = None, *, captu
     if own_pool:  # the workers start while the sweep is planned and its inputs prepared
         pool = JobPool(workers, scheduler).start()
     try:
-        return _run_planned(sweep, out, definition, Path(captures), pool, own_pool, progress, stale, timings, figures,
+        return _run_planned(sweep, out, definition, Path(captures), pool, own_pool, progress, stale, timings, figures, calibrations,
                             started, workers, scheduler)
     finally:
         if own_pool:
             pool.close()
 
 
-def _run_planned(sweep, out, definition, captures, pool, own_pool, progress, stale, timings, figures, started, workers,
+def _run_planned(sweep, out, definition, captures, pool, own_pool, progress, stale, timings, figures, calibrations, started, workers,
                  scheduler) -> SweepRun:
     from methods.fileio import atomic_write_json
 
@@ -784,7 +800,8 @@ def _run_planned(sweep, out, definition, captures, pool, own_pool, progress, sta
     atomic_write_json(out / "sweep.json", definition)
     todo = [t for t in tasks if t.key not in done]
     prepare_inputs(todo, captures, progress)
-    outcome = map_jobs(run_task, [(t, str(results), dtypes) for t in todo],
+    cal = None if calibrations is None else str(calibrations)
+    outcome = map_jobs(run_task, [(t, str(results), dtypes, cal) for t in todo],
                        desc=f"sweep {sweep.name}", progress=progress, errors="return", initial=len(done), total=len(tasks),
                        timings=timings, cost=[expected_cost(t.method, t.options) for t in todo], pool=pool)
     if own_pool:

@@ -271,3 +271,43 @@ def test_real_scheduler_and_two_dask_workers_give_the_local_rows(tmp_path):
         return df.sort_values(["task", "metric", "set", "split", "camera"]).reset_index(drop=True)
 
     pd.testing.assert_frame_equal(rows(tmp_path / "remote"), rows(tmp_path / "local"))
+
+
+def test_rendered_tasks_calibrate_through_a_shared_cache(tmp_path, monkeypatch):
+    """calibrations=DIR: a rendered task's calibration is stored in bench.pipeline's cache under its
+    content key, so an experiment asking for the same calibration of the same observations (the
+    paper's Table 4 and Fig. 6 at zero noise) finds it; a rerun of the sweep's tasks finds theirs."""
+    import methods as methods_pkg
+    from bench.pipeline import calibrate_cached
+
+    path = _write(tmp_path, 'scene = "sun2024"\nscale = 0.25\nsource = "render"\nmethods = ["zhang", "truth"]\nseeds = 1\n'
+                            '[options]\nall = { held_out = "last:2" }\n[axes]\n"noise.image_gray" = [0.0, 0.5]\n'
+                            '"views.water" = [6]\n"views.air" = [4]\n')
+    cache = tmp_path / "calibrations"
+    shared = sw.run_sweep(path, tmp_path / "shared", captures=tmp_path / "caps", workers=1, progress=False, figures=False,
+                          calibrations=cache)
+    plain = sw.run_sweep(path, tmp_path / "plain", captures=tmp_path / "caps", workers=1, progress=False, figures=False)
+    assert len(list(cache.glob("zhang-*.json"))) == 2  # one per noise level; the truth is no calibration
+    key = ["method", "noise.image_gray", "metric", "set", "split", "camera"]
+    a = sw.read_results(shared.out).sort_values(key).reset_index(drop=True)
+    b = sw.read_results(plain.out).sort_values(key).reset_index(drop=True)
+    # The same rows; a cached calibration is scored as stored (poses through calibration.json), so
+    # the re-fit, which starts from those poses, may move in the last digits.
+    refit = a["split"] == "train_refit"
+    pd.testing.assert_frame_equal(a.loc[~refit, key + ["value", "converged"]], b.loc[~refit, key + ["value", "converged"]])
+    np.testing.assert_allclose(a.loc[refit, "value"], b.loc[refit, "value"], rtol=1e-6)
+
+    zhang = methods_pkg.get("zhang")
+
+    def no_calibration(*args, **kwargs):
+        raise AssertionError("zhang calibrated again instead of coming from the cache")
+
+    no_calibration.OPTIONS = zhang.calibrate.OPTIONS
+    monkeypatch.setattr(zhang, "calibrate", no_calibration)
+    capture = next(p for p in (tmp_path / "caps").iterdir() if (p / "observations.json").is_file())
+    # Options as an experiment gives them (the defaults left out): the same resolved options, one entry.
+    hit = calibrate_cached("zhang", capture / "observations.json", {"held_out": "last:2"}, cache)
+    assert hit["method"] == "zhang" and hit["extra"]["observations"] == str(capture / "observations.json")
+    again = sw.run_sweep(path, tmp_path / "again", captures=tmp_path / "caps", workers=1, progress=False, figures=False,
+                         calibrations=cache)
+    pd.testing.assert_frame_equal(sw.read_results(again.out).sort_values(key).reset_index(drop=True)[key + ["value"]], a[key + ["value"]])
