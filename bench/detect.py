@@ -8,9 +8,9 @@ Finding (``detector``): OpenCV's findChessboardCorners on a downscaled 8-bit cop
 robustness; adaptive thresholds for vignetting and uneven light), findChessboardCornersSB, or the
 first, then the second (``auto``). findChessboardCorners runs first with OpenCV's fast check, which
 rejects in milliseconds an image its full search would spend seconds failing on, and in full only
-where nothing else found the grid (see detect_corners). Refinement uses cornerSubPix on the full-resolution image after a
-Gaussian pre-blur (sharp renders alias at edges and photos carry noise and JPEG blocks; the blur
-turns both into a smooth saddle, see DETECT_BLUR_SIGMA_PX).
+where nothing else found the grid (see detect_corners). Refinement uses cornerSubPix on the
+full-resolution image after a Gaussian pre-blur (sharp renders alias at edges and photos carry
+noise and JPEG blocks; the blur turns both into a smooth saddle, see DETECT_BLUR_SIGMA_PX).
 OpenCV's row-major order may start at either end of the board; the checker colours decide:
 capture.json's ``board.first_square`` is the colour of square (0, 0), the one diagonally outside
 corner 0 (the renderer's is black: scenes.render.board_texture), which the 180-degree turn swaps.
@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import hashlib
 import logging
+import sys
 import threading
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -776,7 +777,10 @@ def ensure_observations_many(capture_dir: str | Path, levels: list[tuple[float, 
                              detector: str = "auto") -> list[Path]:
     """ensure_observations for several (intensity_noise_gray, noise_seed): the stale ones detected in one pass."""
     capture_dir = Path(capture_dir)
-    with _detect_lock(capture_dir):
+    lock = _detect_lock(capture_dir)
+    if progress and lock.locked():
+        print(f"detect {capture_dir.name}: waiting for the detection running in the background", file=sys.stderr, flush=True)
+    with lock:
         return _ensure_observations_many(capture_dir, levels, progress, detector)
 
 

@@ -687,7 +687,7 @@ def paper(ctx: Context) -> dict:
         try:
             for cond, scenes in work:
                 paper_captures(ctx.root, cond, scenes)
-        except BaseException as exc:  # noqa: BLE001 - raised in the main thread at the end
+        except BaseException as exc:  # noqa: BLE001 - raised in the main thread when it next asks for captures
             background["error"] = exc
 
     def start_background():

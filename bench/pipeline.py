@@ -72,7 +72,12 @@ def cache_key(obs: str | Path | dict, method: str, options: dict) -> str:
 
 def calibrate_cached(method: str, obs_path: str | Path, options: dict, cache_dir: str | Path) -> dict:
     """calibration.json (as a dict) of ``method`` on ``obs_path``; computed once per content key."""
-    return _cached(method, json.loads(Path(obs_path).read_text()), obs_path, options, cache_dir, str(obs_path))
+    try:
+        obs = json.loads(Path(obs_path).read_text())
+    except (OSError, ValueError):
+        load_observations(obs_path)  # its error names the file and the fix
+        raise
+    return _cached(method, obs, obs_path, options, cache_dir, str(obs_path))
 
 
 def calibrate_cached_obs(method: str, obs: dict, options: dict, cache_dir: str | Path, *, source: str) -> dict:

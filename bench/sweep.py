@@ -753,8 +753,9 @@ def run_sweep(sweep: Sweep | str | Path, out: str | Path | None = None, *, captu
     ``figures=False`` skips the figures (a caller that plots its own). ``pool``: a
     bench.executor.JobPool to run on (a caller's cluster, kept open) instead of this run's own.
     ``calibrations``: a calibration cache folder (bench.pipeline's) that rendered tasks calibrate
-    through, shared with other calibrations of the same observations (the paper's); the rows are the
-    same either way.
+    through, shared with other calibrations of the same observations (the paper's). The rows are
+    the same either way but for the re-fit metrics (split train_refit): they start from the poses
+    as stored in calibration.json and may move in the last digits (measured: <= 3e-8 relative).
     """
     from .executor import JobPool
 

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import json
 import platform
+import sys
 import threading
 import time
 from functools import lru_cache
@@ -185,6 +186,8 @@ def render_capture(spec: SceneSpec, out: str | Path, *, force: bool = False, pro
     # One render at a time in a process (Mitsuba's scenes and kernels are not shared across threads:
     # `uwbench run paper` renders a later condition's captures in a thread while it calibrates);
     # a thread that waited here re-checks the cache, which the other may just have filled.
+    if progress and _RENDER_LOCK.locked():
+        print(f"render {spec.name}: waiting for the render running in the background", file=sys.stderr, flush=True)
     with _RENDER_LOCK:
         ok, reason = _verify(out, key)
         if ok and not force:

@@ -15,8 +15,8 @@ from .capture import capture_record, sample_all_poses, truth_record, truth_views
 from .spec import SceneSpec
 
 # The noise-free views of the last few specs, by content hash, pickled (each call gets its own copy).
-# Sampling the poses is most of a synthetic capture's cost (0.2-1 s a spec), and a sweep asks for the
-# same spec's views once per noise level and seed.
+# Sampling the poses is most of a synthetic capture's cost (0.2 s for sun2024, 0.8 s for liu2022-sim,
+# 7 s for liu2022-tank), and a sweep asks for the same spec's views once per noise level and seed.
 _VIEWS_CACHE: dict[str, bytes] = {}
 _VIEWS_CACHE_SIZE = 8
 
