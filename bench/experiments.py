@@ -645,13 +645,12 @@ def paper_condition(ctx: Context) -> dict:
             ctx.before_scenes()
         return scene(ctx, _spec(name, condition=cond), heldout=heldout)
 
-    (sun_name, sun_heldout), (tilted_name, tilted_heldout), (liu_name, liu_heldout) = PAPER_SCENES
-    sun = ask(sun_name, sun_heldout)
+    sun = ask(*PAPER_SCENES[0])
     if ctx.on_scenes_ready is not None:
         ctx.on_scenes_ready()
     sun_tables(ctx, sun)
-    t7 = sun_table7(ctx, sun, ask(tilted_name, tilted_heldout))
-    liu = ask(liu_name, liu_heldout)
+    t7 = sun_table7(ctx, sun, ask(*PAPER_SCENES[1]))
+    liu = ask(*PAPER_SCENES[2])
     t1 = liu_table1(ctx, liu)
     f6 = liu_fig6(ctx, liu)
     # Fig. 8 triangulates synthetic points (no images): the same under every condition, so run once.

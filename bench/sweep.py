@@ -573,21 +573,6 @@ def _arrow_schema(dtypes: dict[str, str]):
     return pa.schema(fixed + [(k, kinds[t]) for k, t in dtypes.items()])
 
 
-_SYNTHETIC_CACHE: dict[tuple, tuple[dict, dict]] = {}
-
-
-def _synthetic(spec, corner_px: float, seed: int) -> tuple[dict, dict]:
-    """synthetic_capture, remembered per worker process: the methods of one variant and seed share it."""
-    from scenes.synthetic import synthetic_capture
-
-    key = (spec.content_hash(), corner_px, seed)
-    if key not in _SYNTHETIC_CACHE:
-        if len(_SYNTHETIC_CACHE) >= 32:
-            _SYNTHETIC_CACHE.pop(next(iter(_SYNTHETIC_CACHE)))
-        _SYNTHETIC_CACHE[key] = synthetic_capture(spec, corner_px, seed=seed)
-    return copy.deepcopy(_SYNTHETIC_CACHE[key])
-
-
 def _calibrate_and_score(task: Task, calibrations: str | None = None) -> tuple[pd.DataFrame, object]:
     from methods.entry import held_out_indices
     from methods.residuals import compute_residuals
@@ -596,7 +581,10 @@ def _calibrate_and_score(task: Task, calibrations: str | None = None) -> tuple[p
     from .oracle import truth_calibration
 
     if task.source == "synthetic":
-        truth, obs = _synthetic(task.spec, task.corner_px, task.seed)
+        from scenes.synthetic import synthetic_capture
+
+        # The spec's exact views are sampled once per process (scenes.synthetic), the noise drawn per task.
+        truth, obs = synthetic_capture(task.spec, task.corner_px, seed=task.seed)
     else:
         truth = json.loads((Path(task.capture) / "truth.json").read_text())
         obs = json.loads(Path(task.obs_path).read_text())

@@ -100,6 +100,34 @@ def test_noise_levels_in_one_pass_match_each_alone(tmp_path, variant):
     np.testing.assert_array_equal(det.corners, corners[2])
 
 
+def test_two_threads_asking_for_one_capture_detect_it_once(tmp_path, variant, monkeypatch):
+    """`uwbench run paper` detects in a background thread what the main thread may ask for too: the
+    second caller waits for the first's detection and takes its file instead of detecting again."""
+    import threading
+    import time as _time
+
+    import bench.detect as D
+
+    render_capture(tiny_spec(), tmp_path, progress=False)
+    detected = []
+    real = D.detect_capture_variants
+
+    def slow(capture_dir, stale, *args, **kwargs):
+        if stale:
+            detected.append([name for _, _, name in stale])
+            _time.sleep(0.3)  # long enough for the other thread to arrive meanwhile
+        return real(capture_dir, stale, *args, **kwargs)
+
+    monkeypatch.setattr(D, "detect_capture_variants", slow)
+    paths = []
+    threads = [threading.Thread(target=lambda: paths.append(D.ensure_observations(tmp_path, progress=False))) for _ in range(2)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert detected == [["observations.json"]] and paths == [tmp_path / "observations.json"] * 2
+
+
 def test_synthetic_views_are_sampled_once_per_spec_and_copied_each_time(monkeypatch):
     """synthetic_capture remembers a spec's exact views (by content): the same capture as sampling
     anew, each call its own copy, and a changed spec samples its own."""
