@@ -195,7 +195,7 @@ class JobPool:
 def map_jobs(fn: Callable[..., Any], jobs: list[tuple], *, workers: int | None = None, scheduler: str | None = None,
              desc: str = "jobs", progress: bool = True, errors: str = "raise", initial: int = 0,
              total: int | None = None, timings: dict | None = None, cost: list[float] | None = None,
-             pool: JobPool | None = None) -> list[Any]:
+             pool: JobPool | None = None, sizes: list[int] | None = None) -> list[Any]:
     """``[fn(*job) for job in jobs]``, in parallel.
 
     ``errors="return"``: a job whose worker died or that raised gives its exception in place of a
@@ -205,7 +205,8 @@ def map_jobs(fn: Callable[..., Any], jobs: list[tuple], *, workers: int | None =
     ``cost``: each job's expected run time (any unit); on a cluster the costliest start first, so a long
     job does not begin last and leave the other workers idle at the end. Results are unaffected.
     ``pool``: run on that JobPool's cluster (its workers and scheduler; kept open for the next call)
-    instead of starting and closing one for this call.
+    instead of starting and closing one for this call. ``sizes``: what each job counts for on the
+    progress bar (a job of several tasks; default 1 each; ``initial`` and ``total`` in the same unit).
     """
     import time
 
@@ -220,20 +221,21 @@ def map_jobs(fn: Callable[..., Any], jobs: list[tuple], *, workers: int | None =
         workers, scheduler = _resolve(workers, scheduler)
     if not jobs:
         return []
-    bar = tqdm(total=total if total is not None else len(jobs) + initial, initial=initial, desc=desc, unit="job",
+    sizes = list(sizes) if sizes is not None else [1] * len(jobs)
+    bar = tqdm(total=total if total is not None else sum(sizes) + initial, initial=initial, desc=desc, unit="job",
                disable=not progress, leave=False, smoothing=0.1)
     if scheduler is None and (workers == 1 or (len(jobs) == 1 and pool is None)):
         results: list[Any] = []
         tune_malloc()
         with single_threaded():
-            for job in jobs:
+            for job, size in zip(jobs, sizes):
                 try:
                     results.append(fn(*job))
                 except Exception as exc:  # noqa: BLE001 - errors="return" hands it to the caller
                     if errors != "return":
                         raise
                     results.append(exc)
-                bar.update()
+                bar.update(size)
         bar.close()
         timings.update(start_s=0.0, run_s=time.perf_counter() - t0)
         return results
@@ -262,7 +264,7 @@ def map_jobs(fn: Callable[..., Any], jobs: list[tuple], *, workers: int | None =
                     if errors != "return":
                         raise
                     results[index[fut.key]] = exc
-                bar.update()
+                bar.update(sizes[index[fut.key]])
         except BaseException:
             if pool is not None:  # a shared cluster must not go on with this batch's jobs
                 client.cancel(futures)
@@ -275,3 +277,15 @@ def map_jobs(fn: Callable[..., Any], jobs: list[tuple], *, workers: int | None =
             client.close()
             if cluster is not None:
                 cluster.close()
+
+
+def deal(items: list, costs: list[float], n: int) -> list[list]:
+    """``items`` in at most ``n`` groups of about equal total cost (the costliest first, each to the
+    group with the least so far), each group in the items' order."""
+    groups: list[list[int]] = [[] for _ in range(max(1, min(n, len(items))))]
+    load = [0.0] * len(groups)
+    for i in sorted(range(len(items)), key=lambda i: -costs[i]):
+        g = load.index(min(load))
+        groups[g].append(i)
+        load[g] += costs[i]
+    return [[items[i] for i in sorted(g)] for g in groups if g]

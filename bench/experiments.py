@@ -11,6 +11,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
+import os
 import sys
 import time
 from dataclasses import dataclass, field
@@ -25,11 +26,12 @@ from methods.fileio import atomic_write_json
 from methods.observations import load_observations
 
 from . import report
-from .executor import JobPool, map_jobs
+from .executor import JobPool, deal, map_jobs
 from .metrics import METRICS, SPLITS, score, summary
 from .oracle import truth_calibration
 from .conditions import CONDITIONS, condition_note, with_condition
 from .pipeline import _heldout_spec, calibrate_cached, camera_subset, expected_cost, prepare, scene, write_observations  # noqa: F401
+from .pipeline import cached_calibration, calibrate_cached_lockstep, can_lockstep
 from .pipeline import preset_spec as _spec
 from .provenance import provenance
 
@@ -90,13 +92,40 @@ class Context:
         return self.root / ".calibrations"
 
     def calibrate(self, jobs: dict[str, tuple[str, Path, dict]], desc: str) -> dict[str, Calibration]:
-        """{label: (method, observations path, options)} -> {label: Calibration}, as cached Dask jobs."""
+        """{label: (method, observations path, options)} -> {label: Calibration}, as cached Dask jobs.
+
+        The calibrations already cached are read here. A method that runs several calibrations
+        together (sun_ga's lockstep: the same results, its GA populations scored in one batch) gets
+        one job per worker, its calibrations dealt out by expected cost; the others one job each.
+        """
         labels = list(jobs)
-        args = [(jobs[k][0], str(jobs[k][1]), jobs[k][2], str(self.cache)) for k in labels]
-        cost = [expected_cost(jobs[k][0], jobs[k][2]) for k in labels]
-        out = map_jobs(calibrate_cached, args, workers=self.workers, scheduler=self.scheduler, desc=desc, progress=self.progress,
-                       cost=cost, pool=self.pool)
-        return {k: Calibration.from_dict(d) for k, d in zip(labels, out)}
+        done = {k: cached_calibration(jobs[k][0], jobs[k][1], jobs[k][2], self.cache) for k in labels}
+        todo = [k for k in labels if done[k] is None]
+        units: list[tuple] = []  # (fn, args, cost, labels)
+        grouped: dict[str, list[str]] = {}
+        for k in todo:
+            if can_lockstep(jobs[k][0]):
+                grouped.setdefault(jobs[k][0], []).append(k)
+            else:
+                units.append((calibrate_cached, (jobs[k][0], str(jobs[k][1]), jobs[k][2], str(self.cache)),
+                              expected_cost(jobs[k][0], jobs[k][2]), [k]))
+        n_workers = self.pool.workers if self.pool is not None else (self.workers or os.cpu_count() or 1)
+        for method, ks in grouped.items():
+            for batch in deal(ks, [expected_cost(method, jobs[k][2]) for k in ks], n_workers):
+                units.append((calibrate_cached_lockstep, (method, [str(jobs[k][1]) for k in batch], [jobs[k][2] for k in batch],
+                                                         str(self.cache)),
+                              sum(expected_cost(method, jobs[k][2]) for k in batch), batch))
+        if units:
+            out = map_jobs(_call, [(u[0], u[1]) for u in units], workers=self.workers, scheduler=self.scheduler, desc=desc,
+                           progress=self.progress, cost=[u[2] for u in units], pool=self.pool, sizes=[len(u[3]) for u in units])
+            for u, result in zip(units, out):
+                for k, d in zip(u[3], result if u[0] is calibrate_cached_lockstep else [result]):
+                    done[k] = d
+        return {k: Calibration.from_dict(done[k]) for k in labels}
+
+
+def _call(fn, args):
+    return fn(*args)
 
 
 # --------------------------------------------------------------------------- scenes

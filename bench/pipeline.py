@@ -86,9 +86,8 @@ def calibrate_cached_obs(method: str, obs: dict, options: dict, cache_dir: str |
     return _cached(method, obs, obs, options, cache_dir, source)
 
 
-def _cached(method: str, obs: dict, load_from, options: dict, cache_dir: str | Path, source: str) -> dict:
-    import methods
-
+def _lookup(method: str, obs: dict, options: dict, cache_dir: str | Path) -> tuple[str, Path, dict | None]:
+    """(key, path, the cached calibration.json as a dict or None) of ``method`` on ``obs``."""
     key = cache_key(obs, method, options)
     path = Path(cache_dir) / f"{method}-{key[:20]}.json"
     if path.is_file():
@@ -96,14 +95,74 @@ def _cached(method: str, obs: dict, load_from, options: dict, cache_dir: str | P
             data = json.loads(path.read_text())
             Calibration.from_dict(data, str(path))
             if data.get("extra", {}).get("cache_key") == key:
-                return data
+                return key, path, data
         except (json.JSONDecodeError, CalibrationFileError):
             pass
-    calib = methods.get(method).calibrate(load_observations(load_from), **options)
+    return key, path, None
+
+
+def _store(calib: Calibration, key: str, path: Path, source: str) -> dict:
     calib.extra["cache_key"] = key
     calib.extra["observations"] = source
     calib.save(path)
     return calib.to_dict()
+
+
+def _cached(method: str, obs: dict, load_from, options: dict, cache_dir: str | Path, source: str) -> dict:
+    import methods
+
+    key, path, data = _lookup(method, obs, options, cache_dir)
+    if data is not None:
+        return data
+    return _store(methods.get(method).calibrate(load_observations(load_from), **options), key, path, source)
+
+
+def cached_calibration(method: str, obs_path: str | Path, options: dict, cache_dir: str | Path) -> dict | None:
+    """The cached calibration.json (a dict) of ``method`` on ``obs_path`` with ``options``, or None."""
+    try:
+        obs = json.loads(Path(obs_path).read_text())
+    except (OSError, ValueError):
+        return None  # calibrate_cached reports it
+    return _lookup(method, obs, options, cache_dir)[2]
+
+
+def can_lockstep(method: str) -> bool:
+    """Whether ``method`` runs several calibrations together (its calibrate.lockstep), unless
+    UWBENCH_LOCKSTEP=0 (each calibration its own job: finer progress and resume steps, the same results)."""
+    import os
+
+    import methods
+
+    if os.environ.get("UWBENCH_LOCKSTEP", "1").strip() == "0":
+        return False
+    try:
+        return getattr(methods.get(method).calibrate, "lockstep", None) is not None
+    except KeyError:
+        return False
+
+
+def calibrate_cached_lockstep(method: str, obs_paths: list, options: list[dict], cache_dir: str | Path) -> list[dict]:
+    """[calibrate_cached(method, obs, opts, cache_dir) for obs, opts in zip(obs_paths, options)], the
+    ones not cached run together (the method's calibrate.lockstep: the same calibrations, faster)."""
+    import methods
+
+    out: list[dict | None] = []
+    misses = []
+    for obs_path, opts in zip(obs_paths, options):
+        try:
+            obs = json.loads(Path(obs_path).read_text())
+        except (OSError, ValueError):
+            load_observations(obs_path)  # its error names the file and the fix
+            raise
+        key, path, data = _lookup(method, obs, opts, cache_dir)
+        out.append(data)
+        if data is None:
+            misses.append((len(out) - 1, key, path, obs, opts, str(obs_path)))
+    if misses:
+        calibs = methods.get(method).calibrate.lockstep([(load_observations(obs), opts) for _, _, _, obs, opts, _ in misses])
+        for (i, key, path, _, _, source), calib in zip(misses, calibs):
+            out[i] = _store(calib, key, path, source)
+    return out
 
 
 # Rough relative run times, only to start the long jobs of a batch first (bench.executor.map_jobs).
@@ -114,7 +173,7 @@ def expected_cost(method: str, options: dict) -> float:
     """A job's relative expected run time: sun_ga's strategy 1 (2000 generations) the longest."""
     cost = _METHOD_COST.get(method, 1.0)
     if method == "sun_ga" and int(options.get("strategy", 3)) == 1:
-        cost *= 3
+        cost *= 2  # measured: ~2.2x a strategy-3 run of the same images (2000 generations on all against 500 on each)
     return cost
 
 

@@ -573,6 +573,31 @@ def _arrow_schema(dtypes: dict[str, str]):
     return pa.schema(fixed + [(k, kinds[t]) for k, t in dtypes.items()])
 
 
+def _task_inputs(task: Task) -> tuple[dict, dict, str]:
+    """(truth, observations as a dict, where they come from) of a task: the method's view of the scene."""
+    if task.source == "synthetic":
+        from scenes.synthetic import synthetic_capture
+
+        # The spec's exact views are sampled once per process (scenes.synthetic), the noise drawn per task.
+        truth, obs = synthetic_capture(task.spec, task.corner_px, seed=task.seed)
+        source = "synthetic"
+    else:
+        truth = json.loads((Path(task.capture) / "truth.json").read_text())
+        obs = json.loads(Path(task.obs_path).read_text())
+        obs["priors"] = task.spec.priors.to_dict()  # the variant's beliefs; the pixels are the base's
+        source = str(task.obs_path)
+    if task.method in MONOCULAR and len(obs["cameras"]) > 1:
+        obs = camera_subset(obs, obs["cameras"][0]["name"])
+        source += f" ({obs['cameras'][0]['name']} only)"
+    return truth, obs, source
+
+
+def _cached_calibrations(task: Task, calibrations: str | None) -> bool:
+    # Through the calibration cache (bench.pipeline): a task that is also one of an experiment's
+    # calibrations (the paper's Fig. 6 and Table 4 at zero noise) runs once for both.
+    return calibrations is not None and task.source == "render"
+
+
 def _calibrate_and_score(task: Task, calibrations: str | None = None) -> tuple[pd.DataFrame, object]:
     from methods.entry import held_out_indices
     from methods.residuals import compute_residuals
@@ -580,17 +605,7 @@ def _calibrate_and_score(task: Task, calibrations: str | None = None) -> tuple[p
     from .metrics import score
     from .oracle import truth_calibration
 
-    if task.source == "synthetic":
-        from scenes.synthetic import synthetic_capture
-
-        # The spec's exact views are sampled once per process (scenes.synthetic), the noise drawn per task.
-        truth, obs = synthetic_capture(task.spec, task.corner_px, seed=task.seed)
-    else:
-        truth = json.loads((Path(task.capture) / "truth.json").read_text())
-        obs = json.loads(Path(task.obs_path).read_text())
-        obs["priors"] = task.spec.priors.to_dict()  # the variant's beliefs; the pixels are the base's
-    if task.method in MONOCULAR and len(obs["cameras"]) > 1:
-        obs = camera_subset(obs, obs["cameras"][0]["name"])
+    truth, obs, source = _task_inputs(task)
     if task.method == TRUTH:
         from methods.observations import load_observations
 
@@ -600,20 +615,82 @@ def _calibrate_and_score(task: Task, calibrations: str | None = None) -> tuple[p
         calib.held_out = {"water": held_out_indices(task.options["held_out"], len(o.views("water")))}
         calib.residuals = compute_residuals(calib, o)
         calib.runtime_s = time.perf_counter() - t0
-    elif calibrations is not None and task.source == "render":
-        # Through the calibration cache (bench.pipeline): a task that is also one of an experiment's
-        # calibrations (the paper's Fig. 6 and Table 4 at zero noise) runs once for both.
+    elif _cached_calibrations(task, calibrations):
         from methods.calibration import Calibration
 
         from .pipeline import calibrate_cached_obs
 
-        source = f"{task.obs_path}" + (f" ({obs['cameras'][0]['name']} only)" if task.method in MONOCULAR else "")
         calib = Calibration.from_dict(calibrate_cached_obs(task.method, obs, task.options, calibrations, source=source))
     else:
         import methods
 
         calib = methods.get(task.method).calibrate(obs, **task.options)
     return score(calib, obs, truth, scene=task.scene, method=task.method), calib
+
+
+def _rows_of(task: Task, dtypes: dict[str, str], outcome, t0: float) -> pd.DataFrame:
+    """A task's rows from (scored rows, calibration), or one converged = false row for an exception."""
+    if isinstance(outcome, Exception):
+        msg = str(outcome).strip().splitlines()[-1] if str(outcome).strip() else ""
+        return failure_rows(task, dtypes, f"{type(outcome).__name__}: {msg}", time.perf_counter() - t0)
+    df, calib = outcome
+    df = df[df["view"] == "all"].drop(columns=["view"])
+    return _with_task_columns(df, task, dtypes, float(calib.runtime_s), bool(calib.converged), calib.reason or "")
+
+
+def lockstep_rows(tasks: list[Task], dtypes: dict[str, str], calibrations: str | None = None) -> list[pd.DataFrame]:
+    """task_rows of each task of one lockstep method, their calibrations run together
+    (calibrate.lockstep: the same calibrations as one by one; cached ones read, new ones stored)."""
+    import methods
+
+    from methods.calibration import Calibration
+
+    from .metrics import score
+    from .pipeline import _lookup, _store
+
+    t0 = time.perf_counter()
+    method = tasks[0].method
+    if any(t.method != method for t in tasks):
+        raise ValueError("lockstep_rows: the tasks of one batch share their method")
+    inputs: list = []
+    for t in tasks:
+        try:
+            inputs.append(_task_inputs(t))
+        except Exception as exc:  # noqa: BLE001 - a task never kills the sweep: its failure is a row
+            inputs.append(exc)
+    calibs: list = [None] * len(tasks)
+    runs, stores = [], []  # (task index, observations, options); (task index, key, path, source)
+    for i, (t, inp) in enumerate(zip(tasks, inputs)):
+        if isinstance(inp, Exception):
+            continue
+        if _cached_calibrations(t, calibrations):
+            key, path, data = _lookup(method, inp[1], t.options, calibrations)
+            if data is not None:
+                calibs[i] = Calibration.from_dict(data)
+                continue
+            stores.append((i, key, path, inp[2]))
+        runs.append((i, inp[1], t.options))
+    if runs:
+        try:
+            done = methods.get(method).calibrate.lockstep([(obs, opts) for _, obs, opts in runs])
+        except Exception as exc:  # noqa: BLE001 - e.g. an option the method refuses: every task of the batch says so
+            done = [exc] * len(runs)
+        for (i, _, _), c in zip(runs, done):
+            calibs[i] = c
+        for i, key, path, source in stores:
+            if not isinstance(calibs[i], Exception):
+                calibs[i] = Calibration.from_dict(_store(calibs[i], key, path, source))
+    out = []
+    for t, inp, c in zip(tasks, inputs, calibs):
+        if isinstance(inp, Exception) or isinstance(c, Exception):
+            outcome = inp if isinstance(inp, Exception) else c
+        else:
+            try:
+                outcome = (score(c, inp[1], inp[0], scene=t.scene, method=t.method), c)
+            except Exception as exc:  # noqa: BLE001
+                outcome = exc
+        out.append(_rows_of(t, dtypes, outcome, t0))
+    return out
 
 
 def _with_task_columns(df: pd.DataFrame, task: Task, dtypes: dict[str, str], runtime: float, converged: bool,
@@ -638,12 +715,10 @@ def task_rows(task: Task, dtypes: dict[str, str], calibrations: str | None = Non
     """The task's tidy rows (view 'all' only); a failure of any kind is one converged = false row."""
     t0 = time.perf_counter()
     try:
-        df, calib = _calibrate_and_score(task, calibrations)
+        outcome = _calibrate_and_score(task, calibrations)
     except Exception as exc:  # noqa: BLE001 - a task never kills the sweep: its failure is a row
-        msg = str(exc).strip().splitlines()[-1] if str(exc).strip() else ""
-        return failure_rows(task, dtypes, f"{type(exc).__name__}: {msg}", time.perf_counter() - t0)
-    df = df[df["view"] == "all"].drop(columns=["view"])
-    return _with_task_columns(df, task, dtypes, float(calib.runtime_s), bool(calib.converged), calib.reason or "")
+        outcome = exc
+    return _rows_of(task, dtypes, outcome, t0)
 
 
 def write_rows(df: pd.DataFrame, path: Path, dtypes: dict[str, str]) -> None:
@@ -668,6 +743,34 @@ def run_task(task: Task, results_dir: str, dtypes: dict[str, str], calibrations:
     df = task_rows(task, dtypes, calibrations)
     write_rows(df, Path(results_dir) / f"{task.key}.parquet", dtypes)
     return {"task": task.key, "converged": bool(df["converged"].iloc[0]), "rows": len(df)}
+
+
+def run_tasks(tasks: list[Task], results_dir: str, dtypes: dict[str, str], calibrations: str | None = None) -> list[dict]:
+    """run_task of each task; several tasks of a lockstep method run their calibrations together."""
+    if len(tasks) == 1:
+        return [run_task(tasks[0], results_dir, dtypes, calibrations)]
+    out = []
+    for task, df in zip(tasks, lockstep_rows(tasks, dtypes, calibrations)):
+        write_rows(df, Path(results_dir) / f"{task.key}.parquet", dtypes)
+        out.append({"task": task.key, "converged": bool(df["converged"].iloc[0]), "rows": len(df)})
+    return out
+
+
+def job_units(tasks: list[Task], n_workers: int) -> list[list[Task]]:
+    """The jobs of a sweep: one task each, except a lockstep method's (sun_ga), whose tasks are dealt
+    into one job per worker by expected cost (each job's calibrations run together)."""
+    from .executor import deal
+    from .pipeline import can_lockstep, expected_cost
+
+    units, grouped = [], {}
+    for t in tasks:
+        if t.method != TRUTH and can_lockstep(t.method):
+            grouped.setdefault(t.method, []).append(t)
+        else:
+            units.append([t])
+    for method, ts in grouped.items():
+        units += deal(ts, [expected_cost(method, t.options) for t in ts], n_workers)
+    return units
 
 
 # --------------------------------------------------------------------------- running a sweep
@@ -790,15 +893,19 @@ def _run_planned(sweep, out, definition, captures, pool, own_pool, progress, sta
     todo = [t for t in tasks if t.key not in done]
     prepare_inputs(todo, captures, progress)
     cal = None if calibrations is None else str(calibrations)
-    outcome = map_jobs(run_task, [(t, str(results), dtypes, cal) for t in todo],
+    units = job_units(todo, pool.workers)
+    outcome = map_jobs(run_tasks, [(u, str(results), dtypes, cal) for u in units],
                        desc=f"sweep {sweep.name}", progress=progress, errors="return", initial=len(done), total=len(tasks),
-                       timings=timings, cost=[expected_cost(t.method, t.options) for t in todo], pool=pool)
+                       timings=timings, cost=[sum(expected_cost(t.method, t.options) for t in u) for u in units], pool=pool,
+                       sizes=[len(u) for u in units])
     if own_pool:
         pool.close_in_background()  # the workers' memory back while the summary and figures are made
-    for t, o in zip(todo, outcome):
+    for u, o in zip(units, outcome):
         if isinstance(o, BaseException):  # its worker died, repeatedly (Dask's KilledWorker): recorded, not fatal
             reason = f"{type(o).__name__}: {' '.join(str(o).split())[:300]}"
-            write_rows(failure_rows(t, dtypes, reason), results / f"{t.key}.parquet", dtypes)
+            for t in u:
+                if not (results / f"{t.key}.parquet").exists():
+                    write_rows(failure_rows(t, dtypes, reason), results / f"{t.key}.parquet", dtypes)
     rows = read_results(out)
     rows = rows[rows["task"].isin(keys)]
     write_summary(rows, sweep, out / "summary.csv")

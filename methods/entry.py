@@ -9,7 +9,9 @@ into ``converged=False`` with a reason instead of a traceback.
 
 from __future__ import annotations
 
+import contextlib
 import functools
+import inspect
 import math
 import time
 from dataclasses import dataclass
@@ -139,28 +141,40 @@ def _sanity_warnings(calib: Calibration) -> list[str]:
 
 
 def method_entry(name: str, options: dict[str, Option], primary_set: Callable[[dict], str] = lambda o: "water",
-                 check: Callable[[dict], None] | None = None):
+                 check: Callable[[dict], None] | None = None, score: Callable[[list], list] | None = None,
+                 context: Callable[[], Any] | None = None, work: Callable[[Any], float] | None = None):
     """Turn ``solve(obs, **options) -> Calibration`` (train views only) into the public ``calibrate``.
 
     ``check(options)`` may raise :class:`OptionError` for constraints between options (a range's
     ends, a size against another); it runs before anything else.
+
+    A ``solve`` that is a generator yields requests (sun_ga: a population to score) and takes each
+    answer back; ``score(requests) -> answers`` answers a list of them at once. ``calibrate.lockstep
+    ([(obs, options), ...])`` then runs several calibrations together, each round's requests scored
+    in one call, and returns what the separate ``calibrate`` calls would (``runtime_s`` aside). The
+    whole run happens inside ``context()`` when given. ``work(request)``: a request's share of a
+    scoring call's time (sun_ga: its population's lanes; default: equal shares).
     """
 
     def deco(solve):
-        @functools.wraps(solve)
-        def calibrate(obs, **given) -> Calibration:
+        steppable = inspect.isgeneratorfunction(solve)
+        if steppable and score is None:
+            raise TypeError(f"{name}: a generator solver needs a score function")
+
+        def run(obs, given):
+            """One calibration as a generator of the solver's requests; returns the Calibration."""
             opts = resolve_options(name, options, given)
             if check is not None:
                 check(opts)
             obs = load_observations(obs)
-            t0 = time.perf_counter()
             s = primary_set(opts)
             try:
                 held = held_out_indices(opts["held_out"], len(obs.views(s)))
                 train = [k for k in range(len(obs.views(s))) if k not in held]
                 solve_opts = {k: v for k, v in opts.items() if k != "held_out"}
                 with np.errstate(all="ignore"):
-                    calib = solve(obs.subset(s, train) if held else obs, **solve_opts)
+                    train_obs = obs.subset(s, train) if held else obs
+                    calib = (yield from solve(train_obs, **solve_opts)) if steppable else solve(train_obs, **solve_opts)
                 calib.options = opts
                 if held:
                     fitted = calib.views.get(s, [{} for _ in train])
@@ -189,10 +203,57 @@ def method_entry(name: str, options: dict[str, Option], primary_set: Callable[[d
             except (MethodError, ModelError, np.linalg.LinAlgError, cv2.error) as exc:
                 msg = str(exc).strip().splitlines()[-1] if isinstance(exc, cv2.error) else str(exc)
                 calib = Calibration.failed(name, opts, f"{type(exc).__name__}: {msg}")
-            calib.runtime_s = time.perf_counter() - t0
             calib.extra.setdefault("versions", versions())
             return calib
 
+        def lockstep(jobs: list[tuple[Any, dict]]) -> list[Calibration]:
+            """[calibrate(obs, **options) for obs, options in jobs], run together (see method_entry).
+
+            Each calibration's ``runtime_s`` is its own time plus its share of each scoring call it
+            took part in (the call's time split by ``work``); ``extra.lockstep`` says so when there
+            were several.
+            """
+            runs = [run(obs, dict(given)) for obs, given in jobs]
+            results: list[Calibration | None] = [None] * len(runs)
+            spent = [0.0] * len(runs)
+            asks: dict[int, Any] = {}
+
+            def advance(i, answer, first=False):
+                t0 = time.perf_counter()
+                try:
+                    asks[i] = next(runs[i]) if first else runs[i].send(answer)
+                except StopIteration as stop:
+                    results[i] = stop.value
+                spent[i] += time.perf_counter() - t0
+
+            # Several runs: one errstate around the whole. Their own errstate blocks interleave, and each
+            # restores the state it found on entering, which is then this one for all of them.
+            quiet = np.errstate(all="ignore") if len(runs) > 1 else contextlib.nullcontext()
+            with (context() if context is not None else contextlib.nullcontext()), quiet:
+                for i in range(len(runs)):
+                    advance(i, None, first=True)
+                while asks:
+                    order = list(asks)
+                    batch = [asks.pop(i) for i in order]
+                    weights = [work(r) for r in batch] if work is not None else [1.0] * len(batch)
+                    t0 = time.perf_counter()
+                    answers = score(batch)
+                    per_work = (time.perf_counter() - t0) / (sum(weights) or 1.0)
+                    for i, answer, w in zip(order, answers, weights):
+                        spent[i] += per_work * w
+                        advance(i, answer)
+            for c, t in zip(results, spent):
+                c.runtime_s = t
+                if len(runs) > 1:
+                    c.extra["lockstep"] = {"runs": len(runs), "runtime": "own time + its share of each batched scoring call"
+                                                                         + (" (by work)" if work is not None else "")}
+            return results
+
+        @functools.wraps(solve)
+        def calibrate(obs, **given) -> Calibration:
+            return lockstep([(obs, given)])[0]
+
+        calibrate.lockstep = lockstep if steppable else None
         calibrate.OPTIONS = {**COMMON_OPTIONS, **options}
         return calibrate
 

@@ -147,6 +147,22 @@ def euler_zyx_matrix(psi, theta, phi) -> np.ndarray:
     return R
 
 
+def euler_zyx_rows(psi, theta, phi) -> np.ndarray:
+    """(R00, R01, R10, R11, R20, R21) of euler_zyx_matrix, stacked first: (6, ...), the same numbers
+    (the same expressions), without the third column, which a planar board (z = 0) never needs."""
+    cps, sps = np.cos(psi), np.sin(psi)
+    cth, sth = np.cos(theta), np.sin(theta)
+    cph, sph = np.cos(phi), np.sin(phi)
+    out = np.empty((6,) + np.shape(psi), dtype=np.result_type(psi, np.float32))
+    out[0] = cps * cth
+    out[1] = cps * sth * sph - sps * cph
+    out[2] = sps * cth
+    out[3] = sps * sth * sph + cps * cph
+    out[4] = -sth
+    out[5] = cth * sph
+    return out
+
+
 def matrix_to_euler_zyx(R: np.ndarray) -> np.ndarray:
     """(psi, theta, phi) of R = Rz(psi) Ry(theta) Rx(phi)."""
     return Rotation.from_matrix(R).as_euler("ZYX")
@@ -304,11 +320,17 @@ class GA:
         return children + mask * sign * delta * (0.5 * self.bga_shrink * (self.hi - self.lo))
 
     def run(self, fitness, init: np.ndarray):
+        """(best individual, its fitness, {"best": [...], "mean": [...]} per generation)."""
+        return drive(self.steps(init), fitness)
+
+    def steps(self, init: np.ndarray):
+        """:meth:`run` as a generator: yields each population to score, takes its fitness back
+        (``send``) and returns what run returns, so several GAs can be scored together (lockstep)."""
         rng, lo, hi = self.rng, self.lo, self.hi
         pop = np.clip(init, lo, hi)
         width = hi - lo
         best_hist, mean_hist = [], []
-        f = fitness(pop)
+        f = yield pop
         decay = (self.s1 / self.s0) ** (1.0 / max(self.generations - 1, 1)) if self.s0 > 0 else 1.0
         for g in range(self.generations):
             finite = np.where(np.isfinite(f), f, np.inf)
@@ -326,10 +348,46 @@ class GA:
             children = np.clip(children, lo, hi)
             # Elitism: the best individual at the first position.
             pop = np.concatenate([best[None], children])
-            f = fitness(pop)
+            f = yield pop
         finite = np.where(np.isfinite(f), f, np.inf)
         ib = int(np.argmin(finite))
         return pop[ib].copy(), float(finite[ib]), {"best": best_hist, "mean": mean_hist}
+
+
+def drive(steps, score_one):
+    """Run a generator that yields requests and takes their answers back, with ``score_one(request)``;
+    its return value."""
+    try:
+        request = next(steps)
+        while True:
+            request = steps.send(score_one(request))
+    except StopIteration as stop:
+        return stop.value
+
+
+def _scored(fitness, populations, extend=None):
+    """A GA's populations (:meth:`GA.steps`) as (fitness, population) requests, each population
+    passed through ``extend`` first; returns what the GA returns."""
+    try:
+        pop = next(populations)
+        while True:
+            pop = populations.send((yield (fitness, pop if extend is None else extend(pop))))
+    except StopIteration as stop:
+        return stop.value
+
+
+def score_requests(requests: list) -> list[np.ndarray]:
+    """The fitness of each (fitness, population) request; the compiled fitnesses in one set of kernels
+    (sun_ga_kernel.score: each gets what it gets scored alone, bit for bit)."""
+    out: list = [None] * len(requests)
+    jit = [i for i, (f, _) in enumerate(requests) if isinstance(f, sun_ga_kernel.Problem)]
+    if jit:
+        for i, v in zip(jit, sun_ga_kernel.score([requests[i] for i in jit])):
+            out[i] = v
+    for i, (f, pop) in enumerate(requests):
+        if out[i] is None:
+            out[i] = f(pop)
+    return out
 
 
 def ga_settings(o: dict) -> dict:
@@ -371,7 +429,7 @@ def _fitness_fn(views_pts: list[np.ndarray], views_uv: list[np.ndarray], K, dist
     if np.any(P[..., 2] != 0):
         raise MethodError(f"{NAME}: board points must be planar (z = 0)")
     if (backend or sun_ga_kernel.backend()) == "drjit":
-        return sun_ga_kernel.fitness_fn(P, UV, K, dist, n_views_in_genes, euler=euler_zyx_matrix, newton_step=newton_step,
+        return sun_ga_kernel.fitness_fn(P, UV, K, dist, n_views_in_genes, euler=euler_zyx_rows, newton_step=newton_step,
                                         pixels=distorted_pixels,
                                         invalid_px2=_INVALID_PX2, iters=_NEWTON_ITERS, tol_mm=FITNESS_TOL_MM)
 
@@ -461,13 +519,22 @@ def refit_per_image(c: Calibration, obs) -> dict[int, float]:
     return per_image_errors(camera, obs, lsq_extrinsics(camera, obs, poses))
 
 
-@method_entry(NAME, OPTIONS, check=check_options)
-def calibrate(obs: Observations, **o) -> Calibration:
-    with sun_ga_kernel.one_thread():
-        return _calibrate(obs, o)
+def request_work(request) -> float:
+    """A request's share of a batched scoring call: its corners x individuals (the kernels' lanes)."""
+    fitness, pop = request
+    return float(len(pop) * getattr(fitness, "V", 1) * getattr(fitness, "N", 1))
 
 
-def _calibrate(obs: Observations, o: dict) -> Calibration:
+@method_entry(NAME, OPTIONS, check=check_options, score=score_requests, context=sun_ga_kernel.one_thread,
+              work=request_work)
+def calibrate(obs: Observations, **o):
+    # A generator (its GA populations are scored by score_requests): calibrate.lockstep runs several
+    # calibrations together, their populations scored in one batch per generation.
+    return (yield from _calibrate(obs, o))
+
+
+def _calibrate(obs: Observations, o: dict):
+    """The calibration, as a generator of (fitness, population) requests (see calibrate)."""
     strategy = o["strategy"]
     obs.require_full_views(NAME)  # Sun's per-image errors and fitness are over each image's full grid
     if len(obs.cameras) != 1:
@@ -513,7 +580,7 @@ def _calibrate(obs: Observations, o: dict) -> Calibration:
         hi = np.concatenate([free_hi] * len(idx) + [ref_hi])
         init = rng.uniform(lo, hi, size=(N, len(lo)))
         fit = _fitness_fn([pts] * len(idx), [uv[k] for k in idx], K, dist, len(idx))
-        best, best_f, hist = _ga_from(o, lo, hi, generations, rng).run(fit, init)
+        best, best_f, hist = yield from _scored(fit, _ga_from(o, lo, hi, generations, rng).steps(init))
         for i, k in enumerate(idx):
             ext[k] = best[6 * i : 6 * i + 6]
         refraction = best[-4:]
@@ -532,7 +599,7 @@ def _calibrate(obs: Observations, o: dict) -> Calibration:
                     init[:, 6:] = refraction + rng.normal(0.0, 1.0, (N, 4)) * spread
                 init[0, 6:] = refraction
             fit = _fitness_fn([pts], [uv[k]], K, dist, 1)
-            best, best_f, hist = _ga_from(o, lo, hi, generations, rng).run(fit, init)
+            best, best_f, hist = yield from _scored(fit, _ga_from(o, lo, hi, generations, rng).steps(init))
             ext[k] = best[:6]
             refraction = best[6:]
             per_image_at_fit.append(float(np.sqrt(best_f)))
@@ -551,7 +618,7 @@ def _calibrate(obs: Observations, o: dict) -> Calibration:
             fit6 = _fitness_fn([pts], [uv[k]], K, dist, 1)
             ga = _ga_from(o, lo, hi, o["final_generations"], rng)
             fixed = np.broadcast_to(refraction, (N, 4))
-            best, _, hist = ga.run(lambda pop: fit6(np.concatenate([pop, fixed[: len(pop)]], axis=1)), init)
+            best, _, hist = yield from _scored(fit6, ga.steps(init), lambda pop: np.concatenate([pop, fixed[: len(pop)]], axis=1))
             ext[k] = best
             history.append({"images": [int(k)], "final_extrinsics": True, **hist})
     elif mode == "lsq":

@@ -68,10 +68,16 @@ def backend() -> str:
     return "numpy"
 
 
+# Threads that never launch drjit kernels: tqdm's monitor (started by the first progress bar, even a
+# disabled one) would otherwise keep every in-process run (--workers 1) on the whole pool.
+_NON_KERNEL_THREADS = ("tqdm_monitor",)
+
+
 def _sole_drjit_thread() -> bool:
-    """True when no other thread of this process can be launching drjit kernels: the only thread, or
-    the task thread of a one-thread Dask worker (uwbench's workers; the others are Dask's own)."""
-    if threading.active_count() == 1:
+    """True when no other thread of this process can be launching drjit kernels: the only thread (tqdm's
+    monitor aside), or the task thread of a one-thread Dask worker (uwbench's workers; the others are Dask's own)."""
+    me = threading.current_thread()
+    if all(t is me or t.name in _NON_KERNEL_THREADS for t in threading.enumerate()):
         return True
     try:
         from distributed import get_worker
@@ -158,65 +164,168 @@ def _finish(state, r_a, step, u_obs, v_obs, intrinsics, invalid_px2, pixels_fn):
     return dr.select(invalid, invalid_px2 + 1e3 * (excess * excess), e2)
 
 
-def fitness_fn(P: np.ndarray, UV: np.ndarray, K: np.ndarray, dist, n_views_in_genes: int, *, euler, newton_step, pixels,
-               invalid_px2: float, iters: int, tol_mm: float):
-    """Eq. 23 for a population (genes = [6 per view..., h, t, n_g, n_w]); P (V, N, 3), UV (V, N, 2) as in sun_ga;
-    ``euler``, ``newton_step`` and ``pixels`` are sun_ga's rotation matrix, Newton step and distortion
-    to pixels (the last two run here on drjit arrays)."""
-    import drjit as dr
-    from drjit.llvm import Float
+class Problem:
+    """One fitness (Eq. 23 on given views): its board and observed corners in float32, its
+    intrinsics, and sun_ga's functions. :func:`score` scores populations of several at once."""
 
-    f32 = np.float32
-    V, N = P.shape[:2]
-    K32, d32 = K.astype(f32), np.asarray(dist, f32)
-    intrinsics = [dr.opaque(Float, float(v)) for v in (K32[0, 0], K32[0, 1], K32[0, 2], K32[1, 1], K32[1, 2], *d32)]
-    tol_mm32, eps8 = dr.opaque(Float, float(f32(tol_mm))), dr.opaque(Float, float(8 * np.finfo(f32).eps))
-    invalid32 = dr.opaque(Float, float(f32(invalid_px2)))
-    corners = {}  # population size -> the board and observed corners repeated per individual (kernel inputs)
-    last_steps = FIRST_NEWTON_STEPS  # Newton steps the last generation took
+    def __init__(self, P: np.ndarray, UV: np.ndarray, K: np.ndarray, dist, n_views_in_genes: int, *, euler, newton_step,
+                 pixels, invalid_px2: float, iters: int, tol_mm: float):
+        f32 = np.float32
+        self.V, self.N = P.shape[:2]
+        self.n_views_in_genes = n_views_in_genes
+        self.rows = [np.ascontiguousarray(a.astype(f32).reshape(self.V * self.N)) for a in (P[..., 0], P[..., 1], UV[..., 0], UV[..., 1])]
+        K32, d32 = K.astype(f32), np.asarray(dist, f32)
+        self.intrinsics = tuple(float(v) for v in (K32[0, 0], K32[0, 1], K32[0, 2], K32[1, 1], K32[1, 2], *d32))
+        self.euler, self.newton_step, self.pixels = euler, newton_step, pixels
+        self.constants = (float(f32(tol_mm)), float(f32(invalid_px2)), int(iters))
 
-    def tiled(M):
-        if M not in corners:
-            corners[M] = [Float(np.ascontiguousarray(np.broadcast_to(a.astype(f32).reshape(1, V * N), (M, V * N)).ravel()))
-                          for a in (P[..., 0], P[..., 1], UV[..., 0], UV[..., 1])]
-        return corners[M]
-
-    def fitness(pop: np.ndarray) -> np.ndarray:
-        nonlocal last_steps
-        M, Vg = len(pop), n_views_in_genes
+    def genes(self, pop: np.ndarray) -> np.ndarray:
+        """(13, M x V x N) float32: each individual's rotation entries, translation and refraction genes
+        repeated over its view's corners (the kernels then read their inputs without gathers, which
+        cost more than this copy)."""
+        f32 = np.float32
+        M, Vg = len(pop), self.n_views_in_genes
         pop = pop.astype(f32)
         ext = pop[:, : 6 * Vg].reshape(M, Vg, 6)
-        R = euler(ext[..., 0], ext[..., 1], ext[..., 2])  # (M, V, 3, 3), numpy's float32 sines and cosines
         per_view = np.empty((13, M, Vg), f32)
-        per_view[0:6] = R[..., (0, 0, 1, 1, 2, 2), (0, 1, 0, 1, 0, 1)].transpose(2, 0, 1)
+        per_view[0:6] = self.euler(ext[..., 0], ext[..., 1], ext[..., 2])  # R's first two columns, numpy's float32 sin, cos
         per_view[6:9] = ext[..., 3:6].transpose(2, 0, 1)
         per_view[9:13] = pop[:, 6 * Vg : 6 * Vg + 4].T[:, :, None]
-        # Every gene repeated over its view's corners: the kernels then read their inputs without gathers
-        # (a gather per gene costs more than this copy). drjit maps these rows without copying and keeps
-        # genes_np alive until its kernels have run.
-        genes_np = np.repeat(per_view.reshape(13, M * Vg), N, axis=1)
-        board_x, board_y, u_obs, v_obs = tiled(M)
-        # Newton: as many steps in the first kernel as the last generation needed, then MORE_NEWTON_STEPS
-        # per kernel until numpy's loop would break (no corner pending) or reach ``iters`` steps.
-        first_steps = min(last_steps, iters)
-        state, roots, steps, pending = _start([Float(g) for g in genes_np], board_x, board_y, tol_mm32, eps8, first_steps,
-                                              newton_step)
-        dr.eval(state, roots, steps, pending)  # one kernel; the host then reads the mask
-        done = 0
-        while True:
-            mask = int(np.bitwise_or.reduce(pending.numpy()))
-            first = next((j for j in range(len(roots)) if not (mask >> j) & 1), None)
-            if first is not None or done + len(roots) == iters:
-                last = len(roots) - 1 if first is None else first
-                r_a, step = roots[last], steps[last]
-                last_steps = min(done + last + 1, MAX_FIRST_NEWTON_STEPS)
-                break
-            done += len(roots)
-            x_w, y_w, z, r_w, water, h, t, n_g, n_w, tol, wet = state
-            more = min(MORE_NEWTON_STEPS, iters - done)
-            roots, steps, pending = _newton(roots[-1], r_w, water, h, t, n_g, n_w, tol, wet, more, newton_step)
-            dr.eval(roots, steps, pending)
-        e2 = _finish(state, r_a, step, u_obs, v_obs, intrinsics, invalid32, pixels).numpy()
-        return e2.reshape(M, V, N).mean(axis=(1, 2), dtype=np.float64)
+        return np.repeat(per_view.reshape(13, M * Vg), self.N, axis=1)
 
-    return fitness
+    def __call__(self, pop: np.ndarray) -> np.ndarray:
+        return score([(self, pop)])[0]
+
+
+class _Batch:
+    """The kernel inputs of one list of (problem, population size): corners and intrinsics per lane."""
+
+    def __init__(self, key):
+        import drjit as dr
+        from drjit.llvm import Float
+
+        problems = [p for p, _ in key]
+        self.lanes = [M * p.V * p.N for p, M in key]
+        self.starts = np.cumsum([0] + self.lanes[:-1])
+        self.corners = [Float(np.concatenate([np.tile(p.rows[i], M) for p, M in key])) for i in range(4)]
+        first = problems[0]
+        if any(p.intrinsics != first.intrinsics for p in problems):
+            # Per-lane values: the same float32 operands as the scalars, so the same results.
+            self.intrinsics = [Float(np.repeat(np.array([p.intrinsics[i] for p in problems], np.float32), self.lanes))
+                               for i in range(len(first.intrinsics))]
+        else:
+            self.intrinsics = [dr.opaque(Float, v) for v in first.intrinsics]
+        tol_mm, invalid_px2, _ = first.constants
+        self.tol_mm, self.invalid = dr.opaque(Float, tol_mm), dr.opaque(Float, invalid_px2)
+        self.eps8 = dr.opaque(Float, float(8 * np.finfo(np.float32).eps))
+        self.last_steps = FIRST_NEWTON_STEPS  # Newton steps the last call took
+
+
+_BATCHES: dict = {}  # key (tuple of (problem, population size)) -> _Batch; the key holds its problems
+_MAX_BATCHES = 4
+_BATCH_LOCK = threading.Lock()
+
+
+def _batch(key) -> _Batch:
+    with _BATCH_LOCK:
+        b = _BATCHES.pop(key, None)
+        if b is None:
+            b = _Batch(key)
+            while len(_BATCHES) >= _MAX_BATCHES:
+                _BATCHES.pop(next(iter(_BATCHES)))
+        _BATCHES[key] = b  # most recent last
+        return b
+
+
+def score(requests: list) -> list[np.ndarray]:
+    """Eq. 23 of each (problem, population) in ``requests``, in one set of kernels: a list of (M,) float64.
+
+    Each population's fitness is bit for bit what it gets scored alone: every lane's arithmetic is
+    its own, and Newton's step count follows each population's rule (below), not the batch's.
+    """
+    import drjit as dr
+    from drjit.llvm import Float, UInt32
+
+    problems = [p for p, _ in requests]
+    first = problems[0]
+    if any(p.constants != first.constants or p.newton_step is not first.newton_step or p.pixels is not first.pixels
+           for p in problems):
+        raise ValueError("sun_ga_kernel.score: the problems of one batch must share their constants and functions")
+    b = _batch(tuple((p, len(pop)) for p, pop in requests))
+    genes_np = [p.genes(pop) for p, pop in requests]
+    # drjit maps these rows without copying and keeps genes_np alive until its kernels have run.
+    genes_np = genes_np[0] if len(genes_np) == 1 else np.concatenate(genes_np, axis=1)
+    board_x, board_y, u_obs, v_obs = b.corners
+    _, _, iters = first.constants
+    # Newton. Each population takes the root of the first step after which none of its corners is
+    # pending (or of step ``iters``): exactly where numpy's loop over that population alone breaks.
+    # The first kernel takes as many steps as most populations needed last time; the populations
+    # still pending after it go on alone (their lanes gathered), MORE_NEWTON_STEPS per kernel, so a
+    # slow population does not make the whole batch take its steps.
+    first_steps = min(b.last_steps, iters)
+    state, roots, steps, pending = _start([Float(g) for g in genes_np], board_x, board_y, b.tol_mm, b.eps8, first_steps,
+                                          first.newton_step)
+    dr.eval(state, roots, steps, pending)  # one kernel; the host then reads the mask
+    x_w, y_w, z, r_w, water, h, t, n_g, n_w, tol, wet = state
+    live = list(range(len(requests)))  # the populations still pending, in lane order
+    starts = list(b.starts)  # their first lanes in the current round's arrays
+    picked: dict[int, tuple] = {}  # population -> (root, step, its first lane in them, step count)
+    done, rest = 0, None  # rest: (r_w, water, h, t, n_g, n_w, tol, wet) of the live lanes when gathered
+    while True:
+        pend = pending.numpy()
+        masks = np.bitwise_or.reduceat(pend, starts) if len(live) > 1 else [np.bitwise_or.reduce(pend)]
+        still = []
+        for i, s0, mask in zip(live, starts, masks):
+            free = next((j for j in range(len(roots)) if not (int(mask) >> j) & 1), None)
+            if free is not None:
+                picked[i] = (roots[free], steps[free], s0, done + free + 1)
+            elif done + len(roots) == iters:
+                picked[i] = (roots[-1], steps[-1], s0, iters)
+            else:
+                still.append((i, s0))
+        done += len(roots)
+        if not still:
+            break
+        last_root = roots[-1]
+        if len(still) < len(live):
+            # Gather the live populations' lanes (a copy: the same bits).
+            index = UInt32(np.concatenate([np.arange(s0, s0 + b.lanes[i], dtype=np.uint32) for i, s0 in still]))
+            src = rest if rest is not None else (r_w, water, h, t, n_g, n_w, tol, wet)
+            rest = tuple(dr.gather(type(a), a, index) for a in src)
+            last_root = dr.gather(Float, last_root, index)
+            live = [i for i, _ in still]
+            starts = list(np.cumsum([0] + [b.lanes[i] for i in live[:-1]]))
+        args = rest if rest is not None else (r_w, water, h, t, n_g, n_w, tol, wet)
+        more = min(MORE_NEWTON_STEPS, iters - done)
+        roots, steps, pending = _newton(last_root, *args, more, first.newton_step)
+        dr.eval(roots, steps, pending)
+    counts = sorted(c for *_, c in picked.values())
+    b.last_steps = min(counts[-1], MAX_FIRST_NEWTON_STEPS)  # as many as the slowest population took
+    whole = {id(v[0]) for v in picked.values()}
+    if len(whole) == 1:  # every population took the same step of the first kernel
+        r_a, step = next(iter(picked.values()))[:2]
+    else:
+        r_np, s_np = np.empty(len(genes_np[0]), np.float32), np.empty(len(genes_np[0]), np.float32)
+        cache: dict = {}
+        for i, (root, stp, s0, _) in picked.items():
+            if id(root) not in cache:
+                cache[id(root)] = (root.numpy(), stp.numpy())
+            rn, sn = cache[id(root)]
+            a, n = b.starts[i], b.lanes[i]
+            r_np[a : a + n], s_np[a : a + n] = rn[s0 : s0 + n], sn[s0 : s0 + n]
+        r_a, step = Float(r_np), Float(s_np)
+    e2 = _finish(state, r_a, step, u_obs, v_obs, b.intrinsics, b.invalid, first.pixels).numpy()
+    return [e2[s : s + n].reshape(len(pop), p.V, p.N).mean(axis=(1, 2), dtype=np.float64)
+            for (p, pop), s, n in zip(requests, b.starts, b.lanes)]
+
+
+def fitness_fn(P: np.ndarray, UV: np.ndarray, K: np.ndarray, dist, n_views_in_genes: int, *, euler, newton_step, pixels,
+               invalid_px2: float, iters: int, tol_mm: float) -> Problem:
+    """Eq. 23 for a population (genes = [6 per view..., h, t, n_g, n_w]); P (V, N, 3), UV (V, N, 2) as in sun_ga;
+    ``euler``, ``newton_step`` and ``pixels`` are sun_ga's rotation entries (euler_zyx_rows), Newton
+    step and distortion to pixels (the last two run here on drjit arrays). Call it on a population,
+    or hand it to :func:`score` with other problems' populations."""
+    if P.shape[0] != n_views_in_genes:
+        raise ValueError(f"sun_ga_kernel: {P.shape[0]} views of corners for {n_views_in_genes} views of genes")
+    return Problem(P, UV, K, dist, n_views_in_genes, euler=euler, newton_step=newton_step, pixels=pixels,
+                   invalid_px2=invalid_px2, iters=iters, tol_mm=tol_mm)

@@ -36,3 +36,43 @@ def test_detector_and_method_keys_are_fingerprints_with_library_versions(tmp_pat
         assert pipeline.cache_key(obs, "zhang", {}) != k1  # another numpy: another key
     finally:
         fileio.versions = real
+
+
+def test_lockstep_calibrations_are_cached_one_by_one_and_an_experiment_deals_them(tmp_path, monkeypatch):
+    """calibrate_cached_lockstep stores each calibration under its own key (what calibrate_cached
+    would store), and Context.calibrate reads the cached ones and runs the rest together."""
+    from bench import executor, experiments, pipeline
+    from methods import sun_ga
+    from tests.synth import observations, spec_with
+
+    obs = tmp_path / "obs.json"
+    pipeline.write_observations(observations(spec_with("sun2024"), noise_px=0.2)[1], obs)
+    cache = tmp_path / "cache"
+    opts = [{"strategy": 3, "seed": s, "generations": 10} for s in (0, 1, 2)]
+    together = pipeline.calibrate_cached_lockstep("sun_ga", [obs] * 3, opts, cache)
+    assert len(list(cache.glob("sun_ga-*.json"))) == 3
+    assert all(d["extra"]["lockstep"]["runs"] == 3 for d in together)
+    for d, o in zip(together, opts):
+        assert pipeline.cached_calibration("sun_ga", obs, o, cache) == d
+    alone = sun_ga.calibrate(str(obs), **opts[1])
+    assert alone.extra["sun_parameters"] == together[1]["extra"]["sun_parameters"]
+    # The costliest first, each to the least loaded group; each group in the given order.
+    assert executor.deal(list("abcde"), [3.0, 1.0, 1.0, 2.0, 3.0], 2) == [["a", "d"], ["b", "c", "e"]]
+    assert executor.deal(list("ab"), [1.0, 1.0], 4) == [["a"], ["b"]]
+
+    ran = []
+    real = pipeline.calibrate_cached_lockstep
+
+    def spy(method, paths, options, cache_dir):
+        ran.append([o["seed"] for o in options])
+        return real(method, paths, options, cache_dir)
+
+    monkeypatch.setattr(experiments, "calibrate_cached_lockstep", spy)
+    ctx = experiments.Context(out=tmp_path / "out", root=tmp_path, workers=1, progress=False)
+    monkeypatch.setattr(experiments.Context, "cache", property(lambda self: cache))
+    jobs = {f"s{s}": ("sun_ga", obs, {"strategy": 3, "seed": s, "generations": 10}) for s in (0, 1, 3, 4)}
+    jobs["zhang"] = ("zhang", obs, {"set": "air"})
+    got = ctx.calibrate(jobs, "test")
+    assert ran == [[3, 4]]  # seeds 0 and 1 came from the cache; one worker: one lockstep job
+    assert got["s1"].extra["sun_parameters"] == together[1]["extra"]["sun_parameters"]
+    assert got["zhang"].method == "zhang" and got["s4"].extra["lockstep"]["runs"] == 2

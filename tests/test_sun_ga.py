@@ -18,6 +18,13 @@ def test_euler_matrix_is_the_zyx_product():
         ref = Rotation.from_euler("ZYX", [psi, theta, phi]).as_matrix()
         assert np.abs(R - ref).max() < 1e-14
         np.testing.assert_allclose(sun_ga.matrix_to_euler_zyx(R), Rotation.from_matrix(ref).as_euler("ZYX"), atol=1e-12)
+    # The fitness's six entries (R's first two columns) are the matrix's, bit for bit, in float32 and float64.
+    for dtype in (np.float32, np.float64):
+        angles = rng.uniform(-np.pi, np.pi, (3, 50, 4)).astype(dtype)
+        rows = sun_ga.euler_zyx_rows(*angles)
+        full = sun_ga.euler_zyx_matrix(*angles)
+        assert rows.dtype == full.dtype == dtype
+        assert np.array_equal(rows, full[..., (0, 0, 1, 1, 2, 2), (0, 1, 0, 1, 0, 1)].transpose(2, 0, 1))
 
 
 @pytest.mark.parametrize("h, t, n_g, n_w", [(20.0, 10.0, 1.49, 1.333), (5.0, 0.0, 1.5, 1.34), (60.0, 25.0, 1.8, 1.39)])
@@ -302,11 +309,85 @@ def test_the_kernels_run_on_one_drjit_thread_only_where_no_other_thread_can_rend
     import drjit as dr
 
     monkeypatch.delenv("UWBENCH_SUN_FITNESS", raising=False)
+    class Named:
+        def __init__(self, name):
+            self.name = name
+
     before = dr.thread_count()
-    monkeypatch.setattr(threading, "active_count", lambda: 1)  # this process's only thread
-    with sun_ga_kernel.one_thread():
-        assert dr.thread_count() == 1
-    assert dr.thread_count() == before
-    monkeypatch.setattr(threading, "active_count", lambda: 2)  # another thread (e.g. paper's background renders)
-    with sun_ga_kernel.one_thread():
+    me = threading.current_thread()
+    for others, alone in (([], True), ([Named("tqdm_monitor")], True),  # tqdm's monitor never launches kernels
+                          ([Named("uwbench-paper-background")], False)):  # another thread (paper's background renders)
+        monkeypatch.setattr(threading, "enumerate", lambda others=others: [me, *others])
+        with sun_ga_kernel.one_thread():
+            assert dr.thread_count() == (1 if alone else before), [t.name for t in others]
         assert dr.thread_count() == before
+
+
+def _without_timing(c) -> dict:
+    d = c.to_dict()
+    d.pop("runtime_s")
+    d["extra"].pop("lockstep", None)
+    return d
+
+
+@needs_kernel
+def test_scoring_populations_together_gives_each_its_own_fitness_bit_for_bit():
+    # Problems with different corners and intrinsics (the per-lane intrinsics), populations near their
+    # truth (Newton settles in a few steps) and uniform in the bounds (some populations need more steps
+    # than the rest: their lanes go on alone), and one that runs Newton to its step limit.
+    cases = [_fitness_case(1, seed=11), _fitness_case(1, seed=12), _fitness_case(3, seed=13)]
+    K2 = cases[1][2].copy()
+    K2[0, 0] *= 1.01
+    cases[1] = (cases[1][0], cases[1][1], K2, *cases[1][3:])
+    requests = []
+    for pts, uvs, K, dist, truth, lo, hi, rng in cases:
+        n = len(uvs)
+        f = sun_ga._fitness_fn([pts] * n, uvs, K, dist, n, backend="drjit")
+        requests.append((f, np.clip(truth + rng.normal(0, 1e-3, (60, len(truth))) * (hi - lo), lo, hi)))
+        requests.append((f, rng.uniform(lo, hi, (40, len(lo)))))
+    alone = [f(pop) for f, pop in requests]
+    for order in (range(len(requests)), [5, 0, 3, 1, 4, 2], [1, 3]):
+        together = sun_ga.score_requests([requests[i] for i in order])
+        for i, got in zip(order, together):
+            assert np.array_equal(got, alone[i], equal_nan=True), f"request {i} in batch {list(order)}"
+    with pytest.MonkeyPatch.context() as mp:  # a tolerance no float32 root meets: 30 steps for every corner
+        mp.setattr(sun_ga, "FITNESS_TOL_MM", -1.0)
+        pts, uvs, K, dist, truth, lo, hi, _ = cases[0]
+        stuck = sun_ga._fitness_fn([pts], uvs, K, dist, 1, backend="drjit")
+    stuck_alone = stuck(requests[0][1])
+    with pytest.raises(ValueError, match="share their constants"):
+        sun_ga.score_requests([requests[0], (stuck, requests[0][1])])
+    assert np.all(stuck_alone >= sun_ga._INVALID_PX2)
+
+
+@needs_kernel
+def test_lockstep_calibrations_are_the_separate_calibrations():
+    obs = observations(spec_with("sun2024"))[1]
+    other = observations(spec_with("sun2024", seed=77), noise_px=0.3, seed=5)[1]  # another zhang K: per-lane intrinsics
+    jobs = [(obs, {"strategy": 1, "seed": 0, "generations": 60}), (obs, {"strategy": 2, "seed": 1, "generations": 25}),
+            (obs, {"strategy": 3, "seed": 0, "generations": 30}), (other, {"strategy": 3, "seed": 2, "generations": 30}),
+            (obs, {"strategy": 3, "seed": 3, "generations": 20, "final_extrinsics": "ga", "final_generations": 10}),
+            (other, {"strategy": 2, "seed": 4, "generations": 20, "operators": "tuned", "final_extrinsics": "lsq"}),
+            (obs, {"strategy": 3, "seed": 0, "generations": 30, "held_out": "last:2"})]
+    alone = [sun_ga.calibrate(o, **opts) for o, opts in jobs]
+    together = sun_ga.calibrate.lockstep(jobs)
+    for i, (a, b) in enumerate(zip(alone, together)):
+        assert _without_timing(a) == _without_timing(b), f"job {i}: {jobs[i][1]}"
+        assert b.extra["lockstep"]["runs"] == len(jobs) and "lockstep" not in a.extra
+        assert 0 < b.runtime_s < sum(c.runtime_s for c in together)
+    # A run that fails on its data fails alone; the others go on.
+    bad = load_like_without_air(obs)
+    mixed = sun_ga.calibrate.lockstep([jobs[2], (bad, {"strategy": 3, "generations": 5})])
+    assert _without_timing(mixed[0]) == _without_timing(alone[2])
+    assert not mixed[1].converged and "air" in mixed[1].reason
+
+
+def load_like_without_air(obs):
+    """The observations with no in-air views: sun_ga's zhang step cannot run."""
+    import copy
+
+    from methods.observations import load_observations
+
+    d = copy.deepcopy(obs if isinstance(obs, dict) else obs.to_dict())
+    d["sets"]["air"] = []
+    return load_observations(d)

@@ -311,3 +311,28 @@ def test_rendered_tasks_calibrate_through_a_shared_cache(tmp_path, monkeypatch):
     again = sw.run_sweep(path, tmp_path / "again", captures=tmp_path / "caps", workers=1, progress=False, figures=False,
                          calibrations=cache)
     pd.testing.assert_frame_equal(sw.read_results(again.out).sort_values(key).reset_index(drop=True)[key + ["value"]], a[key + ["value"]])
+
+
+def test_sun_ga_tasks_run_in_lockstep_with_the_rows_of_one_by_one(tmp_path):
+    """A lockstep method's tasks are dealt into one job per worker and calibrate together; every
+    row is the row the task gets alone (its runtime aside)."""
+    path = _write(tmp_path, 'scene = "sun2024"\nsource = "synthetic"\nmethods = ["sun_ga", "zhang"]\nseeds = 3\n'
+                            '[options]\nsun_ga = { generations = 12, strategy = 3 }\n[axes]\n"noise.corner_px" = [0.0, 0.4]\n'
+                            '"views.water" = [4]\n"views.air" = [4]\n')
+    sweep = sw.load_sweep(path)
+    tasks = sw.plan(sweep)
+    units = sw.job_units(tasks, 2)
+    assert sorted(len(u) for u in units) == [1] * 6 + [3, 3]
+    assert all({t.method for t in u} == {"sun_ga"} for u in units if len(u) > 1)
+    run = sw.run_sweep(path, tmp_path / "out", workers=1, progress=False, figures=False)
+    dtypes = sw.axis_dtypes(sweep.axes)
+    alone = pd.concat([sw.task_rows(t, dtypes) for t in tasks])
+    key = ["task", "metric", "set", "split", "camera"]
+
+    def rows(df):
+        df = df.drop(columns=["runtime_s"])
+        return df[sorted(df.columns)].sort_values(key).reset_index(drop=True)
+
+    pd.testing.assert_frame_equal(rows(sw.read_results(run.out)), rows(alone), check_dtype=False)
+    ga = sw.read_results(run.out).query("method == 'sun_ga' and metric == 'converged'")
+    assert len(ga) == 6 and (ga["value"] == 1).all() and (ga["runtime_s"] > 0).all()
