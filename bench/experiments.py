@@ -220,7 +220,10 @@ def sun_tables(ctx: Context, sun: dict) -> dict:
             "farthest boards), `GA t_z` = the GA's board depth per image. Paper columns: its Tables 3, 4, 6 (real photos).",
             "S3 re-fit (ours, not the paper's protocol): every image's extrinsics re-fitted by least squares with the final "
             "refraction parameters fixed (`--opt final_extrinsics=lsq`).",
-            "Runtime (s, median over seeds, this machine): " + ", ".join(f"S{k} {t:.1f}" for k, t in times.items()) + ".",
+            "Runtime (s, median over seeds, this machine): " + ", ".join(f"S{k} {t:.1f}" for k, t in times.items())
+            + (" (the runs calibrated in lockstep: each its own time plus its share, by individuals × corners, of the "
+               "batched fitness calls; strategy 1 scores ten images per individual)"
+               if any("lockstep" in c.extra for c in runs.values()) else "") + ".",
             "Runs that did not converge, left out of the spreads ('n/5 seeds'): a corner the flat-port model cannot map "
             "(a board placed inside the glass, which Sun's Eq. 10 still solves, at up to 1e21 px): "
             + (", ".join(map(str, rejected)) or "none") + ".",

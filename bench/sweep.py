@@ -672,8 +672,8 @@ def lockstep_rows(tasks: list[Task], dtypes: dict[str, str], calibrations: str |
         runs.append((i, inp[1], t.options))
     if runs:
         try:
-            done = methods.get(method).calibrate.lockstep([(obs, opts) for _, obs, opts in runs])
-        except Exception as exc:  # noqa: BLE001 - e.g. an option the method refuses: every task of the batch says so
+            done = methods.get(method).calibrate.lockstep([(obs, opts) for _, obs, opts in runs], errors="return")
+        except Exception as exc:  # noqa: BLE001 - the batched scoring itself failed: every task of the batch says so
             done = [exc] * len(runs)
         for (i, _, _), c in zip(runs, done):
             calibs[i] = c

@@ -206,12 +206,13 @@ def method_entry(name: str, options: dict[str, Option], primary_set: Callable[[d
             calib.extra.setdefault("versions", versions())
             return calib
 
-        def lockstep(jobs: list[tuple[Any, dict]]) -> list[Calibration]:
+        def lockstep(jobs: list[tuple[Any, dict]], errors: str = "raise") -> list[Calibration]:
             """[calibrate(obs, **options) for obs, options in jobs], run together (see method_entry).
 
             Each calibration's ``runtime_s`` is its own time plus its share of each scoring call it
             took part in (the call's time split by ``work``); ``extra.lockstep`` says so when there
-            were several.
+            were several. ``errors="return"``: a run that raises (a bad option, a bug) gives its
+            exception in place of its calibration, and the others go on.
             """
             runs = [run(obs, dict(given)) for obs, given in jobs]
             results: list[Calibration | None] = [None] * len(runs)
@@ -224,6 +225,10 @@ def method_entry(name: str, options: dict[str, Option], primary_set: Callable[[d
                     asks[i] = next(runs[i]) if first else runs[i].send(answer)
                 except StopIteration as stop:
                     results[i] = stop.value
+                except Exception as exc:  # noqa: BLE001 - errors="return" hands it to the caller
+                    if errors != "return":
+                        raise
+                    results[i] = exc
                 spent[i] += time.perf_counter() - t0
 
             # Several runs: one errstate around the whole. Their own errstate blocks interleave, and each
@@ -243,6 +248,8 @@ def method_entry(name: str, options: dict[str, Option], primary_set: Callable[[d
                         spent[i] += per_work * w
                         advance(i, answer)
             for c, t in zip(results, spent):
+                if isinstance(c, Exception):
+                    continue
                 c.runtime_s = t
                 if len(runs) > 1:
                     c.extra["lockstep"] = {"runs": len(runs), "runtime": "own time + its share of each batched scoring call"

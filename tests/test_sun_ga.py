@@ -375,6 +375,13 @@ def test_lockstep_calibrations_are_the_separate_calibrations():
         assert _without_timing(a) == _without_timing(b), f"job {i}: {jobs[i][1]}"
         assert b.extra["lockstep"]["runs"] == len(jobs) and "lockstep" not in a.extra
         assert 0 < b.runtime_s < sum(c.runtime_s for c in together)
+    # A run that raises (a bad option) raises for all, or with errors="return" is its exception alone.
+    from methods.errors import OptionError
+
+    with pytest.raises(OptionError, match="population"):
+        sun_ga.calibrate.lockstep([jobs[2], (obs, {"population": 2})])
+    kept = sun_ga.calibrate.lockstep([jobs[2], (obs, {"population": 2})], errors="return")
+    assert _without_timing(kept[0]) == _without_timing(alone[2]) and isinstance(kept[1], OptionError)
     # A run that fails on its data fails alone; the others go on.
     bad = load_like_without_air(obs)
     mixed = sun_ga.calibrate.lockstep([jobs[2], (bad, {"strategy": 3, "generations": 5})])
