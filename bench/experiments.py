@@ -31,7 +31,7 @@ from .metrics import METRICS, SPLITS, score, summary
 from .oracle import truth_calibration
 from .conditions import CONDITIONS, condition_note, with_condition
 from .pipeline import _heldout_spec, calibrate_cached, camera_subset, expected_cost, prepare, scene, write_observations  # noqa: F401
-from .pipeline import cached_calibration, calibrate_cached_lockstep, can_lockstep
+from .pipeline import cached_calibration, calibrate_cached_many, can_lockstep
 from .pipeline import preset_spec as _spec
 from .provenance import provenance
 
@@ -100,32 +100,25 @@ class Context:
         """
         labels = list(jobs)
         done = {k: cached_calibration(jobs[k][0], jobs[k][1], jobs[k][2], self.cache) for k in labels}
-        todo = [k for k in labels if done[k] is None]
-        units: list[tuple] = []  # (fn, args, cost, labels)
+        units: list[tuple[str, list[str]]] = []  # (method, labels): one job each
         grouped: dict[str, list[str]] = {}
-        for k in todo:
-            if can_lockstep(jobs[k][0]):
-                grouped.setdefault(jobs[k][0], []).append(k)
-            else:
-                units.append((calibrate_cached, (jobs[k][0], str(jobs[k][1]), jobs[k][2], str(self.cache)),
-                              expected_cost(jobs[k][0], jobs[k][2]), [k]))
+        for k in labels:
+            if done[k] is None:
+                if can_lockstep(jobs[k][0]):
+                    grouped.setdefault(jobs[k][0], []).append(k)
+                else:
+                    units.append((jobs[k][0], [k]))
         n_workers = self.pool.workers if self.pool is not None else (self.workers or os.cpu_count() or 1)
         for method, ks in grouped.items():
-            for batch in deal(ks, [expected_cost(method, jobs[k][2]) for k in ks], n_workers):
-                units.append((calibrate_cached_lockstep, (method, [str(jobs[k][1]) for k in batch], [jobs[k][2] for k in batch],
-                                                         str(self.cache)),
-                              sum(expected_cost(method, jobs[k][2]) for k in batch), batch))
+            units += [(method, batch) for batch in deal(ks, [expected_cost(method, jobs[k][2]) for k in ks], n_workers)]
         if units:
-            out = map_jobs(_call, [(u[0], u[1]) for u in units], workers=self.workers, scheduler=self.scheduler, desc=desc,
-                           progress=self.progress, cost=[u[2] for u in units], pool=self.pool, sizes=[len(u[3]) for u in units])
-            for u, result in zip(units, out):
-                for k, d in zip(u[3], result if u[0] is calibrate_cached_lockstep else [result]):
-                    done[k] = d
+            args = [(m, [str(jobs[k][1]) for k in ks], [jobs[k][2] for k in ks], str(self.cache)) for m, ks in units]
+            out = map_jobs(calibrate_cached_many, args, workers=self.workers, scheduler=self.scheduler, desc=desc,
+                           progress=self.progress, cost=[sum(expected_cost(m, jobs[k][2]) for k in ks) for m, ks in units],
+                           pool=self.pool, sizes=[len(ks) for _, ks in units])
+            for (_, ks), results in zip(units, out):
+                done.update(zip(ks, results))
         return {k: Calibration.from_dict(done[k]) for k in labels}
-
-
-def _call(fn, args):
-    return fn(*args)
 
 
 # --------------------------------------------------------------------------- scenes

@@ -2,7 +2,8 @@
 
 - :func:`prepare` renders a spec into ``root/NAME`` (scenes.capture's verified cache) and detects
   it (bench.detect.ensure_observations: redone only when the capture or the detector changed).
-- :func:`calibrate_cached` runs one method on one observations file, cached under
+- :func:`calibrate_cached` runs one method on one observations file (:func:`calibrate_cached_many`
+  several, in lockstep where the method can), cached under
   ``root/.calibrations/`` by SHA-256 of (the observations' content as canonical JSON, the method,
   its resolved options, the source of every methods/*.py file, and the versions of the libraries
   the methods call: Python, numpy, scipy, OpenCV — a new LAPACK or OpenCV can move an optimum).
@@ -70,20 +71,29 @@ def cache_key(obs: str | Path | dict, method: str, options: dict) -> str:
     return hashlib.sha256(content + b"\0" + blob).hexdigest()
 
 
-def calibrate_cached(method: str, obs_path: str | Path, options: dict, cache_dir: str | Path) -> dict:
-    """calibration.json (as a dict) of ``method`` on ``obs_path``; computed once per content key."""
+def _read(obs_path: str | Path) -> dict:
     try:
-        obs = json.loads(Path(obs_path).read_text())
+        return json.loads(Path(obs_path).read_text())
     except (OSError, ValueError):
         load_observations(obs_path)  # its error names the file and the fix
         raise
-    return _cached(method, obs, obs_path, options, cache_dir, str(obs_path))
+
+
+def calibrate_cached(method: str, obs_path: str | Path, options: dict, cache_dir: str | Path) -> dict:
+    """calibration.json (as a dict) of ``method`` on ``obs_path``; computed once per content key."""
+    return _cached_many(method, [(_read(obs_path), obs_path, options, str(obs_path))], cache_dir)[0]
 
 
 def calibrate_cached_obs(method: str, obs: dict, options: dict, cache_dir: str | Path, *, source: str) -> dict:
     """calibrate_cached for observations already in memory (``obs``, parsed; ``source`` says where
     they come from, recorded in the calibration's ``extra.observations``)."""
-    return _cached(method, obs, obs, options, cache_dir, source)
+    return _cached_many(method, [(obs, obs, options, source)], cache_dir)[0]
+
+
+def calibrate_cached_many(method: str, obs_paths: list, options: list[dict], cache_dir: str | Path) -> list[dict]:
+    """[calibrate_cached(method, obs, opts, cache_dir) for obs, opts in zip(obs_paths, options)]; the
+    ones not cached run together where the method can (its calibrate.lockstep: the same calibrations)."""
+    return _cached_many(method, [(_read(p), p, o, str(p)) for p, o in zip(obs_paths, options)], cache_dir)
 
 
 def _lookup(method: str, obs: dict, options: dict, cache_dir: str | Path) -> tuple[str, Path, dict | None]:
@@ -108,13 +118,38 @@ def _store(calib: Calibration, key: str, path: Path, source: str) -> dict:
     return calib.to_dict()
 
 
-def _cached(method: str, obs: dict, load_from, options: dict, cache_dir: str | Path, source: str) -> dict:
+def _cached_many(method: str, entries: list[tuple], cache_dir: str | Path, errors: str = "raise") -> list:
+    """Each (observations dict, what to load them from, options, source)'s calibration, from the cache
+    or computed (together, in lockstep, where the method can) and stored. ``errors="return"``: a
+    calibration that raises is its exception in the list (nothing stored), the others go on."""
     import methods
 
-    key, path, data = _lookup(method, obs, options, cache_dir)
-    if data is not None:
-        return data
-    return _store(methods.get(method).calibrate(load_observations(load_from), **options), key, path, source)
+    out: list[dict | None] = []
+    misses = []
+    for obs, load_from, opts, source in entries:
+        key, path, data = _lookup(method, obs, opts, cache_dir)
+        out.append(data)
+        if data is None:
+            misses.append((len(out) - 1, key, path, load_from, opts, source))
+    if misses:
+        calibrate = methods.get(method).calibrate
+        lockstep = getattr(calibrate, "lockstep", None)
+        if lockstep is None:
+            def lockstep(jobs, errors):
+                return [_call_or_exception(calibrate, errors, o, **opts) for o, opts in jobs]
+        jobs = [(load_from, opts) for _, _, _, load_from, opts, _ in misses]
+        for (i, key, path, _, _, source), calib in zip(misses, lockstep(jobs, errors=errors)):
+            out[i] = calib if isinstance(calib, Exception) else _store(calib, key, path, source)
+    return out
+
+
+def _call_or_exception(fn, errors: str, *args, **kwargs):
+    try:
+        return fn(*args, **kwargs)
+    except Exception as exc:  # noqa: BLE001 - errors="return" hands it to the caller
+        if errors != "return":
+            raise
+        return exc
 
 
 def cached_calibration(method: str, obs_path: str | Path, options: dict, cache_dir: str | Path) -> dict | None:
@@ -139,30 +174,6 @@ def can_lockstep(method: str) -> bool:
         return getattr(methods.get(method).calibrate, "lockstep", None) is not None
     except KeyError:
         return False
-
-
-def calibrate_cached_lockstep(method: str, obs_paths: list, options: list[dict], cache_dir: str | Path) -> list[dict]:
-    """[calibrate_cached(method, obs, opts, cache_dir) for obs, opts in zip(obs_paths, options)], the
-    ones not cached run together (the method's calibrate.lockstep: the same calibrations, faster)."""
-    import methods
-
-    out: list[dict | None] = []
-    misses = []
-    for obs_path, opts in zip(obs_paths, options):
-        try:
-            obs = json.loads(Path(obs_path).read_text())
-        except (OSError, ValueError):
-            load_observations(obs_path)  # its error names the file and the fix
-            raise
-        key, path, data = _lookup(method, obs, opts, cache_dir)
-        out.append(data)
-        if data is None:
-            misses.append((len(out) - 1, key, path, obs, opts, str(obs_path)))
-    if misses:
-        calibs = methods.get(method).calibrate.lockstep([(load_observations(obs), opts) for _, _, _, obs, opts, _ in misses])
-        for (i, key, path, _, _, source), calib in zip(misses, calibs):
-            out[i] = _store(calib, key, path, source)
-    return out
 
 
 # Rough relative run times, only to start the long jobs of a batch first (bench.executor.map_jobs).

@@ -640,13 +640,12 @@ def _rows_of(task: Task, dtypes: dict[str, str], outcome, t0: float) -> pd.DataF
 
 def lockstep_rows(tasks: list[Task], dtypes: dict[str, str], calibrations: str | None = None) -> list[pd.DataFrame]:
     """task_rows of each task of one lockstep method, their calibrations run together
-    (calibrate.lockstep: the same calibrations as one by one; cached ones read, new ones stored)."""
+    (calibrate.lockstep: the same calibrations as one by one; through the cache as task_rows's)."""
     import methods
-
     from methods.calibration import Calibration
 
     from .metrics import score
-    from .pipeline import _lookup, _store
+    from .pipeline import _cached_many
 
     t0 = time.perf_counter()
     method = tasks[0].method
@@ -658,33 +657,27 @@ def lockstep_rows(tasks: list[Task], dtypes: dict[str, str], calibrations: str |
             inputs.append(_task_inputs(t))
         except Exception as exc:  # noqa: BLE001 - a task never kills the sweep: its failure is a row
             inputs.append(exc)
+    ready = [i for i, inp in enumerate(inputs) if not isinstance(inp, Exception)]
     calibs: list = [None] * len(tasks)
-    runs, stores = [], []  # (task index, observations, options); (task index, key, path, source)
-    for i, (t, inp) in enumerate(zip(tasks, inputs)):
-        if isinstance(inp, Exception):
+    cached = [i for i in ready if _cached_calibrations(tasks[i], calibrations)]
+    fresh = [i for i in ready if not _cached_calibrations(tasks[i], calibrations)]
+    for part, run in ((cached, lambda jobs: _cached_many(method, [(o, o, opts, src) for o, opts, src in jobs], calibrations,
+                                                          errors="return")),
+                      (fresh, lambda jobs: methods.get(method).calibrate.lockstep([(o, opts) for o, opts, _ in jobs],
+                                                                                  errors="return"))):
+        if not part:
             continue
-        if _cached_calibrations(t, calibrations):
-            key, path, data = _lookup(method, inp[1], t.options, calibrations)
-            if data is not None:
-                calibs[i] = Calibration.from_dict(data)
-                continue
-            stores.append((i, key, path, inp[2]))
-        runs.append((i, inp[1], t.options))
-    if runs:
         try:
-            done = methods.get(method).calibrate.lockstep([(obs, opts) for _, obs, opts in runs], errors="return")
+            got = run([(inputs[i][1], tasks[i].options, inputs[i][2]) for i in part])
         except Exception as exc:  # noqa: BLE001 - the batched scoring itself failed: every task of the batch says so
-            done = [exc] * len(runs)
-        for (i, _, _), c in zip(runs, done):
-            calibs[i] = c
-        for i, key, path, source in stores:
-            if not isinstance(calibs[i], Exception):
-                calibs[i] = Calibration.from_dict(_store(calibs[i], key, path, source))
+            got = [exc] * len(part)
+        for i, c in zip(part, got):
+            # A cached calibration is scored as stored (calibration.json), as task_rows scores it.
+            calibs[i] = Calibration.from_dict(c) if isinstance(c, dict) else c
     out = []
     for t, inp, c in zip(tasks, inputs, calibs):
-        if isinstance(inp, Exception) or isinstance(c, Exception):
-            outcome = inp if isinstance(inp, Exception) else c
-        else:
+        outcome = inp if isinstance(inp, Exception) else c
+        if not isinstance(outcome, Exception):
             try:
                 outcome = (score(c, inp[1], inp[0], scene=t.scene, method=t.method), c)
             except Exception as exc:  # noqa: BLE001

@@ -162,11 +162,14 @@ def method_entry(name: str, options: dict[str, Option], primary_set: Callable[[d
             raise TypeError(f"{name}: a generator solver needs a score function")
 
         def run(obs, given):
-            """One calibration as a generator of the solver's requests; returns the Calibration."""
+            """One calibration as a generator of the solver's requests; returns (the Calibration, the
+            seconds spent on its options and observations, which its runtime_s leaves out)."""
+            t0 = time.perf_counter()
             opts = resolve_options(name, options, given)
             if check is not None:
                 check(opts)
             obs = load_observations(obs)
+            setup_s = time.perf_counter() - t0
             s = primary_set(opts)
             try:
                 held = held_out_indices(opts["held_out"], len(obs.views(s)))
@@ -204,7 +207,7 @@ def method_entry(name: str, options: dict[str, Option], primary_set: Callable[[d
                 msg = str(exc).strip().splitlines()[-1] if isinstance(exc, cv2.error) else str(exc)
                 calib = Calibration.failed(name, opts, f"{type(exc).__name__}: {msg}")
             calib.extra.setdefault("versions", versions())
-            return calib
+            return calib, setup_s
 
         def lockstep(jobs: list[tuple[Any, dict]], errors: str = "raise") -> list[Calibration]:
             """[calibrate(obs, **options) for obs, options in jobs], run together (see method_entry).
@@ -224,7 +227,8 @@ def method_entry(name: str, options: dict[str, Option], primary_set: Callable[[d
                 try:
                     asks[i] = next(runs[i]) if first else runs[i].send(answer)
                 except StopIteration as stop:
-                    results[i] = stop.value
+                    results[i], setup_s = stop.value
+                    spent[i] -= setup_s
                 except Exception as exc:  # noqa: BLE001 - errors="return" hands it to the caller
                     if errors != "return":
                         raise

@@ -39,7 +39,7 @@ def test_detector_and_method_keys_are_fingerprints_with_library_versions(tmp_pat
 
 
 def test_lockstep_calibrations_are_cached_one_by_one_and_an_experiment_deals_them(tmp_path, monkeypatch):
-    """calibrate_cached_lockstep stores each calibration under its own key (what calibrate_cached
+    """calibrate_cached_many stores each calibration under its own key (what calibrate_cached
     would store), and Context.calibrate reads the cached ones and runs the rest together."""
     from bench import executor, experiments, pipeline
     from methods import sun_ga
@@ -49,7 +49,7 @@ def test_lockstep_calibrations_are_cached_one_by_one_and_an_experiment_deals_the
     pipeline.write_observations(observations(spec_with("sun2024"), noise_px=0.2)[1], obs)
     cache = tmp_path / "cache"
     opts = [{"strategy": 3, "seed": s, "generations": 10} for s in (0, 1, 2)]
-    together = pipeline.calibrate_cached_lockstep("sun_ga", [obs] * 3, opts, cache)
+    together = pipeline.calibrate_cached_many("sun_ga", [obs] * 3, opts, cache)
     assert len(list(cache.glob("sun_ga-*.json"))) == 3
     assert all(d["extra"]["lockstep"]["runs"] == 3 for d in together)
     for d, o in zip(together, opts):
@@ -61,13 +61,14 @@ def test_lockstep_calibrations_are_cached_one_by_one_and_an_experiment_deals_the
     assert executor.deal(list("ab"), [1.0, 1.0], 4) == [["a"], ["b"]]
 
     ran = []
-    real = pipeline.calibrate_cached_lockstep
+    real = pipeline.calibrate_cached_many
 
     def spy(method, paths, options, cache_dir):
-        ran.append([o["seed"] for o in options])
+        if method == "sun_ga":
+            ran.append([o["seed"] for o in options])
         return real(method, paths, options, cache_dir)
 
-    monkeypatch.setattr(experiments, "calibrate_cached_lockstep", spy)
+    monkeypatch.setattr(experiments, "calibrate_cached_many", spy)
     ctx = experiments.Context(out=tmp_path / "out", root=tmp_path, workers=1, progress=False)
     monkeypatch.setattr(experiments.Context, "cache", property(lambda self: cache))
     jobs = {f"s{s}": ("sun_ga", obs, {"strategy": 3, "seed": s, "generations": 10}) for s in (0, 1, 3, 4)}
