@@ -221,20 +221,11 @@ class _Batch:
         self.last_steps = FIRST_NEWTON_STEPS  # Newton steps the last call took
 
 
-_BATCHES: dict = {}  # key (tuple of (problem, population size)) -> _Batch; the key holds its problems
-_MAX_BATCHES = 4
-_BATCH_LOCK = threading.Lock()
-
-
+@functools.lru_cache(maxsize=4)
 def _batch(key) -> _Batch:
-    with _BATCH_LOCK:
-        b = _BATCHES.pop(key, None)
-        if b is None:
-            b = _Batch(key)
-            while len(_BATCHES) >= _MAX_BATCHES:
-                _BATCHES.pop(next(iter(_BATCHES)))
-        _BATCHES[key] = b  # most recent last
-        return b
+    """The batch of ``key`` (a tuple of (problem, population size); problems hash by identity, and the
+    cache holds them): a run's batch repeats for every generation of an image."""
+    return _Batch(key)
 
 
 def score(requests: list) -> list[np.ndarray]:
