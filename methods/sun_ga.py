@@ -281,6 +281,9 @@ class GA:
 
     def _select(self, finite: np.ndarray, pop: np.ndarray, m: int) -> np.ndarray:
         cand = self.rng.integers(0, len(pop), size=(m, self.k))
+        if self.k == 2:  # argmin of two, cheaper (finite holds no NaN; a tie keeps the first, as argmin)
+            a, b = cand[:, 0], cand[:, 1]
+            return pop[np.where(finite[b] < finite[a], b, a)]
         return pop[cand[np.arange(m), np.argmin(finite[cand], axis=1)]]
 
     def _blx(self, parents: np.ndarray) -> np.ndarray:
@@ -303,11 +306,12 @@ class GA:
         half = len(parents) // 2
         genes = parents.shape[1]
         a, b = parents[:half], parents[half : 2 * half]
-        cuts = np.sort(rng.integers(0, genes + 1, size=(half, 2)), axis=1)
+        cuts = rng.integers(0, genes + 1, size=(half, 2))
         col = np.arange(genes)
-        swap = (col >= cuts[:, :1]) & (col < cuts[:, 1:]) & (rng.random(half) < self.pc)[:, None]
-        children[:half] = np.where(swap, b, a)
-        children[half : 2 * half] = np.where(swap, a, b)
+        swap = (col >= np.minimum(cuts[:, :1], cuts[:, 1:])) & (col < np.maximum(cuts[:, :1], cuts[:, 1:]))
+        swap &= (rng.random(half) < self.pc)[:, None]
+        np.copyto(children[:half], b, where=swap)  # children start as the parents: only the swapped genes change
+        np.copyto(children[half : 2 * half], a, where=swap)
         return children
 
     def _bga_mutation(self, children: np.ndarray) -> np.ndarray:
@@ -316,7 +320,9 @@ class GA:
         mask = rng.random(children.shape) < self.pm
         sign = np.where(rng.random(children.shape) < 0.5, -1.0, 1.0)
         alpha = rng.random(children.shape + (m,)) < 1.0 / m
-        delta = alpha @ (2.0 ** -np.arange(m))
+        # sum_i alpha_i 2^-i as a dot product of the bits as bytes (cheaper than a bool matmul); exact
+        # either way: at most m distinct powers of two, m < 53.
+        delta = np.dot(alpha.view(np.uint8).reshape(-1, m), 2.0 ** -np.arange(m)).reshape(children.shape)
         return children + mask * sign * delta * (0.5 * self.bga_shrink * (self.hi - self.lo))
 
     def run(self, fitness, init: np.ndarray):
@@ -337,7 +343,8 @@ class GA:
             ib = int(np.argmin(finite))
             best, best_f = pop[ib].copy(), finite[ib]
             best_hist.append(float(best_f))
-            mean_hist.append(float(np.mean(finite[np.isfinite(finite)])) if np.any(np.isfinite(finite)) else float("inf"))
+            ok = np.isfinite(finite)
+            mean_hist.append(float(np.mean(finite[ok])) if ok.any() else float("inf"))
             parents = self._select(finite, pop, self.n - 1)
             if self.operators == "paper":
                 children = self._bga_mutation(self._two_point(parents))

@@ -179,10 +179,12 @@ class Problem:
         self.euler, self.newton_step, self.pixels = euler, newton_step, pixels
         self.constants = (float(f32(tol_mm)), float(f32(invalid_px2)), int(iters))
 
-    def genes(self, pop: np.ndarray) -> np.ndarray:
+    def genes(self, pop: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
         """(13, M x V x N) float32: each individual's rotation entries, translation and refraction genes
         repeated over its view's corners (the kernels then read their inputs without gathers, which
-        cost more than this copy)."""
+        cost more than this copy). ``out``: write them there (a (13, M x V x N) slice of the batch's
+        rows) instead of a new array; a broadcast copy, which costs less than np.repeat and the
+        batch's concatenation after it."""
         f32 = np.float32
         M, Vg = len(pop), self.n_views_in_genes
         pop = pop.astype(f32)
@@ -191,7 +193,12 @@ class Problem:
         per_view[0:6] = self.euler(ext[..., 0], ext[..., 1], ext[..., 2])  # R's first two columns, numpy's float32 sin, cos
         per_view[6:9] = ext[..., 3:6].transpose(2, 0, 1)
         per_view[9:13] = pop[:, 6 * Vg : 6 * Vg + 4].T[:, :, None]
-        return np.repeat(per_view.reshape(13, M * Vg), self.N, axis=1)
+        if out is None:
+            out = np.empty((13, M * Vg * self.N), f32)
+        blocks = out.view()
+        blocks.shape = (13, M * Vg, self.N)  # a view of out (raises rather than copy)
+        blocks[...] = per_view.reshape(13, M * Vg, 1)
+        return out
 
     def __call__(self, pop: np.ndarray) -> np.ndarray:
         return score([(self, pop)])[0]
@@ -243,9 +250,10 @@ def score(requests: list) -> list[np.ndarray]:
            for p in problems):
         raise ValueError("sun_ga_kernel.score: the problems of one batch must share their constants and functions")
     b = _batch(tuple((p, len(pop)) for p, pop in requests))
-    genes_np = [p.genes(pop) for p, pop in requests]
     # drjit maps these rows without copying and keeps genes_np alive until its kernels have run.
-    genes_np = genes_np[0] if len(genes_np) == 1 else np.concatenate(genes_np, axis=1)
+    genes_np = np.empty((13, sum(b.lanes)), np.float32)
+    for (p, pop), s, n in zip(requests, b.starts, b.lanes):
+        p.genes(pop, genes_np[:, s : s + n])
     board_x, board_y, u_obs, v_obs = b.corners
     _, _, iters = first.constants
     # Newton. Each population takes the root of the first step after which none of its corners is

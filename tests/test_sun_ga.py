@@ -97,6 +97,34 @@ def test_bga_mutation_steps_are_breeder_ga_steps():
     assert abs((step[moved] > 0).mean() - 0.5) < 0.03
 
 
+def test_the_operators_are_their_plain_formulas_bit_for_bit():
+    """The paper operators' cheaper forms (argmin of two, copyto of the swapped genes, the bits' dot
+    product) against the plain formulas on the same draws: the same individuals, bit for bit."""
+    rng = np.random.default_rng(7)
+    for trial in range(20):
+        ga = _paper_ga(genes=10, seed=trial)
+        pop = rng.uniform(0, 4, (100, 10))
+        finite = np.round(rng.uniform(0, 3, 100), 1)  # many ties
+        finite[rng.integers(0, 100, 10)] = np.inf
+        plain = np.random.default_rng(trial)
+        cand = plain.integers(0, 100, size=(99, 2))
+        want = pop[cand[np.arange(99), np.argmin(finite[cand], axis=1)]]
+        assert np.array_equal(ga._select(finite, pop, 99), want)
+        cuts = np.sort(plain.integers(0, 11, size=(49, 2)), axis=1)
+        col = np.arange(10)
+        swap = (col >= cuts[:, :1]) & (col < cuts[:, 1:]) & (plain.random(49) < 0.7)[:, None]
+        a, b = want[:49], want[49:98]
+        crossed = want.copy()
+        crossed[:49], crossed[49:98] = np.where(swap, b, a), np.where(swap, a, b)
+        assert np.array_equal(ga._two_point(want), crossed)
+        mask = plain.random(crossed.shape) < ga.pm
+        sign = np.where(plain.random(crossed.shape) < 0.5, -1.0, 1.0)
+        alpha = plain.random(crossed.shape + (sun_ga.BGA_GRADIENT,)) < 1.0 / sun_ga.BGA_GRADIENT
+        delta = alpha @ (2.0 ** -np.arange(sun_ga.BGA_GRADIENT))
+        mutated = crossed + mask * sign * delta * (0.5 * sun_ga.BGA_SHRINK * 4.0)
+        assert np.array_equal(ga._bga_mutation(crossed), mutated)
+
+
 def test_paper_operators_minimise_and_repeat_exactly():
     sphere = lambda p: ((p - 1.234) ** 2).sum(1)  # noqa: E731
     best, f, hist = _paper_ga(genes=4, generations=400).run(sphere, np.random.default_rng(9).uniform(0, 4, (100, 4)))
