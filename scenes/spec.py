@@ -671,8 +671,11 @@ def _check_port_transmits(cam: CameraSpec, w: str):
     port = cam.port
     if port is None:
         return
-    with np.errstate(all="ignore"):
-        cos = _image_border_rays(cam) @ np.asarray(port.normal)
+    try:
+        with np.errstate(all="ignore"):
+            cos = _image_border_rays(cam) @ np.asarray(port.normal)
+    except optics.OpticsError as exc:  # the border's denser points than _check_lens_fold's
+        raise SpecError(f"{w}.dist: {exc}; use smaller coefficients") from None
     if not np.all(np.isfinite(cos)):  # NaN would pass every comparison below
         raise SpecError(f"{w}.dist: the distortion overflows inside the image; use smaller coefficients")
     if np.any(cos <= 1e-6):

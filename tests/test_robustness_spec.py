@@ -11,7 +11,10 @@ from hypothesis import strategies as st
 
 from scenes.spec import PRESET_DIR, MAX_IMAGE_PIXELS, ScaleError, SceneSpec, SpecError, load_spec, parse_spec, scaled
 
-SECTIONS = ("name", "seed", "description", "board", "cameras", "views", "priors", "render", "sphere_bar", "spec")
+# The spec's top-level tables and keys (parse_spec's), and "spec" for the spec as a whole. An edit may
+# add one the preset lacks (hypothesis can draw "water" as an unknown key's name): its error names it.
+SECTIONS = ("name", "seed", "description", "board", "cameras", "views", "priors", "render", "sphere_bar", "rig", "water",
+            "lights", "finish", "background", "spec")
 FIELD = re.compile(r"^(%s)[\w\[\]./]*[ :]" % "|".join(SECTIONS))
 
 
@@ -58,11 +61,11 @@ def edited_specs(draw):
         parent = parent_of(data, path)
         action = draw(st.sampled_from(["replace", "delete", "unknown_key", "scale_number"]))
         if action == "replace":
-            parent[path[-1]] = draw(hostile_values)
+            parent[path[-1]] = copy.deepcopy(draw(hostile_values))  # a later edit may go inside it: never the shared one
         elif action == "delete":
             del parent[path[-1]]
         elif action == "unknown_key" and isinstance(parent, dict):
-            parent[draw(st.text(min_size=1, max_size=6))] = draw(hostile_values)
+            parent[draw(st.text(min_size=1, max_size=6))] = copy.deepcopy(draw(hostile_values))
         elif action == "scale_number" and isinstance(parent[path[-1]], (int, float)) and not isinstance(parent[path[-1]], bool):
             parent[path[-1]] = parent[path[-1]] * draw(st.sampled_from([-1, 0, 1e-9, 0.5, 2, 1e9]))
     return data
@@ -160,3 +163,12 @@ def test_tir_boundary_follows_snell():
 def test_bad_scales_are_refused(factor, words):
     with pytest.raises(ScaleError, match=words):
         scaled(load_spec("sun2024"), factor)
+
+
+def test_a_distortion_whose_undistortion_diverges_at_the_border_names_dist():
+    # Found by the edit test at 30 000 examples: the port check's denser border points met the
+    # diverging undistortion that the lens-fold check's coarser grid had missed.
+    data = preset_data("sun2024")
+    data["cameras"][0]["dist"][0] = -9694314189696212.0
+    with pytest.raises(SpecError, match=r"^cameras\[0\]\.dist: undistortion did not converge"):
+        parse_spec(data)
