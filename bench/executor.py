@@ -13,6 +13,7 @@ callers, so a run that dies resumes where it stopped.
 from __future__ import annotations
 
 import contextlib
+import functools
 import os
 from typing import Any, Callable
 
@@ -77,6 +78,60 @@ def _pinned(fn: Callable[..., Any], *args):
     tune_malloc()
     with single_threaded():
         return fn(*args)
+
+
+# A job of several calibrations or tasks (a lockstep batch) reports how far it is through this
+# topic, so the progress bar moves while it runs instead of in one step at its end.
+PROGRESS_TOPIC = "uwbench-job-progress"
+_in_process_progress: Callable[[float], None] | None = None  # map_jobs's, around an in-process job
+
+
+def job_progress(fraction: float) -> None:
+    """From inside a map_jobs job: the fraction of its work done (0..1), for the progress bar.
+
+    In-process the bar moves at once; on a Dask worker the fraction goes to the client as an event
+    (Worker.log_event; map_jobs subscribes to it). Elsewhere (not in a map_jobs job) it does nothing.
+    """
+    if _in_process_progress is not None:
+        _in_process_progress(fraction)
+        return
+    try:
+        from distributed import get_worker
+
+        worker = get_worker()
+        key = worker.get_current_task()
+    except (ImportError, ValueError, KeyError):  # no distributed, not in a worker, or not in a task's thread
+        return
+    worker.log_event(PROGRESS_TOPIC, {"key": str(key), "fraction": float(fraction)})
+
+
+class _JobBar:
+    """The bar's share of each job: ``sizes[i]`` units, moved by the job's reported fraction in whole
+    units (never the last one before the job ends) and completed when it ends. Thread-safe (on a
+    cluster the fractions arrive on the client's event-loop thread)."""
+
+    def __init__(self, bar, sizes: list[int]):
+        import threading
+
+        self.bar, self.sizes = bar, sizes
+        self.shown = [0] * len(sizes)
+        self.finished = [False] * len(sizes)
+        self.lock = threading.Lock()
+
+    def fraction(self, i: int, f: float) -> None:
+        with self.lock:
+            if self.finished[i]:
+                return
+            units = min(int(self.sizes[i] * max(0.0, min(1.0, f))), self.sizes[i] - 1)
+            if units > self.shown[i]:
+                self.bar.update(units - self.shown[i])
+                self.shown[i] = units
+
+    def finish(self, i: int) -> None:
+        with self.lock:
+            if not self.finished[i]:
+                self.bar.update(self.sizes[i] - self.shown[i])
+                self.shown[i], self.finished[i] = self.sizes[i], True
 
 
 def connect(scheduler: str):
@@ -224,18 +279,25 @@ def map_jobs(fn: Callable[..., Any], jobs: list[tuple], *, workers: int | None =
     sizes = list(sizes) if sizes is not None else [1] * len(jobs)
     bar = tqdm(total=total if total is not None else sum(sizes) + initial, initial=initial, desc=desc, unit="job",
                disable=not progress, leave=False, smoothing=0.1)
+    shares = _JobBar(bar, sizes)
     if scheduler is None and (workers == 1 or (len(jobs) == 1 and pool is None)):
+        global _in_process_progress
         results: list[Any] = []
         tune_malloc()
+        before = _in_process_progress
         with single_threaded():
-            for job, size in zip(jobs, sizes):
-                try:
-                    results.append(fn(*job))
-                except Exception as exc:  # noqa: BLE001 - errors="return" hands it to the caller
-                    if errors != "return":
-                        raise
-                    results.append(exc)
-                bar.update(size)
+            try:
+                for i, job in enumerate(jobs):
+                    _in_process_progress = functools.partial(shares.fraction, i)
+                    try:
+                        results.append(fn(*job))
+                    except Exception as exc:  # noqa: BLE001 - errors="return" hands it to the caller
+                        if errors != "return":
+                            raise
+                        results.append(exc)
+                    shares.finish(i)
+            finally:
+                _in_process_progress = before
         bar.close()
         timings.update(start_s=0.0, run_s=time.perf_counter() - t0)
         return results
@@ -255,6 +317,16 @@ def map_jobs(fn: Callable[..., Any], jobs: list[tuple], *, workers: int | None =
         rank = {i: r for r, i in enumerate(sorted(range(len(jobs)), key=lambda i: costs[i]))}
         futures = [client.submit(_pinned, fn, *job, pure=False, priority=rank[i]) for i, job in enumerate(jobs)]
         index = {f.key: i for i, f in enumerate(futures)}
+        by_name = {str(k): i for k, i in index.items()}
+
+        def on_progress(event):
+            msg = event[1]
+            i = by_name.get(msg.get("key")) if isinstance(msg, dict) else None
+            if i is not None:  # (an event of another batch's job on a shared cluster: not this bar's)
+                shares.fraction(i, msg.get("fraction", 0.0))
+
+        if any(n > 1 for n in sizes):
+            client.subscribe_topic(PROGRESS_TOPIC, on_progress)
         results = [None] * len(jobs)
         try:
             for fut in as_completed(futures):
@@ -264,11 +336,15 @@ def map_jobs(fn: Callable[..., Any], jobs: list[tuple], *, workers: int | None =
                     if errors != "return":
                         raise
                     results[index[fut.key]] = exc
-                bar.update(sizes[index[fut.key]])
+                shares.finish(index[fut.key])
         except BaseException:
             if pool is not None:  # a shared cluster must not go on with this batch's jobs
                 client.cancel(futures)
             raise
+        finally:
+            if any(n > 1 for n in sizes):
+                with contextlib.suppress(Exception):  # a closed client has nothing to unsubscribe
+                    client.unsubscribe_topic(PROGRESS_TOPIC)
         bar.close()
         timings["run_s"] = time.perf_counter() - t1
         return results

@@ -93,7 +93,10 @@ def calibrate_cached_obs(method: str, obs: dict, options: dict, cache_dir: str |
 def calibrate_cached_many(method: str, obs_paths: list, options: list[dict], cache_dir: str | Path) -> list[dict]:
     """[calibrate_cached(method, obs, opts, cache_dir) for obs, opts in zip(obs_paths, options)]; the
     ones not cached run together where the method can (its calibrate.lockstep: the same calibrations)."""
-    return _cached_many(method, [(_read(p), p, o, str(p)) for p, o in zip(obs_paths, options)], cache_dir)
+    from .executor import job_progress
+
+    return _cached_many(method, [(_read(p), p, o, str(p)) for p, o in zip(obs_paths, options)], cache_dir,
+                        progress=job_progress)
 
 
 def _lookup(method: str, obs: dict, options: dict, cache_dir: str | Path) -> tuple[str, Path, dict | None]:
@@ -118,10 +121,11 @@ def _store(calib: Calibration, key: str, path: Path, source: str) -> dict:
     return calib.to_dict()
 
 
-def _cached_many(method: str, entries: list[tuple], cache_dir: str | Path, errors: str = "raise") -> list:
+def _cached_many(method: str, entries: list[tuple], cache_dir: str | Path, errors: str = "raise", progress=None) -> list:
     """Each (observations dict, what to load them from, options, source)'s calibration, from the cache
     or computed (together, in lockstep, where the method can) and stored. ``errors="return"``: a
-    calibration that raises is its exception in the list (nothing stored), the others go on."""
+    calibration that raises is its exception in the list (nothing stored), the others go on.
+    ``progress(fraction)``: how far the calibrations are (the cached ones count as done)."""
     import methods
 
     out: list[dict | None] = []
@@ -135,10 +139,20 @@ def _cached_many(method: str, entries: list[tuple], cache_dir: str | Path, error
         calibrate = methods.get(method).calibrate
         lockstep = getattr(calibrate, "lockstep", None)
         if lockstep is None:
-            def lockstep(jobs, errors):
-                return [_call_or_exception(calibrate, errors, o, **opts) for o, opts in jobs]
+            def lockstep(jobs, errors, progress):
+                done = []
+                for o, opts in jobs:
+                    done.append(_call_or_exception(calibrate, errors, o, **opts))
+                    progress(len(done) / len(jobs))
+                return done
         jobs = [(load_from, opts) for _, _, _, load_from, opts, _ in misses]
-        for (i, key, path, _, _, source), calib in zip(misses, lockstep(jobs, errors=errors)):
+        hits, n = len(entries) - len(misses), len(entries)
+
+        def share(f):
+            if progress is not None:
+                progress((hits + f * len(misses)) / n)
+
+        for (i, key, path, _, _, source), calib in zip(misses, lockstep(jobs, errors=errors, progress=share)):
             out[i] = calib if isinstance(calib, Exception) else _store(calib, key, path, source)
     return out
 

@@ -644,6 +644,7 @@ def lockstep_rows(tasks: list[Task], dtypes: dict[str, str], calibrations: str |
     import methods
     from methods.calibration import Calibration
 
+    from .executor import job_progress
     from .metrics import score
     from .pipeline import _cached_many
 
@@ -661,14 +662,20 @@ def lockstep_rows(tasks: list[Task], dtypes: dict[str, str], calibrations: str |
     calibs: list = [None] * len(tasks)
     cached = [i for i in ready if _cached_calibrations(tasks[i], calibrations)]
     fresh = [i for i in ready if not _cached_calibrations(tasks[i], calibrations)]
-    for part, run in ((cached, lambda jobs: _cached_many(method, [(o, o, opts, src) for o, opts, src in jobs], calibrations,
-                                                          errors="return")),
-                      (fresh, lambda jobs: methods.get(method).calibrate.lockstep([(o, opts) for o, opts, _ in jobs],
-                                                                                  errors="return"))):
+    before = 0  # the tasks of the parts run so far: the job's progress bar moves over both parts
+    for part, run in ((cached, lambda jobs, p: _cached_many(method, [(o, o, opts, src) for o, opts, src in jobs], calibrations,
+                                                             errors="return", progress=p)),
+                      (fresh, lambda jobs, p: methods.get(method).calibrate.lockstep([(o, opts) for o, opts, _ in jobs],
+                                                                                     errors="return", progress=p))):
         if not part:
             continue
+
+        def share(f, before=before, k=len(part)):
+            job_progress((before + f * k) / len(tasks))
+
+        before += len(part)
         try:
-            got = run([(inputs[i][1], tasks[i].options, inputs[i][2]) for i in part])
+            got = run([(inputs[i][1], tasks[i].options, inputs[i][2]) for i in part], share)
         except Exception as exc:  # noqa: BLE001 - the batched scoring itself failed: every task of the batch says so
             got = [exc] * len(part)
         for i, c in zip(part, got):

@@ -140,9 +140,13 @@ def _sanity_warnings(calib: Calibration) -> list[str]:
     return out
 
 
+PROGRESS_INTERVAL_S = 0.5  # a lockstep's progress calls, at most this often (but the last)
+
+
 def method_entry(name: str, options: dict[str, Option], primary_set: Callable[[dict], str] = lambda o: "water",
                  check: Callable[[dict], None] | None = None, score: Callable[[list], list] | None = None,
-                 context: Callable[[], Any] | None = None, work: Callable[[Any], float] | None = None):
+                 context: Callable[[], Any] | None = None, work: Callable[[Any], float] | None = None,
+                 requests: Callable[[Any, dict], int] | None = None):
     """Turn ``solve(obs, **options) -> Calibration`` (train views only) into the public ``calibrate``.
 
     ``check(options)`` may raise :class:`OptionError` for constraints between options (a range's
@@ -153,7 +157,9 @@ def method_entry(name: str, options: dict[str, Option], primary_set: Callable[[d
     ([(obs, options), ...])`` then runs several calibrations together, each round's requests scored
     in one call, and returns what the separate ``calibrate`` calls would (``runtime_s`` aside). The
     whole run happens inside ``context()`` when given. ``work(request)``: a request's share of a
-    scoring call's time (sun_ga: its population's lanes; default: equal shares).
+    scoring call's time (sun_ga: its population's lanes; default: equal shares). ``requests(train
+    observations, options)``: how many requests the solver will yield, for the lockstep's
+    ``progress`` (sun_ga: its populations).
     """
 
     def deco(solve):
@@ -161,9 +167,10 @@ def method_entry(name: str, options: dict[str, Option], primary_set: Callable[[d
         if steppable and score is None:
             raise TypeError(f"{name}: a generator solver needs a score function")
 
-        def run(obs, given):
+        def run(obs, given, expect=None):
             """One calibration as a generator of the solver's requests; returns (the Calibration, the
-            seconds spent on its options and observations, which its runtime_s leaves out)."""
+            seconds spent on its options and observations, which its runtime_s leaves out).
+            ``expect(n)`` is told how many requests it will yield, once the train views are known."""
             t0 = time.perf_counter()
             opts = resolve_options(name, options, given)
             if check is not None:
@@ -177,6 +184,9 @@ def method_entry(name: str, options: dict[str, Option], primary_set: Callable[[d
                 solve_opts = {k: v for k, v in opts.items() if k != "held_out"}
                 with np.errstate(all="ignore"):
                     train_obs = obs.subset(s, train) if held else obs
+                    if expect is not None and requests is not None:
+                        with contextlib.suppress(Exception):  # a count it cannot make: the solver says why
+                            expect(requests(train_obs, solve_opts))
                     calib = (yield from solve(train_obs, **solve_opts)) if steppable else solve(train_obs, **solve_opts)
                 calib.options = opts
                 if held:
@@ -209,18 +219,24 @@ def method_entry(name: str, options: dict[str, Option], primary_set: Callable[[d
             calib.extra.setdefault("versions", versions())
             return calib, setup_s
 
-        def lockstep(jobs: list[tuple[Any, dict]], errors: str = "raise") -> list[Calibration]:
+        def lockstep(jobs: list[tuple[Any, dict]], errors: str = "raise",
+                     progress: Callable[[float], None] | None = None) -> list[Calibration]:
             """[calibrate(obs, **options) for obs, options in jobs], run together (see method_entry).
 
             Each calibration's ``runtime_s`` is its own time plus its share of each scoring call it
             took part in (the call's time split by ``work``); ``extra.lockstep`` says so when there
             were several. ``errors="return"``: a run that raises (a bad option, a bug) gives its
-            exception in place of its calibration, and the others go on.
+            exception in place of its calibration, and the others go on. ``progress(fraction)``: the
+            share of the runs' requests answered so far (a finished run counts whole), about twice a
+            second and once at the end.
             """
-            runs = [run(obs, dict(given)) for obs, given in jobs]
+            expected = [1] * len(jobs)  # each run's request count, once it knows it (method_entry's requests)
+            answered = [0] * len(jobs)
+            runs = [run(obs, dict(given), functools.partial(expected.__setitem__, i)) for i, (obs, given) in enumerate(jobs)]
             results: list[Calibration | None] = [None] * len(runs)
             spent = [0.0] * len(runs)
             asks: dict[int, Any] = {}
+            told = [0.0]  # when progress was last called
 
             def advance(i, answer, first=False):
                 t0 = time.perf_counter()
@@ -234,6 +250,13 @@ def method_entry(name: str, options: dict[str, Option], primary_set: Callable[[d
                         raise
                     results[i] = exc
                 spent[i] += time.perf_counter() - t0
+
+            def tell(force=False):
+                now = time.monotonic()
+                if progress is not None and (force or now - told[0] >= PROGRESS_INTERVAL_S):
+                    told[0] = now
+                    done = sum(max(e, 1) if results[i] is not None else min(answered[i], max(e, 1)) for i, e in enumerate(expected))
+                    progress(done / sum(max(e, 1) for e in expected))
 
             # Several runs: one errstate around the whole. Their own errstate blocks interleave, and each
             # restores the state it found on entering, which is then this one for all of them.
@@ -250,7 +273,10 @@ def method_entry(name: str, options: dict[str, Option], primary_set: Callable[[d
                     per_work = (time.perf_counter() - t0) / (sum(weights) or 1.0)
                     for i, answer, w in zip(order, answers, weights):
                         spent[i] += per_work * w
+                        answered[i] += 1
                         advance(i, answer)
+                    tell()
+                tell(force=True)
             for c, t in zip(results, spent):
                 if isinstance(c, Exception):
                     continue

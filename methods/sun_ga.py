@@ -532,8 +532,23 @@ def request_work(request) -> float:
     return float(len(pop) * getattr(fitness, "V", 1) * getattr(fitness, "N", 1))
 
 
+def request_count(obs: Observations, o: dict) -> int:
+    """How many populations _calibrate yields to be scored (a lockstep's progress): each GA yields
+    its first population and one per generation; strategies 2 and 3 run one GA per image, and the
+    final 'ga' extrinsics one more per image."""
+    strategy = o["strategy"]
+    generations = o["generations"] or (2000 if strategy == 1 else 500)
+    if strategy == 1:
+        return generations + 1
+    images = len(obs.require_views("water", obs.camera_names[0], 1, NAME))
+    count = images * (generations + 1)
+    if o["final_extrinsics"] == "ga":
+        count += images * (o["final_generations"] + 1)
+    return count
+
+
 @method_entry(NAME, OPTIONS, check=check_options, score=score_requests, context=sun_ga_kernel.one_thread,
-              work=request_work)
+              work=request_work, requests=request_count)
 def calibrate(obs: Observations, **o):
     # A generator (its GA populations are scored by score_requests): calibrate.lockstep runs several
     # calibrations together, their populations scored in one batch per generation.

@@ -72,3 +72,48 @@ def test_sweep_benchmark_speedups_are_medians_over_repeats():
     s = sweep_speedups(rows)[2]
     assert (s["wall_median"], s["wall_min"], s["wall_max"], s["tasks_median"], s["task_slowdown_median"], s["repeats"]) == (
         1.8, 1.5, 1.9, 1.85, 1.05, 3)
+
+
+def _reporting_job(x, steps):
+    from bench.executor import job_progress
+
+    for k in range(1, steps + 1):
+        job_progress(k / steps)
+        if steps > 1:
+            import time
+
+            time.sleep(0.3)  # the events reach the client while the job still runs
+    return x
+
+
+class _RecordingBar:
+    """tqdm stand-in: what map_jobs's bar was told."""
+
+    instances: list = []
+
+    def __init__(self, *a, total=None, initial=0, **kw):
+        self.total, self.n, self.updates = total, initial, []
+        _RecordingBar.instances.append(self)
+
+    def update(self, n):
+        self.updates.append(n)
+        self.n += n
+
+    def close(self):
+        pass
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_a_job_of_several_units_moves_the_bar_while_it_runs(monkeypatch, workers):
+    import tqdm
+
+    monkeypatch.setattr(tqdm, "tqdm", _RecordingBar)
+    _RecordingBar.instances.clear()
+    with JobPool(workers) as pool:
+        out = map_jobs(_reporting_job, [(1, 4), (2, 1)], pool=pool, sizes=[8, 1])
+    assert out == [1, 2]
+    bar = _RecordingBar.instances[-1]
+    assert bar.total == 9 and bar.n == 9  # every unit once: the reported ones and the rest at the end
+    assert all(u > 0 for u in bar.updates)
+    # The four-step job moved the bar before it ended (units 2, 4, 6 of its 8; never all 8 early).
+    assert len(bar.updates) >= 4, bar.updates

@@ -426,3 +426,46 @@ def load_like_without_air(obs):
     d = copy.deepcopy(obs if isinstance(obs, dict) else obs.to_dict())
     d["sets"]["air"] = []
     return load_observations(d)
+
+
+def test_request_count_is_the_populations_a_calibration_yields(monkeypatch):
+    from methods.entry import resolve_options
+    from methods.observations import load_observations
+
+    # Tiny GAs fit badly; scoring their result (which may not project) is not what is counted here.
+    monkeypatch.setattr(sun_ga, "per_image_errors", lambda *a: {})
+    obs = load_observations(observations(spec_with("sun2024"))[1])
+    for given in ({"strategy": 1, "generations": 4}, {"strategy": 2, "generations": 3},
+                  {"strategy": 3, "generations": 2, "final_extrinsics": "ga", "final_generations": 3},
+                  {"strategy": 3, "generations": 2, "final_extrinsics": "lsq"}, {"strategy": 3, "generations": 0}):
+        o = resolve_options(sun_ga.NAME, sun_ga.OPTIONS, {**given, "population": 8})
+        o.pop("held_out")
+        if o["generations"] == 0:  # the paper's 500 per image: count without running it
+            images = len(obs.require_views("water", obs.camera_names[0], 1, sun_ga.NAME))
+            assert sun_ga.request_count(obs, o) == images * 501
+            continue
+        steps, n = sun_ga._calibrate(obs, o), 0
+        try:
+            request = next(steps)
+            while True:
+                n += 1
+                request = steps.send(sun_ga.score_requests([request])[0])
+        except StopIteration:
+            pass
+        assert n == sun_ga.request_count(obs, o), given
+
+
+def test_a_lockstep_reports_its_progress_up_to_one(monkeypatch):
+    from methods import entry
+
+    monkeypatch.setattr(entry, "PROGRESS_INTERVAL_S", 0.0)  # every round, to see them all
+    obs = observations(spec_with("sun2024"))[1]
+    seen = []
+    jobs = [(obs, {"strategy": 3, "generations": 4, "population": 8}), (obs, {"strategy": 1, "generations": 30, "population": 8}),
+            (obs, {"population": 2})]  # a bad option: its run ends at once, counted as done
+    out = sun_ga.calibrate.lockstep(jobs, errors="return", progress=seen.append)
+    assert isinstance(out[2], Exception)
+    assert seen == sorted(seen) and seen[-1] == 1.0 and 0 < seen[0] < 0.2
+    # Strategy 3 on 10 images is 50 populations, strategy 1 31: the rounds after the first run ends
+    # move by the second's alone.
+    assert len(seen) >= 50
