@@ -264,7 +264,11 @@ def score(requests: list) -> list[np.ndarray]:
     first_steps = min(b.last_steps, iters)
     state, roots, steps, pending = _start([Float(g) for g in genes_np], board_x, board_y, b.tol_mm, b.eps8, first_steps,
                                           first.newton_step)
-    dr.eval(state, roots, steps, pending)  # one kernel; the host then reads the mask
+    # One kernel; the host then reads the mask. The state (board -> camera transform, r_w, ...) is not
+    # stored: the last kernel recomputes it from the genes, the same arithmetic, so the same bits.
+    # Storing it cost seven arrays' writes and reads (measured: 10 populations in lockstep, 3 % less
+    # CPU alone and 7 % less with a second worker beside it, whose memory traffic it shares).
+    dr.eval(roots, steps, pending)
     x_w, y_w, z, r_w, water, h, t, n_g, n_w, tol, wet = state
     live = list(range(len(requests)))  # the populations still pending, in lane order
     starts = list(b.starts)  # their first lanes in the current round's arrays
