@@ -325,7 +325,8 @@ def map_jobs(fn: Callable[..., Any], jobs: list[tuple], *, workers: int | None =
             if i is not None:  # (an event of another batch's job on a shared cluster: not this bar's)
                 shares.fraction(i, msg.get("fraction", 0.0))
 
-        if any(n > 1 for n in sizes):
+        reported = any(n > 1 for n in sizes)  # only a job of several units reports its progress
+        if reported:
             client.subscribe_topic(PROGRESS_TOPIC, on_progress)
         results = [None] * len(jobs)
         try:
@@ -342,7 +343,7 @@ def map_jobs(fn: Callable[..., Any], jobs: list[tuple], *, workers: int | None =
                 client.cancel(futures)
             raise
         finally:
-            if any(n > 1 for n in sizes):
+            if reported:
                 with contextlib.suppress(Exception):  # a closed client has nothing to unsubscribe
                     client.unsubscribe_topic(PROGRESS_TOPIC)
         bar.close()

@@ -26,12 +26,12 @@ from methods.fileio import atomic_write_json
 from methods.observations import load_observations
 
 from . import report
-from .executor import JobPool, deal, map_jobs
+from .executor import JobPool, map_jobs
 from .metrics import METRICS, SPLITS, score, summary
 from .oracle import truth_calibration
 from .conditions import CONDITIONS, condition_note, with_condition
 from .pipeline import _heldout_spec, calibrate_cached, camera_subset, expected_cost, prepare, scene, write_observations  # noqa: F401
-from .pipeline import cached_calibration, calibrate_cached_many, can_lockstep
+from .pipeline import cached_calibration, calibrate_cached_many, lockstep_units
 from .pipeline import preset_spec as _spec
 from .provenance import provenance
 
@@ -100,23 +100,15 @@ class Context:
         """
         labels = list(jobs)
         done = {k: cached_calibration(jobs[k][0], jobs[k][1], jobs[k][2], self.cache) for k in labels}
-        units: list[tuple[str, list[str]]] = []  # (method, labels): one job each
-        grouped: dict[str, list[str]] = {}
-        for k in labels:
-            if done[k] is None:
-                if can_lockstep(jobs[k][0]):
-                    grouped.setdefault(jobs[k][0], []).append(k)
-                else:
-                    units.append((jobs[k][0], [k]))
         n_workers = self.pool.workers if self.pool is not None else (self.workers or os.cpu_count() or 1)
-        for method, ks in grouped.items():
-            units += [(method, batch) for batch in deal(ks, [expected_cost(method, jobs[k][2]) for k in ks], n_workers)]
+        units = lockstep_units([k for k in labels if done[k] is None], lambda k: jobs[k][0], lambda k: jobs[k][2], n_workers)
         if units:
-            args = [(m, [str(jobs[k][1]) for k in ks], [jobs[k][2] for k in ks], str(self.cache)) for m, ks in units]
+            # Each job's labels share their method (lockstep_units groups by method).
+            args = [(jobs[ks[0]][0], [str(jobs[k][1]) for k in ks], [jobs[k][2] for k in ks], str(self.cache)) for ks in units]
             out = map_jobs(calibrate_cached_many, args, workers=self.workers, scheduler=self.scheduler, desc=desc,
-                           progress=self.progress, cost=[sum(expected_cost(m, jobs[k][2]) for k in ks) for m, ks in units],
-                           pool=self.pool, sizes=[len(ks) for _, ks in units])
-            for (_, ks), results in zip(units, out):
+                           progress=self.progress, cost=[sum(expected_cost(jobs[k][0], jobs[k][2]) for k in ks) for ks in units],
+                           pool=self.pool, sizes=[len(ks) for ks in units])
+            for ks, results in zip(units, out):
                 done.update(zip(ks, results))
         return {k: Calibration.from_dict(done[k]) for k in labels}
 

@@ -190,6 +190,24 @@ def can_lockstep(method: str) -> bool:
         return False
 
 
+def lockstep_units(items: list, method_of, options_of, n_workers: int) -> list[list]:
+    """A batch's jobs: one item each, except those of a method that runs in lockstep (can_lockstep),
+    whose items are dealt into one job per worker by expected cost (each job's calibrations run
+    together). ``method_of(item)``, ``options_of(item)``: an item's method and options."""
+    from .executor import deal
+
+    units, grouped = [], {}
+    for item in items:
+        method = method_of(item)
+        if can_lockstep(method):
+            grouped.setdefault(method, []).append(item)
+        else:
+            units.append([item])
+    for method, group in grouped.items():
+        units += deal(group, [expected_cost(method, options_of(item)) for item in group], n_workers)
+    return units
+
+
 # Rough relative run times, only to start the long jobs of a batch first (bench.executor.map_jobs).
 _METHOD_COST = {"sun_ga": 20.0, "liu_4d": 3.0, "aquacal": 10.0}
 

@@ -758,19 +758,11 @@ def run_tasks(tasks: list[Task], results_dir: str, dtypes: dict[str, str], calib
 
 def job_units(tasks: list[Task], n_workers: int) -> list[list[Task]]:
     """The jobs of a sweep: one task each, except a lockstep method's (sun_ga), whose tasks are dealt
-    into one job per worker by expected cost (each job's calibrations run together)."""
-    from .executor import deal
-    from .pipeline import can_lockstep, expected_cost
+    into one job per worker by expected cost (each job's calibrations run together). The truth
+    oracle is no method, so never in lockstep."""
+    from .pipeline import lockstep_units
 
-    units, grouped = [], {}
-    for t in tasks:
-        if t.method != TRUTH and can_lockstep(t.method):
-            grouped.setdefault(t.method, []).append(t)
-        else:
-            units.append([t])
-    for method, ts in grouped.items():
-        units += deal(ts, [expected_cost(method, t.options) for t in ts], n_workers)
-    return units
+    return lockstep_units(tasks, lambda t: t.method, lambda t: t.options, n_workers)
 
 
 # --------------------------------------------------------------------------- running a sweep

@@ -232,7 +232,10 @@ def method_entry(name: str, options: dict[str, Option], primary_set: Callable[[d
             """
             expected = [1] * len(jobs)  # each run's request count, once it knows it (method_entry's requests)
             answered = [0] * len(jobs)
-            runs = [run(obs, dict(given), functools.partial(expected.__setitem__, i)) for i, (obs, given) in enumerate(jobs)]
+            def expect(i, n):
+                expected[i] = max(1, int(n))
+
+            runs = [run(obs, dict(given), functools.partial(expect, i)) for i, (obs, given) in enumerate(jobs)]
             results: list[Calibration | None] = [None] * len(runs)
             spent = [0.0] * len(runs)
             asks: dict[int, Any] = {}
@@ -255,8 +258,8 @@ def method_entry(name: str, options: dict[str, Option], primary_set: Callable[[d
                 now = time.monotonic()
                 if progress is not None and (force or now - told[0] >= PROGRESS_INTERVAL_S):
                     told[0] = now
-                    done = sum(max(e, 1) if results[i] is not None else min(answered[i], max(e, 1)) for i, e in enumerate(expected))
-                    progress(done / sum(max(e, 1) for e in expected))
+                    done = sum(e if results[i] is not None else min(answered[i], e) for i, e in enumerate(expected))
+                    progress(done / sum(expected))
 
             # Several runs: one errstate around the whole. Their own errstate blocks interleave, and each
             # restores the state it found on entering, which is then this one for all of them.

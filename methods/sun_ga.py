@@ -131,18 +131,12 @@ FITNESS_TOL_MM = 1e-5  # Newton's tolerance on r_a in the GA's float32 fitness
 
 def euler_zyx_matrix(psi, theta, phi) -> np.ndarray:
     """R = Rz(psi) Ry(theta) Rx(phi), broadcast over leading dims: (..., 3, 3)."""
-    cps, sps = np.cos(psi), np.sin(psi)
-    cth, sth = np.cos(theta), np.sin(theta)
-    cph, sph = np.cos(phi), np.sin(phi)
+    trig = _sines_cosines(psi, theta, phi)
+    cps, sps, cth, sth, cph, sph = trig
     R = np.empty(np.shape(psi) + (3, 3), dtype=np.result_type(psi, np.float32))
-    R[..., 0, 0] = cps * cth
-    R[..., 0, 1] = cps * sth * sph - sps * cph
+    R[..., 0, 0], R[..., 0, 1], R[..., 1, 0], R[..., 1, 1], R[..., 2, 0], R[..., 2, 1] = _first_two_columns(trig, R.dtype)
     R[..., 0, 2] = cps * sth * cph + sps * sph
-    R[..., 1, 0] = sps * cth
-    R[..., 1, 1] = sps * sth * sph + cps * cph
     R[..., 1, 2] = sps * sth * cph - cps * sph
-    R[..., 2, 0] = -sth
-    R[..., 2, 1] = cth * sph
     R[..., 2, 2] = cth * cph
     return R
 
@@ -150,10 +144,16 @@ def euler_zyx_matrix(psi, theta, phi) -> np.ndarray:
 def euler_zyx_rows(psi, theta, phi) -> np.ndarray:
     """(R00, R01, R10, R11, R20, R21) of euler_zyx_matrix, stacked first: (6, ...), the same numbers
     (the same expressions), without the third column, which a planar board (z = 0) never needs."""
-    cps, sps = np.cos(psi), np.sin(psi)
-    cth, sth = np.cos(theta), np.sin(theta)
-    cph, sph = np.cos(phi), np.sin(phi)
-    out = np.empty((6,) + np.shape(psi), dtype=np.result_type(psi, np.float32))
+    return _first_two_columns(_sines_cosines(psi, theta, phi), np.result_type(psi, np.float32))
+
+
+def _sines_cosines(psi, theta, phi) -> tuple:
+    return np.cos(psi), np.sin(psi), np.cos(theta), np.sin(theta), np.cos(phi), np.sin(phi)
+
+
+def _first_two_columns(trig, dtype) -> np.ndarray:
+    cps, sps, cth, sth, cph, sph = trig
+    out = np.empty((6,) + np.shape(cps), dtype=dtype)
     out[0] = cps * cth
     out[1] = cps * sth * sph - sps * cph
     out[2] = sps * cth

@@ -179,12 +179,11 @@ class Problem:
         self.euler, self.newton_step, self.pixels = euler, newton_step, pixels
         self.constants = (float(f32(tol_mm)), float(f32(invalid_px2)), int(iters))
 
-    def genes(self, pop: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
-        """(13, M x V x N) float32: each individual's rotation entries, translation and refraction genes
-        repeated over its view's corners (the kernels then read their inputs without gathers, which
-        cost more than this copy). ``out``: write them there (a (13, M x V x N) slice of the batch's
-        rows) instead of a new array; a broadcast copy, which costs less than np.repeat and the
-        batch's concatenation after it."""
+    def genes(self, pop: np.ndarray, out: np.ndarray) -> np.ndarray:
+        """Write into ``out`` (13, M x V x N) float32, a slice of the batch's rows, each individual's
+        rotation entries, translation and refraction genes repeated over its view's corners (the
+        kernels then read their inputs without gathers, which cost more than this copy); a broadcast
+        copy, which costs less than np.repeat and the batch's concatenation after it."""
         f32 = np.float32
         M, Vg = len(pop), self.n_views_in_genes
         pop = pop.astype(f32)
@@ -193,8 +192,6 @@ class Problem:
         per_view[0:6] = self.euler(ext[..., 0], ext[..., 1], ext[..., 2])  # R's first two columns, numpy's float32 sin, cos
         per_view[6:9] = ext[..., 3:6].transpose(2, 0, 1)
         per_view[9:13] = pop[:, 6 * Vg : 6 * Vg + 4].T[:, :, None]
-        if out is None:
-            out = np.empty((13, M * Vg * self.N), f32)
         blocks = out.view()
         blocks.shape = (13, M * Vg, self.N)  # a view of out (raises rather than copy)
         blocks[...] = per_view.reshape(13, M * Vg, 1)
@@ -302,8 +299,7 @@ def score(requests: list) -> list[np.ndarray]:
         more = min(MORE_NEWTON_STEPS, iters - done)
         roots, steps, pending = _newton(last_root, *args, more, first.newton_step)
         dr.eval(roots, steps, pending)
-    counts = sorted(c for *_, c in picked.values())
-    b.last_steps = min(counts[-1], MAX_FIRST_NEWTON_STEPS)  # as many as the slowest population took
+    b.last_steps = min(max(c for *_, c in picked.values()), MAX_FIRST_NEWTON_STEPS)  # as many as the slowest population took
     whole = {id(v[0]) for v in picked.values()}
     if len(whole) == 1:  # every population took the same step of the first kernel
         r_a, step = next(iter(picked.values()))[:2]
