@@ -318,7 +318,12 @@ def detect_corners(img: np.ndarray, cols: int, rows: int, blur_sigma_px: float =
 #     the markers' white inset: median 0.018, worst 0.042 (19 of 44 images over 0.02);
 #   half resolution (15-31 px squares): median 0.0119, worst 0.056 (chessboard: worst 0.026); the
 #     cross fit: median 0.017, worst 0.077 (18 over 0.02). The images over 0.02 are the most
-#     distant, most oblique views (15-16 px squares), where the chessboard is over 0.02 too.
+#     distant, most oblique views (15-16 px squares), where the chessboard is over 0.02 too, and
+#     boards whose rows lie within ~10 deg of the pixel rows: in-air view 1 of the 2 + 2 view
+#     capture (18 px squares, rows 6-8 deg off) gives 0.0204 / 0.0218 px (left / right), a
+#     chessboard in the same poses 0.0191 / 0.0220 with the chess detector. Edges that nearly follow
+#     the pixel grid make cornerSubPix lock to the pixel phase; spp 1024 changes nothing, more blur
+#     helps (the chessboard: 0.0161 at sigma 3 px), tests/test_charuco.py keeps the case as xfail.
 # The cross fit's error came from its few pixels: a strip of 0.075 squares either side of each grid
 # line leaves the blurred edge truncated where the marker edges start, and no weighting damps the
 # far arms where refraction bends the edges.

@@ -203,8 +203,10 @@ def test_a_rendered_charuco_capture_detects_to_the_issues_limits(tmp_path, varia
     assert e.mean() <= 0.02 and e.max() <= 0.1, (e.mean(), e.max())
 
 
-@pytest.mark.xfail(strict=True, reason="issue 17, open: at half resolution in-air view 1 of left averages 0.0204 px "
-                   "(max 0.047) after the painted-marker refinement (0.038 before); the chess limit is 0.02 per image")
+@pytest.mark.xfail(strict=True, reason="at half resolution in-air view 1 averages 0.0204 px (left) and 0.0218 (right); a "
+                   "chessboard in the same poses gives 0.0191 and 0.0220 with the chess detector: the board's rows lie 6-8 deg "
+                   "from the pixel rows (cornerSubPix's pixel locking on 18 px squares), not the markers; the chess limit is "
+                   "0.02 per image")
 def test_every_half_resolution_charuco_image_meets_the_chess_limit(tmp_path, variant):
     spec = scaled(load_spec(CHARUCO), REDUCED_SCALE)
     spec = dataclasses.replace(spec, views=dataclasses.replace(spec.views, water=2, air=2))
@@ -219,6 +221,38 @@ def test_every_half_resolution_charuco_image_meets_the_chess_limit(tmp_path, var
                 ok = np.isfinite(found_uv[:, 0])
                 err = np.linalg.norm(found_uv[ok] - np.asarray(true)[ok], axis=1)
                 assert err.mean() <= 0.02 and err.max() <= 0.1, (s, k, cam, err.mean(), err.max())
+
+
+def _per_image_mean_errors(capture) -> dict:
+    """{(set, view, camera): mean |detected - true| (px)} over the corners detected in that image."""
+    truth, obs = load_truth(capture), json.loads((capture / "observations.json").read_text())
+    n = truth["board"]["cols"] * truth["board"]["rows"]
+    out = {}
+    for s, views in truth["sets"].items():
+        for k, view in enumerate(views):
+            for cam, true in view["corners"].items():
+                found = corners_from_json(obs["sets"][s][k]["corners"][cam], n)
+                ok = np.isfinite(found[:, 0])
+                out[(s, k, cam)] = float(np.linalg.norm(found[ok] - np.asarray(true)[ok], axis=1).mean())
+    return out
+
+
+def test_each_charuco_image_is_as_accurate_as_a_chessboard_in_the_same_pose(tmp_path, variant):
+    """The marker painting leaves the chessboard's accuracy, image by image (half resolution): what the
+    xfail above misses is the pose's (a chessboard there misses it too), not the markers'. Measured:
+    ChArUco / chess per-image mean 0.95-1.07 (without the paint margin: up to 1.5)."""
+    spec = scaled(load_spec(CHARUCO), REDUCED_SCALE)
+    spec = dataclasses.replace(spec, views=dataclasses.replace(spec.views, water=2, air=2))
+    chess = dataclasses.replace(spec, board=dataclasses.replace(spec.board, type="chess"))
+    errors = {}
+    for name, s in (("charuco", spec), ("chess", chess)):
+        render_capture(s, tmp_path / name, progress=False)
+        detect_capture(tmp_path / name, progress=False)
+        errors[name] = _per_image_mean_errors(tmp_path / name)
+    assert errors["charuco"].keys() == errors["chess"].keys() and len(errors["chess"]) == 8
+    ratios = {k: errors["charuco"][k] / errors["chess"][k] for k in errors["chess"]}
+    assert max(ratios.values()) <= 1.15, ratios
+    assert max(errors["chess"].values()) <= 0.025, errors["chess"]  # the pose's floor the xfail meets
 
 
 def test_a_board_half_out_of_the_image_detects_its_visible_corners(variant):
