@@ -175,30 +175,50 @@ def test_aquacal_takes_partial_views_as_ids():
     assert np.abs(df[q & (df["metric"] == "baseline_error_mm")]["value"]).max() < 0.01
 
 
-def _corner_stats(capture):
+def _image_errors(capture) -> tuple[int, dict]:
+    """(corners per board, {(set, view, camera): |detected - true| (px) of the corners detected in
+    that image, or None where nothing was})."""
     truth, obs = load_truth(capture), json.loads((capture / "observations.json").read_text())
     n = truth["board"]["cols"] * truth["board"]["rows"]
-    errs, total = [], 0
+    out = {}
     for s, views in truth["sets"].items():
         for k, view in enumerate(views):
             for cam, true in view["corners"].items():
-                total += n
                 found = corners_from_json(obs["sets"][s][k]["corners"][cam], n)
-                if found is not None:
-                    ok = np.isfinite(found[:, 0])  # like with like: detected ids against the truth of those ids
-                    errs.append(np.linalg.norm(found[ok] - np.asarray(true)[ok], axis=1))
-    e = np.concatenate(errs)
-    return e.size / total, e
+                if found is None:
+                    out[(s, k, cam)] = None
+                    continue
+                ok = np.isfinite(found[:, 0])  # like with like: detected ids against the truth of those ids
+                out[(s, k, cam)] = np.linalg.norm(found[ok] - np.asarray(true)[ok], axis=1)
+    return n, out
 
 
-def test_a_rendered_charuco_capture_detects_to_the_issues_limits(tmp_path, variant):
-    """Issue 17: >= 95 % of the corners found, mean |detected - true| <= 0.02 px (half resolution)."""
+def _corner_stats(capture):
+    n, per_image = _image_errors(capture)
+    e = np.concatenate([err for err in per_image.values() if err is not None])
+    return e.size / (n * len(per_image)), e
+
+
+def _render_and_detect(spec, path):
+    render_capture(spec, path, progress=False)
+    return detect_capture(path, progress=False)
+
+
+@pytest.fixture(scope="module")
+def half_res_capture(tmp_path_factory, variant):
+    """(spec, folder, observations) of the issue-17 capture at half resolution, 2 + 2 views: rendered
+    and detected once for the tests that only read it."""
     spec = scaled(load_spec(CHARUCO), REDUCED_SCALE)
     spec = dataclasses.replace(spec, views=dataclasses.replace(spec.views, water=2, air=2))
-    render_capture(spec, tmp_path, progress=False)
-    obs = detect_capture(tmp_path, progress=False)
+    path = tmp_path_factory.mktemp("charuco-half")
+    return spec, path, _render_and_detect(spec, path)
+
+
+def test_a_rendered_charuco_capture_detects_to_the_issues_limits(half_res_capture):
+    """Issue 17: >= 95 % of the corners found, mean |detected - true| <= 0.02 px (half resolution)."""
+    _, path, obs = half_res_capture
     assert obs["board"]["type"] == "charuco"
-    found, e = _corner_stats(tmp_path)
+    found, e = _corner_stats(path)
     assert found >= 0.95, f"{found:.1%} of the corners found"
     assert e.mean() <= 0.02 and e.max() <= 0.1, (e.mean(), e.max())
 
@@ -207,48 +227,21 @@ def test_a_rendered_charuco_capture_detects_to_the_issues_limits(tmp_path, varia
                    "chessboard in the same poses gives 0.0191 and 0.0220 with the chess detector: the board's rows lie 6-8 deg "
                    "from the pixel rows (cornerSubPix's pixel locking on 18 px squares), not the markers; the chess limit is "
                    "0.02 per image")
-def test_every_half_resolution_charuco_image_meets_the_chess_limit(tmp_path, variant):
-    spec = scaled(load_spec(CHARUCO), REDUCED_SCALE)
-    spec = dataclasses.replace(spec, views=dataclasses.replace(spec.views, water=2, air=2))
-    render_capture(spec, tmp_path, progress=False)
-    obs = detect_capture(tmp_path, progress=False)
-    truth = load_truth(tmp_path)
-    n = truth["board"]["cols"] * truth["board"]["rows"]
-    for s, views in truth["sets"].items():  # every image on its own, as chess images are held (tests/test_integrity.py)
-        for k, view in enumerate(views):
-            for cam, true in view["corners"].items():
-                found_uv = corners_from_json(obs["sets"][s][k]["corners"][cam], n)
-                ok = np.isfinite(found_uv[:, 0])
-                err = np.linalg.norm(found_uv[ok] - np.asarray(true)[ok], axis=1)
-                assert err.mean() <= 0.02 and err.max() <= 0.1, (s, k, cam, err.mean(), err.max())
+def test_every_half_resolution_charuco_image_meets_the_chess_limit(half_res_capture):
+    # Every image on its own, as chess images are held (tests/test_integrity.py).
+    for key, err in _image_errors(half_res_capture[1])[1].items():
+        assert err.mean() <= 0.02 and err.max() <= 0.1, (key, err.mean(), err.max())
 
 
-def _per_image_mean_errors(capture) -> dict:
-    """{(set, view, camera): mean |detected - true| (px)} over the corners detected in that image."""
-    truth, obs = load_truth(capture), json.loads((capture / "observations.json").read_text())
-    n = truth["board"]["cols"] * truth["board"]["rows"]
-    out = {}
-    for s, views in truth["sets"].items():
-        for k, view in enumerate(views):
-            for cam, true in view["corners"].items():
-                found = corners_from_json(obs["sets"][s][k]["corners"][cam], n)
-                ok = np.isfinite(found[:, 0])
-                out[(s, k, cam)] = float(np.linalg.norm(found[ok] - np.asarray(true)[ok], axis=1).mean())
-    return out
-
-
-def test_each_charuco_image_is_as_accurate_as_a_chessboard_in_the_same_pose(tmp_path, variant):
+def test_each_charuco_image_is_as_accurate_as_a_chessboard_in_the_same_pose(half_res_capture, tmp_path):
     """The marker painting leaves the chessboard's accuracy, image by image (half resolution): what the
     xfail above misses is the pose's (a chessboard there misses it too), not the markers'. Measured:
     ChArUco / chess per-image mean 0.95-1.07 (without the paint margin: up to 1.5)."""
-    spec = scaled(load_spec(CHARUCO), REDUCED_SCALE)
-    spec = dataclasses.replace(spec, views=dataclasses.replace(spec.views, water=2, air=2))
+    spec, path, _ = half_res_capture
     chess = dataclasses.replace(spec, board=dataclasses.replace(spec.board, type="chess"))
-    errors = {}
-    for name, s in (("charuco", spec), ("chess", chess)):
-        render_capture(s, tmp_path / name, progress=False)
-        detect_capture(tmp_path / name, progress=False)
-        errors[name] = _per_image_mean_errors(tmp_path / name)
+    _render_and_detect(chess, tmp_path)
+    errors = {name: {k: float(e.mean()) for k, e in _image_errors(p)[1].items()}
+              for name, p in (("charuco", path), ("chess", tmp_path))}
     assert errors["charuco"].keys() == errors["chess"].keys() and len(errors["chess"]) == 8
     ratios = {k: errors["charuco"][k] / errors["chess"][k] for k in errors["chess"]}
     assert max(ratios.values()) <= 1.15, ratios
