@@ -1,4 +1,4 @@
-"""Calibration + truth -> tidy metric rows (pandas): the numbers users came for.
+"""Calibration + truth -> tidy metric rows (records, or pandas DataFrames): the numbers users came for.
 
 One row per (method, scene, set, split, view, camera, metric) with its value and unit. The
 definitions (docs/formats.md#metric-definitions) are in METRICS and are printed in every report. e = observed - predicted
@@ -12,13 +12,17 @@ from __future__ import annotations
 
 import math
 
+from typing import TYPE_CHECKING
+
 import numpy as np
-import pandas as pd
 
 from methods.calibration import Calibration
 from methods.observations import Observations, load_observations
 from methods.residuals import estimate_rig_pose, pose_errors, residual_stats
 from methods.flatport import ModelError
+
+if TYPE_CHECKING:  # pandas is imported where a DataFrame is made: a sweep's worker scores without it
+    import pandas as pd
 
 METRICS: dict[str, tuple[str, str]] = {
     "converged": ("bool", "1 if the method converged, else 0 (then no other metric is computed)"),
@@ -103,16 +107,24 @@ def _pixel_rows(method, scene, set_name, split, view, e):
 
 def score(calib: Calibration, obs, truth: dict, *, scene: str, method: str | None = None,
           heldout: tuple | None = None) -> pd.DataFrame:
-    """Metric rows for one calibration.
+    """Metric rows for one calibration, as a DataFrame (score_rows's records, one row each).
 
     ``heldout`` = (observations, truth) of an independent capture of the same rig: its views are
     held out (poses re-estimated with the cameras fixed), on top of any views the calibration held out.
     """
+    import pandas as pd
+
+    return pd.DataFrame(score_rows(calib, obs, truth, scene=scene, method=method, heldout=heldout))
+
+
+def score_rows(calib: Calibration, obs, truth: dict, *, scene: str, method: str | None = None,
+               heldout: tuple | None = None) -> list[dict]:
+    """score's rows as records ({column: value}, the columns of _row), without pandas."""
     obs = load_observations(obs)
     method = method or calib.method
     rows = [_row(method, scene, "-", "-", "all", "all", "converged", 1.0 if calib.converged else 0.0)]
     if not calib.converged:
-        return pd.DataFrame(rows)
+        return rows
     # --- pixel errors, per view and over each split
     for s, poses in calib.views.items():
         held = set(calib.held_out.get(s, []))
@@ -201,7 +213,7 @@ def score(calib: Calibration, obs, truth: dict, *, scene: str, method: str | Non
             rows.append(_row(method, scene, "water", "held_out", "all", "all", "points3d_mean_mm", err.mean()))
             rows.append(_row(method, scene, "water", "held_out", "all", "all", "points3d_max_mm", err.max()))
             rows.append(_row(method, scene, "water", "held_out", "all", "all", "points3d_rms_mm", np.sqrt(np.mean(err**2))))
-    return pd.DataFrame(rows)
+    return rows
 
 
 def points3d_errors(calib: Calibration, pairs: list[tuple[dict, dict]], board_pts: np.ndarray) -> np.ndarray:
@@ -315,4 +327,6 @@ def sphere_rows(result: dict, *, scene: str, method: str | None = None) -> pd.Da
             row("all", "all", "probing_form_mm", max(forms)),
             row("all", "all", "probing_size_mm", d[np.argmax(np.abs(d))]),
         ]
+    import pandas as pd
+
     return pd.DataFrame(rows)

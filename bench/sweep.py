@@ -29,11 +29,16 @@ import tomllib
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
-import pandas as pd
 
 from .pipeline import camera_subset
+
+if TYPE_CHECKING:
+    # A worker's tasks make their rows as records and write them with pyarrow: pandas (~0.25 s of
+    # every worker's start) is imported only by the client's reading, summary and figures.
+    import pandas as pd
 
 log = logging.getLogger("uwbench.sweep")
 
@@ -598,11 +603,11 @@ def _cached_calibrations(task: Task, calibrations: str | None) -> bool:
     return calibrations is not None and task.source == "render"
 
 
-def _calibrate_and_score(task: Task, calibrations: str | None = None) -> tuple[pd.DataFrame, object]:
+def _calibrate_and_score(task: Task, calibrations: str | None = None) -> tuple[list[dict], object]:
     from methods.entry import held_out_indices
     from methods.residuals import compute_residuals
 
-    from .metrics import score
+    from .metrics import score_rows
     from .oracle import truth_calibration
 
     truth, obs, source = _task_inputs(task)
@@ -625,27 +630,27 @@ def _calibrate_and_score(task: Task, calibrations: str | None = None) -> tuple[p
         import methods
 
         calib = methods.get(task.method).calibrate(obs, **task.options)
-    return score(calib, obs, truth, scene=task.scene, method=task.method), calib
+    return score_rows(calib, obs, truth, scene=task.scene, method=task.method), calib
 
 
-def _rows_of(task: Task, dtypes: dict[str, str], outcome, t0: float) -> pd.DataFrame:
+def _rows_of(task: Task, dtypes: dict[str, str], outcome, t0: float) -> list[dict]:
     """A task's rows from (scored rows, calibration), or one converged = false row for an exception."""
     if isinstance(outcome, Exception):
         msg = str(outcome).strip().splitlines()[-1] if str(outcome).strip() else ""
         return failure_rows(task, dtypes, f"{type(outcome).__name__}: {msg}", time.perf_counter() - t0)
-    df, calib = outcome
-    df = df[df["view"] == "all"].drop(columns=["view"])
-    return _with_task_columns(df, task, dtypes, float(calib.runtime_s), bool(calib.converged), calib.reason or "")
+    rows, calib = outcome
+    rows = [{k: v for k, v in r.items() if k != "view"} for r in rows if r["view"] == "all"]
+    return _with_task_columns(rows, task, dtypes, float(calib.runtime_s), bool(calib.converged), calib.reason or "")
 
 
-def lockstep_rows(tasks: list[Task], dtypes: dict[str, str], calibrations: str | None = None) -> list[pd.DataFrame]:
+def lockstep_rows(tasks: list[Task], dtypes: dict[str, str], calibrations: str | None = None) -> list[list[dict]]:
     """task_rows of each task of one lockstep method, their calibrations run together
     (calibrate.lockstep: the same calibrations as one by one; through the cache as task_rows's)."""
     import methods
     from methods.calibration import Calibration
 
     from .executor import job_progress
-    from .metrics import score
+    from .metrics import score_rows
     from .pipeline import _cached_many
 
     t0 = time.perf_counter()
@@ -686,33 +691,33 @@ def lockstep_rows(tasks: list[Task], dtypes: dict[str, str], calibrations: str |
         outcome = inp if isinstance(inp, Exception) else c
         if not isinstance(outcome, Exception):
             try:
-                outcome = (score(c, inp[1], inp[0], scene=t.scene, method=t.method), c)
+                outcome = (score_rows(c, inp[1], inp[0], scene=t.scene, method=t.method), c)
             except Exception as exc:  # noqa: BLE001
                 outcome = exc
         out.append(_rows_of(t, dtypes, outcome, t0))
     return out
 
 
-def _with_task_columns(df: pd.DataFrame, task: Task, dtypes: dict[str, str], runtime: float, converged: bool,
-                       reason: str) -> pd.DataFrame:
-    df = df.assign(task=task.key, seed=task.seed, runtime_s=runtime, converged=converged, reason=reason)
+def _with_task_columns(rows: list[dict], task: Task, dtypes: dict[str, str], runtime: float, converged: bool,
+                       reason: str) -> list[dict]:
+    common = {"task": task.key, "seed": task.seed, "runtime_s": runtime, "converged": converged, "reason": reason}
     for k, t in dtypes.items():
         v = task.axis_values.get(k)
-        df[k] = json.dumps(v) if t == "json" and v is not None else v
-    return df.reset_index(drop=True)
+        common[k] = json.dumps(v) if t == "json" and v is not None else v
+    return [{**r, **common} for r in rows]
 
 
-def failure_rows(task: Task, dtypes: dict[str, str], reason: str, runtime: float = math.nan) -> pd.DataFrame:
+def failure_rows(task: Task, dtypes: dict[str, str], reason: str, runtime: float = math.nan) -> list[dict]:
     """The one row of a task that produced nothing else: converged = 0, with its reason."""
     from .metrics import METRICS
 
-    df = pd.DataFrame([{"method": task.method, "scene": task.scene, "set": "-", "split": "-", "camera": "all",
-                        "metric": "converged", "value": 0.0, "unit": METRICS["converged"][0]}])
-    return _with_task_columns(df, task, dtypes, runtime, False, reason)
+    row = {"method": task.method, "scene": task.scene, "set": "-", "split": "-", "camera": "all",
+           "metric": "converged", "value": 0.0, "unit": METRICS["converged"][0]}
+    return _with_task_columns([row], task, dtypes, runtime, False, reason)
 
 
-def task_rows(task: Task, dtypes: dict[str, str], calibrations: str | None = None) -> pd.DataFrame:
-    """The task's tidy rows (view 'all' only); a failure of any kind is one converged = false row."""
+def task_rows(task: Task, dtypes: dict[str, str], calibrations: str | None = None) -> list[dict]:
+    """The task's tidy rows as records (view 'all' only); a failure of any kind is one converged = false row."""
     t0 = time.perf_counter()
     try:
         outcome = _calibrate_and_score(task, calibrations)
@@ -721,14 +726,50 @@ def task_rows(task: Task, dtypes: dict[str, str], calibrations: str | None = Non
     return _rows_of(task, dtypes, outcome, t0)
 
 
-def write_rows(df: pd.DataFrame, path: Path, dtypes: dict[str, str]) -> None:
+def arrow_column(values: list, arrow_type):
+    """A pyarrow array of ``values`` (None: null; NaN floats: null, as pandas' writer stores them) built
+    from its buffers: pa.array on any input imports pandas (pyarrow checks for pandas objects), ~0.25 s
+    of a worker's start that its tasks need nowhere else. float64, int64, bool and string columns."""
+    import pyarrow as pa
+
+    def bits(flags) -> bytes:
+        return np.packbits(np.asarray(flags, dtype=bool), bitorder="little").tobytes()
+
+    if pa.types.is_float64(arrow_type):
+        data = np.array([math.nan if v is None else v for v in values], dtype=np.float64)
+        valid = ~np.isnan(data)
+        body = [pa.py_buffer(data.tobytes())]
+    else:
+        valid = np.array([v is not None for v in values], dtype=bool)
+        if pa.types.is_int64(arrow_type):
+            body = [pa.py_buffer(np.array([v if v is not None else 0 for v in values], dtype=np.int64).tobytes())]
+        elif pa.types.is_boolean(arrow_type):
+            body = [pa.py_buffer(bits([bool(v) if v is not None else False for v in values]))]
+        elif pa.types.is_string(arrow_type):
+            encoded = [str(v).encode() if v is not None else b"" for v in values]
+            offsets = np.cumsum([0] + [len(e) for e in encoded], dtype=np.int64)
+            if offsets[-1] >= 2**31:
+                raise ValueError(f"arrow_column: {offsets[-1]} bytes of text is more than one string column holds")
+            body = [pa.py_buffer(offsets.astype(np.int32).tobytes()), pa.py_buffer(b"".join(encoded))]
+        else:
+            raise TypeError(f"arrow_column: no {arrow_type} columns (float64, int64, bool and string only)")
+    nulls = int(len(values) - valid.sum())
+    array = pa.Array.from_buffers(arrow_type, len(values), [pa.py_buffer(bits(valid)) if nulls else None] + body,
+                                  null_count=nulls)
+    array.validate(full=True)
+    return array
+
+
+def write_rows(rows: list[dict], path: Path, dtypes: dict[str, str]) -> None:
+    """A task's records as one Parquet file of the sweep's schema (atomically). NaN floats are
+    stored as nulls, as pandas' own writer stores them (read back, both are NaN)."""
     import pyarrow as pa
     import pyarrow.parquet as pq
 
     from scenes.io import atomic_write_bytes
 
     schema = _arrow_schema(dtypes)
-    table = pa.Table.from_pandas(df[[f.name for f in schema]], schema=schema, preserve_index=False)
+    table = pa.Table.from_arrays([arrow_column([r.get(f.name) for r in rows], f.type) for f in schema], schema=schema)
     buf = io.BytesIO()
     pq.write_table(table, buf)
     # Temp names start with '.', which the dataset reader skips: a half-written task is never read.
@@ -740,9 +781,9 @@ def run_task(task: Task, results_dir: str, dtypes: dict[str, str], calibrations:
 
     ``calibrations``: a calibration cache folder (bench.pipeline) for the rendered tasks' calibrations.
     """
-    df = task_rows(task, dtypes, calibrations)
-    write_rows(df, Path(results_dir) / f"{task.key}.parquet", dtypes)
-    return {"task": task.key, "converged": bool(df["converged"].iloc[0]), "rows": len(df)}
+    rows = task_rows(task, dtypes, calibrations)
+    write_rows(rows, Path(results_dir) / f"{task.key}.parquet", dtypes)
+    return {"task": task.key, "converged": bool(rows[0]["converged"]), "rows": len(rows)}
 
 
 def run_tasks(tasks: list[Task], results_dir: str, dtypes: dict[str, str], calibrations: str | None = None) -> list[dict]:
@@ -750,9 +791,9 @@ def run_tasks(tasks: list[Task], results_dir: str, dtypes: dict[str, str], calib
     if len(tasks) == 1:
         return [run_task(tasks[0], results_dir, dtypes, calibrations)]
     out = []
-    for task, df in zip(tasks, lockstep_rows(tasks, dtypes, calibrations)):
-        write_rows(df, Path(results_dir) / f"{task.key}.parquet", dtypes)
-        out.append({"task": task.key, "converged": bool(df["converged"].iloc[0]), "rows": len(df)})
+    for task, rows in zip(tasks, lockstep_rows(tasks, dtypes, calibrations)):
+        write_rows(rows, Path(results_dir) / f"{task.key}.parquet", dtypes)
+        out.append({"task": task.key, "converged": bool(rows[0]["converged"]), "rows": len(rows)})
     return out
 
 
@@ -924,6 +965,8 @@ def _set_aside(results: Path, keys: set[str], out: Path, stale: str) -> None:
 
 def read_results(out: str | Path) -> pd.DataFrame:
     """DIR/results as one DataFrame (what ``pandas.read_parquet(DIR / "results")`` gives)."""
+    import pandas as pd
+
     return pd.read_parquet(Path(out) / "results")
 
 

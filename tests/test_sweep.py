@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import os
 import signal
 import subprocess
@@ -13,6 +14,8 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from bench import sweep as sw
 from bench.cli import main
@@ -150,6 +153,64 @@ def test_results_of_another_sweep_are_set_aside_not_mixed(tmp_path):
     df = pd.read_parquet(tmp_path / "out" / "results")
     assert set(df["noise.corner_px"]) == {0.0, 0.25}
     assert len(list((tmp_path / "out" / "stale").rglob("*.parquet"))) == 2  # the 0.5 px tasks, kept aside
+
+
+@settings(max_examples=60, deadline=None)
+@given(floats=st.lists(st.one_of(st.none(), st.floats(allow_nan=True, allow_infinity=True), st.integers(-2**53, 2**53))),
+       ints=st.lists(st.one_of(st.none(), st.integers(-2**63, 2**63 - 1))),
+       bools=st.lists(st.one_of(st.none(), st.booleans())),
+       texts=st.lists(st.one_of(st.none(), st.text())))
+def test_arrow_columns_are_the_columns_pyarrow_makes_from_pandas_data(floats, ints, bools, texts):
+    """write_rows builds its columns from buffers (pa.array imports pandas in every worker); each is
+    the column pa.array makes with pandas' null semantics (NaN -> null), which the files held before."""
+    import pyarrow as pa
+
+    for values, arrow_type in ((floats, pa.float64()), (ints, pa.int64()), (bools, pa.bool_()), (texts, pa.string())):
+        got, want = sw.arrow_column(values, arrow_type), pa.array(values, type=arrow_type, from_pandas=True)
+        assert got.type == want.type and got.null_count == want.null_count and got.equals(want)
+        assert [None if v is None else math.copysign(1.0, v) if arrow_type == pa.float64() else v for v in got.to_pylist()] == \
+            [None if v is None else math.copysign(1.0, v) if arrow_type == pa.float64() else v for v in want.to_pylist()]
+
+
+WORKER_SCRIPT = """
+import json, pickle, sys
+from bench import sweep as sw
+from bench.executor import _pinned
+tasks, dtypes, results = pickle.loads(open(sys.argv[1], "rb").read())
+out = _pinned(sw.run_tasks, tasks[:1], results, dtypes) + _pinned(sw.run_tasks, tasks[1:2], results, dtypes)
+print(json.dumps({"out": out, "loaded": [m for m in ("pandas", "matplotlib") if m in sys.modules]}))
+"""
+
+
+def test_a_worker_runs_its_tasks_without_importing_pandas(tmp_path):
+    """What a Dask worker does with a job (unpickle the tasks, run them, write their Parquet files)
+    imports neither pandas nor matplotlib (~0.25 s and ~0.3 s of every worker's start); the rows it
+    writes read back as the rows of the same tasks run here."""
+    import pickle
+
+    path = _write(tmp_path, TINY.format(extra='"method.liu_4d.init_view" = [50]').replace(
+        'all = { held_out = "last:2" }', 'all = { held_out = "last:2" }\nliu_4d = { init = "one_view" }'))
+    sweep = sw.load_sweep(path)
+    dtypes = sw.axis_dtypes(sweep.axes)
+    tasks = [next(t for t in sw.plan(sweep) if t.method == m) for m in ("zhang", "liu_4d")]  # one converges, one fails
+    (tmp_path / "results").mkdir()
+    (tmp_path / "job.pkl").write_bytes(pickle.dumps((tasks, dtypes, str(tmp_path / "results"))))
+    run = subprocess.run([sys.executable, "-c", WORKER_SCRIPT, str(tmp_path / "job.pkl")], env=_env(), cwd=ROOT,
+                         capture_output=True, text=True, timeout=120)
+    assert run.returncode == 0, run.stderr
+    report = json.loads(run.stdout.strip().splitlines()[-1])
+    assert report["loaded"] == []
+    assert [o["converged"] for o in report["out"]] == [True, False]
+    written = pd.read_parquet(tmp_path / "results")
+    here = pd.DataFrame([r for t in tasks for r in sw.task_rows(t, dtypes)])
+    key = ["task", "metric", "set", "split", "camera"]
+
+    def rows(df):
+        df = df.drop(columns=["runtime_s"])
+        return df[sorted(df.columns)].sort_values(key).reset_index(drop=True)
+
+    pd.testing.assert_frame_equal(rows(written), rows(here), check_dtype=False)
+    assert written["reason"].str.contains("init_view").any()
 
 
 def test_cli_sweep_list_and_errors(tmp_path, capsys):
@@ -326,7 +387,7 @@ def test_sun_ga_tasks_run_in_lockstep_with_the_rows_of_one_by_one(tmp_path):
     assert all({t.method for t in u} == {"sun_ga"} for u in units if len(u) > 1)
     run = sw.run_sweep(path, tmp_path / "out", workers=1, progress=False, figures=False)
     dtypes = sw.axis_dtypes(sweep.axes)
-    alone = pd.concat([sw.task_rows(t, dtypes) for t in tasks])
+    alone = pd.DataFrame([r for t in tasks for r in sw.task_rows(t, dtypes)])
     key = ["task", "metric", "set", "split", "camera"]
 
     def rows(df):
