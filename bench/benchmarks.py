@@ -274,7 +274,10 @@ def bench_sweep(worker_counts=(1, 2), repeats: int = 1, progress: bool = False) 
             for n in worker_counts:
                 timings: dict = {}
                 t0 = time.perf_counter()
-                r = sw.run_sweep(path, Path(tmp) / f"r{rep}-w{n}", workers=n, progress=progress, timings=timings)
+                # One cache folder for every run: the first samples the scene's exact views, the others
+                # read them (as a user's second sweep of a scene does); none writes where it was started.
+                r = sw.run_sweep(path, Path(tmp) / f"r{rep}-w{n}", captures=Path(tmp) / "captures", workers=n,
+                                 progress=progress, timings=timings)
                 row = {"repeat": rep + 1, "workers": n, "tasks": len(r.tasks), "wall_s": time.perf_counter() - t0,
                        "start_s": timings.get("start_s", 0.0), "tasks_s": timings.get("run_s", math.nan)}
                 first = first or row

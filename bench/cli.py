@@ -530,7 +530,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("sweep", nargs="?", help="a sweep .toml or a built-in sweep's name (see --list)")
     s.add_argument("--list", action="store_true", help="list the built-in sweeps")
     s.add_argument("--out", help="output folder (default sweeps/NAME)")
-    s.add_argument("--captures", default="captures", help="where renders (source = \"render\") are cached")
+    s.add_argument("--captures", default="captures", help="where renders (source = \"render\") and synthetic views (source = \"synthetic\") are cached")
     s.add_argument("--workers", type=_positive_int, help="Dask worker processes (default: one per core; 1 = no Dask)")
     s.add_argument("--scheduler", help="a Dask scheduler address (tcp://host:8786) instead of a local cluster")
     s.add_argument("--resume", action="store_true", help="continue the sweep already in --out (it must be the same sweep)")

@@ -406,6 +406,7 @@ class Task:
     render_spec: object = None  # source render: the spec that is rendered (the variant with the base priors)
     capture: str | None = None  # filled by prepare_inputs
     obs_path: str | None = None
+    views_cache: str | None = None  # synthetic: the cache folder holding the spec's exact views (prepare_inputs)
 
 
 def _variant(sweep: Sweep, edits: dict, unedited) -> tuple[object, object]:
@@ -583,8 +584,9 @@ def _task_inputs(task: Task) -> tuple[dict, dict, str]:
     if task.source == "synthetic":
         from scenes.synthetic import synthetic_capture
 
-        # The spec's exact views are sampled once per process (scenes.synthetic), the noise drawn per task.
-        truth, obs = synthetic_capture(task.spec, task.corner_px, seed=task.seed)
+        # The spec's exact views are sampled once (prepare_inputs, into the cache folder) and read once
+        # per process (scenes.synthetic); the noise is drawn per task.
+        truth, obs = synthetic_capture(task.spec, task.corner_px, seed=task.seed, cache_dir=task.views_cache)
         source = "synthetic"
     else:
         truth = json.loads((Path(task.capture) / "truth.json").read_text())
@@ -825,9 +827,23 @@ def finished_keys(results: Path) -> set[str]:
 
 
 def prepare_inputs(tasks: list[Task], captures: Path, progress: bool) -> None:
-    """Render each variant once (the capture cache) and detect each image-noise level once, in this process."""
+    """Render each variant once (the capture cache) and detect each image-noise level once, in this
+    process; sample each synthetic variant's exact views once, into the cache folder, where the
+    workers read them (each would otherwise sample every variant it meets: 0.16 s for sun2024, 5.2 s
+    for liu2022-tank)."""
+    from scenes.synthetic import exact_views
+    from tqdm import tqdm
+
     from .detect import ensure_observations_many
     from .pipeline import prepare
+
+    synthetic = {t.spec.content_hash(): t.spec for t in tasks if t.source == "synthetic"}
+    for spec in tqdm(synthetic.values(), desc="exact views", unit="variant", disable=not progress or len(synthetic) < 2,
+                     leave=False):
+        exact_views(spec, captures)
+    for t in tasks:
+        if t.source == "synthetic":
+            t.views_cache = str(captures)
 
     rendered = [t for t in tasks if t.source == "render"]
     caps: dict[str, Path] = {}

@@ -7,35 +7,107 @@ cameras and truth are the same as a render of the spec would have (``truth.json`
 
 from __future__ import annotations
 
+import json
+import logging
 import pickle
+from pathlib import Path
 
 import numpy as np
 
-from .capture import capture_record, sample_all_poses, truth_record, truth_views
+from . import io
+from .capture import capture_record, renderer_fingerprint, sample_all_poses, truth_record, truth_views
 from .spec import SceneSpec
 
+log = logging.getLogger("uwbench.synthetic")
+
 # The noise-free views of the last few specs, by content hash, pickled (each call gets its own copy).
-# Sampling the poses is most of a synthetic capture's cost (0.2 s for sun2024, 0.8 s for liu2022-sim,
-# 7 s for liu2022-tank), and a sweep asks for the same spec's views once per noise level and seed.
+# Sampling the poses is most of a synthetic capture's cost (0.16 s for sun2024, 0.67 s for liu2022-sim,
+# 5.2 s for liu2022-tank), and a sweep asks for the same spec's views once per noise level and seed.
 _VIEWS_CACHE: dict[str, bytes] = {}
 _VIEWS_CACHE_SIZE = 8
+# On disk (a cache folder's .views/KEY.json), the views are shared by processes (a sweep's workers)
+# and kept between runs: written once per spec, read by every process that needs them.
+VIEWS_SCHEMA = "uwbench.views/1"
+VIEWS_DIR = ".views"
+_SHARED: set[tuple[str, str]] = set()  # (spec content hash, absolute cache folder): its file read or written here
 
 
-def exact_views(spec: SceneSpec) -> dict[str, list[dict]]:
-    """truth_views(spec, sample_all_poses(spec)): the spec's poses and exact corners, a fresh copy per call."""
-    key = spec.content_hash()
-    if key not in _VIEWS_CACHE:
+def views_key(spec: SceneSpec) -> str:
+    """The views file's key: the resolved spec, the code that samples poses and projects corners
+    (the renderer's fingerprint covers it) and numpy's version (its RNG and float maths)."""
+    blob = json.dumps({"spec": spec.content_hash(), "code": renderer_fingerprint(), "numpy": np.__version__}, sort_keys=True)
+    return io.sha256_bytes(blob.encode())[:32]
+
+
+def views_path(spec: SceneSpec, cache_dir: str | Path) -> Path:
+    return Path(cache_dir) / VIEWS_DIR / f"{views_key(spec)}.json"
+
+
+def _payload(views) -> bytes:
+    return json.dumps(views, separators=(",", ":")).encode()  # floats as repr: they read back bit for bit
+
+
+def _read_views(path: Path, key: str):
+    """The views stored at ``path`` when the file is whole and its key and checksum match; else None."""
+    if not path.is_file():
+        return None
+    try:
+        record = io.read_json(path)
+        views = record["views"]
+        if record.get("schema") != VIEWS_SCHEMA or record.get("key") != key or record.get("sha256") != io.sha256_bytes(_payload(views)):
+            raise ValueError("its key or checksum does not match")
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        log.info("%s: not a valid views file (%s); sampling the views again", path, exc)
+        return None
+    return views
+
+
+def _store_views(path: Path, key: str, views) -> None:
+    record = {"schema": VIEWS_SCHEMA, "key": key, "sha256": io.sha256_bytes(_payload(views)), "views": views}
+    try:
+        io.atomic_write_bytes(path, json.dumps(record, separators=(",", ":")).encode())
+    except OSError as exc:  # a cache that cannot be written costs time, never the result
+        log.warning("%s; the views are not cached", exc)
+
+
+def exact_views(spec: SceneSpec, cache_dir: str | Path | None = None) -> dict[str, list[dict]]:
+    """truth_views(spec, sample_all_poses(spec)): the spec's poses and exact corners, a fresh copy per call.
+
+    ``cache_dir``: a cache folder (a sweep's captures) whose ``.views/KEY.json`` holds them: read
+    when it verifies, else sampled and written there (atomically); views this process already holds
+    are written there too, once, when the folder lacks them. The same views either way.
+    """
+    mem_key = spec.content_hash()
+    where = None if cache_dir is None else (mem_key, str(Path(cache_dir).absolute()))
+    if mem_key not in _VIEWS_CACHE:
+        views = None
+        if where is not None:
+            path, key = views_path(spec, cache_dir), views_key(spec)
+            views = _read_views(path, key)
+        if views is None:
+            views = truth_views(spec, sample_all_poses(spec))
+            if where is not None:
+                _store_views(path, key, views)
+        if where is not None:
+            _SHARED.add(where)
         if len(_VIEWS_CACHE) >= _VIEWS_CACHE_SIZE:
             _VIEWS_CACHE.pop(next(iter(_VIEWS_CACHE)))
-        _VIEWS_CACHE[key] = pickle.dumps(truth_views(spec, sample_all_poses(spec)), protocol=pickle.HIGHEST_PROTOCOL)
-    return pickle.loads(_VIEWS_CACHE[key])
+        _VIEWS_CACHE[mem_key] = pickle.dumps(views, protocol=pickle.HIGHEST_PROTOCOL)
+    elif where is not None and where not in _SHARED:  # held here, maybe not in that folder yet
+        path, key = views_path(spec, cache_dir), views_key(spec)
+        if _read_views(path, key) is None:
+            _store_views(path, key, pickle.loads(_VIEWS_CACHE[mem_key]))
+        _SHARED.add(where)
+    return pickle.loads(_VIEWS_CACHE[mem_key])
 
 
-def synthetic_capture(spec: SceneSpec, noise_px: float = 0.0, seed: int = 0) -> tuple[dict, dict]:
-    """(truth, observations) dicts for ``spec``; corners get i.i.d. N(0, noise_px^2) per coordinate."""
+def synthetic_capture(spec: SceneSpec, noise_px: float = 0.0, seed: int = 0,
+                      cache_dir: str | Path | None = None) -> tuple[dict, dict]:
+    """(truth, observations) dicts for ``spec``; corners get i.i.d. N(0, noise_px^2) per coordinate.
+    ``cache_dir``: where the exact views are shared (exact_views)."""
     if noise_px < 0:
         raise ValueError(f"noise_px must be >= 0 (got {noise_px})")
-    truth_sets = exact_views(spec)
+    truth_sets = exact_views(spec, cache_dir)
     truth = truth_record(spec, truth_sets, versions={"synthetic": True})
     obs = capture_record(spec, truth_sets)
     # The methods' observations contract (methods.observations.OBS_SCHEMA): scenes may not import

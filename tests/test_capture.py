@@ -154,3 +154,42 @@ def test_synthetic_views_are_sampled_once_per_spec_and_copied_each_time(monkeypa
     assert sampled == [spec.name]
     other = dataclasses.replace(spec, seed=spec.seed + 1)
     assert synthetic.exact_views(other) != fresh and sampled == [spec.name, other.name]
+
+
+def test_synthetic_views_on_disk_are_read_bit_for_bit_and_a_damaged_file_is_sampled_again(monkeypatch, tmp_path):
+    """exact_views(spec, cache_dir): the first process samples and writes .views/KEY.json, a later one
+    reads the very same views without sampling; a file whose checksum, key or JSON is wrong is
+    sampled again and rewritten, never read."""
+    import scenes.synthetic as synthetic
+
+    spec = scaled(load_spec("sun2024"), 0.25)
+    sampled = []
+    real = synthetic.sample_all_poses
+
+    def counting(s):
+        sampled.append(s.name)
+        return real(s)
+
+    monkeypatch.setattr(synthetic, "sample_all_poses", counting)
+    monkeypatch.setattr(synthetic, "_VIEWS_CACHE", {})
+    first = synthetic.exact_views(spec, tmp_path)
+    path = synthetic.views_path(spec, tmp_path)
+    assert sampled == [spec.name] and path.is_file() and not list(path.parent.glob(".*.tmp"))
+    assert synthetic.exact_views(spec, tmp_path / "elsewhere") == first  # held in memory: written to that folder too
+    assert sampled == [spec.name] and synthetic._read_views(synthetic.views_path(spec, tmp_path / "elsewhere"),
+                                                            synthetic.views_key(spec)) == first
+    monkeypatch.setattr(synthetic, "_VIEWS_CACHE", {})  # another process: nothing in memory
+    again = synthetic.exact_views(spec, tmp_path)
+    assert sampled == [spec.name] and again == first
+    assert synthetic._payload(again) == synthetic._payload(first)  # every float bit for bit
+    record = json.loads(path.read_text())
+    edited = json.loads(path.read_text())
+    edited["views"]["water"][0]["corners"][spec.cameras[0].name][0][0] += 1e-9
+    for damaged in (json.dumps(edited), json.dumps({**record, "key": "0" * 32}), path.read_text()[:-40]):
+        path.write_text(damaged)
+        monkeypatch.setattr(synthetic, "_VIEWS_CACHE", {})
+        n = len(sampled)
+        assert synthetic.exact_views(spec, tmp_path) == first and len(sampled) == n + 1
+        assert json.loads(path.read_text()) == record  # rewritten whole
+    other = dataclasses.replace(spec, seed=spec.seed + 1)
+    assert synthetic.views_path(other, tmp_path) != path

@@ -174,8 +174,14 @@ def test_arrow_columns_are_the_columns_pyarrow_makes_from_pandas_data(floats, in
 
 WORKER_SCRIPT = """
 import json, pickle, sys
+import scenes.synthetic
 from bench import sweep as sw
 from bench.executor import _pinned
+
+def no_sampling(spec):
+    raise AssertionError("a worker sampled poses that prepare_inputs had cached")
+
+scenes.synthetic.sample_all_poses = no_sampling
 tasks, dtypes, results = pickle.loads(open(sys.argv[1], "rb").read())
 out = _pinned(sw.run_tasks, tasks[:1], results, dtypes) + _pinned(sw.run_tasks, tasks[1:2], results, dtypes)
 print(json.dumps({"out": out, "loaded": [m for m in ("pandas", "matplotlib") if m in sys.modules]}))
@@ -184,8 +190,9 @@ print(json.dumps({"out": out, "loaded": [m for m in ("pandas", "matplotlib") if 
 
 def test_a_worker_runs_its_tasks_without_importing_pandas(tmp_path):
     """What a Dask worker does with a job (unpickle the tasks, run them, write their Parquet files)
-    imports neither pandas nor matplotlib (~0.25 s and ~0.3 s of every worker's start); the rows it
-    writes read back as the rows of the same tasks run here."""
+    imports neither pandas nor matplotlib (~0.25 s and ~0.3 s of every worker's start) and reads the
+    exact views prepare_inputs cached instead of sampling them; the rows it writes read back as the
+    rows of the same tasks run here."""
     import pickle
 
     path = _write(tmp_path, TINY.format(extra='"method.liu_4d.init_view" = [50]').replace(
@@ -193,6 +200,9 @@ def test_a_worker_runs_its_tasks_without_importing_pandas(tmp_path):
     sweep = sw.load_sweep(path)
     dtypes = sw.axis_dtypes(sweep.axes)
     tasks = [next(t for t in sw.plan(sweep) if t.method == m) for m in ("zhang", "liu_4d")]  # one converges, one fails
+    sw.prepare_inputs(tasks, tmp_path / "captures", progress=False)
+    assert all(t.views_cache == str(tmp_path / "captures") for t in tasks)
+    assert len(list((tmp_path / "captures" / ".views").glob("*.json"))) == 1  # one variant: one file
     (tmp_path / "results").mkdir()
     (tmp_path / "job.pkl").write_bytes(pickle.dumps((tasks, dtypes, str(tmp_path / "results"))))
     run = subprocess.run([sys.executable, "-c", WORKER_SCRIPT, str(tmp_path / "job.pkl")], env=_env(), cwd=ROOT,
