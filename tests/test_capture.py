@@ -128,14 +128,8 @@ def test_two_threads_asking_for_one_capture_detect_it_once(tmp_path, variant, mo
     assert detected == [["observations.json"]] and paths == [tmp_path / "observations.json"] * 2
 
 
-def test_synthetic_views_are_sampled_once_per_spec_and_copied_each_time(monkeypatch):
-    """synthetic_capture remembers a spec's exact views (by content): the same capture as sampling
-    anew, each call its own copy, and a changed spec samples its own."""
-    import scenes.synthetic as synthetic
-    from scenes.capture import sample_all_poses, truth_views
-
-    spec = scaled(load_spec("sun2024"), 0.25)
-    fresh = truth_views(spec, sample_all_poses(spec))
+def _count_sampling(monkeypatch, synthetic) -> list:
+    """The names of the specs scenes.synthetic samples poses for from now on (its memory emptied)."""
     sampled = []
     real = synthetic.sample_all_poses
 
@@ -145,6 +139,18 @@ def test_synthetic_views_are_sampled_once_per_spec_and_copied_each_time(monkeypa
 
     monkeypatch.setattr(synthetic, "sample_all_poses", counting)
     monkeypatch.setattr(synthetic, "_VIEWS_CACHE", {})
+    return sampled
+
+
+def test_synthetic_views_are_sampled_once_per_spec_and_copied_each_time(monkeypatch):
+    """synthetic_capture remembers a spec's exact views (by content): the same capture as sampling
+    anew, each call its own copy, and a changed spec samples its own."""
+    import scenes.synthetic as synthetic
+    from scenes.capture import sample_all_poses, truth_views
+
+    spec = scaled(load_spec("sun2024"), 0.25)
+    fresh = truth_views(spec, sample_all_poses(spec))
+    sampled = _count_sampling(monkeypatch, synthetic)
     first = synthetic.exact_views(spec)
     assert first == fresh
     first["water"][0]["corners"][spec.cameras[0].name][0][0] += 1.0  # a caller's edit stays its own
@@ -163,15 +169,7 @@ def test_synthetic_views_on_disk_are_read_bit_for_bit_and_a_damaged_file_is_samp
     import scenes.synthetic as synthetic
 
     spec = scaled(load_spec("sun2024"), 0.25)
-    sampled = []
-    real = synthetic.sample_all_poses
-
-    def counting(s):
-        sampled.append(s.name)
-        return real(s)
-
-    monkeypatch.setattr(synthetic, "sample_all_poses", counting)
-    monkeypatch.setattr(synthetic, "_VIEWS_CACHE", {})
+    sampled = _count_sampling(monkeypatch, synthetic)
     first = synthetic.exact_views(spec, tmp_path)
     path = synthetic.views_path(spec, tmp_path)
     assert sampled == [spec.name] and path.is_file() and not list(path.parent.glob(".*.tmp"))
