@@ -826,21 +826,36 @@ def finished_keys(results: Path) -> set[str]:
     return done
 
 
-def prepare_inputs(tasks: list[Task], captures: Path, progress: bool) -> None:
+def sample_views(spec, captures: str) -> None:
+    """One synthetic variant's exact views into the cache folder (a job: on a worker they stay in its
+    memory too). A variant whose poses cannot be sampled is left out: its tasks record why."""
+    from scenes.synthetic import exact_views
+
+    try:
+        exact_views(spec, captures)
+    except Exception as exc:  # noqa: BLE001 - the tasks' own _task_inputs raises it again, as their failure rows
+        log.info("%s: no exact views (%s); its tasks will say why", spec.name, exc)
+
+
+def prepare_inputs(tasks: list[Task], captures: Path, progress: bool, pool=None) -> None:
     """Render each variant once (the capture cache) and detect each image-noise level once, in this
     process; sample each synthetic variant's exact views once, into the cache folder, where the
     workers read them (each would otherwise sample every variant it meets: 0.16 s for sun2024, 5.2 s
-    for liu2022-tank)."""
-    from scenes.synthetic import exact_views
-    from tqdm import tqdm
+    for liu2022-tank). Several variants not cached yet are sampled on ``pool``'s workers, in parallel."""
+    from scenes.synthetic import views_cached
 
     from .detect import ensure_observations_many
+    from .executor import map_jobs
     from .pipeline import prepare
 
-    synthetic = {t.spec.content_hash(): t.spec for t in tasks if t.source == "synthetic"}
-    for spec in tqdm(synthetic.values(), desc="exact views", unit="variant", disable=not progress or len(synthetic) < 2,
-                     leave=False):
-        exact_views(spec, captures)
+    synthetic = list({t.spec.content_hash(): t.spec for t in tasks if t.source == "synthetic"}.values())
+    if pool is not None and not pool.in_process and len(synthetic) > 1:
+        missing = [spec for spec in synthetic if not views_cached(spec, captures)]
+        map_jobs(sample_views, [(spec, str(captures)) for spec in missing], pool=pool, desc="exact views",
+                 progress=progress, errors="return")
+    else:
+        for spec in synthetic:
+            sample_views(spec, str(captures))
     for t in tasks:
         if t.source == "synthetic":
             t.views_cache = str(captures)
@@ -940,7 +955,7 @@ def _run_planned(sweep, out, definition, captures, pool, own_pool, progress, sta
     done &= keys
     atomic_write_json(out / "sweep.json", definition)
     todo = [t for t in tasks if t.key not in done]
-    prepare_inputs(todo, captures, progress)
+    prepare_inputs(todo, captures, progress, pool)
     cal = None if calibrations is None else str(calibrations)
     units = job_units(todo, pool.workers)
     outcome = map_jobs(run_tasks, [(u, str(results), dtypes, cal) for u in units],

@@ -70,6 +70,11 @@ def _store_views(path: Path, key: str, views) -> None:
         log.warning("%s; the views are not cached", exc)
 
 
+def views_cached(spec: SceneSpec, cache_dir: str | Path) -> bool:
+    """True when ``cache_dir`` holds the spec's views in a file that verifies."""
+    return _read_views(views_path(spec, cache_dir), views_key(spec)) is not None
+
+
 def exact_views(spec: SceneSpec, cache_dir: str | Path | None = None) -> dict[str, list[dict]]:
     """truth_views(spec, sample_all_poses(spec)): the spec's poses and exact corners, a fresh copy per call.
 

@@ -223,6 +223,49 @@ def test_a_worker_runs_its_tasks_without_importing_pandas(tmp_path):
     assert written["reason"].str.contains("init_view").any()
 
 
+def test_a_variant_whose_views_cannot_be_sampled_is_failure_rows_not_a_dead_sweep(tmp_path):
+    """A board margin no pose can keep (300 px, no tilt): that variant's tasks record why, the others run."""
+    path = _write(tmp_path, TINY.format(extra='"views.margin_px" = [10.0, 300.0]\n"views.max_board_tilt_deg" = [0.0]').replace(
+        '["zhang", "liu_4d", "truth"]', '["truth"]'))
+    r = sw.run_sweep(path, tmp_path / "out", captures=tmp_path / "captures", workers=1, progress=False, figures=False)
+    df = sw.read_results(r.out)
+    conv = df[df["metric"] == "converged"].set_index("views.margin_px")
+    assert len(conv) == len(r.tasks) == 8 and conv.loc[10.0, "converged"].all() and not conv.loc[300.0, "converged"].any()
+    assert conv.loc[300.0, "reason"].str.contains("views").all()
+    assert len(list((tmp_path / "captures" / ".views").glob("*.json"))) == 1  # the variant that has views
+
+
+def test_several_variants_views_are_sampled_on_the_workers_once_each(tmp_path, monkeypatch):
+    """On a cluster, variants whose views are not cached yet are sampled by the workers, in parallel,
+    one job each (the client samples none); the rows are the in-process run's."""
+    import scenes.synthetic
+
+    path = _write(tmp_path, TINY.format(extra='"views.margin_px" = [10.0, 20.0]').replace(
+        '["zhang", "liu_4d", "truth"]', '["truth"]').replace("seeds = 2", "seeds = 1"))
+
+    sampled_here, real = [], scenes.synthetic.sample_all_poses
+
+    def counting(spec):
+        sampled_here.append(spec.name)
+        return real(spec)
+
+    with monkeypatch.context() as m:
+        m.setattr(scenes.synthetic, "sample_all_poses", counting)
+        m.setattr(scenes.synthetic, "_VIEWS_CACHE", {})
+        cluster = sw.run_sweep(path, tmp_path / "cluster", captures=tmp_path / "captures", workers=2, progress=False,
+                               figures=False)
+    assert sampled_here == [] and len(list((tmp_path / "captures" / ".views").glob("*.json"))) == 2
+    local = sw.run_sweep(path, tmp_path / "local", captures=tmp_path / "captures-local", workers=1, progress=False,
+                         figures=False)
+    assert cluster.ran == local.ran == len(local.tasks) == 4
+
+    def rows(out):
+        df = pd.read_parquet(out / "results").drop(columns=["runtime_s"])
+        return df.sort_values(["task", "metric", "set", "split", "camera"]).reset_index(drop=True)
+
+    pd.testing.assert_frame_equal(rows(cluster.out), rows(local.out))
+
+
 def test_cli_sweep_list_and_errors(tmp_path, capsys):
     assert main(["sweep", "--list"]) == 0
     assert "liu-fig6-corner" in capsys.readouterr().out
