@@ -406,7 +406,7 @@ class Task:
     render_spec: object = None  # source render: the spec that is rendered (the variant with the base priors)
     capture: str | None = None  # filled by prepare_inputs
     obs_path: str | None = None
-    views_cache: str | None = None  # synthetic: the cache folder holding the spec's exact views (prepare_inputs)
+    views_file: str | None = None  # synthetic: the cache file of the spec's exact views (prepare_inputs)
 
 
 def _variant(sweep: Sweep, edits: dict, unedited) -> tuple[object, object]:
@@ -586,7 +586,7 @@ def _task_inputs(task: Task) -> tuple[dict, dict, str]:
 
         # The spec's exact views are sampled once (prepare_inputs, into the cache folder) and read once
         # per process (scenes.synthetic); the noise is drawn per task.
-        truth, obs = synthetic_capture(task.spec, task.corner_px, seed=task.seed, cache_dir=task.views_cache)
+        truth, obs = synthetic_capture(task.spec, task.corner_px, seed=task.seed, views_file=task.views_file)
         source = "synthetic"
     else:
         truth = json.loads((Path(task.capture) / "truth.json").read_text())
@@ -842,7 +842,7 @@ def prepare_inputs(tasks: list[Task], captures: Path, progress: bool, pool=None)
     process; sample each synthetic variant's exact views once, into the cache folder, where the
     workers read them (each would otherwise sample every variant it meets: 0.16 s for sun2024, 5.2 s
     for liu2022-tank). Several variants not cached yet are sampled on ``pool``'s workers, in parallel."""
-    from scenes.synthetic import views_cached
+    from scenes.synthetic import views_cached, views_path
 
     from .detect import ensure_observations_many
     from .executor import map_jobs
@@ -856,9 +856,10 @@ def prepare_inputs(tasks: list[Task], captures: Path, progress: bool, pool=None)
     else:
         for spec in synthetic:
             sample_views(spec, str(captures))
+    files = {spec.content_hash(): str(views_path(spec, captures)) for spec in synthetic}
     for t in tasks:
         if t.source == "synthetic":
-            t.views_cache = str(captures)
+            t.views_file = files[t.spec.content_hash()]
 
     rendered = [t for t in tasks if t.source == "render"]
     caps: dict[str, Path] = {}

@@ -72,47 +72,50 @@ def _store_views(path: Path, key: str, views) -> None:
 
 def views_cached(spec: SceneSpec, cache_dir: str | Path) -> bool:
     """True when ``cache_dir`` holds the spec's views in a file that verifies."""
-    return _read_views(views_path(spec, cache_dir), views_key(spec)) is not None
+    path = views_path(spec, cache_dir)
+    return _read_views(path, path.stem) is not None
 
 
-def exact_views(spec: SceneSpec, cache_dir: str | Path | None = None) -> dict[str, list[dict]]:
+def exact_views(spec: SceneSpec, cache_dir: str | Path | None = None, *,
+                views_file: str | Path | None = None) -> dict[str, list[dict]]:
     """truth_views(spec, sample_all_poses(spec)): the spec's poses and exact corners, a fresh copy per call.
 
     ``cache_dir``: a cache folder (a sweep's captures) whose ``.views/KEY.json`` holds them: read
     when it verifies, else sampled and written there (atomically); views this process already holds
     are written there too, once, when the folder lacks them. The same views either way.
+    ``views_file``: that file, named by a caller that knows it (views_path): a sweep's worker, which
+    so skips the key's code fingerprint (~0.2 s, as long as sampling sun2024's views).
     """
+    if views_file is None and cache_dir is not None:
+        views_file = views_path(spec, cache_dir)
+    path = None if views_file is None else Path(views_file)
     mem_key = spec.content_hash()
-    where = None if cache_dir is None else (mem_key, str(Path(cache_dir).absolute()))
+    where = None if path is None else (mem_key, str(path.absolute()))
     if mem_key not in _VIEWS_CACHE:
-        views = None
-        if where is not None:
-            path, key = views_path(spec, cache_dir), views_key(spec)
-            views = _read_views(path, key)
+        views = None if path is None else _read_views(path, path.stem)
         if views is None:
             views = truth_views(spec, sample_all_poses(spec))
-            if where is not None:
-                _store_views(path, key, views)
+            if path is not None:
+                _store_views(path, path.stem, views)
         if where is not None:
             _SHARED.add(where)
         if len(_VIEWS_CACHE) >= _VIEWS_CACHE_SIZE:
             _VIEWS_CACHE.pop(next(iter(_VIEWS_CACHE)))
         _VIEWS_CACHE[mem_key] = pickle.dumps(views, protocol=pickle.HIGHEST_PROTOCOL)
     elif where is not None and where not in _SHARED:  # held here, maybe not in that folder yet
-        path, key = views_path(spec, cache_dir), views_key(spec)
-        if _read_views(path, key) is None:
-            _store_views(path, key, pickle.loads(_VIEWS_CACHE[mem_key]))
+        if _read_views(path, path.stem) is None:
+            _store_views(path, path.stem, pickle.loads(_VIEWS_CACHE[mem_key]))
         _SHARED.add(where)
     return pickle.loads(_VIEWS_CACHE[mem_key])
 
 
 def synthetic_capture(spec: SceneSpec, noise_px: float = 0.0, seed: int = 0,
-                      cache_dir: str | Path | None = None) -> tuple[dict, dict]:
+                      views_file: str | Path | None = None) -> tuple[dict, dict]:
     """(truth, observations) dicts for ``spec``; corners get i.i.d. N(0, noise_px^2) per coordinate.
-    ``cache_dir``: where the exact views are shared (exact_views)."""
+    ``views_file``: the file the exact views are shared through (exact_views)."""
     if noise_px < 0:
         raise ValueError(f"noise_px must be >= 0 (got {noise_px})")
-    truth_sets = exact_views(spec, cache_dir)
+    truth_sets = exact_views(spec, views_file=views_file)
     truth = truth_record(spec, truth_sets, versions={"synthetic": True})
     obs = capture_record(spec, truth_sets)
     # The methods' observations contract (methods.observations.OBS_SCHEMA): scenes may not import

@@ -184,15 +184,17 @@ def no_sampling(spec):
 scenes.synthetic.sample_all_poses = no_sampling
 tasks, dtypes, results = pickle.loads(open(sys.argv[1], "rb").read())
 out = _pinned(sw.run_tasks, tasks[:1], results, dtypes) + _pinned(sw.run_tasks, tasks[1:2], results, dtypes)
-print(json.dumps({"out": out, "loaded": [m for m in ("pandas", "matplotlib") if m in sys.modules]}))
+from scenes.capture import renderer_fingerprint
+print(json.dumps({"out": out, "loaded": [m for m in ("pandas", "matplotlib") if m in sys.modules],
+                  "fingerprinted": renderer_fingerprint.cache_info().currsize}))
 """
 
 
 def test_a_worker_runs_its_tasks_without_importing_pandas(tmp_path):
     """What a Dask worker does with a job (unpickle the tasks, run them, write their Parquet files)
     imports neither pandas nor matplotlib (~0.25 s and ~0.3 s of every worker's start) and reads the
-    exact views prepare_inputs cached instead of sampling them; the rows it writes read back as the
-    rows of the same tasks run here."""
+    exact views prepare_inputs cached, from the file it named, instead of sampling them or computing
+    their key; the rows it writes read back as the rows of the same tasks run here."""
     import pickle
 
     path = _write(tmp_path, TINY.format(extra='"method.liu_4d.init_view" = [50]').replace(
@@ -201,7 +203,7 @@ def test_a_worker_runs_its_tasks_without_importing_pandas(tmp_path):
     dtypes = sw.axis_dtypes(sweep.axes)
     tasks = [next(t for t in sw.plan(sweep) if t.method == m) for m in ("zhang", "liu_4d")]  # one converges, one fails
     sw.prepare_inputs(tasks, tmp_path / "captures", progress=False)
-    assert all(t.views_cache == str(tmp_path / "captures") for t in tasks)
+    assert all(Path(t.views_file).parent == tmp_path / "captures" / ".views" for t in tasks)
     assert len(list((tmp_path / "captures" / ".views").glob("*.json"))) == 1  # one variant: one file
     (tmp_path / "results").mkdir()
     (tmp_path / "job.pkl").write_bytes(pickle.dumps((tasks, dtypes, str(tmp_path / "results"))))
@@ -209,7 +211,7 @@ def test_a_worker_runs_its_tasks_without_importing_pandas(tmp_path):
                          capture_output=True, text=True, timeout=120)
     assert run.returncode == 0, run.stderr
     report = json.loads(run.stdout.strip().splitlines()[-1])
-    assert report["loaded"] == []
+    assert report["loaded"] == [] and report["fingerprinted"] == 0  # the views file named by the client: no key to compute
     assert [o["converged"] for o in report["out"]] == [True, False]
     written = pd.read_parquet(tmp_path / "results")
     here = pd.DataFrame([r for t in tasks for r in sw.task_rows(t, dtypes)])
