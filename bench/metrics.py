@@ -11,7 +11,6 @@ the same way (methods.residuals.estimate_rig_pose), then scored.
 from __future__ import annotations
 
 import math
-
 from typing import TYPE_CHECKING
 
 import numpy as np

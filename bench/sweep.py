@@ -848,7 +848,11 @@ def prepare_inputs(tasks: list[Task], captures: Path, progress: bool, pool=None)
     from .executor import map_jobs
     from .pipeline import prepare
 
-    synthetic = list({t.spec.content_hash(): t.spec for t in tasks if t.source == "synthetic"}.values())
+    by_variant: dict[str, list[Task]] = {}  # content hash -> the synthetic tasks of that variant
+    for t in tasks:
+        if t.source == "synthetic":
+            by_variant.setdefault(t.spec.content_hash(), []).append(t)
+    synthetic = [group[0].spec for group in by_variant.values()]
     if pool is not None and not pool.in_process and len(synthetic) > 1:
         missing = [spec for spec in synthetic if not views_cached(spec, captures)]
         map_jobs(sample_views, [(spec, str(captures)) for spec in missing], pool=pool, desc="exact views",
@@ -856,10 +860,10 @@ def prepare_inputs(tasks: list[Task], captures: Path, progress: bool, pool=None)
     else:
         for spec in synthetic:
             sample_views(spec, str(captures))
-    files = {spec.content_hash(): str(views_path(spec, captures)) for spec in synthetic}
-    for t in tasks:
-        if t.source == "synthetic":
-            t.views_file = files[t.spec.content_hash()]
+    for spec, group in zip(synthetic, by_variant.values()):
+        views_file = str(views_path(spec, captures))
+        for t in group:
+            t.views_file = views_file
 
     rendered = [t for t in tasks if t.source == "render"]
     caps: dict[str, Path] = {}
