@@ -68,16 +68,18 @@ def backend() -> str:
     return "numpy"
 
 
-# Threads that never launch drjit kernels: tqdm's monitor (started by the first progress bar, even a
-# disabled one) would otherwise keep every in-process run (--workers 1) on the whole pool.
-_NON_KERNEL_THREADS = ("tqdm_monitor",)
+# Threads (by name prefix) that never launch drjit kernels: tqdm's monitor (started by the first progress
+# bar, even a disabled one) and Dask's offload thread (it unpickles large messages for a client, and
+# outlives the client's cluster) would otherwise keep every in-process run (--workers 1, or a process's
+# runs after its cluster closed: `uwbench bench sweep`'s 1-worker baselines) on the whole pool.
+_NON_KERNEL_THREADS = ("tqdm_monitor", "Dask-Offload")
 
 
 def _sole_drjit_thread() -> bool:
     """True when no other thread of this process can be launching drjit kernels: the only thread (tqdm's
     monitor aside), or the task thread of a one-thread Dask worker (uwbench's workers; the others are Dask's own)."""
     me = threading.current_thread()
-    if all(t is me or t.name in _NON_KERNEL_THREADS for t in threading.enumerate()):
+    if all(t is me or t.name.startswith(_NON_KERNEL_THREADS) for t in threading.enumerate()):
         return True
     try:
         from distributed import get_worker

@@ -344,11 +344,38 @@ def test_the_kernels_run_on_one_drjit_thread_only_where_no_other_thread_can_rend
     before = dr.thread_count()
     me = threading.current_thread()
     for others, alone in (([], True), ([Named("tqdm_monitor")], True),  # tqdm's monitor never launches kernels
+                          ([Named("tqdm_monitor"), Named("Dask-Offload_0")], True),  # nor Dask's offload thread
                           ([Named("uwbench-paper-background")], False)):  # another thread (paper's background renders)
         monkeypatch.setattr(threading, "enumerate", lambda others=others: [me, *others])
         with sun_ga_kernel.one_thread():
             assert dr.thread_count() == (1 if alone else before), [t.name for t in others]
         assert dr.thread_count() == before
+
+
+def _kernel_threads_in_a_job(_):
+    import drjit as dr
+
+    with sun_ga_kernel.one_thread():
+        return dr.thread_count()
+
+
+@needs_kernel
+def test_an_in_process_run_after_a_local_cluster_closed_runs_the_kernels_on_one_thread(monkeypatch):
+    # A cluster leaves Dask's offload thread behind in the client: `uwbench bench sweep`'s 1-worker
+    # baselines after its first 2-worker run kept drjit's whole pool (1.7x the CPU, part of it on the
+    # core a single worker should leave idle), so the benchmark's baseline was no single worker.
+    import drjit as dr
+
+    from bench.executor import JobPool, map_jobs
+
+    monkeypatch.delenv("UWBENCH_SUN_FITNESS", raising=False)
+    if dr.thread_count() < 2:
+        pytest.skip("drjit's pool has one thread on this machine: nothing to pin")
+    with JobPool(workers=2) as pool:
+        on_workers = map_jobs(_kernel_threads_in_a_job, [(0,), (1,)], pool=pool, progress=False)
+    assert on_workers == [1, 1]
+    assert map_jobs(_kernel_threads_in_a_job, [(0,)], workers=1, progress=False) == [1]
+    assert dr.thread_count() >= 2  # restored after the job
 
 
 def _without_timing(c) -> dict:
