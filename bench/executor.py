@@ -24,10 +24,15 @@ SINGLE_THREAD_ENV = {k: "1" for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS",
 # core per worker, for the core: the statistical profiler samples every thread's stack every 10 ms
 # (nothing here reads its profiles: off), the event-loop watchdog ticks every 20 ms, the system and
 # memory monitors poll every 0.5 s / 0.1 s. Slower ticks and polls lose nothing for jobs of seconds
-# (the nannies hand this config to the worker processes).
+# (the nannies hand this config to the worker processes). The local scheduler sends a worker its next
+# job only when the last one ended (worker-saturation 1.0; Dask's default 1.1 sends one more ahead):
+# a job sent ahead waits behind the worker's running one, though another worker is free. A sweep's
+# lockstep jobs (15 s each) dealt one per worker then ran one after the other on one of them, now and
+# again, while the other ran the short jobs and then idled (measured: 28.9 s against 20.7 s).
 LOCAL_WORKER_CONFIG = {"distributed.worker.profile.enabled": False, "distributed.admin.tick.interval": "500ms",
                        "distributed.admin.system-monitor.interval": "2s",
-                       "distributed.worker.memory.monitor-interval": "1s"}
+                       "distributed.worker.memory.monitor-interval": "1s",
+                       "distributed.scheduler.worker-saturation": 1.0}
 
 
 # glibc malloc for the jobs' numpy temporaries: keep blocks up to 32 MiB on the heap and up to
@@ -78,6 +83,11 @@ def _pinned(fn: Callable[..., Any], *args):
     tune_malloc()
     with single_threaded():
         return fn(*args)
+
+
+def _pinned_job(fn_and_args: tuple) -> Any:
+    fn, args = fn_and_args
+    return _pinned(fn, *args)
 
 
 # A job of several calibrations or tasks (a lockstep batch) reports how far it is through this
@@ -313,9 +323,14 @@ def map_jobs(fn: Callable[..., Any], jobs: list[tuple], *, workers: int | None =
         costs = list(cost) if cost is not None else [0.0] * len(jobs)
         if len(costs) != len(jobs):
             raise ValueError(f"map_jobs: {len(costs)} costs for {len(jobs)} jobs")
-        # Dask runs higher priorities first; ties keep submission order.
-        rank = {i: r for r, i in enumerate(sorted(range(len(jobs)), key=lambda i: costs[i]))}
-        futures = [client.submit(_pinned, fn, *job, pure=False, priority=rank[i]) for i, job in enumerate(jobs)]
+        # One graph of every job, the costliest first (ties in job order): the scheduler runs a graph's
+        # tasks in its order and queues them until a worker is free. Jobs submitted one by one were
+        # placed on workers as they arrived, the first few before the scheduler had seen the rest.
+        by_cost = sorted(range(len(jobs)), key=lambda i: -costs[i])
+        mapped = client.map(_pinned_job, [(fn, jobs[i]) for i in by_cost], pure=False)
+        futures = [None] * len(jobs)
+        for i, fut in zip(by_cost, mapped):
+            futures[i] = fut
         index = {f.key: i for i, f in enumerate(futures)}
         by_name = {str(k): i for k, i in index.items()}
 

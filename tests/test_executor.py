@@ -44,6 +44,29 @@ def test_one_worker_runs_in_this_process_without_a_cluster():
     assert out == [(os.getpid(), 9), (os.getpid(), 16)]
 
 
+def _timed_job(kind, seconds):
+    import time
+
+    from distributed import get_worker
+
+    start = time.time()
+    waiting = len(get_worker().state.ready)  # jobs sent to this worker that wait behind this one
+    time.sleep(seconds)
+    return os.getpid(), kind, start, waiting
+
+
+def test_the_costliest_jobs_start_first_one_per_worker_and_none_waits_behind_another():
+    # A sweep's units: the short single tasks come first, its lockstep jobs (the costliest) last.
+    jobs = [("short", 0.05)] * 12 + [("long", 1.0)] * 2
+    with JobPool(workers=2) as pool:
+        out = map_jobs(_timed_job, jobs, pool=pool, progress=False, cost=[1.0] * 12 + [20.0] * 2)
+    first = {}
+    for pid, kind, start, _ in sorted(out, key=lambda o: o[2]):
+        first.setdefault(pid, kind)
+    assert sorted(first.values()) == ["long", "long"], first  # each worker began with a long job
+    assert [w for *_, w in out] == [0] * len(jobs)  # no job was sent to a worker while it was busy
+
+
 def test_costs_must_match_the_jobs():
     with JobPool(workers=2) as pool, pytest.raises(ValueError, match="2 costs for 3 jobs"):
         map_jobs(_pid_and_square, [(1,), (2,), (3,)], pool=pool, progress=False, cost=[1, 2])
