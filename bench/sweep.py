@@ -783,17 +783,15 @@ def run_task(task: Task, results_dir: str, dtypes: dict[str, str], calibrations:
 
     ``calibrations``: a calibration cache folder (bench.pipeline) for the rendered tasks' calibrations.
     """
-    rows = task_rows(task, dtypes, calibrations)
-    write_rows(rows, Path(results_dir) / f"{task.key}.parquet", dtypes)
-    return {"task": task.key, "converged": bool(rows[0]["converged"]), "rows": len(rows)}
+    return run_tasks([task], results_dir, dtypes, calibrations)[0]
 
 
 def run_tasks(tasks: list[Task], results_dir: str, dtypes: dict[str, str], calibrations: str | None = None) -> list[dict]:
-    """run_task of each task; several tasks of a lockstep method run their calibrations together."""
-    if len(tasks) == 1:
-        return [run_task(tasks[0], results_dir, dtypes, calibrations)]
+    """Each task's rows stored as results_dir/KEY.parquet, a short summary of each back; the tasks of
+    a lockstep method (several in one job) run their calibrations together."""
+    each = [task_rows(tasks[0], dtypes, calibrations)] if len(tasks) == 1 else lockstep_rows(tasks, dtypes, calibrations)
     out = []
-    for task, rows in zip(tasks, lockstep_rows(tasks, dtypes, calibrations)):
+    for task, rows in zip(tasks, each):
         write_rows(rows, Path(results_dir) / f"{task.key}.parquet", dtypes)
         out.append({"task": task.key, "converged": bool(rows[0]["converged"]), "rows": len(rows)})
     return out
@@ -826,13 +824,13 @@ def finished_keys(results: Path) -> set[str]:
     return done
 
 
-def sample_views(spec, captures: str) -> None:
-    """One synthetic variant's exact views into the cache folder (a job: on a worker they stay in its
-    memory too). A variant whose poses cannot be sampled is left out: its tasks record why."""
+def sample_views(spec, views_file: str) -> None:
+    """One synthetic variant's exact views into its file in the cache folder (a job: on a worker they
+    stay in its memory too). A variant whose poses cannot be sampled is left out: its tasks record why."""
     from scenes.synthetic import exact_views
 
     try:
-        exact_views(spec, captures)
+        exact_views(spec, views_file=views_file)
     except Exception as exc:  # noqa: BLE001 - the tasks' own _task_inputs raises it again, as their failure rows
         log.info("%s: no exact views (%s); its tasks will say why", spec.name, exc)
 
@@ -852,18 +850,18 @@ def prepare_inputs(tasks: list[Task], captures: Path, progress: bool, pool=None)
     for t in tasks:
         if t.source == "synthetic":
             by_variant.setdefault(t.spec.content_hash(), []).append(t)
-    synthetic = [group[0].spec for group in by_variant.values()]
-    if pool is not None and not pool.in_process and len(synthetic) > 1:
-        missing = [spec for spec in synthetic if not views_cached(spec, captures)]
-        map_jobs(sample_views, [(spec, str(captures)) for spec in missing], pool=pool, desc="exact views",
-                 progress=progress, errors="return")
-    else:
-        for spec in synthetic:
-            sample_views(spec, str(captures))
-    for spec, group in zip(synthetic, by_variant.values()):
-        views_file = str(views_path(spec, captures))
+    variants = []  # (spec, its views file) of each variant
+    for group in by_variant.values():
+        views_file = str(views_path(group[0].spec, captures))
+        variants.append((group[0].spec, views_file))
         for t in group:
             t.views_file = views_file
+    if pool is not None and not pool.in_process and len(variants) > 1:
+        missing = [(spec, views_file) for spec, views_file in variants if not views_cached(views_file)]
+        map_jobs(sample_views, missing, pool=pool, desc="exact views", progress=progress, errors="return")
+    else:
+        for spec, views_file in variants:
+            sample_views(spec, views_file)
 
     rendered = [t for t in tasks if t.source == "render"]
     caps: dict[str, Path] = {}

@@ -70,9 +70,9 @@ def _store_views(path: Path, key: str, views) -> None:
         log.warning("%s; the views are not cached", exc)
 
 
-def views_cached(spec: SceneSpec, cache_dir: str | Path) -> bool:
-    """True when ``cache_dir`` holds the spec's views in a file that verifies."""
-    path = views_path(spec, cache_dir)
+def views_cached(views_file: str | Path) -> bool:
+    """True when ``views_file`` (views_path) holds views that verify."""
+    path = Path(views_file)
     return _read_views(path, path.stem) is not None
 
 
