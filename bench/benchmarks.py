@@ -250,15 +250,22 @@ all = { held_out = "last:3" }
 """
 
 
-def bench_sweep(worker_counts=(1, 2), repeats: int = 1, progress: bool = False) -> list[dict]:
+def bench_sweep(worker_counts=(1, 2), repeats: int = 1, progress: bool = False, processes: bool = False) -> list[dict]:
     """The same 40-task synthetic sweep run once per worker count, ``repeats`` times, each run into a
-    fresh folder, in this process.
+    fresh folder: as run_sweep calls in this process, or (``processes``) as `uwbench sweep` commands.
 
     ``wall_s`` is the whole run_sweep call, timed here (planning, cluster start, tasks, summary,
-    figures, the cluster's close); ``tasks_s`` only the tasks (first submit to last result);
-    ``start_s`` the cluster's start. Speed-ups are against the same repeat's first worker count: a
-    repeat's runs follow each other, so a change in the machine's load between repeats cancels out.
+    figures, the cluster's close), or the whole command (its imports too); ``tasks_s`` only the tasks
+    (first submit to last result) and ``start_s`` the cluster's start, in this process only (NaN for a
+    command). In this process the 1-worker runs find every module imported by the runs before them
+    (the first of all excepted), while each cluster's workers are new processes that import theirs;
+    a command pays its imports on any worker count. Speed-ups are against the same repeat's first
+    worker count: a repeat's runs follow each other, so a change in the machine's load between repeats
+    cancels out.
     """
+    import os
+    import subprocess
+    import sys
     import tempfile
     import time
     from pathlib import Path
@@ -269,19 +276,30 @@ def bench_sweep(worker_counts=(1, 2), repeats: int = 1, progress: bool = False) 
     with tempfile.TemporaryDirectory(prefix="uwbench-bench-sweep-") as tmp:
         path = Path(tmp) / "bench-sweep.toml"
         path.write_text(BENCH_SWEEP)
+        n_tasks = len(sw.plan(sw.load_sweep(path)))
         for rep in range(repeats):
             first = None
             for n in worker_counts:
                 timings: dict = {}
-                t0 = time.perf_counter()
+                out = Path(tmp) / f"r{rep}-w{n}"
                 # One cache folder for every run: the first samples the scene's exact views, the others
                 # read them (as a user's second sweep of a scene does); none writes where it was started.
-                r = sw.run_sweep(path, Path(tmp) / f"r{rep}-w{n}", captures=Path(tmp) / "captures", workers=n,
-                                 progress=progress, timings=timings)
-                row = {"repeat": rep + 1, "workers": n, "tasks": len(r.tasks), "wall_s": time.perf_counter() - t0,
-                       "start_s": timings.get("start_s", 0.0), "tasks_s": timings.get("run_s", math.nan)}
+                t0 = time.perf_counter()
+                if processes:
+                    cmd = [sys.executable, "-m", "bench.cli", "sweep", str(path), "--out", str(out),
+                           "--captures", str(Path(tmp) / "captures"), "--workers", str(n), "--quiet"]
+                    done = subprocess.run(cmd, capture_output=True, text=True, cwd=tmp,
+                                          env={**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])})
+                    if done.returncode != 0:
+                        raise RuntimeError(f"bench sweep: `{' '.join(cmd)}` failed: {done.stderr.strip()[-500:]}")
+                else:
+                    sw.run_sweep(path, out, captures=Path(tmp) / "captures", workers=n, progress=progress,
+                                 timings=timings)
+                row = {"repeat": rep + 1, "workers": n, "tasks": n_tasks, "wall_s": time.perf_counter() - t0,
+                       "start_s": timings.get("start_s", math.nan if processes else 0.0),
+                       "tasks_s": timings.get("run_s", math.nan)}
                 first = first or row
-                res = sw.read_results(r.out)
+                res = sw.read_results(out)
                 # The methods' own runtimes, summed: equal on 1 and 2 workers unless each task ran slower
                 # while the other core was busy (shared caches, memory bandwidth, the host's other guests).
                 row["method_s"] = float(res.groupby("task")["runtime_s"].first().sum())
@@ -311,31 +329,41 @@ def sweep_speedups(rows: list[dict]) -> dict[int, dict]:
     return out
 
 
+def _num(value: float, width: int, digits: int) -> str:
+    return f"{'-':>{width}s}" if math.isnan(value) else f"{value:{width}.{digits}f}"
+
+
 def _run_sweep(args) -> int:
     import os
 
-    rows = bench_sweep(repeats=args.repeats)
+    processes = bool(getattr(args, "processes", False))
+    rows = bench_sweep(repeats=args.repeats, processes=processes)
+    how = ("each run a `uwbench sweep` command (a fresh process); wall = the whole command, its imports too; "
+           "tasks and start are not seen from outside (-)" if processes else
+           "each run a sweep in this process; wall = the whole sweep, tasks = first submit to last result, "
+           "start = the cluster's start")
     print(f"uwbench bench sweep: 40 synthetic tasks (sun_ga + refractive_ba on sun2024), {os.cpu_count()} CPUs, "
-          f"{args.repeats} repeat(s); wall = the whole sweep, tasks = first submit to last result, start = the cluster's start; "
+          f"{args.repeats} repeat(s); {how}; "
           "x = against the same repeat's 1-worker run; method s = the methods' own runtimes summed, "
           "slowdown = that sum against the 1-worker run's (each task slower while the other cores are busy)")
     print(f"{'repeat':>6s} {'workers':>7s} {'tasks':>6s} {'wall s':>8s} {'start s':>8s} {'tasks s':>8s} {'method s':>9s} "
           f"{'x wall':>7s} {'x tasks':>8s} {'slowdown':>9s} {'same rows':>10s}")
     for r in rows:
-        print(f"{r['repeat']:6d} {r['workers']:7d} {r['tasks']:6d} {r['wall_s']:8.1f} {r['start_s']:8.1f} {r['tasks_s']:8.1f} "
-              f"{r['method_s']:9.1f} {r['speedup_wall']:7.2f} {r['speedup_tasks']:8.2f} {r['task_slowdown']:9.2f} "
-              f"{str(r['same_rows']):>10s}")
+        print(f"{r['repeat']:6d} {r['workers']:7d} {r['tasks']:6d} {r['wall_s']:8.1f} {_num(r['start_s'], 8, 1)} "
+              f"{_num(r['tasks_s'], 8, 1)} {r['method_s']:9.1f} {r['speedup_wall']:7.2f} {_num(r['speedup_tasks'], 8, 2)} "
+              f"{r['task_slowdown']:9.2f} {str(r['same_rows']):>10s}")
     speedups = sweep_speedups(rows)
     for n, s in speedups.items():
         if n != rows[0]["workers"]:
+            tasks = "" if processes else f"x tasks median {s['tasks_median']:.2f}, "
             print(f"{n} workers: x wall median {s['wall_median']:.2f} (range {s['wall_min']:.2f}-{s['wall_max']:.2f}), "
-                  f"x tasks median {s['tasks_median']:.2f}, over {s['repeats']} repeat(s); each task ran "
-                  f"x{s['task_slowdown_median']:.2f} slower (median), so {n} / {s['task_slowdown_median']:.2f} = "
-                  f"{n / s['task_slowdown_median']:.2f} is this machine's bound for x tasks")
+                  f"{tasks}over {s['repeats']} repeat(s); each task ran x{s['task_slowdown_median']:.2f} slower "
+                  f"(median), so {n} / {s['task_slowdown_median']:.2f} = {n / s['task_slowdown_median']:.2f} is this "
+                  f"machine's bound for x {'wall' if processes else 'tasks'}")
     if args.json:
         from scenes.io import atomic_write_json
 
-        atomic_write_json(args.json, {"benchmark": "sweep", "rows": rows, "speedups": {str(k): v for k, v in speedups.items()}})
+        atomic_write_json(args.json, {"benchmark": "sweep", "runs": "processes" if processes else "in-process", "rows": rows, "speedups": {str(k): v for k, v in speedups.items()}})
     return 0
 
 

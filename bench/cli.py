@@ -405,6 +405,7 @@ def _cmd_regress(args) -> int:
 
 def _cmd_sweep(args) -> int:
     from . import sweep as sw
+    from .executor import JobPool
 
     if args.list:
         for name in sw.builtin_names():
@@ -418,8 +419,14 @@ def _cmd_sweep(args) -> int:
     out = Path(args.out) if args.out else None
     if out is not None and out.exists() and not out.is_dir():
         raise UsageError(f"--out {out}: is an existing file; give a folder (new, or the sweep's to resume)")
-    r = sw.run_sweep(path, out, captures=args.captures, workers=args.workers, scheduler=args.scheduler,
-                     resume=args.resume, progress=not args.quiet)
+    # The worker processes start now, before this process imports the methods and plans the sweep, so
+    # their start (~1 s) overlaps that instead of following it.
+    pool = JobPool(args.workers, args.scheduler).start()
+    try:
+        r = sw.run_sweep(path, out, captures=args.captures, workers=args.workers, scheduler=args.scheduler,
+                         resume=args.resume, progress=not args.quiet, pool=pool, close_pool=True)
+    finally:
+        pool.close()
     rows = sw.read_results(r.out)
     conv = rows[rows["metric"] == "converged"]
     failed = int((conv["value"] == 0).sum())
@@ -551,6 +558,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--methods", help="methods: comma-separated subset")
     s.add_argument("--air-fraction", type=_non_negative_float, help="methods, with --views: air views per water view [the preset's ratio]")
     s.add_argument("--board", help="methods: another board size, COLSxROWS inner corners (e.g. 9x6)")
+    s.add_argument("--processes", action="store_true", help="sweep: time `uwbench sweep` commands, a fresh process "
+                   "each (as a user runs them: every run pays its imports), instead of sweeps in this process")
     s.add_argument("--json", help="also write the table as JSON here")
     s.set_defaults(func=_cmd_bench)
     return p
@@ -571,6 +580,17 @@ def _os_error_message(exc: OSError) -> str:
     return text
 
 
+def _usage_error_types() -> tuple[type, ...]:
+    """The exceptions that are usage errors (exit 2): ours, the methods' options' and the --scale's. Looked
+    up where loaded, not imported: a command that never imported a module cannot have raised its error,
+    and importing methods.base (scipy) here cost every command ~0.7 s before it began."""
+    types = [UsageError]
+    for module, name in (("methods.base", "OptionError"), ("scenes.spec", "ScaleError")):
+        if module in sys.modules:
+            types.append(getattr(sys.modules[module], name))
+    return tuple(types)
+
+
 def main(argv: list[str] | None = None) -> int:
     """Exit 0 on success, 2 for usage errors (bad flags or values), 1 for data errors (bad files,
     failed runs), 130 when interrupted; every error is one line on stderr, never a traceback."""
@@ -585,13 +605,12 @@ def main(argv: list[str] | None = None) -> int:
         return code
 
     try:
-        from methods.base import OptionError
-        from scenes.spec import ScaleError
-
         try:
             return int(args.func(args) or 0)
-        except (UsageError, OptionError, ScaleError) as exc:
-            return fail(2, str(exc))
+        except Exception as exc:
+            if isinstance(exc, _usage_error_types()):
+                return fail(2, str(exc))
+            raise
     except KeyboardInterrupt:
         what = "images already rendered are kept" if args.command == "render" else "nothing half-written was kept"
         print(f"uwbench {args.command}: interrupted; rerun to resume ({what})", file=sys.stderr)

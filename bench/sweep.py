@@ -33,8 +33,6 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from .pipeline import camera_subset
-
 if TYPE_CHECKING:
     # A worker's tasks make their rows as records and write them with pyarrow: pandas (~0.25 s of
     # every worker's start) is imported only by the client's reading, summary and figures.
@@ -594,6 +592,8 @@ def _task_inputs(task: Task) -> tuple[dict, dict, str]:
         obs["priors"] = task.spec.priors.to_dict()  # the variant's beliefs; the pixels are the base's
         source = str(task.obs_path)
     if task.method in MONOCULAR and len(obs["cameras"]) > 1:
+        from .pipeline import camera_subset
+
         obs = camera_subset(obs, obs["cameras"][0]["name"])
         source += f" ({obs['cameras'][0]['name']} only)"
     return truth, obs, source
@@ -902,14 +902,15 @@ class SweepRun:
 def run_sweep(sweep: Sweep | str | Path, out: str | Path | None = None, *, captures: str | Path = "captures",
               workers: int | None = None, scheduler: str | None = None, resume: bool = False, progress: bool = True,
               stale: str = "move", timings: dict | None = None, figures: bool = True, pool=None,
-              calibrations: str | Path | None = None) -> SweepRun:
+              close_pool: bool = False, calibrations: str | Path | None = None) -> SweepRun:
     """Run (or resume) a sweep into ``out``: results/, summary.csv, one figure per metric, provenance.json.
 
     Finished tasks (a readable results/KEY.parquet) are skipped. Result files of keys that are not
     tasks of this sweep (the sweep file, the methods' code or the library versions changed) are
     moved to ``out/stale/`` (``stale="move"``) or deleted (``"delete"``, for caches), never mixed in.
     ``figures=False`` skips the figures (a caller that plots its own). ``pool``: a
-    bench.executor.JobPool to run on (a caller's cluster, kept open) instead of this run's own.
+    bench.executor.JobPool to run on (a caller's cluster, kept open unless ``close_pool``: then closed
+    as this run's own is, in the background once the tasks are done) instead of this run's own.
     ``calibrations``: a calibration cache folder (bench.pipeline's) that rendered tasks calibrate
     through, shared with other calibrations of the same observations (the paper's). The rows are
     the same either way but for the re-fit metrics (split train_refit): they start from the poses
@@ -928,8 +929,8 @@ def run_sweep(sweep: Sweep | str | Path, out: str | Path | None = None, *, captu
         if json.loads(prev.read_text()) != json.loads(json.dumps(definition)):
             raise SweepError(f"--resume: {out} holds another definition of the sweep than {sweep.path}; drop --resume "
                              "to run this one there (finished tasks that still match are kept)")
-    own_pool = pool is None
-    if own_pool:  # the workers start while the sweep is planned and its inputs prepared
+    own_pool = pool is None or close_pool
+    if pool is None:  # the workers start while the sweep is planned and its inputs prepared
         pool = JobPool(workers, scheduler).start()
     try:
         return _run_planned(sweep, out, definition, Path(captures), pool, own_pool, progress, stale, timings, figures, calibrations,
@@ -959,6 +960,8 @@ def _run_planned(sweep, out, definition, captures, pool, own_pool, progress, sta
     atomic_write_json(out / "sweep.json", definition)
     todo = [t for t in tasks if t.key not in done]
     prepare_inputs(todo, captures, progress, pool)
+    if not pool.in_process:
+        _import_for_summary_in_background(figures)
     cal = None if calibrations is None else str(calibrations)
     units = job_units(todo, pool.workers)
     outcome = map_jobs(run_tasks, [(u, str(results), dtypes, cal) for u in units],
@@ -980,6 +983,30 @@ def _run_planned(sweep, out, definition, captures, pool, own_pool, progress, sta
     wall = time.perf_counter() - started
     atomic_write_json(out / "provenance.json", _provenance(sweep, tasks, len(todo), len(done), wall, workers, scheduler, captures))
     return SweepRun(sweep, out, tasks, len(todo), len(done), wall, figures)
+
+
+def _import_for_summary_in_background(figures: bool) -> None:
+    """Import what reading the results and drawing the figures need (pandas, pyarrow's reader,
+    matplotlib: ~1.1 s in a fresh process) in a thread, while the workers run the tasks: this process
+    only waits for them then, and the imports would otherwise add to the sweep's end."""
+    import sys
+    import threading
+
+    def imports():
+        try:
+            import pandas  # noqa: F401
+            import pyarrow.dataset  # noqa: F401
+            import pyarrow.parquet  # noqa: F401
+
+            if figures:
+                from .report import _plt
+
+                _plt()
+        except Exception:  # noqa: BLE001 - the import where it is needed reports it, in the main thread
+            pass
+
+    if "pandas" not in sys.modules or (figures and "matplotlib.pyplot" not in sys.modules):
+        threading.Thread(target=imports, name="uwbench-summary-imports", daemon=True).start()
 
 
 def _set_aside(results: Path, keys: set[str], out: Path, stale: str) -> None:

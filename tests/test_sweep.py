@@ -251,11 +251,16 @@ def test_several_variants_views_are_sampled_on_the_workers_once_each(tmp_path, m
         sampled_here.append(spec.name)
         return real(spec)
 
+    from bench.executor import JobPool
+
+    # On a caller's cluster that the sweep closes when its tasks are done (as `uwbench sweep` starts one).
+    pool = JobPool(2).start()
     with monkeypatch.context() as m:
         m.setattr(scenes.synthetic, "sample_all_poses", counting)
         m.setattr(scenes.synthetic, "_VIEWS_CACHE", {})
-        cluster = sw.run_sweep(path, tmp_path / "cluster", captures=tmp_path / "captures", workers=2, progress=False,
-                               figures=False)
+        cluster = sw.run_sweep(path, tmp_path / "cluster", captures=tmp_path / "captures", progress=False,
+                               figures=False, pool=pool, close_pool=True)
+    assert pool._client is None and pool._cluster is None  # closed by the sweep
     assert sampled_here == [] and len(list((tmp_path / "captures" / ".views").glob("*.json"))) == 2
     local = sw.run_sweep(path, tmp_path / "local", captures=tmp_path / "captures-local", workers=1, progress=False,
                          figures=False)
@@ -268,13 +273,43 @@ def test_several_variants_views_are_sampled_on_the_workers_once_each(tmp_path, m
     pd.testing.assert_frame_equal(rows(cluster.out), rows(local.out))
 
 
-def test_cli_sweep_list_and_errors(tmp_path, capsys):
+def test_the_summary_imports_start_in_a_thread_where_they_are_missing():
+    """A cluster sweep imports pandas and matplotlib while its workers run (not after the last task);
+    in a process that has them, no thread starts."""
+    code = ("import sys, threading; import bench.sweep as sw; assert 'pandas' not in sys.modules; "
+            "sw._import_for_summary_in_background(True); "
+            "[t.join() for t in threading.enumerate() if t.name == 'uwbench-summary-imports']; "
+            "assert {'pandas', 'pyarrow.parquet', 'matplotlib.pyplot'} <= set(sys.modules); "
+            "n = threading.active_count(); sw._import_for_summary_in_background(True); assert threading.active_count() == n")
+    done = subprocess.run([sys.executable, "-c", code], cwd=ROOT, env=_env(), capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+
+
+def test_cli_sweep_list_and_errors(tmp_path, capsys, monkeypatch):
+    import psutil
+
+    from bench.executor import JobPool
+
+    started, real_start = [], JobPool.start
+
+    def start(self):
+        started.append(self.workers)
+        return real_start(self)
+
+    monkeypatch.setattr(JobPool, "start", start)
     assert main(["sweep", "--list"]) == 0
     assert "liu-fig6-corner" in capsys.readouterr().out
     assert main(["sweep", str(tmp_path / "missing.toml")]) == 2
-    assert main(["sweep", str(_write(tmp_path, 'scene = "sun2024"\n[axes]\n"views.water" = [-1]'))]) == 1
+    assert main(["sweep", "no-such-builtin"]) == 2
+    assert main(["sweep", "corner-noise", "--out", str(_write(tmp_path, "x", "out.txt"))]) == 2
+    assert started == []  # a bad argument is an error before any worker process starts
+    # The workers start before the sweep file is read (so that their start overlaps it): a bad file
+    # is an error after they started, and none is left behind.
+    assert main(["sweep", str(_write(tmp_path, 'scene = "sun2024"\n[axes]\n"views.water" = [-1]')), "--workers", "2"]) == 1
     err = capsys.readouterr().err.strip().splitlines()
     assert err[-1].startswith("uwbench sweep: error:") and "views.water" in err[-1]
+    assert started == [2]
+    assert not [c for c in psutil.Process().children(recursive=True) if "spawn_main" in " ".join(c.cmdline())]
 
 
 # --------------------------------------------------------------------------- kill and resume
