@@ -250,7 +250,8 @@ all = { held_out = "last:3" }
 """
 
 
-def bench_sweep(worker_counts=(1, 2), repeats: int = 1, progress: bool = False, processes: bool = False) -> list[dict]:
+def bench_sweep(worker_counts=(1, 2), repeats: int = 1, progress: bool = False, processes: bool = False,
+                sweep_text: str = BENCH_SWEEP) -> list[dict]:
     """The same 40-task synthetic sweep run once per worker count, ``repeats`` times, each run into a
     fresh folder: as run_sweep calls in this process, or (``processes``) as `uwbench sweep` commands.
 
@@ -261,7 +262,7 @@ def bench_sweep(worker_counts=(1, 2), repeats: int = 1, progress: bool = False, 
     (the first of all excepted), while each cluster's workers are new processes that import theirs;
     a command pays its imports on any worker count. Speed-ups are against the same repeat's first
     worker count: a repeat's runs follow each other, so a change in the machine's load between repeats
-    cancels out.
+    cancels out. ``sweep_text``: another sweep file's text to time (the tests' small one).
     """
     import os
     import subprocess
@@ -275,7 +276,7 @@ def bench_sweep(worker_counts=(1, 2), repeats: int = 1, progress: bool = False, 
     rows, frames = [], []
     with tempfile.TemporaryDirectory(prefix="uwbench-bench-sweep-") as tmp:
         path = Path(tmp) / "bench-sweep.toml"
-        path.write_text(BENCH_SWEEP)
+        path.write_text(sweep_text)
         n_tasks = len(sw.plan(sw.load_sweep(path)))
         for rep in range(repeats):
             first = None
@@ -288,8 +289,11 @@ def bench_sweep(worker_counts=(1, 2), repeats: int = 1, progress: bool = False, 
                 if processes:
                     cmd = [sys.executable, "-m", "bench.cli", "sweep", str(path), "--out", str(out),
                            "--captures", str(Path(tmp) / "captures"), "--workers", str(n), "--quiet"]
+                    # This checkout first, the caller's own path kept: the command runs the code being timed.
+                    pythonpath = os.pathsep.join(p for p in (str(Path(__file__).resolve().parents[1]),
+                                                             os.environ.get("PYTHONPATH")) if p)
                     done = subprocess.run(cmd, capture_output=True, text=True, cwd=tmp,
-                                          env={**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])})
+                                          env={**os.environ, "PYTHONPATH": pythonpath})
                     if done.returncode != 0:
                         raise RuntimeError(f"bench sweep: `{' '.join(cmd)}` failed: {done.stderr.strip()[-500:]}")
                 else:

@@ -285,6 +285,24 @@ def test_the_summary_imports_start_in_a_thread_where_they_are_missing():
     assert done.returncode == 0, done.stderr
 
 
+def test_bench_sweep_times_uwbench_sweep_commands_and_names_a_failed_one(tmp_path, monkeypatch):
+    """`uwbench bench sweep --processes`: each run is a `uwbench sweep` command whose rows are read back;
+    what is not seen from outside a command is NaN, not a number; a failing command is an error quoting it."""
+    from bench.benchmarks import bench_sweep
+
+    small = TINY.format(extra="").replace('["zhang", "liu_4d", "truth"]', '["zhang"]')
+    (row,) = bench_sweep(worker_counts=(1,), processes=True, sweep_text=small)
+    assert row["tasks"] == 4 and row["same_rows"] and row["speedup_wall"] == 1.0
+    assert row["method_s"] > 0 and row["wall_s"] > row["method_s"]
+    assert math.isnan(row["start_s"]) and math.isnan(row["tasks_s"])
+    failing = tmp_path / "python"
+    failing.write_text("#!/bin/sh\necho 'no workers here' >&2\nexit 3\n")
+    failing.chmod(0o755)
+    monkeypatch.setattr(sys, "executable", str(failing))
+    with pytest.raises(RuntimeError, match="bench sweep: `.*python -m bench.cli sweep .*` failed: no workers here"):
+        bench_sweep(worker_counts=(1,), processes=True, sweep_text=small)
+
+
 def test_cli_sweep_list_and_errors(tmp_path, capsys, monkeypatch):
     import psutil
 
