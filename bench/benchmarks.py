@@ -327,8 +327,13 @@ def sweep_speedups(rows: list[dict]) -> dict[int, dict]:
         wall = [r["speedup_wall"] for r in rows if r["workers"] == n]
         tasks = [r["speedup_tasks"] for r in rows if r["workers"] == n]
         slow = [r["task_slowdown"] for r in rows if r["workers"] == n]
+        # Each repeat's wall speed-up as if its tasks had run at their 1-worker speed: the host's share
+        # of the slowdown taken out (tasks slower with both cores busy), the cluster's own costs left in.
+        steady = [w * d for w, d in zip(wall, slow)]
         out[n] = {"wall_median": float(np.median(wall)), "wall_min": min(wall), "wall_max": max(wall),
                   "tasks_median": float(np.median(tasks)), "task_slowdown_median": float(np.median(slow)),
+                  "wall_at_task_speed_median": float(np.median(steady)),
+                  "wall_at_task_speed_min": min(steady), "wall_at_task_speed_max": max(steady),
                   "repeats": len(wall)}
     return out
 
@@ -364,6 +369,9 @@ def _run_sweep(args) -> int:
                   f"{tasks}over {s['repeats']} repeat(s); each task ran x{s['task_slowdown_median']:.2f} slower "
                   f"(median), so {n} / {s['task_slowdown_median']:.2f} = {n / s['task_slowdown_median']:.2f} is this "
                   f"machine's bound for x {'wall' if processes else 'tasks'}")
+            print(f"{n} workers: x wall × slowdown median {s['wall_at_task_speed_median']:.2f} (range "
+                  f"{s['wall_at_task_speed_min']:.2f}-{s['wall_at_task_speed_max']:.2f}): each repeat's wall speed-up "
+                  "had its tasks run as fast as on 1 worker (the cluster's own costs kept; the host's noise taken out)")
     if args.json:
         from scenes.io import atomic_write_json
 

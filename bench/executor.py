@@ -172,9 +172,11 @@ def _start_client(workers: int, scheduler: str | None):
         return connect(scheduler), None
     import dask
 
+    from .workerlog import QuietClose
+
     with dask.config.set(LOCAL_WORKER_CONFIG):
         cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None,
-                               silence_logs=logging.ERROR, env=SINGLE_THREAD_ENV)
+                               silence_logs=logging.ERROR, env=SINGLE_THREAD_ENV, plugins=(QuietClose(),))
     return Client(cluster), cluster
 
 

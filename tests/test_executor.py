@@ -95,6 +95,8 @@ def test_sweep_benchmark_speedups_are_medians_over_repeats():
     s = sweep_speedups(rows)[2]
     assert (s["wall_median"], s["wall_min"], s["wall_max"], s["tasks_median"], s["task_slowdown_median"], s["repeats"]) == (
         1.8, 1.5, 1.9, 1.85, 1.05, 3)
+    assert (s["wall_at_task_speed_median"], s["wall_at_task_speed_min"], s["wall_at_task_speed_max"]) == pytest.approx(
+        (1.89, 1.8, 1.9))  # 1.9 x 1.0, 1.5 x 1.2, 1.8 x 1.05
 
 
 def _reporting_job(x, steps):
@@ -140,3 +142,34 @@ def test_a_job_of_several_units_moves_the_bar_while_it_runs(monkeypatch, workers
     assert all(u > 0 for u in bar.updates)
     # The four-step job moved the bar before it ended (units 2, 4, 6 of its 8; never all 8 early).
     assert len(bar.updates) >= 4, bar.updates
+
+
+def _heartbeat_filters(dask_worker):
+    import logging
+
+    from bench.workerlog import ClosingHeartbeatFilter
+
+    return [f.worker is dask_worker for f in logging.getLogger("distributed.worker").filters
+            if isinstance(f, ClosingHeartbeatFilter)]
+
+
+def test_a_closing_worker_drops_only_its_failed_heartbeat_record():
+    import logging
+    from types import SimpleNamespace
+
+    from distributed.core import Status
+
+    from bench.workerlog import HEARTBEAT_FAILED, ClosingHeartbeatFilter
+
+    def record(msg):
+        return logging.LogRecord("distributed.worker", logging.ERROR, __file__, 1, msg, None, None)
+
+    worker = SimpleNamespace(status=Status.running)
+    quiet = ClosingHeartbeatFilter(worker)
+    assert quiet.filter(record(HEARTBEAT_FAILED + "."))  # a running worker's: the scheduler went away
+    worker.status = Status.closing
+    assert not quiet.filter(record(HEARTBEAT_FAILED + "."))
+    assert quiet.filter(record("Compute Failed"))  # anything else passes, closing or not
+    # Every worker of a local cluster has the filter, bound to itself (one each: no filters pile up).
+    with JobPool(workers=2) as pool:
+        assert list(pool.client().run(_heartbeat_filters).values()) == [[True], [True]]
