@@ -329,6 +329,9 @@ def sweep_speedups(rows: list[dict]) -> dict[int, dict]:
         slow = [r["task_slowdown"] for r in rows if r["workers"] == n]
         # Each repeat's wall speed-up as if its tasks had run at their 1-worker speed: the host's share
         # of the slowdown taken out (tasks slower with both cores busy), the cluster's own costs left in.
+        # It treats the whole run as slowed like its tasks. Measured on a shared 2-vCPU VM: with slowdowns
+        # of 0.78-1.30 it stayed within 1.75-1.83 while the wall speed-up ranged 1.38-2.28; with another
+        # job on the same cores (slowdown 1.62) it overstated (1.89): compare it between quiet runs.
         steady = [w * d for w, d in zip(wall, slow)]
         out[n] = {"wall_median": float(np.median(wall)), "wall_min": min(wall), "wall_max": max(wall),
                   "tasks_median": float(np.median(tasks)), "task_slowdown_median": float(np.median(slow)),
