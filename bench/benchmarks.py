@@ -332,11 +332,11 @@ def sweep_speedups(rows: list[dict]) -> dict[int, dict]:
         # It treats the whole run as slowed like its tasks. Measured on a shared 2-vCPU VM: with slowdowns
         # of 0.78-1.30 it stayed within 1.75-1.83 while the wall speed-up ranged 1.38-2.28; with another
         # job on the same cores (slowdown 1.62) it overstated (1.89): compare it between quiet runs.
-        steady = [w * d for w, d in zip(wall, slow)]
+        at_task_speed = [w * d for w, d in zip(wall, slow)]
         out[n] = {"wall_median": float(np.median(wall)), "wall_min": min(wall), "wall_max": max(wall),
                   "tasks_median": float(np.median(tasks)), "task_slowdown_median": float(np.median(slow)),
-                  "wall_at_task_speed_median": float(np.median(steady)),
-                  "wall_at_task_speed_min": min(steady), "wall_at_task_speed_max": max(steady),
+                  "wall_at_task_speed_median": float(np.median(at_task_speed)),
+                  "wall_at_task_speed_min": min(at_task_speed), "wall_at_task_speed_max": max(at_task_speed),
                   "repeats": len(wall)}
     return out
 
