@@ -259,8 +259,9 @@ def bench_sweep(worker_counts=(1, 2), repeats: int = 1, progress: bool = False, 
     figures, the cluster's close), or the whole command (its imports too); ``tasks_s`` only the tasks
     (first submit to last result) and ``start_s`` the cluster's start, in this process only (NaN for a
     command). In this process the 1-worker runs find every module imported by the runs before them
-    (the first of all excepted), while each cluster's workers are new processes that import theirs;
-    a command pays its imports on any worker count. Speed-ups are against the same repeat's first
+    (the first of all excepted), and each cluster's workers are forks of the fork server the first
+    cluster started (bench.forkserver), which has them imported too; a command pays its imports,
+    and starts its own server, on any worker count. Speed-ups are against the same repeat's first
     worker count: a repeat's runs follow each other, so a change in the machine's load between repeats
     cancels out. ``sweep_text``: another sweep file's text to time (the tests' small one).
     """

@@ -1,6 +1,7 @@
 """Run independent jobs (the calibrations of an experiment, the tasks of a sweep) on Dask, or in-process.
 
-Default: a ``LocalCluster`` of one single-threaded worker process per core, BLAS/OpenMP and
+Default: a ``LocalCluster`` of one single-threaded worker process per core (forked from one server
+process that has the jobs' modules loaded: bench.forkserver), BLAS/OpenMP and
 OpenCV pinned to one thread each (the methods' numpy is single-threaded work, so processes are
 what scales, and a threaded BLAS in every process would oversubscribe the cores). ``scheduler``
 (or $UWBENCH_SCHEDULER) names a running scheduler, e.g. tcp://host:8786, to spread the jobs over
@@ -172,11 +173,17 @@ def _start_client(workers: int, scheduler: str | None):
         return connect(scheduler), None
     import dask
 
+    from .forkserver import ClientState, start_method
     from .workerlog import QuietClose
 
-    with dask.config.set(LOCAL_WORKER_CONFIG):
+    # The variables a nanny sets for its worker (Dask's pre-spawn and nanny environ, ours): a forked
+    # worker takes the rest of this process's environment from ClientState, these as the nanny set them.
+    nanny_env = set(SINGLE_THREAD_ENV) | set(dask.config.get("distributed.nanny.pre-spawn-environ")) \
+        | set(dask.config.get("distributed.nanny.environ")) | {"PYTHONHASHSEED"}
+    with dask.config.set({**LOCAL_WORKER_CONFIG, "distributed.worker.multiprocessing-method": start_method()}):
         cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None,
-                               silence_logs=logging.ERROR, env=SINGLE_THREAD_ENV, plugins=(QuietClose(),))
+                               silence_logs=logging.ERROR, env=SINGLE_THREAD_ENV,
+                               plugins=(ClientState(keep=nanny_env), QuietClose()))
     return Client(cluster), cluster
 
 
