@@ -304,8 +304,6 @@ def test_bench_sweep_times_uwbench_sweep_commands_and_names_a_failed_one(tmp_pat
 
 
 def test_cli_sweep_list_and_errors(tmp_path, capsys, monkeypatch):
-    import psutil
-
     from bench.executor import JobPool
 
     started, real_start = [], JobPool.start
@@ -327,7 +325,7 @@ def test_cli_sweep_list_and_errors(tmp_path, capsys, monkeypatch):
     err = capsys.readouterr().err.strip().splitlines()
     assert err[-1].startswith("uwbench sweep: error:") and "views.water" in err[-1]
     assert started == [2]
-    assert not [c for c in psutil.Process().children(recursive=True) if "spawn_main" in " ".join(c.cmdline())]
+    assert not _worker_processes(os.getpid())
 
 
 # --------------------------------------------------------------------------- kill and resume
@@ -355,6 +353,20 @@ def _exactly_once(out: Path, path: Path) -> pd.DataFrame:
     # Every task's rows once: no (task, metric, set, split, camera) repeats.
     assert not df.duplicated(["task", "metric", "set", "split", "camera"]).any()
     return df
+
+
+def _worker_processes(client_pid: int) -> list:
+    """The local Dask workers under ``client_pid``: forks of its fork server (bench.forkserver; the
+    server is the client's child, and its forks have its command line) or, spawned, its children
+    that run spawn_main."""
+    import psutil
+
+    def cmd(p):
+        return " ".join(p.cmdline())
+
+    return [c for c in psutil.Process(client_pid).children(recursive=True)
+            if "resource_tracker" not in cmd(c)
+            and ("spawn_main" in cmd(c) or ("multiprocessing.forkserver" in cmd(c) and c.ppid() != client_pid))]
 
 
 def _wait_for_results(out: Path, proc: subprocess.Popen, n: int, timeout: float = 60.0) -> int:
@@ -385,16 +397,13 @@ def test_sigkill_of_the_client_then_resume_gives_every_row_once(tmp_path):
 
 @pytest.mark.slow
 def test_sigkill_of_one_worker_loses_and_duplicates_nothing(tmp_path):
-    import psutil
-
     path = _write(tmp_path, KILL.format(seeds=4 if slow_reduced() else 10))
     out = tmp_path / "out"
     cmd = [sys.executable, "-m", "bench.cli", "sweep", str(path), "--out", str(out), "--workers", "2", "--quiet"]
     proc = subprocess.Popen(cmd, cwd=ROOT, env=_env(), start_new_session=True, stderr=subprocess.PIPE, text=True)
     try:
         _wait_for_results(out, proc, 1, timeout=120)
-        workers = [c for c in psutil.Process(proc.pid).children(recursive=True)
-                   if "spawn_main" in " ".join(c.cmdline()) and "resource_tracker" not in " ".join(c.cmdline())]
+        workers = _worker_processes(proc.pid)
         assert workers, "no Dask worker process found"
         workers[0].send_signal(signal.SIGKILL)
         _, err = proc.communicate(timeout=300)
