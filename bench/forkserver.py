@@ -14,7 +14,11 @@ environment as they were when its cluster started, so a job sees what it would s
 server's modules are the code that was on disk when it started: a cluster started after a .py
 file of bench, methods or scenes changed spawns its workers instead (fresh imports).
 
-Forking is safe only from a process with one thread, so :data:`PRELOAD` holds modules whose import
+The server imports :data:`JOB_MODULES` through bench.preload, which leaves a module that fails to
+import to the job that needs it (that job then raises its error, as in a spawned worker) instead of
+the server dying with it, and every worker start with it.
+
+Forking is safe only from a process with one thread, so :data:`JOB_MODULES` holds modules whose import
 starts none (pyarrow's starts jemalloc's background thread: not in it; drjit and Mitsuba are
 imported by the jobs that use them); tests/test_forkserver.py checks that the server has one thread.
 Where the platform has no fork server (Windows), or with $UWBENCH_WORKER_START=spawn, workers are
@@ -35,9 +39,10 @@ log = logging.getLogger("uwbench.executor")
 
 # What the jobs of uwbench's batches import (a sweep's tasks, a paper experiment's calibrations),
 # but for those that wrap an optional package (methods.REQUIRES).
-PRELOAD = ("distributed", "numpy", "scipy.optimize", "scipy.spatial.transform", "cv2", "scenes.synthetic",
-           "bench.pipeline", "bench.sweep", "methods.zhang", "methods.li_efl", "methods.bashar_linear",
-           "methods.sun_ga", "methods.liu_4d", "methods.refractive_ba")
+JOB_MODULES = ("distributed", "numpy", "scipy.optimize", "scipy.spatial.transform", "cv2", "scenes.synthetic",
+               "bench.pipeline", "bench.sweep", "methods.zhang", "methods.li_efl", "methods.bashar_linear",
+               "methods.sun_ga", "methods.liu_4d", "methods.refractive_ba")
+PRELOAD = ("bench.preload",)  # the server's preload list: imports JOB_MODULES (load_modules)
 _PACKAGES = ("bench", "methods", "scenes")
 ENV = "UWBENCH_WORKER_START"
 _stamp: tuple | None = None  # the sources' stamp when the preload list was set; None: not yet
@@ -52,6 +57,20 @@ def source_stamp() -> tuple:
             st = p.stat()
             out.append((str(p), st.st_mtime_ns, st.st_size))
     return tuple(out)
+
+
+def load_modules(names) -> dict[str, str]:
+    """Import each of ``names``: {name: its error} for those that raised (any exception, not only
+    ImportError: a module with a syntax error must not stop the others)."""
+    import importlib
+
+    failed = {}
+    for name in names:
+        try:
+            importlib.import_module(name)
+        except Exception as exc:  # noqa: BLE001 - the job that needs the module raises it again, where it is reported
+            failed[name] = f"{type(exc).__name__}: {exc}"
+    return failed
 
 
 def start_method() -> str:

@@ -88,3 +88,13 @@ def test_a_changed_source_file_makes_the_next_cluster_spawn_its_workers(monkeypa
     (path, mtime, size), rest = stamp[0], stamp[1:]
     monkeypatch.setattr(forkserver, "source_stamp", lambda: ((path, mtime + 1, size),) + rest)
     assert forkserver.start_method() == "spawn"
+
+
+def test_a_module_that_fails_to_import_is_left_to_its_job_and_the_rest_load(tmp_path, monkeypatch):
+    (tmp_path / "uwbench_test_broken.py").write_text("raise RuntimeError('broken on import')\n")
+    (tmp_path / "uwbench_test_fine.py").write_text("VALUE = 1\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    failed = forkserver.load_modules(["uwbench_test_broken", "uwbench_test_missing_x", "uwbench_test_fine"])
+    assert failed == {"uwbench_test_broken": "RuntimeError: broken on import",
+                      "uwbench_test_missing_x": "ModuleNotFoundError: No module named 'uwbench_test_missing_x'"}
+    assert sys.modules["uwbench_test_fine"].VALUE == 1 and "uwbench_test_broken" not in sys.modules
