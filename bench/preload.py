@@ -6,4 +6,4 @@ error, as it would in a spawned worker); the server, and every worker forked fro
 
 from .forkserver import JOB_MODULES, load_modules
 
-FAILED = load_modules(JOB_MODULES)
+load_modules(JOB_MODULES)
