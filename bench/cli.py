@@ -11,15 +11,13 @@ import sys
 import time
 from pathlib import Path
 
+from uwbench.core.errors import DataError, UsageError, UwbenchError
+
 log = logging.getLogger("uwbench.cli")
 
 # Files that belong to a capture (or are its inputs): a calibration written over one loses data.
 _PROTECTED_NAMES = ("truth.json", "capture.json", ".uwbench-cache.json", "observations*.json")
 _IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".exr", ".pgm", ".ppm", ".webp"}
-
-
-class UsageError(Exception):
-    """A bad flag or argument value (exit 2); the message names it and the fix."""
 
 
 class _Parser(argparse.ArgumentParser):
@@ -60,7 +58,7 @@ def _positive_int(text: str) -> int:
 
 
 def _cmd_presets(args) -> int:
-    from scenes.spec import load_spec, preset_names, preset_summary
+    from uwbench.scenes.spec import load_spec, preset_names, preset_summary
 
     for name in preset_names():
         spec = load_spec(name)
@@ -71,8 +69,8 @@ def _cmd_presets(args) -> int:
 
 
 def _cmd_render(args) -> int:
-    from scenes.capture import render_capture
-    from scenes.spec import load_spec, preset_names, scaled
+    from uwbench.scenes.capture import render_capture
+    from uwbench.scenes.spec import load_spec, preset_names, scaled
 
     if not Path(args.spec).is_file() and args.spec not in preset_names():
         raise UsageError(f"{args.spec!r} is neither a spec file nor a preset; presets: {', '.join(preset_names())}")
@@ -94,7 +92,7 @@ def _cmd_render(args) -> int:
 
 
 def _cmd_detect(args) -> int:
-    from .detect import detect_capture, load_capture_meta
+    from uwbench.bench.rig.detect import detect_capture, load_capture_meta
 
     if not Path(args.capture).is_dir():
         raise UsageError(f"{args.capture}: no such capture folder; give the folder `uwbench render` or `uwbench import` wrote")
@@ -113,7 +111,7 @@ def _cmd_detect(args) -> int:
 
 
 def _cmd_import(args) -> int:
-    from .importer import import_photos, parse_board, parse_priors
+    from uwbench.bench.rig.importer import import_photos, parse_board, parse_priors
 
     try:
         board = parse_board(args.board)
@@ -136,7 +134,7 @@ def _cmd_import(args) -> int:
 
 
 def _load_calibrations(paths: list[str]) -> list:
-    from methods.calibration import Calibration
+    from uwbench.methods.calibration import Calibration
 
     out = []
     for p in paths:
@@ -147,9 +145,8 @@ def _load_calibrations(paths: list[str]) -> list:
 
 
 def _cmd_show(args) -> int:
-    from methods.observations import load_observations
-
-    from .show import default_observations, residual_plot, show_text
+    from uwbench.bench.rig.show import default_observations, residual_plot, show_text
+    from uwbench.methods.observations import load_observations
 
     (calib,) = _load_calibrations([args.calibration])
     print(show_text(calib, f"{args.calibration}:"))
@@ -164,13 +161,13 @@ def _cmd_show(args) -> int:
         obs = load_observations(obs_path)
         missing = [c.name for c in calib.cameras if c.name not in obs.camera_names]
         if missing:
-            raise ValueError(f"{obs_path}: has no camera {missing[0]!r} of {args.calibration}; pass the observations it was made from")
+            raise DataError(f"{obs_path}: has no camera {missing[0]!r} of {args.calibration}; pass the observations it was made from")
         print(f"{residual_plot(calib, obs, out, f'{Path(args.calibration).name}: {calib.method} residuals')}: residual plot written")
     return 0
 
 
 def _cmd_compare(args) -> int:
-    from .show import compare_text
+    from uwbench.bench.rig.show import compare_text
 
     if len(args.calibrations) < 2:
         raise UsageError("compare needs at least two calibration files; for one, use `uwbench show CAL.json`")
@@ -211,9 +208,8 @@ def _check_calibration_out(out: Path, inputs: list[Path], method: str):
 
 def _observations_for(src: Path, quiet: bool) -> Path:
     """The observations file to calibrate from: detected (again) when a capture's are missing or stale."""
-    from scenes.io import read_json
-
-    from .detect import detect_capture, stale_reason
+    from uwbench.bench.rig.detect import detect_capture, stale_reason
+    from uwbench.core.files import read_json
 
     if src.is_dir():
         obs_path = src / "observations.json"
@@ -234,7 +230,7 @@ def _observations_for(src: Path, quiet: bool) -> Path:
     source = data.get("source") if isinstance(data, dict) else None
     if isinstance(source, dict) and source.get("capture_key") is not None:
         if why := stale_reason(src.parent, src):
-            raise ValueError(f"{why}; detect again with `uwbench detect {src.parent}` (or `uwbench calibrate {src.parent}`)")
+            raise DataError(f"{why}; detect again with `uwbench detect {src.parent}` (or `uwbench calibrate {src.parent}`)")
     return src
 
 
@@ -273,8 +269,8 @@ class _elapsed_ticker:
 
 
 def _cmd_calibrate(args) -> int:
-    import methods
-    from methods.base import load_observations
+    from uwbench import methods
+    from uwbench.methods.base import load_observations
 
     src = Path(args.input)
     try:
@@ -311,9 +307,8 @@ def _cmd_calibrate(args) -> int:
 
 
 def _cmd_measure(args) -> int:
-    from methods.calibration import Calibration
-
-    from . import spherebar
+    from uwbench.bench.rig import spherebar
+    from uwbench.methods.calibration import Calibration
 
     cap = Path(args.capture)
     if not cap.is_dir():
@@ -330,18 +325,17 @@ def _cmd_measure(args) -> int:
     ):
         raise UsageError(f"--out {out}: would overwrite an input; write the measurement to a new file such as {out.with_name(f'spherebar_{name}.json')}")
     if oracle:
-        from scenes.capture import load_truth
-
-        from .oracle import truth_calibration
+        from uwbench.bench.harness.oracle import truth_calibration
+        from uwbench.scenes.capture import load_truth
 
         calib = truth_calibration(load_truth(cap))
     else:
         calib = Calibration.load(args.calibration)
         if not calib.converged:
-            raise ValueError(f"{args.calibration}: the calibration did not converge ({calib.reason}); nothing to measure with")
+            raise DataError(f"{args.calibration}: the calibration did not converge ({calib.reason}); nothing to measure with")
     outlines = spherebar.detect_capture_outlines(cap)
     result = spherebar.measure(calib, outlines, scene=cap.name, calibration=str(args.calibration))
-    from methods.fileio import atomic_write_json
+    from uwbench.core.files import atomic_write_json
 
     atomic_write_json(out, result)
     print(spherebar.table_text(result), end="")
@@ -350,7 +344,7 @@ def _cmd_measure(args) -> int:
 
 
 def _cmd_methods(args) -> int:
-    import methods
+    from uwbench import methods
 
     for name in methods.available():
         mod = methods.get(name)
@@ -362,7 +356,7 @@ def _cmd_methods(args) -> int:
 
 
 def _cmd_run(args) -> int:
-    from .experiments import run
+    from uwbench.bench.harness.experiments import run
 
     conditions = None if args.condition in (None, "both") else [args.condition]
     if args.condition and args.experiment != "paper":
@@ -378,24 +372,27 @@ def _cmd_run(args) -> int:
 
 
 def _cmd_regress(args) -> int:
-    from methods.base import atomic_write_json
-
-    from . import regress
-    from .experiments import gate_values, run
+    from uwbench.bench.harness import regress
+    from uwbench.bench.harness.experiments import gate_values, run
+    from uwbench.core.files import atomic_write_json
 
     path = Path(args.baseline) if args.baseline else regress.DEFAULT_BASELINE
     # A missing or malformed baseline is reported before minutes of rendering, not after.
     baseline = None if args.update else regress.load_baseline(path)
     missing = regress.not_installed()
-    if args.update and missing:
-        # A baseline written here would drop the missing methods' values, and the gate with them.
-        raise regress.BaselineError(f"{path}: --update needs every method installed; {', '.join(missing)} is not "
-                                    f"(pip install -e '.[peers]'), so the new baseline would not gate it")
+    if args.update and missing and path.exists():
+        # Rewriting a baseline here would drop the missing methods' values, and the gate with them; a new
+        # baseline (or one that never gated them) loses nothing.
+        gated = {v.get("method") for v in regress.load_baseline(path)["values"]}
+        if gated & set(missing):
+            raise regress.BaselineError(f"{path}: --update needs every method it gates installed; {', '.join(sorted(gated & set(missing)))} "
+                                        f"is not (pip install -e '.[peers]'), so the rewritten baseline would stop gating it")
     ctx, df = run("ci", args.out, args.captures, args.workers, args.scheduler, progress=not args.quiet)
     now = gate_values(df)
     if args.update:
         atomic_write_json(path, regress.make_baseline(now, ctx.provenance))
-        print(f"{path}: baseline rewritten with {len(now)} values (review the diff before committing)")
+        without = f"; not in it: {', '.join(missing)} (not installed)" if missing else ""
+        print(f"{path}: baseline rewritten with {len(now)} values{without} (review the diff before committing)")
         return 0
     checked, skipped = regress.without_methods(baseline, missing)
     code, text = regress.report(*regress.compare(now, checked), checked, path, skipped)
@@ -404,8 +401,8 @@ def _cmd_regress(args) -> int:
 
 
 def _cmd_sweep(args) -> int:
-    from . import sweep as sw
-    from .executor import JobPool
+    from uwbench.bench.harness import sweep as sw
+    from uwbench.bench.runtime.executor import JobPool
 
     if args.list:
         for name in sw.builtin_names():
@@ -438,7 +435,7 @@ def _cmd_sweep(args) -> int:
 
 
 def _cmd_bench(args) -> int:
-    from . import benchmarks
+    from uwbench.bench.harness import benchmarks
 
     try:
         return benchmarks.run(args.what, args)
@@ -554,7 +551,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--scale", type=_positive_float, default=1.0, help="resolution factor")
     s.add_argument("--preset", default="sun2024", help="methods: the scene whose synthetic corners are used")
     s.add_argument("--noise", type=_non_negative_float, default=0.2, help="methods: corner noise sigma (px)")
-    s.add_argument("--repeats", type=_positive_int, default=3, help="methods: timed runs per method; sweep: runs of each worker count (the speed-up is their median)")
+    s.add_argument("--repeats", type=_positive_int, default=3,
+                   help="methods: timed runs per method; sweep: runs of each worker count (the speed-up is their median)")
     s.add_argument("--methods", help="methods: comma-separated subset")
     s.add_argument("--air-fraction", type=_non_negative_float, help="methods, with --views: air views per water view [the preset's ratio]")
     s.add_argument("--board", help="methods: another board size, COLSxROWS inner corners (e.g. 9x6)")
@@ -580,17 +578,6 @@ def _os_error_message(exc: OSError) -> str:
     return text
 
 
-def _usage_error_types() -> tuple[type, ...]:
-    """The exceptions that are usage errors (exit 2): ours, the methods' options' and the --scale's. Looked
-    up where loaded, not imported: a command that never imported a module cannot have raised its error,
-    and importing methods.base (scipy) here cost every command ~0.7 s before it began."""
-    types = [UsageError]
-    for module, name in (("methods.base", "OptionError"), ("scenes.spec", "ScaleError")):
-        if module in sys.modules:
-            types.append(getattr(sys.modules[module], name))
-    return tuple(types)
-
-
 def main(argv: list[str] | None = None) -> int:
     """Exit 0 on success, 2 for usage errors (bad flags or values), 1 for data errors (bad files,
     failed runs), 130 when interrupted; every error is one line on stderr, never a traceback."""
@@ -605,27 +592,25 @@ def main(argv: list[str] | None = None) -> int:
         return code
 
     try:
-        try:
-            return int(args.func(args) or 0)
-        except Exception as exc:
-            if isinstance(exc, _usage_error_types()):
-                return fail(2, str(exc))
-            raise
+        return int(args.func(args) or 0)
     except KeyboardInterrupt:
         what = "images already rendered are kept" if args.command == "render" else "nothing half-written was kept"
         print(f"uwbench {args.command}: interrupted; rerun to resume ({what})", file=sys.stderr)
         return 130
+    except UsageError as exc:  # a bad flag or value: the message names it and the fix
+        return fail(2, str(exc))
+    except UwbenchError as exc:  # bad input files or data, a run that cannot go on
+        return fail(1, str(exc))
     except MemoryError:
         return fail(1, "out of memory; use a smaller --scale or fewer views (or a machine with more memory)")
-    except OSError as exc:
+    except OSError as exc:  # the file system's word: a missing file, a full disk, a permission
         return fail(1, _os_error_message(exc))
-    except ValueError as exc:  # SpecError, CaptureError, ObservationsError, JSON and UTF-8 errors: bad data
-        return fail(1, str(exc))
-    except Exception as exc:  # noqa: BLE001 - the CLI's contract is one line, never a traceback
+    except Exception as exc:  # noqa: BLE001 - anything else is a bug in uwbench, shown as one, in one line
         if args.verbose:
             log.error("traceback", exc_info=True)
         err = getattr(exc, "err", None) or str(exc)  # cv2.error keeps its short reason in .err
-        return fail(1, f"{type(exc).__module__}.{type(exc).__name__}: {err} (rerun with -v for the traceback)")
+        return fail(1, f"internal error (a bug in uwbench, please report it): {type(exc).__module__}.{type(exc).__name__}: "
+                       f"{err} (rerun with -v for the traceback)")
 
 
 if __name__ == "__main__":

@@ -28,11 +28,11 @@ import warnings
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from . import zhang
-from .base import Calibration, CameraModel, MethodError, Observations, Option, method_entry
-from .camera import invert
-from .flatport import Port
-from .observations import seen
+from uwbench.methods import zhang
+from uwbench.methods.base import Calibration, CameraModel, MethodError, Observations, Option, method_entry
+from uwbench.methods.camera import invert
+from uwbench.methods.flatport import Port
+from uwbench.methods.observations import seen
 
 NAME = "aquacal"
 SUMMARY = "AquaCal (PyPI aquacal): one air|water plane shared by the rig, refractive BA of extrinsics, water_z, plane tilt"

@@ -10,20 +10,20 @@ This module is the one import a method author needs; each name lives in a module
 | ``methods.residuals`` | board poses with cameras fixed and reprojection residuals |
 | ``methods.entry`` | ``Option``, ``method_entry``: options, held-out views, failure handling |
 | ``methods.errors`` | the exceptions |
-| ``methods.fileio`` | atomic JSON writes, the versions record |
+| ``methods.versions`` | the versions record (atomic files and JSON: ``uwbench.core.files``) |
 
 Methods import nothing from ``scenes`` or ``bench``: they see what a user of a real rig has.
 """
 
 from __future__ import annotations
 
-from .calibration import CALIB_SCHEMA, Calibration
-from .camera import CameraModel, Pose
-from .entry import COMMON_OPTIONS, Option, method_entry
-from .errors import CalibrationFileError, MethodError, ModelError, ObservationsError, OptionError
-from .fileio import atomic_write_json
-from .observations import OBS_SCHEMA, SETS, Board, Observations, load_observations
-from .residuals import estimate_rig_pose, residual_stats
+from uwbench.core.files import atomic_write_json
+from uwbench.methods.calibration import CALIB_SCHEMA, Calibration
+from uwbench.methods.camera import CameraModel, Pose
+from uwbench.methods.entry import COMMON_OPTIONS, Option, method_entry
+from uwbench.methods.errors import CalibrationFileError, MethodError, ModelError, ObservationsError, OptionError
+from uwbench.methods.observations import OBS_SCHEMA, SETS, Board, Observations, load_observations
+from uwbench.methods.residuals import estimate_rig_pose, residual_stats
 
 __all__ = [
     "CALIB_SCHEMA", "COMMON_OPTIONS", "OBS_SCHEMA", "SETS", "Board", "Calibration", "CalibrationFileError", "CameraModel",

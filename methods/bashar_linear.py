@@ -29,10 +29,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from . import zhang
-from .base import Calibration, CameraModel, MethodError, Observations, Option, method_entry
-from .camera import invert
-from .flatport import Port
+from uwbench.methods import zhang
+from uwbench.methods.base import Calibration, CameraModel, MethodError, Observations, Option, method_entry
+from uwbench.methods.camera import invert
+from uwbench.methods.flatport import Port
 
 NAME = "bashar_linear"
 SUMMARY = "radial-alignment linear pose + linear (series) radial model for t_z and d0; perpendicular port"
@@ -149,7 +149,8 @@ def calibrate(obs: Observations, *, dist_terms: int = 5, radial_model: str = "se
         fit_views = [(cand[choice[i]][0], cand[choice[i]][1], xy, pts) for i, (xy, cand) in enumerate(per_view)]
         tz, d0, res = radial_linear_fit(fit_views, pr["n_air"], pr["n_glass"], pr["n_water"], t_mm, tan_model)
         if not d0 > 0:
-            raise MethodError(f"{NAME}: the linear radial model gives d0 = {d0:.3g} mm <= 0 for camera {name!r}; the views do not separate d0 from t_z (too little depth/angle variation)")
+            raise MethodError(f"{NAME}: the linear radial model gives d0 = {d0:.3g} mm <= 0 for camera {name!r}; "
+                              "the views do not separate d0 from t_z (too little depth/angle variation)")
         port = Port((0.0, 0.0, 1.0), d0, t_mm, pr["n_air"], pr["n_glass"], pr["n_water"])
         cams.append(CameraModel(name, c["image_size"], K, dist, port))
         for i, k in enumerate(idx):

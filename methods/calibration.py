@@ -11,10 +11,10 @@ from pathlib import Path
 
 import numpy as np
 
-from .camera import CameraModel, Pose, pose_from_dict, pose_to_dict
-from .errors import CalibrationFileError, MethodError
-from .fileio import atomic_write_json, jsonable
-from .numerics import intersect_rays
+from uwbench.core.files import atomic_write_json, jsonable
+from uwbench.methods.camera import CameraModel, Pose, pose_from_dict, pose_to_dict
+from uwbench.methods.errors import CalibrationFileError, MethodError
+from uwbench.methods.numerics import intersect_rays
 
 CALIB_SCHEMA = "uwbench.calibration/1"
 
@@ -67,7 +67,7 @@ class Calibration:
         return intersect_rays(origins, dirs)
 
     @classmethod
-    def failed(cls, method: str, options: dict, reason: str, runtime_s: float = 0.0) -> "Calibration":
+    def failed(cls, method: str, options: dict, reason: str, runtime_s: float = 0.0) -> Calibration:
         return cls(method, options, [], {}, runtime_s, False, reason)
 
     def to_dict(self) -> dict:
@@ -90,7 +90,7 @@ class Calibration:
         }
 
     @classmethod
-    def from_dict(cls, d: dict, source: str = "calibration") -> "Calibration":
+    def from_dict(cls, d: dict, source: str = "calibration") -> Calibration:
         if not isinstance(d, dict):
             raise CalibrationFileError(f"{source}: must be a JSON object")
         if d.get("schema") != CALIB_SCHEMA:
@@ -124,7 +124,7 @@ class Calibration:
         atomic_write_json(path, self.to_dict())
 
     @classmethod
-    def load(cls, path: str | Path) -> "Calibration":
+    def load(cls, path: str | Path) -> Calibration:
         p = Path(path)
         try:
             data = json.loads(p.read_text())

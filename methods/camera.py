@@ -8,8 +8,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .errors import CalibrationFileError
-from .flatport import ModelError, Port, backproject, project
+from uwbench.methods.errors import CalibrationFileError
+from uwbench.methods.flatport import ModelError, Port, backproject, project
 
 Pose = tuple[np.ndarray, np.ndarray]  # (R 3x3, t 3): X_to = R X_from + t
 
@@ -72,7 +72,7 @@ class CameraModel:
         }
 
     @classmethod
-    def from_dict(cls, d: dict, where: str) -> "CameraModel":
+    def from_dict(cls, d: dict, where: str) -> CameraModel:
         if not isinstance(d, dict) or not isinstance(d.get("name"), str):
             raise CalibrationFileError(f"{where}.name: missing")
         K = np.asarray(d.get("K"), dtype=float) if d.get("K") is not None else None

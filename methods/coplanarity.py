@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .errors import MethodError
+from uwbench.methods.errors import MethodError
 
 
 def coplanarity_system(dirs_air: np.ndarray, board_pts: np.ndarray) -> np.ndarray:

@@ -14,18 +14,19 @@ import functools
 import inspect
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Callable
+from typing import Any
 
 import cv2
 import numpy as np
 
-from .calibration import Calibration
-from .camera import Pose
-from .errors import MethodError, ModelError, OptionError
-from .fileio import versions
-from .observations import load_observations
-from .residuals import compute_residuals, estimate_rig_pose
+from uwbench.methods.calibration import Calibration
+from uwbench.methods.camera import Pose
+from uwbench.methods.errors import MethodError, ModelError, OptionError
+from uwbench.methods.observations import load_observations
+from uwbench.methods.residuals import compute_residuals, estimate_rig_pose
+from uwbench.methods.versions import versions
 
 
 @dataclass(frozen=True)

@@ -6,22 +6,23 @@ in :func:`methods.entry.method_entry`; file and option problems are raised to th
 
 from __future__ import annotations
 
-from .flatport import ModelError
+from uwbench.core.errors import DataError, RunError, UsageError
+from uwbench.methods.flatport import ModelError
 
 __all__ = ["CalibrationFileError", "MethodError", "ModelError", "ObservationsError", "OptionError"]
 
 
-class ObservationsError(ValueError):
+class ObservationsError(DataError):
     """observations.json is malformed; the message names the field and the fix."""
 
 
-class CalibrationFileError(ValueError):
+class CalibrationFileError(DataError):
     """calibration.json is malformed; the message names the field."""
 
 
-class OptionError(ValueError):
+class OptionError(UsageError, ValueError):
     """An unknown or ill-typed method option."""
 
 
-class MethodError(RuntimeError):
+class MethodError(RunError):
     """The data cannot support the method (too few views, degenerate geometry, divergence)."""

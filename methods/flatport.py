@@ -25,12 +25,14 @@ from dataclasses import dataclass, replace
 import cv2
 import numpy as np
 
+from uwbench.core.errors import DataError
+
 # Radius residual (mm) at which Newton stops: ~1e-11 px at 1 m, well below float64 pose noise.
 _F_TOL_MM = 1e-10
 _MAX_ITER = 60
 
 
-class ModelError(ValueError):
+class ModelError(DataError):
     """A point or pixel that the model cannot map (behind the port, outside the lens model)."""
 
 
@@ -56,7 +58,7 @@ class Port:
     def normal_array(self) -> np.ndarray:
         return np.asarray(self.normal, dtype=float)
 
-    def outside(self, medium: str) -> "Port":
+    def outside(self, medium: str) -> Port:
         """The port as seen in ``medium`` ('water', or 'air' for in-air views through the housing)."""
         if medium == "water":
             return self
@@ -75,7 +77,7 @@ class Port:
         }
 
     @classmethod
-    def from_dict(cls, d: dict) -> "Port":
+    def from_dict(cls, d: dict) -> Port:
         n = np.asarray(d["normal"], dtype=float)
         norm = np.linalg.norm(n)
         if abs(norm - 1.0) > 1e-12:  # keep a stored unit normal bit-exact; only fix hand-written ones

@@ -33,10 +33,10 @@ from scipy.optimize import least_squares
 from scipy.sparse import lil_matrix
 from scipy.spatial.transform import Rotation
 
-from . import zhang
-from .base import Calibration, CameraModel, MethodError, ModelError, Observations, Option, estimate_rig_pose, method_entry
-from .flatport import Port
-from .residuals import rig_from_board_to_cameras
+from uwbench.methods import zhang
+from uwbench.methods.base import Calibration, CameraModel, MethodError, ModelError, Observations, Option, estimate_rig_pose, method_entry
+from uwbench.methods.flatport import Port
+from uwbench.methods.residuals import rig_from_board_to_cameras
 
 NAME = "li_efl"
 SUMMARY = "equivalent focal length: the in-air camera, refraction at the optical centre (or one fitted focal scale)"

@@ -43,11 +43,11 @@ import numpy as np
 from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
-from . import coplanarity, zhang
-from .base import COMMON_OPTIONS, Calibration, CameraModel, MethodError, Observations, Option, estimate_rig_pose, method_entry
-from .camera import invert
-from .numerics import grouped_jacobian
-from .flatport import ModelError, Port, unit_normal_from_chart
+from uwbench.methods import coplanarity, zhang
+from uwbench.methods.base import COMMON_OPTIONS, Calibration, CameraModel, MethodError, Observations, Option, estimate_rig_pose, method_entry
+from uwbench.methods.camera import invert
+from uwbench.methods.flatport import ModelError, Port, unit_normal_from_chart
+from uwbench.methods.numerics import grouped_jacobian
 
 NAME = "liu_4d"
 SUMMARY = "Liu 2022: 4D rays, linear coplanarity normal + linear d0, forward-error refinement; stereo triangulation"

@@ -16,8 +16,8 @@ of a dense factorisation, so the run time grows linearly with the number of view
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Callable
 
 import numpy as np
 import scipy.linalg
@@ -68,7 +68,7 @@ class NormalEquations:
     g_local: np.ndarray  # (n_l, b)
 
     @classmethod
-    def assemble(cls, chunks: list[Chunk], n_global: int, n_local: int, block: int) -> "NormalEquations":
+    def assemble(cls, chunks: list[Chunk], n_global: int, n_local: int, block: int) -> NormalEquations:
         U = np.zeros((n_global, n_global))
         W = np.zeros((n_local, n_global, block))
         V = np.zeros((n_local, block, block))

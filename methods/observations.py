@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import MethodError, ObservationsError
+from uwbench.methods.errors import MethodError, ObservationsError
 
 OBS_SCHEMA = "uwbench.observations/1"
 OBS_SCHEMA_PARTIAL = "uwbench.observations/2"  # /1 plus partial views {"ids", "corners"}
@@ -92,7 +92,7 @@ class Observations:
         """Indices of the views of ``set_name`` where ``cam``'s corners were found."""
         return [k for k, v in enumerate(self.views(set_name)) if v.get(cam) is not None]
 
-    def subset(self, set_name: str, keep: list[int]) -> "Observations":
+    def subset(self, set_name: str, keep: list[int]) -> Observations:
         sets = dict(self.sets)
         sets[set_name] = [self.sets[set_name][k] for k in keep]
         return replace(self, sets=sets)

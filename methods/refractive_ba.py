@@ -40,13 +40,13 @@ import dataclasses
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from . import coplanarity, zhang
-from .base import Calibration, CameraModel, MethodError, ModelError, Observations, Option, OptionError, method_entry
-from .flatport import Port, project_with_jacobian, unit_normal_chart_jacobian, unit_normal_from_chart
-from .numerics import Chunk, NormalEquations, block_covariance, condition_number, rotvec_left_jacobian, schur_lm, skew
-from .camera import invert
-from .observations import seen
-from .residuals import initial_pose
+from uwbench.methods import coplanarity, zhang
+from uwbench.methods.base import Calibration, CameraModel, MethodError, ModelError, Observations, Option, OptionError, method_entry
+from uwbench.methods.camera import invert
+from uwbench.methods.flatport import Port, project_with_jacobian, unit_normal_chart_jacobian, unit_normal_from_chart
+from uwbench.methods.numerics import Chunk, NormalEquations, block_covariance, condition_number, rotvec_left_jacobian, schur_lm, skew
+from uwbench.methods.observations import seen
+from uwbench.methods.residuals import initial_pose
 
 NAME = "refractive_ba"
 SUMMARY = "exact tilted thick flat port, joint bundle adjustment of intrinsics, port and poses (air + water)"
@@ -128,7 +128,7 @@ def _models(layout: _Layout, x: np.ndarray, template: list[CameraModel], normal_
     out = []
     for cam in template:
         c = cam.name
-        g = lambda p: x[layout.index[f"{c}.{p}"]]  # noqa: E731
+        g = lambda p: x[layout.index[f"{c}.{p}"]]  # noqa: B023, E731
         K = np.array([[g("fx"), 0.0, g("cx")], [0.0, g("fy"), g("cy")], [0.0, 0.0, 1.0]]) if layout.cam_cols else cam.K
         dist = cam.dist.copy()
         for i in layout.dist_idx:

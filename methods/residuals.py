@@ -15,12 +15,12 @@ import numpy as np
 from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
-from .calibration import Calibration
-from .camera import CameraModel, Pose
-from .errors import MethodError
-from .flatport import ModelError, project_with_jacobian
-from .numerics import rotvec_left_jacobian, skew
-from .observations import Observations, seen
+from uwbench.methods.calibration import Calibration
+from uwbench.methods.camera import CameraModel, Pose
+from uwbench.methods.errors import MethodError
+from uwbench.methods.flatport import ModelError, project_with_jacobian
+from uwbench.methods.numerics import rotvec_left_jacobian, skew
+from uwbench.methods.observations import Observations, seen
 
 
 def rig_from_board_to_cameras(cameras: list[CameraModel], R: np.ndarray, t: np.ndarray) -> dict[str, Pose]:

@@ -44,10 +44,10 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from . import sun_ga_kernel, zhang
-from .base import Calibration, CameraModel, MethodError, ModelError, Observations, Option, OptionError, estimate_rig_pose, method_entry
-from .flatport import Port
-from .observations import load_observations
+from uwbench.methods import sun_ga_kernel, zhang
+from uwbench.methods.base import Calibration, CameraModel, MethodError, ModelError, Observations, Option, OptionError, estimate_rig_pose, method_entry
+from uwbench.methods.flatport import Port
+from uwbench.methods.observations import load_observations
 
 NAME = "sun_ga"
 SUMMARY = "Sun 2024: double refraction (perpendicular port) + elitist genetic algorithm, strategies 1/2/3"
@@ -640,7 +640,7 @@ def _calibrate(obs: Observations, o: dict):
             fit6 = _fitness_fn([pts], [uv[k]], K, dist, 1)
             ga = _ga_from(o, lo, hi, o["final_generations"], rng)
             fixed = np.broadcast_to(refraction, (N, 4))
-            best, _, hist = yield from _scored(fit6, ga.steps(init), lambda pop: np.concatenate([pop, fixed[: len(pop)]], axis=1))
+            best, _, hist = yield from _scored(fit6, ga.steps(init), lambda pop: np.concatenate([pop, fixed[: len(pop)]], axis=1))  # noqa: B023 - called within this iteration
             ext[k] = best
             history.append({"images": [int(k)], "final_extrinsics": True, **hist})
     elif mode == "lsq":

@@ -35,6 +35,8 @@ import threading
 
 import numpy as np
 
+from uwbench.core.errors import DataError, RunError
+
 FIRST_NEWTON_STEPS = 4  # Newton from the paraxial start takes 3-5 steps in most generations
 MAX_FIRST_NEWTON_STEPS = 8  # a generation that ran to ``iters`` (a corner that never converges) does not set the next one's
 MORE_NEWTON_STEPS = 2  # the steps of each further kernel when a generation needs more
@@ -57,13 +59,13 @@ def backend() -> str:
     """'drjit' or 'numpy': the fitness sun_ga uses (UWBENCH_SUN_FITNESS overrides; 'drjit' needs the backend)."""
     choice = os.environ.get(_ENV, "").strip().lower()
     if choice not in ("", "numpy", "drjit"):
-        raise ValueError(f"{_ENV}={choice!r}: must be 'numpy' or 'drjit' (or unset: drjit when its LLVM backend is there)")
+        raise DataError(f"{_ENV}={choice!r}: must be 'numpy' or 'drjit' (or unset: drjit when its LLVM backend is there)")
     if choice == "numpy":
         return "numpy"
     if _llvm_ready():
         return "drjit"
     if choice == "drjit":
-        raise RuntimeError(f"{_ENV}=drjit: drjit's LLVM backend is not available (needs libLLVM >= {MIN_LLVM_MAJOR}); "
+        raise RunError(f"{_ENV}=drjit: drjit's LLVM backend is not available (needs libLLVM >= {MIN_LLVM_MAJOR}); "
                            "install libllvm19 or unset it")
     return "numpy"
 

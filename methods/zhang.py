@@ -12,9 +12,9 @@ import cv2
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from .base import Calibration, CameraModel, MethodError, Observations, Option, method_entry
-from .camera import invert
-from .observations import seen
+from uwbench.methods.base import Calibration, CameraModel, MethodError, Observations, Option, method_entry
+from uwbench.methods.camera import invert
+from uwbench.methods.observations import seen
 
 NAME = "zhang"
 SUMMARY = "pinhole + OpenCV distortion, cv2.calibrateCamera on one set (refraction ignored)"

@@ -24,11 +24,12 @@ from pathlib import Path
 
 import numpy as np
 
-from . import dispersion, io
-from .poses import camera_from_board, sample_poses, true_corners, true_corners_by_band
-from .sphere_bar import sample_postures
-from .spec import SceneSpec
-
+from uwbench.core import cache, files
+from uwbench.core.errors import DataError
+from uwbench.scenes import dispersion
+from uwbench.scenes.poses import camera_from_board, sample_poses, true_corners, true_corners_by_band
+from uwbench.scenes.spec import SceneSpec
+from uwbench.scenes.sphere_bar import sample_postures
 
 # The code that determines a capture's pixels and files; its fingerprint is part of the cache key.
 RENDERER_SOURCES = ("render.py", "optics.py", "poses.py", "capture.py", "spec.py", "sphere_bar.py", "dispersion.py")
@@ -39,7 +40,7 @@ _RENDER_LOCK = threading.Lock()
 
 @lru_cache(maxsize=1)
 def renderer_fingerprint() -> str:
-    return io.code_fingerprint(Path(__file__).parent / name for name in RENDERER_SOURCES)
+    return cache.code_fingerprint(Path(__file__).parent / name for name in RENDERER_SOURCES)
 SETS = ("water", "air")
 TRUTH_SCHEMA = "uwbench.truth/1"
 CAPTURE_SCHEMA = "uwbench.capture/1"
@@ -58,7 +59,7 @@ def _versions() -> dict:
     import cv2
     import scipy
 
-    from .render import mitsuba_versions
+    from uwbench.scenes.render import mitsuba_versions
 
     v = {"uwbench_renderer": renderer_fingerprint()[:16], "numpy": np.__version__, "scipy": scipy.__version__}
     v["opencv"] = cv2.__version__
@@ -68,7 +69,7 @@ def _versions() -> dict:
 
 
 def cache_key(spec: SceneSpec) -> str:
-    from .render import mitsuba_versions
+    from uwbench.scenes.render import mitsuba_versions
 
     m = mitsuba_versions()
     # The kernels' ISA changes the pixels' last bits (the vector width does): part of the key.
@@ -78,7 +79,7 @@ def cache_key(spec: SceneSpec) -> str:
          "variant": m["variant"], "isa": isa, "numpy": np.__version__, "opencv": _opencv_version()},
         sort_keys=True,
     )
-    return io.sha256_bytes(blob.encode())
+    return files.sha256_bytes(blob.encode())
 
 
 def _camera_truth(cam) -> dict:
@@ -113,11 +114,11 @@ def read_manifest(out: str | Path) -> dict | None:
     path = Path(out) / CACHE_FILE
     if not path.is_file():
         return None
-    m = io.read_json(path)
+    m = files.read_json(path)
     if not isinstance(m, dict) or not isinstance(m.get("files", {}), dict) or not isinstance(m.get("key", ""), str):
-        raise ValueError(f"{path}: not a uwbench cache manifest (expected an object with key and files)")
+        raise DataError(f"{path}: not a uwbench cache manifest (expected an object with key and files)")
     if not all(isinstance(k, str) and isinstance(v, str) for k, v in m.get("files", {}).items()):
-        raise ValueError(f"{path}: files must map relative paths to SHA-256 digests")
+        raise DataError(f"{path}: files must map relative paths to SHA-256 digests")
     return m
 
 
@@ -135,7 +136,7 @@ def _verify(out: Path, key: str) -> tuple[bool, str]:
         return False, "previous render did not finish"
     for rel, digest in manifest.get("files", {}).items():
         p = out / rel
-        if not p.is_file() or io.sha256_file(p) != digest:
+        if not p.is_file() or files.sha256_file(p) != digest:
             return False, f"{rel} is missing or altered"
     return True, ""
 
@@ -143,7 +144,7 @@ def _verify(out: Path, key: str) -> tuple[bool, str]:
 def _kept(out: Path, rel: str, old: dict, manifest: dict) -> bool:
     """Keep an image an interrupted render of the same key left behind, if its hash still matches."""
     p = out / rel
-    if rel in old and p.is_file() and io.sha256_file(p) == old[rel]:
+    if rel in old and p.is_file() and files.sha256_file(p) == old[rel]:
         manifest["files"][rel] = old[rel]
         return True
     return False
@@ -155,14 +156,14 @@ def _store(out: Path, rel: str, manifest: dict, manifest_path: Path, render_spec
     The sample pattern and the sensor noise are both drawn from ``seed`` (set, view, camera), so an
     image does not depend on which others were rendered before it (a resumed render is the same).
     """
-    from .render import apply_sensor
+    from uwbench.scenes.render import apply_sensor
 
     img = render(int(np.random.SeedSequence(seed).generate_state(1)[0]))
     img = apply_sensor(img, render_spec, np.random.default_rng(seed))
     data = _encode_png(img, render_spec.bit_depth)
-    io.atomic_write_bytes(out / rel, data)
-    manifest["files"][rel] = io.sha256_bytes(data)
-    io.atomic_write_json(manifest_path, manifest)
+    files.atomic_write_bytes(out / rel, data)
+    manifest["files"][rel] = files.sha256_bytes(data)
+    files.atomic_write_json(manifest_path, manifest)
 
 
 def render_capture(spec: SceneSpec, out: str | Path, *, force: bool = False, progress: bool = True) -> dict:
@@ -172,7 +173,7 @@ def render_capture(spec: SceneSpec, out: str | Path, *, force: bool = False, pro
     """
     from tqdm import tqdm
 
-    from .render import Renderer, select_variant
+    from uwbench.scenes.render import Renderer, select_variant
 
     out = Path(out)
     if out.exists() and not out.is_dir():
@@ -209,7 +210,7 @@ def render_capture(spec: SceneSpec, out: str | Path, *, force: bool = False, pro
         # by an interrupted render is never taken for a finished capture (detection refuses it). The
         # same key's earlier entries stay listed: a resume still finds them (and re-verifies them).
         manifest = {"schema": CACHE_SCHEMA, "key": key, "complete": False, "files": dict(old)}
-        io.atomic_write_json(manifest_path, manifest)
+        files.atomic_write_json(manifest_path, manifest)
 
         poses = sample_all_poses(spec)
         jobs = [(s, k, ci) for s in poses for ci in range(len(spec.cameras)) for k in range(len(poses[s]))]
@@ -229,7 +230,7 @@ def render_capture(spec: SceneSpec, out: str | Path, *, force: bool = False, pro
                 renderer = Renderer.for_spec(spec, cam, set_name)
                 renderer_key = (set_name, ci)
             _store(out, rel, manifest, manifest_path, spec.render, [spec.seed, SETS.index(set_name), k, ci],
-                   lambda s, R=R, t=t: renderer.render(R, t, seed=s))
+                   lambda s, R=R, t=t: renderer.render(R, t, seed=s))  # noqa: B023 - called within this iteration
             rendered += 1
         rendered += _render_spherebar(spec, out, postures, bar_truth, old, manifest, manifest_path, progress)
 
@@ -237,10 +238,10 @@ def render_capture(spec: SceneSpec, out: str | Path, *, force: bool = False, pro
         capture = capture_record(spec, truth_sets, spherebar=bar_truth)
         for name, obj in (("truth.json", truth), ("capture.json", capture)):
             data = (json.dumps(obj, indent=1) + "\n").encode()
-            io.atomic_write_bytes(out / name, data)
-            manifest["files"][name] = io.sha256_bytes(data)
+            files.atomic_write_bytes(out / name, data)
+            manifest["files"][name] = files.sha256_bytes(data)
         manifest["complete"] = True
-        io.atomic_write_json(manifest_path, manifest)
+        files.atomic_write_json(manifest_path, manifest)
         return {
             "cached": False,
             "reason": reason,
@@ -254,7 +255,7 @@ def _render_spherebar(spec, out: Path, postures, bar_truth, old: dict, manifest:
     """The ball bar's images (after the board sets, so their renders are untouched); returns how many were rendered."""
     from tqdm import tqdm
 
-    from .render import SphereRenderer
+    from uwbench.scenes.render import SphereRenderer
 
     if not postures:
         return 0
@@ -271,7 +272,7 @@ def _render_spherebar(spec, out: Path, postures, bar_truth, old: dict, manifest:
         R, t = cam.camera_from_rig
         # Seeded as a third set, after water (0) and air (1).
         _store(out, rel, manifest, manifest_path, spec.render, [spec.seed, len(SETS), k, ci],
-               lambda s, c=postures[k].centres @ R.T + t, r=postures[k].radii: renderer.render_spheres(c, r, seed=s))
+               lambda s, c=postures[k].centres @ R.T + t, r=postures[k].radii: renderer.render_spheres(c, r, seed=s))  # noqa: B023 - called within this iteration
         rendered += 1
     return rendered
 
@@ -403,9 +404,9 @@ def load_truth(capture_dir: str | Path) -> dict:
     p = Path(capture_dir) / "truth.json"
     if not p.is_file():
         raise FileNotFoundError(f"{capture_dir}: no truth.json (render the capture with `uwbench render`)")
-    truth = io.read_json(p)
+    truth = files.read_json(p)
     if not isinstance(truth, dict) or truth.get("schema") != TRUTH_SCHEMA:
         got = truth.get("schema") if isinstance(truth, dict) else type(truth).__name__
-        raise ValueError(f"{p}: schema {got!r}, expected 'uwbench.truth/1'; re-render with `uwbench render`")
+        raise DataError(f"{p}: schema {got!r}, expected 'uwbench.truth/1'; re-render with `uwbench render`")
     return truth
 

@@ -24,7 +24,7 @@ import math
 
 import numpy as np
 
-from . import optics
+from uwbench.scenes import optics
 
 # Daimon & Masumura 2007, Table 3, pure water at 20.0 C: n^2 - 1 = sum A_i l^2 / (l^2 - B_i), l in um.
 _DM2007_A = (5.684027565e-1, 1.726177391e-1, 2.086189578e-2, 1.130748688e-1)

@@ -23,6 +23,8 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from uwbench.core.errors import DataError
+
 __all__ = [
     "OpticsError",
     "FlatPort",
@@ -44,7 +46,7 @@ _RHO_TOL_MM = 1e-13
 _MAX_NEWTON = 100
 
 
-class OpticsError(ValueError):
+class OpticsError(DataError):
     """A point or ray the flat-port optics cannot map (behind the port, total internal reflection)."""
 
 
@@ -91,7 +93,7 @@ class FlatPort:
         }
 
     @classmethod
-    def from_dict(cls, d: dict) -> "FlatPort":
+    def from_dict(cls, d: dict) -> FlatPort:
         return cls(
             normal=tuple(float(v) for v in d["normal"]),
             d0_mm=float(d["d0_mm"]),
@@ -108,7 +110,7 @@ def port_for_set(port: FlatPort | None, set_name: str) -> FlatPort | None:
         return port
     if set_name == "air":
         return replace(port, n_water=port.n_air)
-    raise ValueError(f"unknown set {set_name!r}: expected 'air' or 'water'")
+    raise DataError(f"unknown set {set_name!r}: expected 'air' or 'water'")
 
 
 def camera_matrix(fx: float, fy: float, cx: float, cy: float) -> np.ndarray:

@@ -15,8 +15,8 @@ from dataclasses import dataclass, replace
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from . import dispersion, optics
-from .spec import SceneSpec, SpecError, bowed_points
+from uwbench.scenes import dispersion, optics
+from uwbench.scenes.spec import SceneSpec, SpecError, bowed_points
 
 _BATCH = 64
 _MAX_TRIES = 4096

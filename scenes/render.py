@@ -30,8 +30,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from . import dispersion, optics
-from .spec import BackgroundSpec, BoardSpec, CameraSpec, FinishSpec, LightSpec, RenderSpec, WaterSpec, bowed_points
+from uwbench.core.errors import RunError
+from uwbench.scenes import dispersion, optics
+from uwbench.scenes.spec import BackgroundSpec, BoardSpec, CameraSpec, FinishSpec, LightSpec, RenderSpec, WaterSpec, bowed_points
 
 _CONTINUE_MM = 1e-3  # step along the ray past an interface (scene in mm; faces >= 1e-3 mm apart)
 _MAX_RAYS = 1 << 23  # rays per wavefront: bounds memory (each ray holds ~200 bytes of state)
@@ -43,7 +44,7 @@ _WATER_MAX_PATH_MM = 10_000.0  # rays that miss everything: the water beyond 10 
 _VARIANT: str | None = None
 
 
-class RenderError(RuntimeError):
+class RenderError(RunError):
     pass
 
 
@@ -868,10 +869,10 @@ def make_medium(cam: CameraSpec, set_name: str, water: WaterSpec | None, lights:
         return None
     R, t = cam.camera_from_rig
     lamps = [
-        (tuple(float(v) for v in R @ np.array(l.position_mm) + t), float(l.intensity),
-         tuple(float(v) for v in R @ np.array(l.direction)),
-         -1.0 if l.beam_deg >= 180.0 else math.cos(math.radians(l.beam_deg)))
-        for l in lights
+        (tuple(float(v) for v in R @ np.array(lamp.position_mm) + t), float(lamp.intensity),
+         tuple(float(v) for v in R @ np.array(lamp.direction)),
+         -1.0 if lamp.beam_deg >= 180.0 else math.cos(math.radians(lamp.beam_deg)))
+        for lamp in lights
     ]
     return _Medium(water or WaterSpec(), lamps)
 

@@ -21,10 +21,11 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from . import dispersion as _dispersion
-from . import optics
+from uwbench.core.errors import DataError, UsageError
+from uwbench.scenes import dispersion as _dispersion
+from uwbench.scenes import optics
 
-PRESET_DIR = Path(str(resources.files("scenes") / "presets"))
+PRESET_DIR = Path(str(resources.files("uwbench.scenes") / "presets"))
 RENDER_MODES = ("refract", "path")
 
 # A scene name becomes the folder captures/NAME: one path component, not hidden, no separators.
@@ -46,7 +47,7 @@ COPLANAR_TOL_DEG = 1e-3
 COPLANAR_TOL_MM = 1e-3
 
 
-class SpecError(ValueError):
+class SpecError(DataError):
     """A scene spec that cannot be rendered; the message names the field and the fix."""
 
 
@@ -1014,7 +1015,7 @@ def _check_sphere_bar_fits(spec: SceneSpec):
                 f"the far distance {far:g} mm, below the {MIN_SPHERE_DIAMETER_PX:g} px an outline fit needs; use larger "
                 "spheres, a nearer distance_mm or a larger --scale"
             )
-    from .sphere_bar import placeable  # a module of its own: it projects through scenes.optics
+    from uwbench.scenes.sphere_bar import placeable  # a module of its own: it projects through scenes.optics
 
     if not placeable(spec, near):
         raise SpecError(
@@ -1162,7 +1163,7 @@ def _check_board_fits(spec: SceneSpec):
     far = spec.views.distance_mm[1]
     b = spec.board
     size = np.array([(b.cols - 1) * b.square_mm, (b.rows - 1) * b.square_mm])
-    for i, cam in enumerate(spec.cameras):
+    for cam in spec.cameras:
         w, h = cam.image_size
         scale = 1.0 if cam.port is None else cam.port.n_water / cam.port.n_air
         # Paraxially the port multiplies the focal length by about n_water / n_air.
@@ -1212,7 +1213,7 @@ def preset_summary(name: str) -> str:
     return ""
 
 
-class ScaleError(SpecError):
+class ScaleError(SpecError, UsageError):
     """A resolution factor (``--scale``) that gives no usable image."""
 
 

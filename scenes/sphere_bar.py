@@ -16,17 +16,18 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from . import optics
+from uwbench.core.errors import DataError
+from uwbench.scenes import optics
 
 if TYPE_CHECKING:  # spec.py calls placeable() while validating: no import back at run time
-    from .spec import SceneSpec
+    from uwbench.scenes.spec import SceneSpec
 
 _BATCH = 64
 _MAX_TRIES = 8192
 _SURFACE_POINTS = 600  # Fibonacci points: their projections' envelope is the outline to ~0.1 % of R
 
 
-class PostureError(ValueError):
+class PostureError(DataError):
     """No bar posture satisfies the spec's sphere_bar constraints."""
 
 

@@ -14,9 +14,10 @@ from pathlib import Path
 
 import numpy as np
 
-from . import io
-from .capture import capture_record, renderer_fingerprint, sample_all_poses, truth_record, truth_views
-from .spec import SceneSpec
+from uwbench.core import files
+from uwbench.core.errors import DataError
+from uwbench.scenes.capture import capture_record, renderer_fingerprint, sample_all_poses, truth_record, truth_views
+from uwbench.scenes.spec import SceneSpec
 
 log = logging.getLogger("uwbench.synthetic")
 
@@ -36,7 +37,7 @@ def views_key(spec: SceneSpec) -> str:
     """The views file's key: the resolved spec, the code that samples poses and projects corners
     (the renderer's fingerprint covers it) and numpy's version (its RNG and float maths)."""
     blob = json.dumps({"spec": spec.content_hash(), "code": renderer_fingerprint(), "numpy": np.__version__}, sort_keys=True)
-    return io.sha256_bytes(blob.encode())[:32]
+    return files.sha256_bytes(blob.encode())[:32]
 
 
 def views_path(spec: SceneSpec, cache_dir: str | Path) -> Path:
@@ -52,9 +53,9 @@ def _read_views(path: Path, key: str):
     if not path.is_file():
         return None
     try:
-        record = io.read_json(path)
+        record = files.read_json(path)
         views = record["views"]
-        if record.get("schema") != VIEWS_SCHEMA or record.get("key") != key or record.get("sha256") != io.sha256_bytes(_payload(views)):
+        if record.get("schema") != VIEWS_SCHEMA or record.get("key") != key or record.get("sha256") != files.sha256_bytes(_payload(views)):
             raise ValueError("its key or checksum does not match")
     except (OSError, ValueError, KeyError, TypeError) as exc:
         log.info("%s: not a valid views file (%s); sampling the views again", path, exc)
@@ -63,9 +64,9 @@ def _read_views(path: Path, key: str):
 
 
 def _store_views(path: Path, key: str, views) -> None:
-    record = {"schema": VIEWS_SCHEMA, "key": key, "sha256": io.sha256_bytes(_payload(views)), "views": views}
+    record = {"schema": VIEWS_SCHEMA, "key": key, "sha256": files.sha256_bytes(_payload(views)), "views": views}
     try:
-        io.atomic_write_bytes(path, json.dumps(record, separators=(",", ":")).encode())
+        files.atomic_write_bytes(path, json.dumps(record, separators=(",", ":")).encode())
     except OSError as exc:  # a cache that cannot be written costs time, never the result
         log.warning("%s; the views are not cached", exc)
 
@@ -114,7 +115,7 @@ def synthetic_capture(spec: SceneSpec, noise_px: float = 0.0, seed: int = 0,
     """(truth, observations) dicts for ``spec``; corners get i.i.d. N(0, noise_px^2) per coordinate.
     ``views_file``: the file the exact views are shared through (exact_views)."""
     if noise_px < 0:
-        raise ValueError(f"noise_px must be >= 0 (got {noise_px})")
+        raise DataError(f"noise_px must be >= 0 (got {noise_px})")
     truth_sets = exact_views(spec, views_file=views_file)
     truth = truth_record(spec, truth_sets, versions={"synthetic": True})
     obs = capture_record(spec, truth_sets)

@@ -1,3 +1,4 @@
+import importlib.util
 import os
 
 import pytest
@@ -13,6 +14,17 @@ def slow_reduced() -> bool:
 
 @pytest.fixture(scope="session")
 def variant():
-    from scenes.render import select_variant
+    from uwbench.scenes.render import select_variant
 
     return select_variant()
+
+
+def pytest_collection_modifyitems(config, items):
+    """Tests marked ``peers`` need the optional peer packages (the ``[peers]`` extra): skipped, with
+    the install command as the reason, where they are missing."""
+    if importlib.util.find_spec("aquacal") is not None:
+        return
+    skip = pytest.mark.skip(reason="needs the peers extra (aquacal): pip install -e '.[test,peers]'")
+    for item in items:
+        if "peers" in item.keywords:
+            item.add_marker(skip)

@@ -5,9 +5,9 @@ from __future__ import annotations
 import dataclasses
 import math
 
-from scenes import optics
-from scenes.spec import load_spec
-from scenes.synthetic import synthetic_capture
+from uwbench.scenes import optics
+from uwbench.scenes.spec import load_spec
+from uwbench.scenes.synthetic import synthetic_capture
 
 
 def spec_with(preset: str = "sun2024-tilted", *, tilt_deg=None, azimuth_deg=0.0, d0_mm=None, t_mm=None,

@@ -7,15 +7,16 @@ import dataclasses
 import numpy as np
 import pytest
 
-pytest.importorskip("aquacal")
+pytestmark = pytest.mark.peers
+pytest.importorskip("aquacal", reason="needs the peers extra: pip install -e '.[test,peers]'")
 
-import methods  # noqa: E402
-from bench.detect import detect_capture  # noqa: E402
-from bench.metrics import score  # noqa: E402
-from methods import aquacal  # noqa: E402
-from scenes.capture import load_truth, render_capture  # noqa: E402
-from scenes.spec import load_spec  # noqa: E402
-from scenes.synthetic import synthetic_capture  # noqa: E402
+from uwbench import methods  # noqa: E402
+from uwbench.bench.harness.metrics import score  # noqa: E402
+from uwbench.bench.rig.detect import detect_capture  # noqa: E402
+from uwbench.methods import aquacal  # noqa: E402
+from uwbench.scenes.capture import load_truth, render_capture  # noqa: E402
+from uwbench.scenes.spec import load_spec  # noqa: E402
+from uwbench.scenes.synthetic import synthetic_capture  # noqa: E402
 
 
 def _spec(preset: str = "aquacal-2cam", water: int = 4, air: int = 3):
@@ -87,7 +88,7 @@ def test_aquacal_recovers_the_rendered_shared_plane(tmp_path, variant):
 def test_priors_from_uwbench_import_are_accepted():
     # `uwbench import --prior shared_interface=true` is how a user's own rig says its cameras share
     # one plane: those priors let AquaCal run; t_mm = 0 alone (ports of their own) is refused.
-    from bench.importer import parse_priors
+    from uwbench.bench.rig.importer import parse_priors
 
     truth, obs = synthetic_capture(_spec(water=3))
     obs["priors"] = parse_priors(["shared_interface=true", "n_water=1.333"])

@@ -7,9 +7,9 @@ import pytest
 from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
-from methods import flatport, numerics, refractive_ba
-from methods.base import load_observations
 from tests.synth import observations, spec_with
+from uwbench.methods import flatport, numerics, refractive_ba
+from uwbench.methods.base import load_observations
 
 
 def central_differences(fun, x0: np.ndarray, steps) -> np.ndarray:
@@ -119,10 +119,15 @@ def test_schur_lm_reaches_the_dense_minpack_optimum():
     dense = least_squares(problem.residuals, x0, jac=problem.dense_jacobian, method="lm", x_scale="jac",
                           ftol=1e-12, xtol=1e-12, gtol=1e-12, max_nfev=200)
     assert ours.success and dense.success
-    assert ours.fun @ ours.fun <= (dense.fun @ dense.fun) * (1 + 1e-12)
-    big = np.abs(dense.x) > 1e-3  # near-zero values (a pose's x, a tangential term) compared absolutely
-    assert np.max(np.abs(ours.x - dense.x)[big] / np.abs(dense.x[big])) < 1e-6
-    assert np.max(np.abs(ours.x - dense.x)[~big]) < 1e-9
+    cost = dense.fun @ dense.fun
+    assert ours.fun @ ours.fun <= cost * (1 + 1e-12)
+    # The two optima agree to 1e-4 of each parameter's standard deviation (from the Gauss-Newton
+    # covariance at the optimum): a scale set by the problem's conditioning, not by one CPU's last
+    # bits (BLAS kernels differ between CPU models; 1.5e-7 sigma measured here). Another minimum, or
+    # a stop short of this one, is off by a sizeable fraction of a sigma.
+    J = problem.dense_jacobian(dense.x)
+    sigma = np.sqrt(np.diag(np.linalg.inv(J.T @ J)) * cost / (J.shape[0] - J.shape[1]))
+    assert np.max(np.abs(ours.x - dense.x) / sigma) < 1e-4
 
 
 def test_block_covariance_and_condition_equal_the_dense_inverse():
@@ -142,8 +147,8 @@ def test_block_covariance_and_condition_equal_the_dense_inverse():
 
 
 def test_bench_methods_times_several_view_counts(capsys):
-    from bench.benchmarks import bench_methods
-    from bench.cli import main
+    from uwbench.bench.cli import main
+    from uwbench.bench.harness.benchmarks import bench_methods
 
     rows, setup = bench_methods("sun2024", 0.2, 1, ["refractive_ba"], water_views=[3, 5], air_fraction=1.0, board=(5, 4))
     assert [(r["water_views"], r["air_views"]) for r in rows] == [(3, 3), (5, 5)]
@@ -160,8 +165,8 @@ def test_bench_methods_times_several_view_counts(capsys):
 def test_pose_refit_jacobian_is_exact_and_finds_the_finite_difference_optimum(medium):
     """estimate_rig_pose's exact Jacobian (a two-camera rig, tilted ports) against central differences of
     its residual, and its optimum against the one a finite-difference Jacobian reaches."""
-    from bench.oracle import truth_cameras
-    from methods.residuals import estimate_rig_pose, pose_problem, rig_from_board_to_cameras
+    from uwbench.bench.harness.oracle import truth_cameras
+    from uwbench.methods.residuals import estimate_rig_pose, pose_problem, rig_from_board_to_cameras
 
     truth, obs_dict = observations(spec_with("liu2022-sim", tilt_deg=4.0, azimuth_deg=30.0, water=3, air=3), noise_px=0.3, seed=3)
     obs = load_observations(obs_dict)

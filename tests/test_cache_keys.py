@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from scenes.io import code_fingerprint
+from uwbench.core.cache import code_fingerprint
 
 
 def test_code_fingerprint_ignores_comments_and_docstrings_but_not_code(tmp_path):
@@ -20,7 +20,8 @@ def test_code_fingerprint_ignores_comments_and_docstrings_but_not_code(tmp_path)
 def test_detector_and_method_keys_are_fingerprints_with_library_versions(tmp_path):
     import json
 
-    from bench import detect, pipeline
+    from uwbench.bench.harness import pipeline
+    from uwbench.bench.rig import detect
 
     rev = detect.detector_revision()
     assert isinstance(rev, str) and len(rev) == 16
@@ -28,22 +29,23 @@ def test_detector_and_method_keys_are_fingerprints_with_library_versions(tmp_pat
     obs.write_text(json.dumps({"x": 1}))
     k1 = pipeline.cache_key(obs, "zhang", {})
     assert k1 != pipeline.cache_key(obs, "zhang", {"set": "air"})
-    import methods.fileio as fileio
+    import uwbench.methods.versions as versions_module
 
-    real = fileio.versions
+    real = versions_module.versions
     try:
-        fileio.versions = lambda: {**real(), "numpy": "0.0-other"}
+        versions_module.versions = lambda: {**real(), "numpy": "0.0-other"}
         assert pipeline.cache_key(obs, "zhang", {}) != k1  # another numpy: another key
     finally:
-        fileio.versions = real
+        versions_module.versions = real
 
 
 def test_lockstep_calibrations_are_cached_one_by_one_and_an_experiment_deals_them(tmp_path, monkeypatch):
     """calibrate_cached_many stores each calibration under its own key (what calibrate_cached
     would store), and Context.calibrate reads the cached ones and runs the rest together."""
-    from bench import executor, experiments, pipeline
-    from methods import sun_ga
     from tests.synth import observations, spec_with
+    from uwbench.bench.harness import experiments, pipeline
+    from uwbench.bench.runtime import executor
+    from uwbench.methods import sun_ga
 
     obs = tmp_path / "obs.json"
     pipeline.write_observations(observations(spec_with("sun2024"), noise_px=0.2)[1], obs)

@@ -2,11 +2,10 @@ import dataclasses
 import json
 import os
 
-
-from bench.cli import main
-from bench.detect import detect_capture
-from scenes.capture import CACHE_FILE, render_capture
-from scenes.spec import load_spec, scaled
+from uwbench.bench.cli import main
+from uwbench.bench.rig.detect import detect_capture
+from uwbench.scenes.capture import CACHE_FILE, render_capture
+from uwbench.scenes.spec import load_spec, scaled
 
 
 def tiny_spec():
@@ -81,7 +80,7 @@ def test_noise_levels_in_one_pass_match_each_alone(tmp_path, variant):
     per image (the documented image-noise model)."""
     import numpy as np
 
-    from bench.detect import SETS, detect_capture_variants, detect_corners, read_linear
+    from uwbench.bench.rig.detect import SETS, detect_capture_variants, detect_corners, read_linear
 
     spec = tiny_spec()
     render_capture(spec, tmp_path, progress=False)
@@ -106,7 +105,7 @@ def test_two_threads_asking_for_one_capture_detect_it_once(tmp_path, variant, mo
     import threading
     import time as _time
 
-    import bench.detect as D
+    import uwbench.bench.rig.detect as D
 
     render_capture(tiny_spec(), tmp_path, progress=False)
     detected = []
@@ -145,8 +144,8 @@ def _count_sampling(monkeypatch, synthetic) -> list:
 def test_synthetic_views_are_sampled_once_per_spec_and_copied_each_time(monkeypatch):
     """synthetic_capture remembers a spec's exact views (by content): the same capture as sampling
     anew, each call its own copy, and a changed spec samples its own."""
-    import scenes.synthetic as synthetic
-    from scenes.capture import sample_all_poses, truth_views
+    import uwbench.scenes.synthetic as synthetic
+    from uwbench.scenes.capture import sample_all_poses, truth_views
 
     spec = scaled(load_spec("sun2024"), 0.25)
     fresh = truth_views(spec, sample_all_poses(spec))
@@ -166,7 +165,7 @@ def test_synthetic_views_on_disk_are_read_bit_for_bit_and_a_damaged_file_is_samp
     """exact_views(spec, cache_dir): the first process samples and writes .views/KEY.json, a later one
     reads the very same views without sampling; a file whose checksum, key or JSON is wrong is
     sampled again and rewritten, never read."""
-    import scenes.synthetic as synthetic
+    import uwbench.scenes.synthetic as synthetic
 
     spec = scaled(load_spec("sun2024"), 0.25)
     sampled = _count_sampling(monkeypatch, synthetic)

@@ -10,15 +10,15 @@ import json
 import numpy as np
 import pytest
 
-import methods
-from bench.detect import detect_capture, detect_charuco
-from methods.errors import ObservationsError
-from methods.observations import OBS_SCHEMA, OBS_SCHEMA_PARTIAL, corners_from_json, corners_to_json, load_observations
-from scenes.capture import load_truth, render_capture
-from scenes.poses import camera_from_board, sample_poses, true_corners
-from scenes.render import Renderer, board_texture, charuco_texels_per_square
-from scenes.spec import SpecError, load_spec, parse_spec, scaled
-from scenes.synthetic import synthetic_capture
+from uwbench import methods
+from uwbench.bench.rig.detect import detect_capture, detect_charuco
+from uwbench.methods.errors import ObservationsError
+from uwbench.methods.observations import OBS_SCHEMA, OBS_SCHEMA_PARTIAL, corners_from_json, corners_to_json, load_observations
+from uwbench.scenes.capture import load_truth, render_capture
+from uwbench.scenes.poses import camera_from_board, sample_poses, true_corners
+from uwbench.scenes.render import Renderer, board_texture, charuco_texels_per_square
+from uwbench.scenes.spec import SpecError, load_spec, parse_spec, scaled
+from uwbench.scenes.synthetic import synthetic_capture
 
 from .conftest import REDUCED_SCALE, slow_reduced
 from .synth import spec_with
@@ -29,7 +29,7 @@ CHARUCO = "aquacal-2cam-charuco"
 def _data(board: dict) -> dict:
     import tomllib
 
-    from scenes.spec import PRESET_DIR
+    from uwbench.scenes.spec import PRESET_DIR
 
     data = tomllib.loads((PRESET_DIR / f"{CHARUCO}.toml").read_text())
     data["board"] = board
@@ -133,8 +133,8 @@ def test_bad_partial_views_are_refused_naming_the_field(edit, fragment):
 def test_methods_on_partial_views_use_the_corners_seen_or_refuse_clearly():
     """20 % of every view's corners dropped: zhang and refractive_ba still recover the truth (exact
     corners), the truth oracle scores only seen corners; the full-grid methods refuse naming a view."""
-    from bench.metrics import score
-    from bench.oracle import truth_calibration
+    from uwbench.bench.harness.metrics import score
+    from uwbench.bench.harness.oracle import truth_calibration
 
     spec = spec_with("sun2024-tilted", water=6, air=6, t_mm=0.0)  # no glass: the in-air views are an exact pinhole
     truth, obs = _partial_obs(spec=spec)
@@ -160,9 +160,10 @@ def test_methods_on_partial_views_use_the_corners_seen_or_refuse_clearly():
         assert "needs every corner of the board" in calib.reason and "view 0 of camera 'cam0'" in calib.reason, (name, calib.reason)
 
 
+@pytest.mark.peers
 def test_aquacal_takes_partial_views_as_ids():
     pytest.importorskip("aquacal")
-    from bench.metrics import score
+    from uwbench.bench.harness.metrics import score
 
     spec = load_spec("aquacal-2cam")
     spec = dataclasses.replace(spec, views=dataclasses.replace(spec.views, water=3, air=4))
@@ -271,11 +272,12 @@ def test_a_board_half_out_of_the_image_detects_its_visible_corners(variant):
     assert e.mean() <= 0.02 and e.max() <= 0.1, (e.mean(), e.max())
 
 
+@pytest.mark.peers
 @pytest.mark.slow
 def test_aquacal_and_refractive_ba_calibrate_from_charuco_detections(tmp_path, variant):
     """AquaCal end to end from our ChArUco images (issue 17), and refractive_ba on the same corners."""
     pytest.importorskip("aquacal")
-    from bench.metrics import score
+    from uwbench.bench.harness.metrics import score
 
     water, air = (4, 6) if slow_reduced() else (6, 8)
     spec = load_spec(CHARUCO)
@@ -295,7 +297,7 @@ def test_aquacal_and_refractive_ba_calibrate_from_charuco_detections(tmp_path, v
 
 @pytest.mark.parametrize("detector", ["classic", "sb"])
 def test_a_chessboard_detector_on_a_charuco_capture_is_a_usage_error(tmp_path, capsys, detector):
-    from bench.cli import main
+    from uwbench.bench.cli import main
 
     board = {"cols": 9, "rows": 6, "square_mm": 30.0, "type": "charuco", "dictionary": "DICT_4X4_50", "marker_ratio": 0.7}
     (tmp_path / "capture.json").write_text(json.dumps({
@@ -313,7 +315,7 @@ def test_charuco_photos_import_and_detect_as_partial_views(tmp_path, capsys, var
     then `uwbench detect`, gives schema /2 observations on the true corners of the ids seen."""
     import shutil
 
-    from bench.cli import main
+    from uwbench.bench.cli import main
 
     spec = scaled(load_spec(CHARUCO), REDUCED_SCALE)
     spec = dataclasses.replace(spec, views=dataclasses.replace(spec.views, water=2, air=1))
@@ -348,7 +350,7 @@ def test_charuco_photos_import_and_detect_as_partial_views(tmp_path, capsys, var
     ("charuco:9x6:30:DICT_4X4_50:1.0", "board.marker_ratio"),
 ])
 def test_bad_charuco_board_flags_name_the_flag(text, fragment):
-    from bench.importer import parse_board
+    from uwbench.bench.rig.importer import parse_board
 
     with pytest.raises(ValueError) as exc:
         parse_board(text)

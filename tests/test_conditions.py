@@ -1,4 +1,4 @@
-"""Imaging conditions of the paper experiment (bench.conditions): tank changes the images, never the scene."""
+"""Imaging conditions of the paper experiment (bench.harness.conditions): tank changes the images, never the scene."""
 
 import subprocess
 import sys
@@ -6,10 +6,18 @@ import sys
 import pandas as pd
 import pytest
 
-from bench.conditions import (IMAGING_TABLES, TANK_PRESET, ConditionError, check_conditions, condition_note,
-                              condition_spec, preset_data, with_condition)
-from bench.experiments import _table7_side_by_side
-from scenes.spec import load_spec
+from uwbench.bench.harness.conditions import (
+    IMAGING_TABLES,
+    TANK_PRESET,
+    ConditionError,
+    check_conditions,
+    condition_note,
+    condition_spec,
+    preset_data,
+    with_condition,
+)
+from uwbench.bench.harness.experiments import _table7_side_by_side
+from uwbench.scenes.spec import load_spec
 
 
 def test_tank_sun2024_is_the_sun2024_tank_preset():
@@ -49,7 +57,7 @@ def test_bad_conditions_name_the_fix():
 
 
 def test_condition_flag_is_only_for_paper():
-    r = subprocess.run([sys.executable, "-m", "bench.cli", "run", "ci", "--condition", "tank"], capture_output=True, text=True)
+    r = subprocess.run([sys.executable, "-m", "uwbench.bench.cli", "run", "ci", "--condition", "tank"], capture_output=True, text=True)
     assert r.returncode == 2 and "--condition" in r.stderr and "paper" in r.stderr
 
 
@@ -67,11 +75,11 @@ def test_table7_side_by_side_puts_conditions_beside_the_paper():
 
 
 def _paper_with(monkeypatch, tmp_path, fail_background=False):
-    """bench.experiments.paper with its per-condition work replaced by recorders: (events, results)."""
+    """uwbench.bench.harness.experiments.paper with its per-condition work replaced by recorders: (events, results)."""
     import threading
     import time as _time
 
-    from bench import experiments
+    from uwbench.bench.harness import experiments
 
     events = []
 

@@ -9,17 +9,17 @@ import tomllib
 import numpy as np
 import pytest
 
-from bench.detect import detect_capture, detect_corners
-from scenes import dispersion
-from scenes.capture import expected_corners, render_capture
-from scenes.poses import (
+from uwbench.bench.rig.detect import detect_capture, detect_corners
+from uwbench.scenes import dispersion
+from uwbench.scenes.capture import expected_corners, render_capture
+from uwbench.scenes.poses import (
     camera_from_board,
     sample_poses,
     true_corners,
     true_corners_by_band,
 )
-from scenes.render import Renderer
-from scenes.spec import PRESET_DIR, SpecError, parse_spec, scaled
+from uwbench.scenes.render import Renderer
+from uwbench.scenes.spec import PRESET_DIR, SpecError, parse_spec, scaled
 
 MEAN_PX, MAX_PX = 0.02, 0.1  # the integrity thresholds (tests/test_integrity.py)
 
@@ -153,7 +153,7 @@ def test_capture_truth_has_bands_and_detections_match_their_combination(tmp_path
 def test_realism_states_the_bias_against_both_truths(variant):
     """The realism rows measure dispersion against the reference truth (the bias it causes) and
     against the band truth (the detector's own, held to the 0.02 px limit)."""
-    from bench.realism import BIAS_LIMIT_PX, effect_sweeps, measure_condition
+    from uwbench.bench.harness.realism import BIAS_LIMIT_PX, effect_sweeps, measure_condition
 
     tank = scaled(parse_spec(_data(preset="sun2024-tank")), 0.25)
     sweep = dict(effect_sweeps(tank)["dispersion_band_halfwidth_nm"])

@@ -1,10 +1,10 @@
-"""bench.executor: jobs on a local Dask cluster, one cluster shared by a run's batches."""
+"""uwbench.bench.runtime.executor: jobs on a local Dask cluster, one cluster shared by a run's batches."""
 
 import os
 
 import pytest
 
-from bench.executor import JobPool, map_jobs
+from uwbench.bench.runtime.executor import JobPool, map_jobs
 
 
 def _pid_and_square(x):
@@ -61,7 +61,7 @@ def test_the_costliest_jobs_start_first_one_per_worker_and_none_waits_behind_ano
     with JobPool(workers=2) as pool:
         out = map_jobs(_timed_job, jobs, pool=pool, progress=False, cost=[1.0] * 12 + [20.0] * 2)
     first = {}
-    for pid, kind, start, _ in sorted(out, key=lambda o: o[2]):
+    for pid, kind, _start, _ in sorted(out, key=lambda o: o[2]):
         first.setdefault(pid, kind)
     assert sorted(first.values()) == ["long", "long"], first  # each worker began with a long job
     assert [w for *_, w in out] == [0] * len(jobs)  # no job was sent to a worker while it was busy
@@ -73,7 +73,7 @@ def test_costs_must_match_the_jobs():
 
 
 def _malloc_state_in_job(i):
-    from bench import executor
+    from uwbench.bench.runtime import executor
 
     return executor._malloc_tuned
 
@@ -87,7 +87,7 @@ def test_every_job_runs_with_malloc_tuned():
 
 
 def test_sweep_benchmark_speedups_are_medians_over_repeats():
-    from bench.benchmarks import sweep_speedups
+    from uwbench.bench.harness.benchmarks import sweep_speedups
 
     rows = [{"workers": 1, "speedup_wall": 1.0, "speedup_tasks": 1.0, "task_slowdown": 1.0}] * 3 + [
         {"workers": 2, "speedup_wall": w, "speedup_tasks": t, "task_slowdown": d}
@@ -100,7 +100,7 @@ def test_sweep_benchmark_speedups_are_medians_over_repeats():
 
 
 def _reporting_job(x, steps):
-    from bench.executor import job_progress
+    from uwbench.bench.runtime.executor import job_progress
 
     for k in range(1, steps + 1):
         job_progress(k / steps)
@@ -147,7 +147,7 @@ def test_a_job_of_several_units_moves_the_bar_while_it_runs(monkeypatch, workers
 def _heartbeat_filters(dask_worker):
     import logging
 
-    from bench.workerlog import ClosingHeartbeatFilter
+    from uwbench.bench.runtime.workerlog import ClosingHeartbeatFilter
 
     return [f.worker is dask_worker for f in logging.getLogger("distributed.worker").filters
             if isinstance(f, ClosingHeartbeatFilter)]
@@ -159,7 +159,7 @@ def test_a_closing_worker_drops_only_its_failed_heartbeat_record():
 
     from distributed.core import Status
 
-    from bench.workerlog import HEARTBEAT_FAILED, ClosingHeartbeatFilter
+    from uwbench.bench.runtime.workerlog import HEARTBEAT_FAILED, ClosingHeartbeatFilter
 
     def record(msg):
         return logging.LogRecord("distributed.worker", logging.ERROR, __file__, 1, msg, None, None)

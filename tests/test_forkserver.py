@@ -1,4 +1,4 @@
-"""bench.forkserver: local workers forked from one warm server that has the jobs' modules loaded."""
+"""uwbench.bench.runtime.forkserver: local workers forked from one warm server that has the jobs' modules loaded."""
 
 import multiprocessing
 import os
@@ -6,15 +6,15 @@ import sys
 
 import pytest
 
-from bench import forkserver
-from bench.executor import JobPool
+from uwbench.bench.runtime import forkserver
+from uwbench.bench.runtime.executor import JobPool
 
 pytestmark = pytest.mark.skipif("forkserver" not in multiprocessing.get_all_start_methods()
                                 or not os.path.isdir("/proc/self/task"), reason="needs a fork server and /proc")
 
 
 def _origin():
-    return os.getppid(), "methods.sun_ga" in sys.modules, "pandas" in sys.modules
+    return os.getppid(), "uwbench.methods.sun_ga" in sys.modules, "pandas" in sys.modules
 
 
 def test_local_workers_are_forks_of_a_one_thread_server_that_has_the_jobs_modules(monkeypatch):

@@ -8,11 +8,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from bench.metrics import METRICS, score, summary
-from bench.oracle import truth_calibration
-from methods.residuals import residual_stats
-from methods.flatport import Port
 from tests.synth import observations, spec_with
+from uwbench.bench.harness.metrics import METRICS, score, summary
+from uwbench.bench.harness.oracle import truth_calibration
+from uwbench.methods.flatport import Port
+from uwbench.methods.residuals import residual_stats
 
 
 def _value(df, metric, **where):
@@ -70,7 +70,7 @@ def test_metrics_measure_what_they_say():
 
 def test_failed_calibrations_are_scored_as_not_converged():
     truth, obs = observations(spec_with("sun2024", water=4, air=2))
-    from methods import zhang
+    from uwbench.methods import zhang
 
     c = zhang.calibrate(obs, set="air")
     df = score(c, obs, truth, scene="x")
@@ -85,8 +85,8 @@ def gate(tmp_path_factory):
     """The only ci run of these tests: `uwbench regress --update` into a temporary baseline."""
     import pandas as pd
 
-    from bench.cli import main
-    from bench.experiments import gate_values
+    from uwbench.bench.cli import main
+    from uwbench.bench.harness.experiments import gate_values
 
     root = tmp_path_factory.mktemp("gate")
     captures, out = root / "captures", root / "ci"
@@ -98,7 +98,7 @@ def gate(tmp_path_factory):
 
 
 def _check(now, path):
-    from bench import regress
+    from uwbench.bench.harness import regress
 
     baseline = regress.load_baseline(path)
     return regress.report(*regress.compare(now, baseline), baseline, path)
@@ -141,7 +141,7 @@ def test_gate_fails_when_a_method_stops_converging_or_a_value_disappears(gate):
 
 
 def test_committed_baseline_is_well_formed():
-    from bench.regress import DEFAULT_BASELINE, load_baseline
+    from uwbench.bench.harness.regress import DEFAULT_BASELINE, load_baseline
 
     path = Path(__file__).resolve().parents[1] / DEFAULT_BASELINE
     data = load_baseline(path)

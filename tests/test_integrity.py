@@ -8,12 +8,12 @@ import json
 import numpy as np
 import pytest
 
-from bench.detect import detect_capture, detect_charuco, detect_corners, read_linear
-from methods.observations import corners_from_json
-from scenes.capture import expected_corners, render_capture
-from scenes.poses import camera_from_board, sample_poses, true_corners
-from scenes.render import Renderer
-from scenes.spec import load_spec, preset_names, scaled
+from uwbench.bench.rig.detect import detect_capture, detect_charuco, detect_corners, read_linear
+from uwbench.methods.observations import corners_from_json
+from uwbench.scenes.capture import expected_corners, render_capture
+from uwbench.scenes.poses import camera_from_board, sample_poses, true_corners
+from uwbench.scenes.render import Renderer
+from uwbench.scenes.spec import load_spec, preset_names, scaled
 
 from .conftest import REDUCED_SCALE, slow_reduced
 
@@ -24,7 +24,7 @@ def optics_only(spec):
     """The spec with every imaging effect off but the board's bow: the truth (corners on the real
     surface) is held to the thresholds on these images; the effects' own check is their bias
     (tests/test_realism.py), since noise and blur spread corners by design."""
-    from bench.realism import clean_of
+    from uwbench.bench.harness.realism import clean_of
 
     return dataclasses.replace(clean_of(spec), render=dataclasses.replace(clean_of(spec).render, bow_mm=spec.render.bow_mm))
 

@@ -6,10 +6,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from methods import li_efl, zhang
-from methods.errors import OptionError
-from methods.flatport import pixels_from_directions
 from tests.synth import observations, spec_with
+from uwbench.methods import li_efl, zhang
+from uwbench.methods.errors import OptionError
+from uwbench.methods.flatport import pixels_from_directions
 
 
 @pytest.fixture(scope="module")

@@ -10,11 +10,11 @@ import tomllib
 import numpy as np
 import pytest
 
-from bench.detect import detect_corners
-from scenes.optics import project
-from scenes.poses import camera_from_board, sample_poses, true_corners
-from scenes.render import Renderer, background_texture
-from scenes.spec import PRESET_DIR, BackgroundSpec, FinishSpec, LightSpec, SpecError, WaterSpec, load_spec, parse_spec, scaled
+from uwbench.bench.rig.detect import detect_corners
+from uwbench.scenes.optics import project
+from uwbench.scenes.poses import camera_from_board, sample_poses, true_corners
+from uwbench.scenes.render import Renderer, background_texture
+from uwbench.scenes.spec import PRESET_DIR, BackgroundSpec, FinishSpec, LightSpec, SpecError, WaterSpec, load_spec, parse_spec, scaled
 
 
 def _data(name="sun2024"):

@@ -7,9 +7,9 @@ import dataclasses
 import numpy as np
 import pytest
 
-from methods import base, flatport, liu_4d
 from tests.conftest import slow_reduced
 from tests.synth import observations, spec_with
+from uwbench.methods import base, flatport, liu_4d
 
 
 def angle_deg(a, b) -> float:

@@ -1,14 +1,14 @@
-"""bench.metrics (issue 11): the train_refit split and the 3D points' common frame."""
+"""bench.harness.metrics (issue 11): the train_refit split and the 3D points' common frame."""
 
 from __future__ import annotations
 
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from bench.metrics import points3d_errors, score, summary
-from bench.oracle import truth_calibration
-from methods.observations import load_observations
 from tests.synth import observations, spec_with
+from uwbench.bench.harness.metrics import points3d_errors, score, summary
+from uwbench.bench.harness.oracle import truth_calibration
+from uwbench.methods.observations import load_observations
 
 
 def _stereo(water=6):

@@ -4,8 +4,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from scenes import optics
-from scenes.optics import FlatPort, OpticsError
+from uwbench.scenes import optics
+from uwbench.scenes.optics import FlatPort, OpticsError
 
 
 def tilted_port(tilt_deg=3.0, az_deg=30.0, d0=20.0, t=10.0, n_g=1.49, n_w=1.333, n_a=1.0):

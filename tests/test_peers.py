@@ -6,10 +6,10 @@ import numpy as np
 import pandas as pd
 import pytest
 
-import methods
-from bench.experiments import EXPERIMENTS, Context
-from bench.peers import NOT_INSTALLED, PEER, PeersSetup, peers, write_peers_index
-from bench.provenance import provenance
+from uwbench import methods
+from uwbench.bench.harness.experiments import EXPERIMENTS, Context
+from uwbench.bench.harness.peers import NOT_INSTALLED, PEER, PeersSetup, peers, write_peers_index
+from uwbench.bench.harness.provenance import provenance
 
 # Exact corners as the "noise" condition (0 px): every estimate of a correct model must be exact there.
 TINY = PeersSetup(presets=("aquacal-2cam",), scale=0.25, water=3, air=3, noise_px=0.0, seeds=(0,))
@@ -33,13 +33,13 @@ def test_peers_is_an_experiment():
 
 
 def test_tables_take_each_column_from_its_rows_and_spread_over_seeds():
-    from bench.experiments import _heldout_spec
-    from bench.metrics import score
-    from bench.oracle import truth_calibration
-    from bench.peers import _condition, run_values, summary_tables
-    from methods import zhang
-    from scenes.synthetic import synthetic_capture
     from tests.test_aquacal import _spec
+    from uwbench.bench.harness.experiments import _heldout_spec
+    from uwbench.bench.harness.metrics import score
+    from uwbench.bench.harness.oracle import truth_calibration
+    from uwbench.bench.harness.peers import _condition, run_values, summary_tables
+    from uwbench.methods import zhang
+    from uwbench.scenes.synthetic import synthetic_capture
 
     setup = PeersSetup(presets=("aquacal-2cam",), noise_px=0.5, seeds=(0, 1, 2))
     rows = []
@@ -96,6 +96,7 @@ def test_peers_without_aquacal_runs_the_others_and_says_so(tmp_path, monkeypatch
     assert NOT_INSTALLED in readme and "noise seeds 0" in readme and "held-out" in readme
 
 
+@pytest.mark.peers
 @pytest.mark.slow
 def test_peers_scores_aquacal_on_exact_corners(tmp_path):
     """AquaCal's row through the experiment: exact corners give it the true plane (~10 s of AquaCal)."""

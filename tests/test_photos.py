@@ -16,15 +16,15 @@ import cv2
 import numpy as np
 import pytest
 
-from bench.cli import main
-from bench.detect import detect_capture, detect_corners, read_linear, turn_board
-from bench.importer import DEFAULT_PRIORS, import_photos, parse_board, parse_priors
-from bench.oracle import truth_calibration
-from bench.show import calibration_fields, normal_tilt_azimuth, residual_plot
-from methods.observations import load_observations
-from scenes.capture import render_capture
-from scenes.spec import load_spec
-from scenes.synthetic import synthetic_capture
+from uwbench.bench.cli import main
+from uwbench.bench.harness.oracle import truth_calibration
+from uwbench.bench.rig.detect import detect_capture, detect_corners, read_linear, turn_board
+from uwbench.bench.rig.importer import DEFAULT_PRIORS, import_photos, parse_board, parse_priors
+from uwbench.bench.rig.show import calibration_fields, normal_tilt_azimuth, residual_plot
+from uwbench.methods.observations import load_observations
+from uwbench.scenes.capture import render_capture
+from uwbench.scenes.spec import load_spec
+from uwbench.scenes.synthetic import synthetic_capture
 
 from .conftest import slow_reduced
 
@@ -319,7 +319,7 @@ def test_each_detector_finds_the_photos_corners(small_rig, detector):
 
 
 def test_a_corner_on_the_wrong_saddle_is_caught(small_rig):
-    from bench.detect import _off_grid
+    from uwbench.bench.rig.detect import _off_grid
 
     _, truth = small_rig
     for view in truth["sets"]["water"]:
@@ -465,7 +465,7 @@ def test_own_photos_end_to_end_recover_port_and_baseline(tmp_path, capsys):
         assert main(argv + (["--quiet"] if argv[0] in ("import", "detect", "calibrate") else [])) == 0, argv
     out = capsys.readouterr().out
     assert "0 failed" in out
-    from methods.calibration import Calibration
+    from uwbench.methods.calibration import Calibration
 
     ba = Calibration.load(rig / "calibration_refractive_ba.json")
     pin = Calibration.load(rig / "calibration_zhang.json")
@@ -489,7 +489,7 @@ def test_own_photos_end_to_end_recover_port_and_baseline(tmp_path, capsys):
 def test_the_fast_check_goes_first_and_the_full_search_stays_last(small_rig, monkeypatch):
     """auto: findChessboardCorners with the fast check, then SB, then the full search; each only if
     the ones before found nothing. A grid the fast check lets through is the full search's grid."""
-    import bench.detect as D
+    import uwbench.bench.rig.detect as D
 
     root, truth = small_rig
     img = read_linear(root / "photos" / "water" / "left" / "pair0.jpg")

@@ -8,10 +8,10 @@ import tomllib
 import numpy as np
 import pytest
 
-from bench.detect import detect_corners
-from scenes.poses import camera_from_board, sample_poses, true_corners
-from scenes.render import Renderer, apply_sensor, vignetting_profile
-from scenes.spec import (
+from uwbench.bench.rig.detect import detect_corners
+from uwbench.scenes.poses import camera_from_board, sample_poses, true_corners
+from uwbench.scenes.render import Renderer, apply_sensor, vignetting_profile
+from uwbench.scenes.spec import (
     PRESET_DIR,
     LightSpec,
     RenderSpec,
@@ -110,7 +110,7 @@ def test_general_tracer_reduces_to_the_clean_one(variant):
     import drjit as dr
     import mitsuba as mi
 
-    from scenes.render import _trace_refract, _trace_refract_thin_lens
+    from uwbench.scenes.render import _trace_refract, _trace_refract_thin_lens
 
     spec = _small_spec()
     r = Renderer(spec.cameras[0], "water", spec.board, spec.render)
@@ -202,7 +202,7 @@ def test_water_lamps_and_defocus_do_not_bias_corners(variant):
 
 def _centre_squares(img, spec, R, t):
     """Mean of 3x3 pixels at the centres of the four squares around the board's middle (two white, two black)."""
-    from scenes.optics import project
+    from uwbench.scenes.optics import project
 
     b, cam = spec.board, spec.cameras[0]
     i, j = (b.cols - 1) // 2, (b.rows - 1) // 2  # a corner near the middle: squares at +-0.5
@@ -263,8 +263,8 @@ def test_tank_presets_spread_but_do_not_bias_corners(preset, variant):
     here; the realism report's glare_specular rows name it). So the limit holds for the preset with
     its board evenly lit, and the lamp-lit board's bias is printed.
     """
-    from bench.realism import measure_condition
     from tests.conftest import slow_reduced
+    from uwbench.bench.harness.realism import measure_condition
 
     spec = scaled(load_spec(preset), 0.5)
     n_views = 1 if slow_reduced() else 3

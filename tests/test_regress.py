@@ -6,7 +6,7 @@ import math
 
 import pytest
 
-from bench import regress
+from uwbench.bench.harness import regress
 
 SCENE = "sun2024-tilted-air6-water8@0.25"
 
@@ -79,13 +79,18 @@ def test_a_method_whose_package_is_missing_is_not_checked_rather_than_missing():
     assert regress.report(*regress.compare(worse, checked), checked, "b.json", skipped)[0] == 1
 
 
-def test_update_refuses_when_a_method_is_not_installed(tmp_path, monkeypatch, capsys):
-    from bench.cli import main
+def test_update_refuses_to_drop_the_values_of_a_method_not_installed(tmp_path, monkeypatch, capsys):
+    """A baseline that gates aquacal is not rewritten where aquacal is missing (the gate would lose it)."""
+    from uwbench.bench.cli import main
 
+    peer = [{"scene": "aquacal-2cam", "method": "aquacal", "metric": "converged", "value": 1.0}]
+    path = tmp_path / "b.json"
+    path.write_text(json.dumps(regress.make_baseline(_now() + peer, {"git_sha": "x", "versions": {}, "machine": {}})))
+    before = path.read_bytes()
     monkeypatch.setattr(regress, "not_installed", lambda: {"aquacal": "aquacal"})
-    assert main(["regress", "--update", "--baseline", str(tmp_path / "b.json"), "--captures", str(tmp_path)]) == 1
+    assert main(["regress", "--update", "--baseline", str(path), "--captures", str(tmp_path)]) == 1
     err = capsys.readouterr().err
-    assert "--update needs every method installed; aquacal" in err and not (tmp_path / "b.json").exists()
+    assert "--update needs every method it gates installed; aquacal" in err and path.read_bytes() == before
 
 
 def test_compare_treats_nan_now_as_missing():
@@ -146,7 +151,7 @@ def test_load_baseline_refuses_binary_garbage_and_a_missing_file(tmp_path):
 
 
 def test_regress_reports_a_bad_baseline_before_running_anything(tmp_path, capsys):
-    from bench.cli import main
+    from uwbench.bench.cli import main
 
     bad = _write(tmp_path, [1, 2])
     captures = tmp_path / "captures"

@@ -4,7 +4,7 @@ import os
 
 import pytest
 
-from scenes import render
+from uwbench.scenes import render
 
 
 def test_isa_is_recorded_in_the_versions(variant):
@@ -18,8 +18,8 @@ def test_isa_is_recorded_in_the_versions(variant):
 
 
 def test_capture_cache_key_depends_on_the_isa(variant, monkeypatch):
-    from scenes import capture
-    from scenes.spec import load_spec, scaled
+    from uwbench.scenes import capture
+    from uwbench.scenes.spec import load_spec, scaled
 
     spec = scaled(load_spec("sun2024-tilted"), 0.25)
     key = capture.cache_key(spec)

@@ -2,10 +2,10 @@ import dataclasses
 
 import numpy as np
 
-from bench.detect import detect_corners
-from scenes.poses import camera_from_board, sample_poses, true_corners
-from scenes.render import Renderer, apply_sensor
-from scenes.spec import load_spec, scaled
+from uwbench.bench.rig.detect import detect_corners
+from uwbench.scenes.poses import camera_from_board, sample_poses, true_corners
+from uwbench.scenes.render import Renderer, apply_sensor
+from uwbench.scenes.spec import load_spec, scaled
 
 
 def _setup(**render):

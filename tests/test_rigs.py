@@ -13,11 +13,11 @@ import tomllib
 import numpy as np
 import pytest
 
-from bench.metrics import score
-from bench.oracle import truth_calibration
-from methods import refractive_ba, zhang
-from scenes.spec import MAX_CAMERAS, PRESET_DIR, SpecError, load_spec, parse_spec
-from scenes.synthetic import synthetic_capture
+from uwbench.bench.harness.metrics import score
+from uwbench.bench.harness.oracle import truth_calibration
+from uwbench.methods import refractive_ba, zhang
+from uwbench.scenes.spec import MAX_CAMERAS, PRESET_DIR, SpecError, load_spec, parse_spec
+from uwbench.scenes.synthetic import synthetic_capture
 
 
 def _rig(n_cameras: int, water: int = 6, air: int = 5):

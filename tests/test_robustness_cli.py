@@ -9,9 +9,9 @@ import cv2
 import numpy as np
 import pytest
 
-from bench.cli import main
-from scenes import io
-from scenes.capture import CACHE_FILE
+from uwbench.bench.cli import main
+from uwbench.core import files
+from uwbench.scenes.capture import CACHE_FILE
 
 TINY = """name = "tiny"
 seed = {seed}
@@ -99,7 +99,7 @@ def test_calibrate_refuses_a_stale_observations_file(capture, tmp_path, capsys):
 
 def test_interrupted_render_of_a_changed_spec_is_refused_then_resumes(capture, tmp_path, capsys, monkeypatch):
     cap, _ = capture
-    from scenes.render import Renderer
+    from uwbench.scenes.render import Renderer
 
     real, calls = Renderer.render, []
 
@@ -270,7 +270,7 @@ def test_garbage_inputs_name_the_file(capture, tmp_path, capsys):
 def test_atomic_writes_respect_the_umask(tmp_path, umask):
     old = os.umask(umask)
     try:
-        io.atomic_write_bytes(tmp_path / "f.bin", b"x")
+        files.atomic_write_bytes(tmp_path / "f.bin", b"x")
     finally:
         os.umask(old)
     assert (tmp_path / "f.bin").stat().st_mode & 0o777 == 0o666 & ~umask

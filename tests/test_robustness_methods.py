@@ -10,11 +10,11 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-import methods
-from methods.entry import resolve_options
-from methods.errors import ObservationsError, OptionError
-from methods.observations import load_observations
 from tests.synth import observations, spec_with
+from uwbench import methods
+from uwbench.methods.entry import resolve_options
+from uwbench.methods.errors import ObservationsError, OptionError
+from uwbench.methods.observations import load_observations
 
 
 @pytest.fixture(scope="module")
@@ -182,9 +182,9 @@ def test_a_stereo_rig_without_a_baseline_is_warned_about():
 
 
 def test_newton_loops_raise_instead_of_returning_unconverged_values():
-    from methods import flatport, sun_ga
-    from methods.errors import ModelError
-    from scenes import optics
+    from uwbench.methods import flatport, sun_ga
+    from uwbench.methods.errors import ModelError
+    from uwbench.scenes import optics
 
     port = flatport.Port((0.0, 0.0, 1.0), 20.0, 10.0, 1.0, 1.5, 1.333)
     r = np.array([10.0, np.nan])

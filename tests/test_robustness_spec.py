@@ -9,13 +9,13 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from scenes.spec import PRESET_DIR, MAX_IMAGE_PIXELS, ScaleError, SceneSpec, SpecError, load_spec, parse_spec, scaled
+from uwbench.scenes.spec import MAX_IMAGE_PIXELS, PRESET_DIR, ScaleError, SceneSpec, SpecError, load_spec, parse_spec, scaled
 
 # The spec's top-level tables and keys (parse_spec's), and "spec" for the spec as a whole. An edit may
 # add one the preset lacks (hypothesis can draw "water" as an unknown key's name): its error names it.
 SECTIONS = ("name", "seed", "description", "board", "cameras", "views", "priors", "render", "sphere_bar", "rig", "water",
             "lights", "finish", "background", "spec")
-FIELD = re.compile(r"^(%s)[\w\[\]./]*[ :]" % "|".join(SECTIONS))
+FIELD = re.compile(r"^({})[\w\[\]./]*[ :]".format("|".join(SECTIONS)))
 
 
 def preset_data(name):
@@ -144,7 +144,7 @@ def test_tir_boundary_follows_snell():
     spec = load_spec("sun2024")
     import numpy as np
 
-    from scenes.spec import _image_border_rays
+    from uwbench.scenes.spec import _image_border_rays
 
     cos_min = float((_image_border_rays(spec.cameras[0]) @ np.array(spec.cameras[0].port.normal)).min())
     n_limit = 1.49 / math.sqrt(1 - cos_min**2)  # n_air at which the widest ray just reaches TIR in the glass

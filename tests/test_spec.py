@@ -4,8 +4,8 @@ import tomllib
 import numpy as np
 import pytest
 
-from scenes.poses import PoseError, sample_poses, camera_from_board, true_corners
-from scenes.spec import PRESET_DIR, SpecError, load_spec, parse_spec, preset_names, scaled
+from uwbench.scenes.poses import PoseError, camera_from_board, sample_poses, true_corners
+from uwbench.scenes.spec import PRESET_DIR, SpecError, load_spec, parse_spec, preset_names, scaled
 
 
 def sun_data():

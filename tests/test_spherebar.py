@@ -4,13 +4,13 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from bench import regress
-from bench.experiments import gate_values
-from bench.metrics import sphere_rows
-from bench.spherebar import MeasureError, find_outlines, fit_sphere, measure_posture
-from methods.flatport import Port, backproject, project
-from scenes.spec import SpecError, load_spec, parse_spec, scaled
-from scenes.sphere_bar import fits, sample_postures
+from uwbench.bench.harness import regress
+from uwbench.bench.harness.experiments import gate_values
+from uwbench.bench.harness.metrics import sphere_rows
+from uwbench.bench.rig.spherebar import MeasureError, find_outlines, fit_sphere, measure_posture
+from uwbench.methods.flatport import Port, backproject, project
+from uwbench.scenes.spec import SpecError, load_spec, parse_spec, scaled
+from uwbench.scenes.sphere_bar import fits, sample_postures
 
 from .conftest import slow_reduced
 
@@ -53,7 +53,7 @@ def _refractive_tangent_rays(K, port, cam_from_rig, C_rig, R, n=48):
     for phi in np.linspace(0, 2 * np.pi, n, endpoint=False):
         step = np.array([np.cos(phi), np.sin(phi)])
 
-        def gap(s):
+        def gap(s, step=step):
             o, d = backproject((uv_c + s * step)[None], K, np.zeros(5), port)
             w = C - o[0]
             return np.linalg.norm(w - (w @ d[0]) * d[0]) - R
@@ -103,7 +103,7 @@ def test_spline_coefficients_once_per_image_sample_as_map_coordinates_does():
     import cv2
     from scipy.ndimage import map_coordinates
 
-    from bench.spherebar import _SPLINE_PAD_PX, _spline_coefficients
+    from uwbench.bench.rig.spherebar import _SPLINE_PAD_PX, _spline_coefficients
 
     rng = np.random.default_rng(3)
     blurred = cv2.GaussianBlur(rng.random((120, 170)), (0, 0), 1.5)
@@ -137,7 +137,7 @@ def test_outline_detection_refuses_a_missing_sphere():
 def _spec_with_bar(**bar):
     import tomllib
 
-    from scenes.spec import PRESET_DIR
+    from uwbench.scenes.spec import PRESET_DIR
 
     data = tomllib.loads((PRESET_DIR / "liu2022-sim.toml").read_text())
     data["sphere_bar"].update(bar)
@@ -171,10 +171,10 @@ def test_posture_whose_sphere_leaves_the_image_is_refused():
 @pytest.mark.slow
 def test_measurement_on_a_render_with_the_truth_oracle_meets_the_floor(variant):
     """The whole chain (render, outlines, back-projection, fit) with the true cameras: the floor."""
-    from bench.oracle import truth_cameras
-    from methods.calibration import Calibration
-    from scenes.capture import _camera_truth
-    from scenes.render import SphereRenderer
+    from uwbench.bench.harness.oracle import truth_cameras
+    from uwbench.methods.calibration import Calibration
+    from uwbench.scenes.capture import _camera_truth
+    from uwbench.scenes.render import SphereRenderer
 
     scale, n = (0.5, 2) if slow_reduced() else (1.0, 4)
     spec = scaled(load_spec("liu2022-sim"), scale)
@@ -196,7 +196,7 @@ def test_measurement_on_a_render_with_the_truth_oracle_meets_the_floor(variant):
 
 
 def _result(spacing_errors, diameter_errors=0.01):
-    """A spherebar result as bench.spherebar.measure writes it, with the given errors."""
+    """A spherebar result as bench.rig.spherebar.measure writes it, with the given errors."""
     posts = []
     for k, e in enumerate(spacing_errors):
         posts.append({"posture": k + 1, "ok": True, "d1_mm": 150.13 + diameter_errors, "d2_mm": 150.13 - diameter_errors,
@@ -224,7 +224,7 @@ def test_sphere_metrics_and_the_gate_fails_if_the_spacing_error_regresses():
 
 
 def test_measure_cli_refuses_bad_arguments(tmp_path):
-    from bench.cli import main
+    from uwbench.bench.cli import main
 
     assert main(["measure", str(tmp_path / "none"), "--calibration", "truth"]) == 2
     assert main(["measure", str(tmp_path), "--calibration", str(tmp_path / "missing.json")]) == 2

@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from methods import sun_ga, sun_ga_kernel
-from scenes import optics
 from tests.synth import observations, spec_with
+from uwbench.methods import sun_ga, sun_ga_kernel
+from uwbench.scenes import optics
 
 
 def test_euler_matrix_is_the_zyx_product():
@@ -166,7 +166,7 @@ def test_refit_is_ours_and_fits_better(strategy3, perpendicular, record_property
     # The tables' re-fit column re-fits a finished run's poses instead of running its GA again: the same numbers,
     # and from the run as read back from its calibration.json.
     assert sun_ga.refit_per_image(paper, perpendicular[1]) == refit.extra["per_image_reprojection_px"]
-    from methods.calibration import Calibration
+    from uwbench.methods.calibration import Calibration
 
     assert sun_ga.refit_per_image(Calibration.from_dict(paper.to_dict()), perpendicular[1]) == refit.extra["per_image_reprojection_px"]
     record_property("strategy3_refit_mean_px", refit.residuals["reprojection_px"])
@@ -196,7 +196,7 @@ def test_strategies_1_and_2_do_worse_and_their_bounds_hold_the_boards(perpendicu
 
 
 def test_the_tables_show_the_per_image_errors_of_extra():
-    from bench.experiments import sun_ga_jobs, sun_per_image_table
+    from uwbench.bench.harness.experiments import sun_ga_jobs, sun_per_image_table
 
     truth, obs = observations(spec_with("sun2024", water=3, air=4))
     seeds = (0, 1, 2)
@@ -232,7 +232,7 @@ def test_tilted_port_runs_and_reports_its_worse_result(record_property):
 
 
 def test_bad_options_are_errors_and_bad_data_are_reasons():
-    from methods.errors import OptionError
+    from uwbench.methods.errors import OptionError
 
     _, obs = observations(spec_with("sun2024", water=2, air=4))
     with pytest.raises(OptionError, match="strategy: 4 is not one of 1, 2, 3"):
@@ -366,7 +366,7 @@ def test_an_in_process_run_after_a_local_cluster_closed_runs_the_kernels_on_one_
     # core a single worker should leave idle), so the benchmark's baseline was no single worker.
     import drjit as dr
 
-    from bench.executor import JobPool, map_jobs
+    from uwbench.bench.runtime.executor import JobPool, map_jobs
 
     monkeypatch.delenv("UWBENCH_SUN_FITNESS", raising=False)
     if dr.thread_count() < 2:
@@ -431,7 +431,7 @@ def test_lockstep_calibrations_are_the_separate_calibrations():
         assert b.extra["lockstep"]["runs"] == len(jobs) and "lockstep" not in a.extra
         assert 0 < b.runtime_s < sum(c.runtime_s for c in together)
     # A run that raises (a bad option) raises for all, or with errors="return" is its exception alone.
-    from methods.errors import OptionError
+    from uwbench.methods.errors import OptionError
 
     with pytest.raises(OptionError, match="population"):
         sun_ga.calibrate.lockstep([jobs[2], (obs, {"population": 2})])
@@ -448,7 +448,7 @@ def load_like_without_air(obs):
     """The observations with no in-air views: sun_ga's zhang step cannot run."""
     import copy
 
-    from methods.observations import load_observations
+    from uwbench.methods.observations import load_observations
 
     d = copy.deepcopy(obs if isinstance(obs, dict) else obs.to_dict())
     d["sets"]["air"] = []
@@ -456,8 +456,8 @@ def load_like_without_air(obs):
 
 
 def test_request_count_is_the_populations_a_calibration_yields(monkeypatch):
-    from methods.entry import resolve_options
-    from methods.observations import load_observations
+    from uwbench.methods.entry import resolve_options
+    from uwbench.methods.observations import load_observations
 
     # Tiny GAs fit badly; scoring their result (which may not project) is not what is counted here.
     monkeypatch.setattr(sun_ga, "per_image_errors", lambda *a: {})
@@ -483,7 +483,7 @@ def test_request_count_is_the_populations_a_calibration_yields(monkeypatch):
 
 
 def test_a_lockstep_reports_its_progress_up_to_one(monkeypatch):
-    from methods import entry
+    from uwbench.methods import entry
 
     monkeypatch.setattr(entry, "PROGRESS_INTERVAL_S", 0.0)  # every round, to see them all
     obs = observations(spec_with("sun2024"))[1]

@@ -17,9 +17,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from bench import sweep as sw
-from bench.cli import main
 from tests.conftest import slow_reduced
+from uwbench.bench.cli import main
+from uwbench.bench.harness import sweep as sw
 
 ROOT = Path(__file__).resolve().parents[1]
 REQUIRED = ["task", "method", "metric", "value", "unit", "seed", "runtime_s", "converged"]
@@ -82,7 +82,7 @@ def test_every_invalid_axis_key_or_value_is_an_error_naming_it(tmp_path, body, m
 
 
 def test_dotted_paths_edit_the_spec_data():
-    from scenes.spec import parse_spec
+    from uwbench.scenes.spec import parse_spec
 
     data, _ = sw._scene_data("liu2022-sim", ROOT, "test")
     # liu2022-sim states its ports by normal: a tilt axis replaces it, both cameras via [*].
@@ -174,17 +174,17 @@ def test_arrow_columns_are_the_columns_pyarrow_makes_from_pandas_data(floats, in
 
 WORKER_SCRIPT = """
 import json, pickle, sys
-import scenes.synthetic
-from bench import sweep as sw
-from bench.executor import _pinned
+import uwbench.scenes.synthetic as synthetic
+from uwbench.bench.harness import sweep as sw
+from uwbench.bench.runtime.executor import _pinned
 
 def no_sampling(spec):
     raise AssertionError("a worker sampled poses that prepare_inputs had cached")
 
-scenes.synthetic.sample_all_poses = no_sampling
+synthetic.sample_all_poses = no_sampling
 tasks, dtypes, results = pickle.loads(open(sys.argv[1], "rb").read())
 out = _pinned(sw.run_tasks, tasks[:1], results, dtypes) + _pinned(sw.run_tasks, tasks[1:2], results, dtypes)
-from scenes.capture import renderer_fingerprint
+from uwbench.scenes.capture import renderer_fingerprint
 print(json.dumps({"out": out, "loaded": [m for m in ("pandas", "matplotlib") if m in sys.modules],
                   "fingerprinted": renderer_fingerprint.cache_info().currsize}))
 """
@@ -240,24 +240,24 @@ def test_a_variant_whose_views_cannot_be_sampled_is_failure_rows_not_a_dead_swee
 def test_several_variants_views_are_sampled_on_the_workers_once_each(tmp_path, monkeypatch):
     """On a cluster, variants whose views are not cached yet are sampled by the workers, in parallel,
     one job each (the client samples none); the rows are the in-process run's."""
-    import scenes.synthetic
+    import uwbench.scenes.synthetic as synthetic
 
     path = _write(tmp_path, TINY.format(extra='"views.margin_px" = [10.0, 20.0]').replace(
         '["zhang", "liu_4d", "truth"]', '["truth"]').replace("seeds = 2", "seeds = 1"))
 
-    sampled_here, real = [], scenes.synthetic.sample_all_poses
+    sampled_here, real = [], synthetic.sample_all_poses
 
     def counting(spec):
         sampled_here.append(spec.name)
         return real(spec)
 
-    from bench.executor import JobPool
+    from uwbench.bench.runtime.executor import JobPool
 
     # On a caller's cluster that the sweep closes when its tasks are done (as `uwbench sweep` starts one).
     pool = JobPool(2).start()
     with monkeypatch.context() as m:
-        m.setattr(scenes.synthetic, "sample_all_poses", counting)
-        m.setattr(scenes.synthetic, "_VIEWS_CACHE", {})
+        m.setattr(synthetic, "sample_all_poses", counting)
+        m.setattr(synthetic, "_VIEWS_CACHE", {})
         cluster = sw.run_sweep(path, tmp_path / "cluster", captures=tmp_path / "captures", progress=False,
                                figures=False, pool=pool, close_pool=True)
     assert pool._client is None and pool._cluster is None  # closed by the sweep
@@ -276,7 +276,7 @@ def test_several_variants_views_are_sampled_on_the_workers_once_each(tmp_path, m
 def test_the_summary_imports_start_in_a_thread_where_they_are_missing():
     """A cluster sweep imports pandas and matplotlib while its workers run (not after the last task);
     in a process that has them, no thread starts."""
-    code = ("import sys, threading; import bench.sweep as sw; assert 'pandas' not in sys.modules; "
+    code = ("import sys, threading; import uwbench.bench.harness.sweep as sw; assert 'pandas' not in sys.modules; "
             "sw._import_for_summary_in_background(True); "
             "[t.join() for t in threading.enumerate() if t.name == 'uwbench-summary-imports']; "
             "assert {'pandas', 'pyarrow.parquet', 'matplotlib.pyplot'} <= set(sys.modules); "
@@ -288,7 +288,7 @@ def test_the_summary_imports_start_in_a_thread_where_they_are_missing():
 def test_bench_sweep_times_uwbench_sweep_commands_and_names_a_failed_one(tmp_path, monkeypatch):
     """`uwbench bench sweep --processes`: each run is a `uwbench sweep` command whose rows are read back;
     what is not seen from outside a command is NaN, not a number; a failing command is an error quoting it."""
-    from bench.benchmarks import bench_sweep
+    from uwbench.bench.harness.benchmarks import bench_sweep
 
     small = TINY.format(extra="").replace('["zhang", "liu_4d", "truth"]', '["zhang"]')
     (row,) = bench_sweep(worker_counts=(1,), processes=True, sweep_text=small)
@@ -299,12 +299,12 @@ def test_bench_sweep_times_uwbench_sweep_commands_and_names_a_failed_one(tmp_pat
     failing.write_text("#!/bin/sh\necho 'no workers here' >&2\nexit 3\n")
     failing.chmod(0o755)
     monkeypatch.setattr(sys, "executable", str(failing))
-    with pytest.raises(RuntimeError, match="bench sweep: `.*python -m bench.cli sweep .*` failed: no workers here"):
+    with pytest.raises(RuntimeError, match="bench sweep: `.*python -m uwbench.bench.cli sweep .*` failed: no workers here"):
         bench_sweep(worker_counts=(1,), processes=True, sweep_text=small)
 
 
 def test_cli_sweep_list_and_errors(tmp_path, capsys, monkeypatch):
-    from bench.executor import JobPool
+    from uwbench.bench.runtime.executor import JobPool
 
     started, real_start = [], JobPool.start
 
@@ -356,7 +356,7 @@ def _exactly_once(out: Path, path: Path) -> pd.DataFrame:
 
 
 def _worker_processes(client_pid: int) -> list:
-    """The local Dask workers under ``client_pid``: forks of its fork server (bench.forkserver; the
+    """The local Dask workers under ``client_pid``: forks of its fork server (bench.runtime.forkserver; the
     server is the client's child, and its forks have its command line) or, spawned, its children
     that run spawn_main."""
     import psutil
@@ -382,7 +382,7 @@ def _wait_for_results(out: Path, proc: subprocess.Popen, n: int, timeout: float 
 def test_sigkill_of_the_client_then_resume_gives_every_row_once(tmp_path):
     path = _write(tmp_path, KILL.format(seeds=6))
     out = tmp_path / "out"
-    cmd = [sys.executable, "-m", "bench.cli", "sweep", str(path), "--out", str(out), "--workers", "1", "--quiet"]
+    cmd = [sys.executable, "-m", "uwbench.bench.cli", "sweep", str(path), "--out", str(out), "--workers", "1", "--quiet"]
     proc = subprocess.Popen(cmd, cwd=ROOT, env=_env(), start_new_session=True, stderr=subprocess.PIPE)
     _wait_for_results(out, proc, 3)
     os.killpg(proc.pid, signal.SIGKILL)
@@ -399,7 +399,7 @@ def test_sigkill_of_the_client_then_resume_gives_every_row_once(tmp_path):
 def test_sigkill_of_one_worker_loses_and_duplicates_nothing(tmp_path):
     path = _write(tmp_path, KILL.format(seeds=4 if slow_reduced() else 10))
     out = tmp_path / "out"
-    cmd = [sys.executable, "-m", "bench.cli", "sweep", str(path), "--out", str(out), "--workers", "2", "--quiet"]
+    cmd = [sys.executable, "-m", "uwbench.bench.cli", "sweep", str(path), "--out", str(out), "--workers", "2", "--quiet"]
     proc = subprocess.Popen(cmd, cwd=ROOT, env=_env(), start_new_session=True, stderr=subprocess.PIPE, text=True)
     try:
         _wait_for_results(out, proc, 1, timeout=120)
@@ -452,11 +452,11 @@ def test_real_scheduler_and_two_dask_workers_give_the_local_rows(tmp_path):
 
 
 def test_rendered_tasks_calibrate_through_a_shared_cache(tmp_path, monkeypatch):
-    """calibrations=DIR: a rendered task's calibration is stored in bench.pipeline's cache under its
+    """calibrations=DIR: a rendered task's calibration is stored in bench.harness.pipeline's cache under its
     content key, so an experiment asking for the same calibration of the same observations (the
     paper's Table 4 and Fig. 6 at zero noise) finds it; a rerun of the sweep's tasks finds theirs."""
-    import methods as methods_pkg
-    from bench.pipeline import calibrate_cached
+    import uwbench.methods as methods_pkg
+    from uwbench.bench.harness.pipeline import calibrate_cached
 
     path = _write(tmp_path, 'scene = "sun2024"\nscale = 0.25\nsource = "render"\nmethods = ["zhang", "truth"]\nseeds = 1\n'
                             '[options]\nall = { held_out = "last:2" }\n[axes]\n"noise.image_gray" = [0.0, 0.5]\n'

@@ -48,7 +48,7 @@ DISPERSION_REFERENCE_NM = 550.0
 
 def dispersion_render(halfwidth_nm: float) -> dict:
     """[render] keys for dispersion over 550 -/+ ``halfwidth_nm`` (BT.601 weights, PMMA glass)."""
-    from scenes.dispersion import DEFAULT_BAND_WEIGHTS
+    from uwbench.scenes.dispersion import DEFAULT_BAND_WEIGHTS
 
     ref = DISPERSION_REFERENCE_NM
     return {"dispersion": True, "glass_abbe": DISPERSION_GLASS_ABBE, "reference_nm": ref,
@@ -56,8 +56,8 @@ def dispersion_render(halfwidth_nm: float) -> dict:
 
 
 def _truth_models(spec):
-    from methods.camera import CameraModel
-    from scenes.capture import _camera_truth
+    from uwbench.methods.camera import CameraModel
+    from uwbench.scenes.capture import _camera_truth
 
     return [CameraModel.from_dict(_camera_truth(c), f"{spec.name} camera {c.name}") for c in spec.cameras]
 
@@ -67,12 +67,11 @@ def measure_condition(spec, n_views: int, detectors=DETECTORS, views=None) -> li
 
     One row per detector: bias (x, y, norm), spread and the oracle's held-out residual, px.
     """
-    from methods.residuals import estimate_rig_pose
-    from scenes import dispersion
-    from scenes.poses import camera_from_board, sample_poses, true_corners, true_corners_by_band
-    from scenes.render import Renderer, apply_sensor
-
-    from .detect import detect_corners
+    from uwbench.bench.rig.detect import detect_corners
+    from uwbench.methods.residuals import estimate_rig_pose
+    from uwbench.scenes import dispersion
+    from uwbench.scenes.poses import camera_from_board, sample_poses, true_corners, true_corners_by_band
+    from uwbench.scenes.render import Renderer, apply_sensor
 
     poses = views if views is not None else sample_poses(spec, "water", max(n_views, spec.views.water))[:n_views]
     models = _truth_models(spec)
@@ -145,7 +144,7 @@ def with_effect(spec, render: dict | None = None, water=None, lights=None, **sce
 
 def clean_of(spec):
     """The preset's geometry with every realism effect off (the clean condition)."""
-    from scenes.spec import REALISM_RENDER_DEFAULTS, RenderSpec
+    from uwbench.scenes.spec import REALISM_RENDER_DEFAULTS, RenderSpec
 
     d = RenderSpec()
     keep = {k: getattr(d, k) for k in ("noise", "full_well_e", "read_noise_e", "bit_depth", "psf_sigma_px", "edge_spp")}
@@ -155,7 +154,7 @@ def clean_of(spec):
 
 def effect_sweeps(tank_spec) -> dict[str, list[tuple[float, object]]]:
     """{effect: [(strength, spec)]}: each effect alone on the clean scene, at the tank's sensor noise where it needs one."""
-    from scenes.spec import BackgroundSpec, FinishSpec, LightSpec, WaterSpec
+    from uwbench.scenes.spec import BackgroundSpec, FinishSpec, LightSpec, WaterSpec
 
     clean = clean_of(tank_spec)
     r = tank_spec.render
@@ -213,7 +212,7 @@ def run_effects(tank_spec, n_views: int, progress: bool = False) -> pd.DataFrame
 
 
 def plot_effects(df: pd.DataFrame, path: Path) -> None:
-    from .report import _plt, save_figure
+    from uwbench.bench.harness.report import _plt, save_figure
 
     plt = _plt()
     effects = list(dict.fromkeys(df["effect"]))
@@ -262,9 +261,8 @@ REALISM_VIEWS = 3
 
 def realism(ctx) -> pd.DataFrame:
     """``uwbench run realism``: the per-effect table and figure (sun2024-tank's effects, one at a time)."""
-    from scenes.spec import load_spec, scaled
-
-    from .report import header, markdown_table, write_text
+    from uwbench.bench.harness.report import header, markdown_table, write_text
+    from uwbench.scenes.spec import load_spec, scaled
 
     tank = scaled(load_spec("sun2024-tank"), REALISM_SCALE)
     df = run_effects(tank, REALISM_VIEWS, progress=ctx.progress)

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from scenes.io import atomic_write_bytes
+from uwbench.core.files import atomic_write_bytes
 
 
 def _plt():
@@ -79,7 +79,7 @@ def plot_ga_convergence(runs: dict, path: Path) -> None:
 
 def plot_corner_errors(runs: dict, obs, path: Path, scene: str) -> None:
     """Sun's Fig. 15: per-corner error (e_x, e_y) of every method on the train views, and ||e|| histograms."""
-    from methods.residuals import view_errors
+    from uwbench.methods.residuals import view_errors
 
     plt = _plt()
     names = list(runs)

@@ -30,9 +30,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from methods.observations import OBS_SCHEMA, SETS, corners_to_json, schema_for
-from scenes.capture import CACHE_FILE, CAPTURE_SCHEMA, read_manifest
-from scenes.io import atomic_write_json, read_json, sha256_file
+from uwbench.core.errors import DataError
+from uwbench.core.files import atomic_write_json, read_json, sha256_file
+from uwbench.methods.observations import OBS_SCHEMA, SETS, corners_to_json, schema_for
+from uwbench.scenes.capture import CACHE_FILE, CAPTURE_SCHEMA, read_manifest
 
 log = logging.getLogger("uwbench.detect")
 
@@ -45,7 +46,7 @@ def detector_revision() -> str:
     Replaces a revision number bumped by hand: a change to detection re-detects cached
     observations, a comment edit does not.
     """
-    from scenes.io import code_fingerprint
+    from uwbench.core.cache import code_fingerprint
 
     blob = f"{code_fingerprint([__file__])}|opencv {cv2.__version__}|numpy {np.__version__}"
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
@@ -61,7 +62,7 @@ FIRST_SQUARES = ("black", "white", "auto")
 DEFAULT_FIRST_SQUARE = "black"  # the renderer's board (scenes.render.board_texture)
 
 
-class CaptureError(ValueError):
+class CaptureError(DataError):
     """A capture folder that cannot be detected as it is; the message names the file and the fix."""
 
 
@@ -278,9 +279,9 @@ def detect_corners(img: np.ndarray, cols: int, rows: int, blur_sigma_px: float =
     renderer's) or ``white``; ``auto`` is decided per capture by detect_capture, not per image.
     """
     if detector not in DETECTORS:
-        raise ValueError(f"detector: {detector!r} is not one of {list(DETECTORS)}")
+        raise DataError(f"detector: {detector!r} is not one of {list(DETECTORS)}")
     if first_square not in ("black", "white"):
-        raise ValueError(f"first_square: {first_square!r} must be 'black' or 'white' for one image (auto is per capture: detect_capture)")
+        raise DataError(f"first_square: {first_square!r} must be 'black' or 'white' for one image (auto is per capture: detect_capture)")
     # The fast check first: where the full search fails, it fails slowly (1-2 s per flag set on a noisy
     # tank image, against milliseconds for a find), and the fast check rejects most of those images
     # at once. It also rejects some boards the full search finds, so the full search stays, last.
@@ -337,8 +338,8 @@ _CHARUCO_UPSAMPLE_MAX_SIDE = 2048  # larger images have marker cells big enough 
 
 
 def charuco_board_of(board: dict):
-    """scenes.spec.BoardSpec of capture.json's ChArUco board record (its OpenCV CharucoBoard: .opencv_charuco())."""
-    from scenes.spec import BoardSpec
+    """uwbench.scenes.spec.BoardSpec of capture.json's ChArUco board record (its OpenCV CharucoBoard: .opencv_charuco())."""
+    from uwbench.scenes.spec import BoardSpec
 
     return BoardSpec(int(board["cols"]), int(board["rows"]), float(board["square_mm"]), type="charuco",
                      dictionary=board["dictionary"], marker_ratio=float(board["marker_ratio"]))
@@ -476,7 +477,7 @@ def load_capture_meta(capture_dir: str | Path) -> dict:
     if kind not in ("chess", "charuco"):
         raise _fail(path, "board.type", f"must be 'chess' or 'charuco', got {kind!r}")
     if kind == "charuco":
-        from scenes.spec import SpecError, _parse_board
+        from uwbench.scenes.spec import SpecError, _parse_board
 
         try:  # the spec's own checks of a ChArUco board (dictionary name, markers enough, ratio)
             _parse_board({k: board[k] for k in ("cols", "rows", "square_mm", "type", "dictionary", "marker_ratio") if k in board})
@@ -626,7 +627,7 @@ def detect_capture_variants(capture_dir: str | Path, variants: list[tuple[float,
     from tqdm import tqdm
 
     if detector not in DETECTORS:
-        raise ValueError(f"detector: {detector!r} is not one of {list(DETECTORS)}")
+        raise DataError(f"detector: {detector!r} is not one of {list(DETECTORS)}")
     if not variants:
         return []
     capture_dir = Path(capture_dir)
@@ -637,7 +638,7 @@ def detect_capture_variants(capture_dir: str | Path, variants: list[tuple[float,
     cols, rows = int(board["cols"]), int(board["rows"])
     charuco = charuco_board_of(board) if board.get("type") == "charuco" else None
     if charuco is not None and detector != "auto":
-        raise ValueError(f"detector: {detector!r} finds chessboards; {capture_dir} has a ChArUco board, found by its markers "
+        raise DataError(f"detector: {detector!r} finds chessboards; {capture_dir} has a ChArUco board, found by its markers "
                          "(cv2.aruco): use --detector auto")
     jobs = [(s, i, cam, rel) for s, views in meta["sets"].items() for i, v in enumerate(views) for cam, rel in v["images"].items()]
 

@@ -1,5 +1,5 @@
 """Logging of uwbench's local Dask workers: imported by each worker process as it starts (it imports
-distributed, which every worker has loaded by then; bench.executor, imported by the client before it
+distributed, which every worker has loaded by then; bench.runtime.executor, imported by the client before it
 needs a cluster, does not).
 
 A worker whose cluster is closing can log "Failed to communicate with scheduler during heartbeat"

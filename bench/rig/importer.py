@@ -16,11 +16,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from methods.observations import SETS
-from scenes.capture import CACHE_FILE, CAPTURE_SCHEMA
-from scenes.io import atomic_write_json, read_json
-
-from .detect import FIRST_SQUARES, CaptureError
+from uwbench.bench.rig.detect import FIRST_SQUARES, CaptureError
+from uwbench.core.errors import DataError
+from uwbench.core.files import atomic_write_json, read_json
+from uwbench.methods.observations import SETS
+from uwbench.scenes.capture import CACHE_FILE, CAPTURE_SCHEMA
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff")
 SINGLE_CAMERA = "cam0"
@@ -41,25 +41,25 @@ def parse_charuco_board(text: str) -> dict:
     COLS x ROWS count inner corners, as for a chessboard (OpenCV's CharucoBoard of 10 x 7 squares is
     9x6); DICTIONARY is the ArUco dictionary's OpenCV name, MARKER_RATIO the marker side over the square side.
     """
-    from scenes.spec import SpecError, _parse_board
+    from uwbench.scenes.spec import SpecError, _parse_board
 
     parts = (text or "").split(":")
     example = "e.g. charuco:9x6:30:DICT_4X4_50:0.7"
     if len(parts) != 5:
-        raise ValueError(f"--board {text!r}: expected charuco:COLSxROWS:SQUARE_MM:DICTIONARY:MARKER_RATIO, {example}")
+        raise DataError(f"--board {text!r}: expected charuco:COLSxROWS:SQUARE_MM:DICTIONARY:MARKER_RATIO, {example}")
     m = re.match(r"^\s*(\d+)\s*[xX×]\s*(\d+)\s*$", parts[1])
     try:
         square, ratio = float(parts[2]), float(parts[4])
     except ValueError:
-        raise ValueError(f"--board {text!r}: the square side (mm) and the marker ratio must be numbers, {example}") from None
+        raise DataError(f"--board {text!r}: the square side (mm) and the marker ratio must be numbers, {example}") from None
     if not m:
-        raise ValueError(f"--board {text!r}: {parts[1]!r} is not COLSxROWS (inner corners), {example}")
+        raise DataError(f"--board {text!r}: {parts[1]!r} is not COLSxROWS (inner corners), {example}")
     board = {"cols": int(m.group(1)), "rows": int(m.group(2)), "square_mm": square, "type": "charuco",
              "dictionary": parts[3].strip(), "marker_ratio": ratio}
     try:  # the spec's own checks: dictionary name, markers enough for the board, ratio range
         _parse_board(dict(board))
     except SpecError as exc:
-        raise ValueError(f"--board {text!r}: {exc}") from None
+        raise DataError(f"--board {text!r}: {exc}") from None
     return board
 
 
@@ -72,20 +72,20 @@ def parse_board(text: str) -> dict:
         return parse_charuco_board(text.strip())
     m = _BOARD_RE.match(text or "")
     if not m:
-        raise ValueError(f"--board {text!r}: expected COLSxROWS:SQUARE_MM, inner corners and the square side in mm, e.g. 9x6:25")
+        raise DataError(f"--board {text!r}: expected COLSxROWS:SQUARE_MM, inner corners and the square side in mm, e.g. 9x6:25")
     cols, rows = int(m.group(1)), int(m.group(2))
     try:
         square = float(m.group(3))
     except ValueError:
-        raise ValueError(f"--board {text!r}: {m.group(3)!r} is not a number of mm, e.g. 9x6:25") from None
+        raise DataError(f"--board {text!r}: {m.group(3)!r} is not a number of mm, e.g. 9x6:25") from None
     if cols < 2 or rows < 2:
-        raise ValueError(f"--board {text!r}: cols and rows count inner corners (where four squares meet) and must be >= 2")
+        raise DataError(f"--board {text!r}: cols and rows count inner corners (where four squares meet) and must be >= 2")
     if (cols + rows) % 2 == 0:
-        raise ValueError(f"--board {text!r}: cols + rows must be odd: a {cols} x {rows} board looks the same turned by 180 "
+        raise DataError(f"--board {text!r}: cols + rows must be odd: a {cols} x {rows} board looks the same turned by 180 "
                          f"degrees, so its corners cannot be ordered alike in every view; count the inner corners again "
                          f"(a board of 10 x 7 squares has 9 x 6) or print a board such as 9x6")
     if not math.isfinite(square) or square <= 0:
-        raise ValueError(f"--board {text!r}: the square side must be a positive number of mm (measure the printed board)")
+        raise DataError(f"--board {text!r}: the square side must be a positive number of mm (measure the printed board)")
     return {"cols": cols, "rows": rows, "square_mm": square}
 
 
@@ -101,29 +101,29 @@ def parse_priors(pairs: list[str] | None) -> dict:
         key, sep, text = (pair or "").partition("=")
         key = key.strip()
         if not sep or key not in PRIOR_KEYS:
-            raise ValueError(f"--prior {pair!r}: expected KEY=VALUE with KEY one of {', '.join(PRIOR_KEYS)}, e.g. --prior t_mm=10")
+            raise DataError(f"--prior {pair!r}: expected KEY=VALUE with KEY one of {', '.join(PRIOR_KEYS)}, e.g. --prior t_mm=10")
         if key in given:
-            raise ValueError(f"--prior {key}: given twice; give each prior once")
+            raise DataError(f"--prior {key}: given twice; give each prior once")
         given.add(key)
         if key in BOOL_PRIORS:
             flag = _BOOLS.get(text.strip().lower())
             if flag is None:
-                raise ValueError(f"--prior {pair!r}: {key} must be true or false")
+                raise DataError(f"--prior {pair!r}: {key} must be true or false")
             priors[key] = flag
             continue
         try:
             value = float(text)
         except ValueError:
-            raise ValueError(f"--prior {pair!r}: {text.strip()!r} is not a number") from None
+            raise DataError(f"--prior {pair!r}: {text.strip()!r} is not a number") from None
         low, what = (1.0, "a refractive index >= 1") if key.startswith("n_") else (0.0, "a length >= 0 in mm")
         if not math.isfinite(value) or value < low:
-            raise ValueError(f"--prior {pair!r}: must be {what}")
+            raise DataError(f"--prior {pair!r}: must be {what}")
         priors[key] = value
     if priors["n_water"] < priors["n_air"]:
-        raise ValueError(f"--prior n_water={priors['n_water']:g}: less than n_air={priors['n_air']:g}; water is denser than air")
+        raise DataError(f"--prior n_water={priors['n_water']:g}: less than n_air={priors['n_air']:g}; water is denser than air")
     if priors.get("shared_interface"):
         if priors.setdefault("t_mm", 0.0) > 0:
-            raise ValueError(f"--prior shared_interface=true with t_mm={priors['t_mm']:g}: a shared interface is one air|water "
+            raise DataError(f"--prior shared_interface=true with t_mm={priors['t_mm']:g}: a shared interface is one air|water "
                              "plane, no glass; drop t_mm (or give t_mm=0), or drop shared_interface for ports with glass")
     return priors
 
@@ -233,7 +233,7 @@ def import_photos(root: str | Path, board: dict, priors: dict, *, first_square: 
     """
     root = Path(root)
     if first_square not in FIRST_SQUARES:
-        raise ValueError(f"first_square: {first_square!r} is not one of {list(FIRST_SQUARES)}")
+        raise DataError(f"first_square: {first_square!r} is not one of {list(FIRST_SQUARES)}")
     if (root / CACHE_FILE).exists() or (root / "truth.json").exists():
         raise CaptureError(f"{root}: a rendered capture (it has {CACHE_FILE} or truth.json); import is for your own photos: "
                            "`uwbench detect` reads a render's capture.json as it is")

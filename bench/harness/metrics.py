@@ -15,10 +15,10 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from methods.calibration import Calibration
-from methods.observations import Observations, load_observations
-from methods.residuals import estimate_rig_pose, pose_errors, residual_stats
-from methods.flatport import ModelError
+from uwbench.methods.calibration import Calibration
+from uwbench.methods.flatport import ModelError
+from uwbench.methods.observations import Observations, load_observations
+from uwbench.methods.residuals import estimate_rig_pose, pose_errors, residual_stats
 
 if TYPE_CHECKING:  # pandas is imported where a DataFrame is made: a sweep's worker scores without it
     import pandas as pd
@@ -260,7 +260,7 @@ def summary(df: pd.DataFrame, metric: str, set_name: str | None = None, split: s
     return df[q].groupby("method", sort=False)["value"].mean()
 
 
-# --------------------------------------------------------------------------- sphere bar (bench.spherebar)
+# --------------------------------------------------------------------------- sphere bar (bench.rig.spherebar)
 
 # Rows: set "spherebar", split "-", view = posture number (1-based) or "all", camera = "sphere1" /
 # "sphere2" for one sphere, "all" for the bar. The posture layout (seeded, scenes.sphere_bar) is
@@ -290,7 +290,7 @@ METRICS.update(SPHERE_METRICS)
 
 
 def sphere_rows(result: dict, *, scene: str, method: str | None = None) -> pd.DataFrame:
-    """Tidy rows of one ``uwbench.spherebar/1`` measurement with truth (bench.spherebar.measure)."""
+    """Tidy rows of one ``uwbench.spherebar/1`` measurement with truth (bench.rig.spherebar.measure)."""
     method = method or result["method"]
 
     def row(view, camera, metric, value):

@@ -2,7 +2,7 @@
 
 Each experiment is data (EXPERIMENTS below: scenes, method runs, reports) executed by
 :func:`run`: captures are rendered and detected once (verified caches), calibrations run as
-cached jobs on Dask (bench.executor), metrics come from bench.metrics, and every report states
+cached jobs on Dask (bench.runtime.executor), metrics come from bench.harness.metrics, and every report states
 its definitions, units, split and seeds, with a provenance record beside it.
 """
 
@@ -20,20 +20,30 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from methods import available as available_methods
-from methods.calibration import Calibration
-from methods.fileio import atomic_write_json
-from methods.observations import load_observations
-
-from . import report
-from .executor import JobPool, map_jobs
-from .metrics import METRICS, SPLITS, score, summary
-from .oracle import truth_calibration
-from .conditions import CONDITIONS, condition_note, with_condition
-from .pipeline import _heldout_spec, calibrate_cached, camera_subset, expected_cost, prepare, scene, write_observations  # noqa: F401
-from .pipeline import cached_calibration, calibrate_cached_many, lockstep_units
-from .pipeline import preset_spec as _spec
-from .provenance import provenance
+from uwbench.bench.harness import report
+from uwbench.bench.harness.conditions import CONDITIONS, condition_note, with_condition
+from uwbench.bench.harness.metrics import METRICS, SPLITS, score, summary
+from uwbench.bench.harness.oracle import truth_calibration
+from uwbench.bench.harness.pipeline import (  # noqa: F401
+    _heldout_spec,
+    cached_calibration,
+    calibrate_cached,
+    calibrate_cached_many,
+    camera_subset,
+    expected_cost,
+    lockstep_units,
+    prepare,
+    scene,
+    write_observations,
+)
+from uwbench.bench.harness.pipeline import preset_spec as _spec
+from uwbench.bench.harness.provenance import provenance
+from uwbench.bench.runtime.executor import JobPool, map_jobs
+from uwbench.core.errors import DataError
+from uwbench.core.files import atomic_write_json
+from uwbench.methods import available as available_methods
+from uwbench.methods.calibration import Calibration
+from uwbench.methods.observations import load_observations
 
 # The seed papers' own numbers, for the tables beside ours.
 SUN_TABLE3 = [4.2749, 6.8761, 7.3536, 6.5965, 9.1818, 9.9528, 1.7927, 8.0620, 12.3986, 20.9183]
@@ -78,14 +88,14 @@ class Context:
     workers: int | None = None
     scheduler: str | None = None
     progress: bool = True
-    conditions: tuple[str, ...] = ("clean",)  # the paper experiment's imaging conditions (bench.conditions)
+    conditions: tuple[str, ...] = ("clean",)  # the paper experiment's imaging conditions (bench.harness.conditions)
     condition: str = "clean"  # the one being run
-    pool: object = None  # bench.executor.JobPool of the run: one cluster for all its batches
+    pool: object = None  # bench.runtime.executor.JobPool of the run: one cluster for all its batches
     on_scenes_ready: object = None  # paper_condition calls it once its first scene is rendered and detected
     before_scenes: object = None  # paper_condition calls it before it asks for captures (paper: a background failure raises)
     started: float = field(default_factory=time.perf_counter)
     setups: dict = field(default_factory=dict)
-    provenance: dict | None = None  # computed once, when the run ends (bench.provenance)
+    provenance: dict | None = None  # computed once, when the run ends (bench.harness.provenance)
 
     @property
     def cache(self) -> Path:
@@ -176,7 +186,7 @@ def _sun_ga_settings_note(c: Calibration) -> str:
 
 
 def sun_tables(ctx: Context, sun: dict) -> dict:
-    from methods.sun_ga import refit_per_image
+    from uwbench.methods.sun_ga import refit_per_image
 
     runs = ctx.calibrate(sun_ga_jobs(sun["obs"]), "sun_ga strategies x GA seeds")
     # Our re-fit column: the same strategy-3 runs with final_extrinsics=lsq's poses, computed here
@@ -236,7 +246,7 @@ def _table7(ctx: Context, sc: dict, label: str, paper: bool) -> tuple[pd.DataFra
     for m in order:
         per_seed = ga_frames if m == "sun_ga" else [frames[m]]
 
-        def g(metric, split, set_name="water", camera=None):
+        def g(metric, split, set_name="water", camera=None, per_seed=per_seed, m=m):
             vals = []
             for f in per_seed:
                 v = summary(f, metric, set_name, split, camera)
@@ -423,14 +433,14 @@ def compose_inv(rig_from_b, rig_from_a):
     return Rb.T @ Ra, Rb.T @ (ta - tb)
 
 
-# Liu's Fig. 6 is two built-in sweeps (bench/sweeps/); the paper runs them with its one noise seed.
+# Liu's Fig. 6 is two built-in sweeps (bench/harness/sweeps/); the paper runs them with its one noise seed.
 LIU_FIG6_SWEEPS = {"corner_px": ("liu-fig6-corner", "noise.corner_px"), "intensity_gray": ("liu-fig6-image", "noise.image_gray")}
 LIU_FIG6_SEEDS = (0,)
 
 
 def liu_fig6(ctx: Context, liu: dict, seeds=LIU_FIG6_SEEDS) -> pd.DataFrame:
     """Held-out re-projection vs corner noise and vs image noise on liu2022-sim, through the sweep machinery."""
-    from . import sweep
+    from uwbench.bench.harness import sweep
 
     rows = []
     for kind, (name, axis) in LIU_FIG6_SWEEPS.items():
@@ -451,7 +461,7 @@ def liu_fig6(ctx: Context, liu: dict, seeds=LIU_FIG6_SEEDS) -> pd.DataFrame:
         r = sweep.run_sweep(sw, ctx.root / "sweeps" / sw.name, captures=ctx.root, workers=ctx.workers, scheduler=ctx.scheduler,
                             progress=ctx.progress, stale="delete", pool=ctx.pool, figures=False, calibrations=ctx.cache)
         df = sweep.read_results(r.out)
-        for task, g in df.groupby("task", sort=False):
+        for _task, g in df.groupby("task", sort=False):
             held = g[(g["metric"] == "reprojection_px") & (g["set"] == "water") & (g["split"] == "held_out")]["value"]
             rows.append({"noise": kind, "sigma": float(g[axis].iloc[0]), "method": g["method"].iloc[0], "seed": int(g["seed"].iloc[0]),
                          "converged": bool(g["converged"].iloc[0]),
@@ -466,7 +476,7 @@ def liu_fig6(ctx: Context, liu: dict, seeds=LIU_FIG6_SEEDS) -> pd.DataFrame:
 
 def _fig8_spec():
     """Liu's Fig. 7/8 rig: the liu2022-sim cameras and port, parallel, baseline 1200 mm."""
-    from scenes.spec import load_spec
+    from uwbench.scenes.spec import load_spec
 
     spec = load_spec("liu2022-sim")
     left, right = spec.cameras
@@ -477,8 +487,8 @@ def _fig8_spec():
 
 
 def liu_fig8(ctx: Context, sigma_px: float = 1.0, seed: int = 0) -> pd.DataFrame:
-    from scenes import optics
-    from scenes.synthetic import synthetic_capture
+    from uwbench.scenes import optics
+    from uwbench.scenes.synthetic import synthetic_capture
 
     spec = _fig8_spec()
     truth, obs = synthetic_capture(spec, 0.0, seed=0)
@@ -514,11 +524,11 @@ def spherebar_calibrations(ctx: Context, sc: dict, held_out: str, desc: str, met
     """{method: a rig Calibration} for the sphere bar: stereo methods as calibrated, mono methods composed.
 
     Mono methods run on each camera's views alone (mono_subset) and are placed in the rig by zhang's
-    in-air stereo calibration (bench.spherebar.compose_rig). The options match liu_fig6's, so the
+    in-air stereo calibration (bench.rig.spherebar.compose_rig). The options match liu_fig6's, so the
     calibrations it shares with Fig. 6's zero-noise tasks (the sweep calibrates through the same
     cache) and with liu_table1 (refractive_ba) run once.
     """
-    from .spherebar import compose_rig
+    from uwbench.bench.rig.spherebar import compose_rig
 
     methods = methods or SPHERE_STEREO_METHODS + SPHERE_MONO_METHODS
     obs = sc["obs"]
@@ -546,8 +556,8 @@ def spherebar_calibrations(ctx: Context, sc: dict, held_out: str, desc: str, met
 
 def measure_spherebar(sc: dict, calibs: dict, scene_label: str) -> tuple[dict, pd.DataFrame]:
     """Every calibration (plus the truth oracle) measures the capture's sphere bar: results and tidy rows."""
-    from .metrics import _row, sphere_rows
-    from .spherebar import detect_capture_outlines, measure
+    from uwbench.bench.harness.metrics import _row, sphere_rows
+    from uwbench.bench.rig.spherebar import detect_capture_outlines, measure
 
     outlines = detect_capture_outlines(sc["dir"])
     calibs = dict(calibs) | {"truth": truth_calibration(sc["truth"])}
@@ -609,7 +619,7 @@ def liu_table4(ctx: Context, liu: dict) -> dict:
             f"{liu['spec'].sphere_bar.distance_mm[1]:g} mm from the rig, {len(bar['postures'])} seeded postures (seed "
             f"{liu['spec'].seed}, stream 2). The posture layout is this suite's own convention, not Liu's Fig. 14 and not a "
             "VDI/VDE 2634-2 conformance test.",
-            "Measurement (bench.spherebar, the same for every method): sub-pixel outline edges (derivative maximum of the image "
+            "Measurement (bench.rig.spherebar, the same for every method): sub-pixel outline edges (derivative maximum of the image "
             "blurred with σ = 1 px, corrected for the edge's curvature), every edge pixel back-projected with the method's own "
             "`backproject`, sphere centre and radius by a robust fit of dist(C, ray) − R over the rays of both cameras.",
             "Error = measured − true (mm). Liu's 'SD' is the RMS of his printed errors (0.85 / 0.65 / 1.23 → 0.8 / 0.6 / 1.2), "
@@ -689,7 +699,7 @@ def paper(ctx: Context) -> dict:
     condition's. It takes the cores the calibrations leave idle (between batches, during
     serial scoring and figures), and a condition never waits for captures it does not need yet.
     Renders never overlap each other (scenes.capture's lock), nor detections of one capture
-    (bench.detect's); every result is the same as in sequence. A failure in the thread stops the
+    (bench.rig.detect's); every result is the same as in sequence. A failure in the thread stops the
     run the next time a condition asks for captures; one the main thread no longer waited for (it
     rendered that capture itself, where the thread had stopped) is logged at the end.
     """
@@ -782,7 +792,7 @@ def ci(ctx: Context) -> pd.DataFrame:
     scenes = [
         (scene(ctx, _spec("sun2024-tilted", scale=0.25, water=8, air=6)), MONO_METHODS),
         (scene(ctx, _ci_spherebar(_spec("liu2022-sim", scale=0.5, water=8, air=6))), STEREO_METHODS),
-        # Without the optional package its gated values are reported as not checked (bench.regress), not run.
+        # Without the optional package its gated values are reported as not checked (bench.harness.regress), not run.
         (scene(ctx, _spec("aquacal-2cam", scale=0.5, water=6, air=4)), [m for m in CI_PEER_METHODS if m in available_methods()]),
     ]
     seeds = {"sun_ga": CI_GA_SEEDS}
@@ -958,19 +968,19 @@ def write_paper_index(ctx: Context, result: dict, prov: dict) -> None:
 
 
 def _realism(ctx: Context):
-    from .realism import realism
+    from uwbench.bench.harness.realism import realism
 
     return realism(ctx)
 
 
 def _peers(ctx: Context):
-    from .peers import peers
+    from uwbench.bench.harness.peers import peers
 
     return peers(ctx)
 
 
 def _peers_index(ctx: Context, result: dict, prov: dict) -> None:
-    from .peers import write_peers_index
+    from uwbench.bench.harness.peers import write_peers_index
 
     write_peers_index(ctx, result, prov)
 
@@ -986,13 +996,13 @@ EXPERIMENTS = {"paper": (paper, Path("reports/paper"), write_paper_index), "ci":
 def run(experiment: str, out: str | Path | None = None, captures: str | Path = "captures", workers: int | None = None,
         scheduler: str | None = None, progress: bool = True, conditions=None):
     if experiment not in EXPERIMENTS:
-        raise ValueError(f"unknown experiment {experiment!r}; experiments: {', '.join(EXPERIMENTS)}")
+        raise DataError(f"unknown experiment {experiment!r}; experiments: {', '.join(EXPERIMENTS)}")
     fn, default_out, write_index = EXPERIMENTS[experiment]
-    from .conditions import check_conditions
+    from uwbench.bench.harness.conditions import check_conditions
 
     ctx = Context(Path(out) if out else default_out, Path(captures), workers, scheduler, progress)
     if conditions is not None and experiment != "paper":
-        raise ValueError(f"--condition: only the paper experiment has conditions (got {experiment})")
+        raise DataError(f"--condition: only the paper experiment has conditions (got {experiment})")
     ctx.conditions = check_conditions(conditions if conditions is not None else CONDITIONS)
     ctx.out.mkdir(parents=True, exist_ok=True)
     with JobPool(workers, scheduler) as ctx.pool:

@@ -1,7 +1,7 @@
 """Captures, observations and calibrations with content-hash caches.
 
 - :func:`prepare` renders a spec into ``root/NAME`` (scenes.capture's verified cache) and detects
-  it (bench.detect.ensure_observations: redone only when the capture or the detector changed).
+  it (bench.rig.detect.ensure_observations: redone only when the capture or the detector changed).
 - :func:`calibrate_cached` runs one method on one observations file (:func:`calibrate_cached_many`
   several, in lockstep where the method can), cached under
   ``root/.calibrations/`` by SHA-256 of (the observations' content as canonical JSON, the method,
@@ -21,25 +21,25 @@ import json
 from functools import lru_cache
 from pathlib import Path
 
-from methods.calibration import Calibration
-from methods.errors import CalibrationFileError
-from methods.observations import load_observations
+from uwbench.methods.calibration import Calibration
+from uwbench.methods.errors import CalibrationFileError
+from uwbench.methods.observations import load_observations
 
 
 @lru_cache(maxsize=1)
 def methods_code_hash() -> str:
-    """Fingerprint of every methods/*.py (comments and docstrings aside): part of the calibration key."""
-    import methods
-    from scenes.io import code_fingerprint
+    """Fingerprint of the methods' code and the bottom layer they use (every .py of uwbench.methods and
+    uwbench.core, subfolders included; comments and docstrings aside): part of the calibration key."""
+    from uwbench import core, methods
+    from uwbench.core.cache import code_fingerprint, package_sources
 
-    return code_fingerprint(Path(methods.__file__).parent.glob("*.py"))
+    return code_fingerprint([*package_sources(Path(methods.__file__).parent), *package_sources(Path(core.__file__).parent)])
 
 
 def prepare(spec, root: str | Path, progress: bool = True, *, intensity_noise_gray: float = 0.0, noise_seed: int = 0):
     """(capture dir, observations path) of ``spec``, rendered and detected as needed."""
-    from scenes.capture import render_capture
-
-    from .detect import ensure_observations
+    from uwbench.bench.rig.detect import ensure_observations
+    from uwbench.scenes.capture import render_capture
 
     out = Path(root) / spec.name
     render_capture(spec, out, progress=progress)
@@ -49,9 +49,9 @@ def prepare(spec, root: str | Path, progress: bool = True, *, intensity_noise_gr
 def _resolved_options(method: str, options: dict) -> dict:
     """The options the method will run with (its defaults filled in); as given if it refuses them
     (the calibration then reports the bad option)."""
-    import methods
-    from methods.entry import resolve_options
-    from methods.errors import OptionError
+    from uwbench import methods
+    from uwbench.methods.entry import resolve_options
+    from uwbench.methods.errors import OptionError
 
     try:
         return resolve_options(method, dict(methods.get(method).calibrate.OPTIONS), options)
@@ -61,7 +61,7 @@ def _resolved_options(method: str, options: dict) -> dict:
 
 def cache_key(obs: str | Path | dict, method: str, options: dict) -> str:
     """The calibration cache key of ``method`` on observations ``obs`` (a file or its parsed dict)."""
-    from methods.fileio import versions
+    from uwbench.methods.versions import versions
 
     if not isinstance(obs, dict):
         obs = json.loads(Path(obs).read_text())
@@ -93,7 +93,7 @@ def calibrate_cached_obs(method: str, obs: dict, options: dict, cache_dir: str |
 def calibrate_cached_many(method: str, obs_paths: list, options: list[dict], cache_dir: str | Path) -> list[dict]:
     """[calibrate_cached(method, obs, opts, cache_dir) for obs, opts in zip(obs_paths, options)]; the
     ones not cached run together where the method can (its calibrate.lockstep: the same calibrations)."""
-    from .executor import job_progress
+    from uwbench.bench.runtime.executor import job_progress
 
     return _cached_many(method, [(_read(p), p, o, str(p)) for p, o in zip(obs_paths, options)], cache_dir,
                         progress=job_progress)
@@ -126,7 +126,7 @@ def _cached_many(method: str, entries: list[tuple], cache_dir: str | Path, error
     or computed (together, in lockstep, where the method can) and stored. ``errors="return"``: a
     calibration that raises is its exception in the list (nothing stored), the others go on.
     ``progress(fraction)``: how far the calibrations are (the cached ones count as done)."""
-    import methods
+    from uwbench import methods
 
     out: list[dict | None] = []
     misses = []
@@ -180,7 +180,7 @@ def can_lockstep(method: str) -> bool:
     UWBENCH_LOCKSTEP=0 (each calibration its own job: finer progress and resume steps, the same results)."""
     import os
 
-    import methods
+    from uwbench import methods
 
     if os.environ.get("UWBENCH_LOCKSTEP", "1").strip() == "0":
         return False
@@ -194,7 +194,7 @@ def lockstep_units(items: list, method_of, options_of, n_workers: int) -> list[l
     """A batch's jobs: one item each, except those of a method that runs in lockstep (can_lockstep),
     whose items are dealt into one job per worker by expected cost (each job's calibrations run
     together). ``method_of(item)``, ``options_of(item)``: an item's method and options."""
-    from .executor import deal
+    from uwbench.bench.runtime.executor import deal
 
     units, grouped = [], {}
     for item in items:
@@ -208,7 +208,7 @@ def lockstep_units(items: list, method_of, options_of, n_workers: int) -> list[l
     return units
 
 
-# Rough relative run times, only to start the long jobs of a batch first (bench.executor.map_jobs).
+# Rough relative run times, only to start the long jobs of a batch first (bench.runtime.executor.map_jobs).
 _METHOD_COST = {"sun_ga": 20.0, "liu_4d": 3.0, "aquacal": 10.0}
 
 
@@ -225,7 +225,7 @@ def write_observations(obs: dict, path: str | Path) -> Path:
 
     The bytes depend only on the content, so the calibration cache key is stable across runs.
     """
-    from methods.fileio import atomic_write_json
+    from uwbench.core.files import atomic_write_json
 
     atomic_write_json(path, obs)
     return Path(path)
@@ -245,17 +245,16 @@ def camera_subset(obs: dict, cam: str) -> dict:
     return obs
 
 
-# Scenes of the experiments (bench.experiments, bench.peers): a capture, its observations, its truth.
+# Scenes of the experiments (bench.harness.experiments, bench.harness.peers): a capture, its observations, its truth.
 
 
 def preset_spec(preset: str, *, scale: float = 1.0, condition: str = "clean", **views):
-    """A preset under an imaging condition (bench.conditions), with fewer views (``water=8``: named
+    """A preset under an imaging condition (bench.harness.conditions), with fewer views (``water=8``: named
     NAME-water8, so every experiment that reduces it alike shares its capture), at ``scale``."""
     import dataclasses
 
-    from scenes.spec import load_spec, scaled
-
-    from .conditions import condition_spec
+    from uwbench.bench.harness.conditions import condition_spec
+    from uwbench.scenes.spec import load_spec, scaled
 
     spec = load_spec(preset) if condition == "clean" else condition_spec(preset, condition)
     if views:
@@ -274,9 +273,8 @@ def _heldout_spec(spec, n_views: int = 5):
 
 def scene(ctx, spec, heldout: bool = False) -> dict:
     """{spec, dir, obs, truth[, heldout]} of ``spec`` rendered and detected under ctx.root; its setup recorded in ctx.setups."""
-    from scenes.capture import load_truth
-
-    from .provenance import setup_record
+    from uwbench.bench.harness.provenance import setup_record
+    from uwbench.scenes.capture import load_truth
 
     cap, obs_path = prepare(spec, ctx.root, ctx.progress)
     truth = load_truth(cap)

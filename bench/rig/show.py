@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from methods.calibration import Calibration
+from uwbench.methods.calibration import Calibration
 
 
 @dataclass
@@ -179,8 +179,8 @@ def residual_plot(calib: Calibration, obs, out: str | Path, title: str = "") -> 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from methods.residuals import view_errors
-    from scenes.io import atomic_write_bytes
+    from uwbench.core.files import atomic_write_bytes
+    from uwbench.methods.residuals import view_errors
 
     cams = [c.name for c in calib.cameras]
     set_colours = {"water": "tab:blue", "air": "tab:orange"}

@@ -33,6 +33,8 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from uwbench.core.errors import DataError
+
 if TYPE_CHECKING:
     # A worker's tasks make their rows as records and write them with pyarrow: pandas (~0.25 s of
     # every worker's start) is imported only by the client's reading, summary and figures.
@@ -43,7 +45,7 @@ log = logging.getLogger("uwbench.sweep")
 SWEEP_SCHEMA = "uwbench.sweep/1"
 # Bump when the rows a task writes change meaning or columns: old result files then no longer match.
 ROW_REVISION = 1
-BUILTIN_DIR = Path(str(resources.files("bench") / "sweeps"))
+BUILTIN_DIR = Path(str(resources.files("uwbench.bench.harness") / "sweeps"))
 SOURCES = ("synthetic", "render")
 MODES = ("grid", "zip")
 NOISE_KEYS = {
@@ -75,7 +77,7 @@ EXTRA_FIGURE_PATTERN = re.compile(r"sphere|spacing")
 _TOKEN = re.compile(r"([A-Za-z_][A-Za-z0-9_]*)((?:\[(?:\d+|\*)\])*)")
 
 
-class SweepError(ValueError):
+class SweepError(DataError):
     """A sweep file that cannot run; the message names the file, the key and the fix."""
 
 
@@ -137,7 +139,7 @@ def resolve_sweep_path(path_or_name: str | Path) -> Path | None:
 
 def _scene_data(scene: str, base_dir: Path, where: str) -> tuple[dict, str]:
     """The raw TOML data of a preset or a spec file: axes edit this, then scenes.spec parses it."""
-    from scenes.spec import PRESET_DIR, preset_names
+    from uwbench.scenes.spec import PRESET_DIR, preset_names
 
     p = Path(scene)
     if p.suffix == ".toml" or "/" in scene:
@@ -158,18 +160,18 @@ def _scene_data(scene: str, base_dir: Path, where: str) -> tuple[dict, str]:
 
 
 def _all_methods() -> list[str]:
-    import methods
+    from uwbench import methods
 
     return methods.available() + [TRUTH]
 
 
 def _method_options(method: str) -> dict:
     """The declared options of a method (the truth pseudo-method takes only held_out)."""
-    from methods.entry import COMMON_OPTIONS
+    from uwbench.methods.entry import COMMON_OPTIONS
 
     if method == TRUTH:
         return dict(COMMON_OPTIONS)
-    import methods
+    from uwbench import methods
 
     return dict(methods.get(method).calibrate.OPTIONS)
 
@@ -190,7 +192,7 @@ def load_sweep(path_or_name: str | Path) -> Sweep:
     unknown = sorted(set(data) - FILE_KEYS)
     if unknown:
         raise SweepError(f"{where}: unknown key(s) {unknown}; allowed keys are {sorted(FILE_KEYS)}")
-    from scenes.spec import SpecError, check_scene_name
+    from uwbench.scenes.spec import SpecError, check_scene_name
 
     name = data.get("name", p.stem)
     try:
@@ -299,13 +301,13 @@ def _option_targets(m: str, opt: str, w: str, meths: list[str]) -> list[str]:
 
 def _check_option(method: str, given: dict, where: str) -> dict:
     """The method's resolved options for ``given``, through its own checks (OptionError -> SweepError)."""
-    from methods.entry import resolve_options
-    from methods.errors import OptionError
+    from uwbench.methods.entry import resolve_options
+    from uwbench.methods.errors import OptionError
 
     try:
         opts = resolve_options(method, _method_options(method), given)
         if method != TRUTH:
-            import methods
+            from uwbench import methods
 
             check = getattr(methods.get(method), "check_options", None)
             if check is not None:
@@ -409,7 +411,7 @@ class Task:
 
 def _variant(sweep: Sweep, edits: dict, unedited) -> tuple[object, object]:
     """(the variant's SceneSpec, the spec to render) for spec edits {dotted key: value}."""
-    from scenes.spec import ScaleError, SpecError, parse_spec, scaled
+    from uwbench.scenes.spec import ScaleError, SpecError, parse_spec, scaled
 
     data = copy.deepcopy(sweep.scene_data)
     what = ", ".join(f"{k} = {json.dumps(v)}" for k, v in edits.items())
@@ -437,7 +439,7 @@ def _named(spec):
 
 
 def _unedited(sweep: Sweep):
-    from scenes.spec import ScaleError, SpecError, parse_spec, scaled
+    from uwbench.scenes.spec import ScaleError, SpecError, parse_spec, scaled
 
     try:
         return scaled(parse_spec(copy.deepcopy(sweep.scene_data), sweep.scene_source), sweep.scale)
@@ -466,9 +468,8 @@ def _applies(axis: Axis, method: str) -> bool:
 
 def _key_base() -> dict:
     """What every task's result depends on besides its own inputs: the methods' code, the libraries."""
-    from methods.fileio import versions
-
-    from .pipeline import methods_code_hash
+    from uwbench.bench.harness.pipeline import methods_code_hash
+    from uwbench.methods.versions import versions
 
     return {"rows": ROW_REVISION, "code": methods_code_hash(), "versions": versions()}
 
@@ -486,8 +487,8 @@ def plan(sweep: Sweep) -> list[Task]:
     base = _key_base()
     unedited = _unedited(sweep)
     if sweep.source == "render":
-        from bench.detect import detector_revision
-        from scenes.capture import cache_key as capture_key
+        from uwbench.bench.rig.detect import detector_revision
+        from uwbench.scenes.capture import cache_key as capture_key
     combos = _combinations(sweep)
 
     def spec_edits(combo):
@@ -535,8 +536,8 @@ def plan(sweep: Sweep) -> list[Task]:
 
 
 def _check_held_out(method: str, opts: dict, spec, where: str) -> None:
-    from methods.entry import held_out_indices
-    from methods.errors import OptionError
+    from uwbench.methods.entry import held_out_indices
+    from uwbench.methods.errors import OptionError
 
     n = spec.views.air if opts.get("set") == "air" else spec.views.water
     try:
@@ -580,7 +581,7 @@ def _arrow_schema(dtypes: dict[str, str]):
 def _task_inputs(task: Task) -> tuple[dict, dict, str]:
     """(truth, observations as a dict, where they come from) of a task: the method's view of the scene."""
     if task.source == "synthetic":
-        from scenes.synthetic import synthetic_capture
+        from uwbench.scenes.synthetic import synthetic_capture
 
         # The spec's exact views are sampled once (prepare_inputs, into the cache folder) and read once
         # per process (scenes.synthetic); the noise is drawn per task.
@@ -592,7 +593,7 @@ def _task_inputs(task: Task) -> tuple[dict, dict, str]:
         obs["priors"] = task.spec.priors.to_dict()  # the variant's beliefs; the pixels are the base's
         source = str(task.obs_path)
     if task.method in MONOCULAR and len(obs["cameras"]) > 1:
-        from .pipeline import camera_subset
+        from uwbench.bench.harness.pipeline import camera_subset
 
         obs = camera_subset(obs, obs["cameras"][0]["name"])
         source += f" ({obs['cameras'][0]['name']} only)"
@@ -600,21 +601,20 @@ def _task_inputs(task: Task) -> tuple[dict, dict, str]:
 
 
 def _cached_calibrations(task: Task, calibrations: str | None) -> bool:
-    # Through the calibration cache (bench.pipeline): a task that is also one of an experiment's
+    # Through the calibration cache (bench.harness.pipeline): a task that is also one of an experiment's
     # calibrations (the paper's Fig. 6 and Table 4 at zero noise) runs once for both.
     return calibrations is not None and task.source == "render"
 
 
 def _calibrate_and_score(task: Task, calibrations: str | None = None) -> tuple[list[dict], object]:
-    from methods.entry import held_out_indices
-    from methods.residuals import compute_residuals
-
-    from .metrics import score_rows
-    from .oracle import truth_calibration
+    from uwbench.bench.harness.metrics import score_rows
+    from uwbench.bench.harness.oracle import truth_calibration
+    from uwbench.methods.entry import held_out_indices
+    from uwbench.methods.residuals import compute_residuals
 
     truth, obs, source = _task_inputs(task)
     if task.method == TRUTH:
-        from methods.observations import load_observations
+        from uwbench.methods.observations import load_observations
 
         t0 = time.perf_counter()
         o = load_observations(obs)
@@ -623,13 +623,12 @@ def _calibrate_and_score(task: Task, calibrations: str | None = None) -> tuple[l
         calib.residuals = compute_residuals(calib, o)
         calib.runtime_s = time.perf_counter() - t0
     elif _cached_calibrations(task, calibrations):
-        from methods.calibration import Calibration
-
-        from .pipeline import calibrate_cached_obs
+        from uwbench.bench.harness.pipeline import calibrate_cached_obs
+        from uwbench.methods.calibration import Calibration
 
         calib = Calibration.from_dict(calibrate_cached_obs(task.method, obs, task.options, calibrations, source=source))
     else:
-        import methods
+        from uwbench import methods
 
         calib = methods.get(task.method).calibrate(obs, **task.options)
     return score_rows(calib, obs, truth, scene=task.scene, method=task.method), calib
@@ -648,12 +647,11 @@ def _rows_of(task: Task, dtypes: dict[str, str], outcome, t0: float) -> list[dic
 def lockstep_rows(tasks: list[Task], dtypes: dict[str, str], calibrations: str | None = None) -> list[list[dict]]:
     """task_rows of each task of one lockstep method, their calibrations run together
     (calibrate.lockstep: the same calibrations as one by one; through the cache as task_rows's)."""
-    import methods
-    from methods.calibration import Calibration
-
-    from .executor import job_progress
-    from .metrics import score_rows
-    from .pipeline import _cached_many
+    from uwbench import methods
+    from uwbench.bench.harness.metrics import score_rows
+    from uwbench.bench.harness.pipeline import _cached_many
+    from uwbench.bench.runtime.executor import job_progress
+    from uwbench.methods.calibration import Calibration
 
     t0 = time.perf_counter()
     method = tasks[0].method
@@ -677,7 +675,7 @@ def lockstep_rows(tasks: list[Task], dtypes: dict[str, str], calibrations: str |
         if not part:
             continue
 
-        def share(f, before=before, k=len(part)):
+        def share(f, before=before, k=len(part)):  # noqa: B008 - binds this part's size now
             job_progress((before + f * k) / len(tasks))
 
         before += len(part)
@@ -711,7 +709,7 @@ def _with_task_columns(rows: list[dict], task: Task, dtypes: dict[str, str], run
 
 def failure_rows(task: Task, dtypes: dict[str, str], reason: str, runtime: float = math.nan) -> list[dict]:
     """The one row of a task that produced nothing else: converged = 0, with its reason."""
-    from .metrics import METRICS
+    from uwbench.bench.harness.metrics import METRICS
 
     row = {"method": task.method, "scene": task.scene, "set": "-", "split": "-", "camera": "all",
            "metric": "converged", "value": 0.0, "unit": METRICS["converged"][0]}
@@ -768,7 +766,7 @@ def write_rows(rows: list[dict], path: Path, dtypes: dict[str, str]) -> None:
     import pyarrow as pa
     import pyarrow.parquet as pq
 
-    from scenes.io import atomic_write_bytes
+    from uwbench.core.files import atomic_write_bytes
 
     schema = _arrow_schema(dtypes)
     table = pa.Table.from_arrays([arrow_column([r.get(f.name) for r in rows], f.type) for f in schema], schema=schema)
@@ -781,7 +779,7 @@ def write_rows(rows: list[dict], path: Path, dtypes: dict[str, str]) -> None:
 def run_task(task: Task, results_dir: str, dtypes: dict[str, str], calibrations: str | None = None) -> dict:
     """Run one task and store its rows as results_dir/KEY.parquet (atomically); a short summary back.
 
-    ``calibrations``: a calibration cache folder (bench.pipeline) for the rendered tasks' calibrations.
+    ``calibrations``: a calibration cache folder (bench.harness.pipeline) for the rendered tasks' calibrations.
     """
     return run_tasks([task], results_dir, dtypes, calibrations)[0]
 
@@ -801,7 +799,7 @@ def job_units(tasks: list[Task], n_workers: int) -> list[list[Task]]:
     """The jobs of a sweep: one task each, except a lockstep method's (sun_ga), whose tasks are dealt
     into one job per worker by expected cost (each job's calibrations run together). The truth
     oracle is no method, so never in lockstep."""
-    from .pipeline import lockstep_units
+    from uwbench.bench.harness.pipeline import lockstep_units
 
     return lockstep_units(tasks, lambda t: t.method, lambda t: t.options, n_workers)
 
@@ -827,7 +825,7 @@ def finished_keys(results: Path) -> set[str]:
 def sample_views(spec, views_file: str) -> None:
     """One synthetic variant's exact views into its file in the cache folder (a job: on a worker they
     stay in its memory too). A variant whose poses cannot be sampled is left out: its tasks record why."""
-    from scenes.synthetic import exact_views
+    from uwbench.scenes.synthetic import exact_views
 
     try:
         exact_views(spec, views_file=views_file)
@@ -840,11 +838,10 @@ def prepare_inputs(tasks: list[Task], captures: Path, progress: bool, pool=None)
     process; sample each synthetic variant's exact views once, into the cache folder, where the
     workers read them (each would otherwise sample every variant it meets: 0.16 s for sun2024, 5.2 s
     for liu2022-tank). Several variants not cached yet are sampled on ``pool``'s workers, in parallel."""
-    from scenes.synthetic import views_cached, views_path
-
-    from .detect import ensure_observations_many
-    from .executor import map_jobs
-    from .pipeline import prepare
+    from uwbench.bench.harness.pipeline import prepare
+    from uwbench.bench.rig.detect import ensure_observations_many
+    from uwbench.bench.runtime.executor import map_jobs
+    from uwbench.scenes.synthetic import views_cached, views_path
 
     by_variant: dict[str, list[Task]] = {}  # content hash -> the synthetic tasks of that variant
     for t in tasks:
@@ -909,14 +906,14 @@ def run_sweep(sweep: Sweep | str | Path, out: str | Path | None = None, *, captu
     tasks of this sweep (the sweep file, the methods' code or the library versions changed) are
     moved to ``out/stale/`` (``stale="move"``) or deleted (``"delete"``, for caches), never mixed in.
     ``figures=False`` skips the figures (a caller that plots its own). ``pool``: a
-    bench.executor.JobPool to run on (a caller's cluster, kept open unless ``close_pool``: then closed
+    bench.runtime.executor.JobPool to run on (a caller's cluster, kept open unless ``close_pool``: then closed
     as this run's own is, in the background once the tasks are done) instead of this run's own.
-    ``calibrations``: a calibration cache folder (bench.pipeline's) that rendered tasks calibrate
+    ``calibrations``: a calibration cache folder (bench.harness.pipeline's) that rendered tasks calibrate
     through, shared with other calibrations of the same observations (the paper's). The rows are
     the same either way but for the re-fit metrics (split train_refit): they start from the poses
     as stored in calibration.json and may move in the last digits (measured: <= 3e-8 relative).
     """
-    from .executor import JobPool
+    from uwbench.bench.runtime.executor import JobPool
 
     started = time.perf_counter()
     sweep = sweep if isinstance(sweep, Sweep) else load_sweep(sweep)
@@ -942,10 +939,9 @@ def run_sweep(sweep: Sweep | str | Path, out: str | Path | None = None, *, captu
 
 def _run_planned(sweep, out, definition, captures, pool, own_pool, progress, stale, timings, figures, calibrations, started, workers,
                  scheduler) -> SweepRun:
-    from methods.fileio import atomic_write_json
-
-    from .executor import map_jobs
-    from .pipeline import expected_cost
+    from uwbench.bench.harness.pipeline import expected_cost
+    from uwbench.bench.runtime.executor import map_jobs
+    from uwbench.core.files import atomic_write_json
 
     tasks = plan(sweep)
     dtypes = axis_dtypes(sweep.axes)
@@ -999,7 +995,7 @@ def _import_for_summary_in_background(figures: bool) -> None:
             import pyarrow.parquet  # noqa: F401
 
             if figures:
-                from .report import _plt
+                from uwbench.bench.harness.report import _plt
 
                 _plt()
         except Exception:  # noqa: BLE001 - the import where it is needed reports it, in the main thread
@@ -1040,7 +1036,7 @@ def _axis_columns(sweep: Sweep) -> list[str]:
 
 def write_summary(rows: pd.DataFrame, sweep: Sweep, path: Path) -> pd.DataFrame:
     """Per (method, axis values, metric, set, split, camera): seeds, converged seeds, median, 10/90 %, mean."""
-    from .report import write_text
+    from uwbench.bench.harness.report import write_text
 
     keys = ["method"] + _axis_columns(sweep) + ["metric", "unit", "set", "split", "camera"]
     conv = rows[rows["metric"] == "converged"].groupby(keys[: 1 + len(sweep.axes)], dropna=False, sort=False)["value"]
@@ -1078,7 +1074,7 @@ def plot_sweep(rows: pd.DataFrame, sweep: Sweep, out: Path) -> list[Path]:
     Further varying axes make one panel per combination of their values. A method the axis does
     not apply to (another method's option) is a dashed line at its median.
     """
-    from .report import _plt, save_figure
+    from uwbench.bench.harness.report import _plt, save_figure
 
     varying = [a for a in sweep.axes if len(a.values) > 1]
     if not varying or rows.empty:
@@ -1136,7 +1132,7 @@ def plot_sweep(rows: pd.DataFrame, sweep: Sweep, out: Path) -> list[Path]:
 
 
 def _provenance(sweep: Sweep, tasks: list[Task], ran: int, skipped: int, wall: float, workers, scheduler, captures) -> dict:
-    from .provenance import provenance, setup_record
+    from uwbench.bench.harness.provenance import provenance, setup_record
 
     seen, setups = {}, {}
     for t in tasks:

@@ -14,7 +14,7 @@ environment as they were when its cluster started, so a job sees what it would s
 server's modules are the code that was on disk when it started: a cluster started after a .py
 file of bench, methods or scenes changed spawns its workers instead (fresh imports).
 
-The server imports :data:`JOB_MODULES` through bench.preload, which leaves a module that fails to
+The server imports :data:`JOB_MODULES` through bench.runtime.preload, which leaves a module that fails to
 import to the job that needs it (that job then raises its error, as in a spawned worker) instead of
 the server dying with it, and every worker start with it.
 
@@ -35,27 +35,33 @@ from pathlib import Path
 
 from distributed.diagnostics.plugin import WorkerPlugin
 
+from uwbench.core.errors import DataError
+
 log = logging.getLogger("uwbench.executor")
 
 # What the jobs of uwbench's batches import (a sweep's tasks, a paper experiment's calibrations),
 # but for those that wrap an optional package (methods.REQUIRES).
-JOB_MODULES = ("distributed", "numpy", "scipy.optimize", "scipy.spatial.transform", "cv2", "scenes.synthetic",
-               "bench.pipeline", "bench.sweep", "methods.zhang", "methods.li_efl", "methods.bashar_linear",
-               "methods.sun_ga", "methods.liu_4d", "methods.refractive_ba")
-PRELOAD = ("bench.preload",)  # the server's preload list: imports JOB_MODULES (load_modules)
-_PACKAGES = ("bench", "methods", "scenes")
+JOB_MODULES = ("distributed", "numpy", "scipy.optimize", "scipy.spatial.transform", "cv2", "uwbench.scenes.synthetic",
+               "uwbench.bench.harness.pipeline", "uwbench.bench.harness.sweep", "uwbench.methods.zhang", "uwbench.methods.li_efl",
+               "uwbench.methods.bashar_linear",
+               "uwbench.methods.sun_ga", "uwbench.methods.liu_4d", "uwbench.methods.refractive_ba")
+PRELOAD = ("uwbench.bench.runtime.preload",)  # the server's preload list: imports JOB_MODULES (load_modules)
 ENV = "UWBENCH_WORKER_START"
 _stamp: tuple | None = None  # the sources' stamp when the preload list was set; None: not yet
 
 
 def source_stamp() -> tuple:
-    """(path, mtime, size) of every .py file of the packages the server preloads."""
-    root = Path(__file__).resolve().parents[1]
+    """(path, mtime, size) of every .py file of the uwbench packages the server preloads."""
+    import uwbench
+    from uwbench import bench, methods, scenes
+
+    files = set()
+    for pkg in (uwbench, bench, methods, scenes):
+        files |= set(Path(pkg.__file__).resolve().parent.rglob("*.py"))
     out = []
-    for pkg in _PACKAGES:
-        for p in sorted((root / pkg).glob("*.py")):
-            st = p.stat()
-            out.append((str(p), st.st_mtime_ns, st.st_size))
+    for p in sorted(files):
+        st = p.stat()
+        out.append((str(p), st.st_mtime_ns, st.st_size))
     return tuple(out)
 
 
@@ -81,7 +87,7 @@ def start_method() -> str:
     global _stamp
     chosen = os.environ.get(ENV, "forkserver").strip().lower()
     if chosen not in ("forkserver", "spawn"):
-        raise ValueError(f"${ENV}={os.environ[ENV]!r}: expected 'forkserver' (the default) or 'spawn'")
+        raise DataError(f"${ENV}={os.environ[ENV]!r}: expected 'forkserver' (the default) or 'spawn'")
     if chosen == "spawn" or "forkserver" not in multiprocessing.get_all_start_methods():
         return "spawn"
     if _stamp is None:

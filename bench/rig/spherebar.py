@@ -34,6 +34,8 @@ from pathlib import Path
 
 import numpy as np
 
+from uwbench.core.errors import DataError
+
 SCHEMA = "uwbench.spherebar/1"
 EDGE_BLUR_SIGMA_PX = 1.0
 _PROFILE_HALF_PX = 4.0  # search +-4 px along the normal around the ellipse: the blob's contour is within 1 px
@@ -42,7 +44,7 @@ _MIN_BLOB_PX = 50  # smaller blobs are noise, not a sphere
 _FIT_LOSS_SCALE_MM = 0.2  # soft-L1 scale: outline residuals are ~0.01 mm noise-free, a stray edge is mm
 
 
-class MeasureError(ValueError):
+class MeasureError(DataError):
     """A sphere-bar capture or calibration that cannot be measured; the message says which and why."""
 
 
@@ -262,10 +264,9 @@ def measure_posture(calib, outlines: dict[str, list[Outline]], medium: str = "wa
 
 def _spherebar_meta(capture_dir: Path) -> tuple[dict, dict | None]:
     """capture.json's spherebar postures (images verified against the render's manifest) and truth.json's, if any."""
-    from scenes.capture import CACHE_FILE, load_truth
-    from scenes.io import sha256_file
-
-    from .detect import load_capture_meta, verify_capture
+    from uwbench.bench.rig.detect import load_capture_meta, verify_capture
+    from uwbench.core.files import sha256_file
+    from uwbench.scenes.capture import CACHE_FILE, load_truth
 
     meta = load_capture_meta(capture_dir)
     key = verify_capture(capture_dir, meta)
@@ -276,7 +277,7 @@ def _spherebar_meta(capture_dir: Path) -> tuple[dict, dict | None]:
     root = capture_dir.resolve()
     files = {}
     if key is not None:
-        from scenes.capture import read_manifest
+        from uwbench.scenes.capture import read_manifest
 
         files = read_manifest(capture_dir).get("files", {})
     names = {c["name"] for c in meta["cameras"]}
@@ -301,13 +302,13 @@ def _spherebar_meta(capture_dir: Path) -> tuple[dict, dict | None]:
 
 def detect_capture_outlines(capture_dir: str | Path) -> dict:
     """{"postures": [{camera: [Outline, Outline]}], "truth": truth.json's spherebar or None} of a capture."""
-    from .detect import read_linear
+    from uwbench.bench.rig.detect import read_linear
 
     capture_dir = Path(capture_dir)
     meta, truth = _spherebar_meta(capture_dir)
     sizes = {c["name"]: tuple(c["image_size"]) for c in meta["cameras"]}
     postures = []
-    for k, p in enumerate(meta["spherebar"]["postures"]):
+    for p in meta["spherebar"]["postures"]:
         per_cam = {}
         for cam, rel in p["images"].items():
             img = read_linear(capture_dir / rel)
@@ -323,7 +324,7 @@ def detect_capture_outlines(capture_dir: str | Path) -> dict:
 
 def measure(calib, outlines: dict, *, scene: str = "", calibration: str = "") -> dict:
     """The ``uwbench.spherebar/1`` record of one calibration on a capture's outlines (detect_capture_outlines)."""
-    from methods.flatport import ModelError
+    from uwbench.methods.flatport import ModelError
 
     truth = outlines["truth"]
     if truth is not None:
@@ -383,7 +384,7 @@ def table_text(result: dict) -> str:
         if not r.get("ok"):
             lines.append(f"{r['posture']:>7} not measured: {r['reason']}")
             continue
-        e = lambda key: f"{r[key]:7.3f}" if key in r else "      —"  # noqa: E731
+        e = lambda key: f"{r[key]:7.3f}" if key in r else "      —"  # noqa: B023, E731
         form = max(f["form_mm"] for f in r["fit"])
         lines.append(f"{r['posture']:>7} {r['d1_mm']:9.3f} {e('d1_error_mm')} {r['d2_mm']:9.3f} {e('d2_error_mm')} "
                      f"{r['spacing_mm']:9.3f} {e('spacing_error_mm')} {form:6.3f}")
@@ -404,7 +405,7 @@ def compose_rig(mono: dict, stereo_air, method: str):
     """
     import copy
 
-    from methods.calibration import Calibration
+    from uwbench.methods.calibration import Calibration
 
     failed = [f"{c}: {m.reason}" for c, m in mono.items() if not m.converged]
     if not stereo_air.converged:

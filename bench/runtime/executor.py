@@ -1,7 +1,7 @@
 """Run independent jobs (the calibrations of an experiment, the tasks of a sweep) on Dask, or in-process.
 
 Default: a ``LocalCluster`` of one single-threaded worker process per core (forked from one server
-process that has the jobs' modules loaded: bench.forkserver), BLAS/OpenMP and
+process that has the jobs' modules loaded: bench.runtime.forkserver), BLAS/OpenMP and
 OpenCV pinned to one thread each (the methods' numpy is single-threaded work, so processes are
 what scales, and a threaded BLAS in every process would oversubscribe the cores). ``scheduler``
 (or $UWBENCH_SCHEDULER) names a running scheduler, e.g. tcp://host:8786, to spread the jobs over
@@ -16,7 +16,8 @@ from __future__ import annotations
 import contextlib
 import functools
 import os
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 # Environment of every local worker process: one thread per BLAS / OpenMP pool (set before numpy loads).
 SINGLE_THREAD_ENV = {k: "1" for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS",
@@ -173,8 +174,8 @@ def _start_client(workers: int, scheduler: str | None):
         return connect(scheduler), None
     import dask
 
-    from .forkserver import ClientState, start_method
-    from .workerlog import QuietClose
+    from uwbench.bench.runtime.forkserver import ClientState, start_method
+    from uwbench.bench.runtime.workerlog import QuietClose
 
     # The variables a nanny sets for its worker (Dask's pre-spawn and nanny environ, ours): a forked
     # worker takes the rest of this process's environment from ClientState, these as the nanny set them.
@@ -205,7 +206,7 @@ class JobPool:
     def in_process(self) -> bool:
         return self.scheduler is None and self.workers == 1
 
-    def start(self) -> "JobPool":
+    def start(self) -> JobPool:
         """Begin starting the cluster in a background thread, so the caller can plan meanwhile."""
         if not self.in_process and self._client is None and self._starting is None:
             import threading

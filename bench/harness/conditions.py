@@ -14,6 +14,8 @@ from __future__ import annotations
 import copy
 import tomllib
 
+from uwbench.core.errors import DataError
+
 CONDITIONS = ("clean", "tank")
 # The spec tables that describe the imaging, not the scene.
 IMAGING_TABLES = ("render", "water", "lights", "finish", "background")
@@ -22,13 +24,13 @@ IMAGING_TABLES = ("render", "water", "lights", "finish", "background")
 TANK_PRESET = {"sun2024": "sun2024-tank", "sun2024-tilted": "sun2024-tank", "liu2022-sim": "liu2022-tank"}
 
 
-class ConditionError(ValueError):
+class ConditionError(DataError):
     """An unknown condition, or a scene that has no tank parameters."""
 
 
 def preset_data(name: str) -> dict:
     """A preset's raw TOML tables."""
-    from scenes.spec import PRESET_DIR
+    from uwbench.scenes.spec import PRESET_DIR
 
     return tomllib.loads((PRESET_DIR / f"{name}.toml").read_text(encoding="utf-8"))
 
@@ -63,7 +65,7 @@ def with_condition(data: dict, condition: str) -> dict:
 
 def condition_spec(preset: str, condition: str):
     """The SceneSpec of a preset under ``condition``."""
-    from scenes.spec import parse_spec
+    from uwbench.scenes.spec import parse_spec
 
     return parse_spec(with_condition(preset_data(preset), condition), f"preset {preset} ({condition})")
 

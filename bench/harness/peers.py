@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from . import report
+from uwbench.bench.harness import report
 
 PEER = "aquacal"
 NOT_INSTALLED = "not installed (pip install -e '.[peers]')"
@@ -61,7 +61,7 @@ def _condition(noise_px: float | None) -> str:
 
 
 def run_values(df: pd.DataFrame) -> dict:
-    """One run's metric rows (bench.metrics.score) -> {column: value} of PEER_METRICS (NaN where absent)."""
+    """One run's metric rows (bench.harness.metrics.score) -> {column: value} of PEER_METRICS (NaN where absent)."""
     g = df[df["view"] == "all"]
     out = {}
     for col, (metric, set_name, split, how, _, _) in PEER_METRICS.items():
@@ -122,7 +122,7 @@ def summary_tables(runs: pd.DataFrame, setup: PeersSetup, installed: bool) -> di
 
 
 def _specs(setup: PeersSetup):
-    from .pipeline import preset_spec
+    from uwbench.bench.harness.pipeline import preset_spec
 
     views = {k: v for k, v in (("water", setup.water), ("air", setup.air)) if v is not None}
     return [preset_spec(preset, scale=setup.scale, **views) for preset in setup.presets]
@@ -130,12 +130,11 @@ def _specs(setup: PeersSetup):
 
 def peers(ctx, setup: PeersSetup = PeersSetup()) -> dict:
     """The runs, the tables and the figure of ``uwbench run peers`` (written to ctx.out)."""
-    import methods as method_registry
-    from scenes.synthetic import synthetic_capture
-
-    from .metrics import score
-    from .oracle import truth_calibration
-    from .pipeline import _heldout_spec, scene, write_observations
+    import uwbench.methods as method_registry
+    from uwbench.bench.harness.metrics import score
+    from uwbench.bench.harness.oracle import truth_calibration
+    from uwbench.bench.harness.pipeline import _heldout_spec, scene, write_observations
+    from uwbench.scenes.synthetic import synthetic_capture
 
     installed = PEER in method_registry.available()
     run_methods = [m for m in setup.methods if m != PEER or installed]
@@ -248,7 +247,7 @@ def write_peers_index(ctx, result: dict, prov: dict) -> None:
         "| --- | --- |",
         "| [peers.md](peers.md) | the tables below with their notes |",
         "| [peers.csv](peers.csv) | one row per run: scene, condition, noise seed, method, converged, every column of the tables |",
-        "| [peers_metrics.csv](peers_metrics.csv) | every metric row of every run (bench.metrics, per camera and view), with condition and seed |",
+        "| [peers_metrics.csv](peers_metrics.csv) | every metric row of every run (bench.harness.metrics, per camera and view), with condition and seed |",
         "| [peers.png](peers.png) | per metric, each method's runs: the rendered run (◆) and each noise seed (●), one colour per scene |",
         "| [provenance.json](provenance.json) | git SHA, package versions, renderer variant, wall time, every scene's setup and seed |",
         "",

@@ -8,7 +8,7 @@ perspective sensor has no lens distortion) in one process:
 - ``tank``: the default tracer under sun2024-tank's conditions (water, lamps, defocus, bowed
   board, and its sensor model, included in the time): the issue asks for <= 3x ``default``;
 - ``tank+dispersion``: the same with ``[render] dispersion`` (three band renders per image).
-Corner error = mean / max Euclidean distance (px) between detected corners (bench.detect) and the
+Corner error = mean / max Euclidean distance (px) between detected corners (bench.rig.detect) and the
 exact projections (scenes.optics), over all corners of the views (with dispersion: the
 response-weighted per-band projections, scenes.capture.expected_corners). Times are the median over views
 after a warm-up render (JIT compilation excluded); ratios are against ``default``.
@@ -22,16 +22,18 @@ import time
 
 import numpy as np
 
+from uwbench.core.errors import DataError, RunError
+
 
 def _perspective_scene(cam, board, render_spec, set_name):
     """The renderer's scene plus Mitsuba's perspective sensor for ``cam`` (no distortion, fx = fy)."""
     import mitsuba as mi
 
-    from scenes.render import build_scene
+    from uwbench.scenes.render import build_scene
 
     w, h = cam.image_size
     if abs(cam.fx - cam.fy) > 1e-9 or any(cam.dist):
-        raise ValueError("Mitsuba's perspective sensor needs fx == fy and no distortion")
+        raise DataError("Mitsuba's perspective sensor needs fx == fy and no distortion")
     sc = build_scene(cam, set_name, board, render_spec)
     sensor = mi.load_dict(
         {
@@ -52,14 +54,12 @@ def _perspective_scene(cam, board, render_spec, set_name):
 def bench_render(spp: int = 64, n_views: int = 3, scale: float = 1.0) -> list[dict]:
     import mitsuba as mi
 
-    from scenes.dispersion import band_key, bands, combined_corners
-    from scenes.poses import camera_from_board, sample_poses, true_corners_by_band
-    from scenes.render import Renderer, select_variant, set_board_pose
-
-    from .realism import DISPERSION_GLASS_ABBE
-    from scenes.spec import load_spec, scaled
-
-    from .detect import detect_corners
+    from uwbench.bench.harness.realism import DISPERSION_GLASS_ABBE
+    from uwbench.bench.rig.detect import detect_corners
+    from uwbench.scenes.dispersion import band_key, bands, combined_corners
+    from uwbench.scenes.poses import camera_from_board, sample_poses, true_corners_by_band
+    from uwbench.scenes.render import Renderer, select_variant, set_board_pose
+    from uwbench.scenes.spec import load_spec, scaled
 
     select_variant()
     spec = scaled(load_spec("sun2024"), scale)
@@ -79,7 +79,7 @@ def bench_render(spp: int = 64, n_views: int = 3, scale: float = 1.0) -> list[di
     tank_renderer = Renderer.for_spec(tank, cam, "water")
 
     def tank_image(R, t, seed, spec=tank, renderer=tank_renderer):
-        from scenes.render import apply_sensor
+        from uwbench.scenes.render import apply_sensor
 
         return apply_sensor(renderer.render(R, t, seed=seed), spec.render, np.random.default_rng(seed))
 
@@ -134,7 +134,7 @@ def methods_spec(preset: str = "sun2024", water_views: int | None = None, air_fr
                  board: tuple[int, int] | None = None):
     """The preset with ``water_views`` water views (air views: ``air_fraction`` of them, default the
     preset's own ratio, at least 3 so that zhang can run) and optionally another board size."""
-    from scenes.spec import load_spec
+    from uwbench.scenes.spec import load_spec
 
     spec = load_spec(preset)
     if board is not None:
@@ -155,9 +155,9 @@ def bench_methods(preset: str = "sun2024", noise_px: float = 0.2, repeats: int =
     ``repeats`` times per set in this process after one warm-up run; the median is reported, per
     view (water + air) too, with its ratio to zhang's on the same set. Returns (rows, setup).
     """
-    import methods
-    from methods import sun_ga_kernel
-    from scenes.synthetic import synthetic_capture
+    from uwbench import methods
+    from uwbench.methods import sun_ga_kernel
+    from uwbench.scenes.synthetic import synthetic_capture
 
     sizes = water_views or [None]
     rows, sets = [], []
@@ -201,7 +201,7 @@ def _parse_list(text: str, what: str, convert, fix: str):
     except ValueError:
         values = []
     if not values or any(v <= 0 for v in values):
-        raise ValueError(f"{what}: expected {fix} (got {text!r})")
+        raise DataError(f"{what}: expected {fix} (got {text!r})")
     return values
 
 
@@ -211,9 +211,9 @@ def _run_methods(args) -> int:
     if args.board:
         board = _parse_list(args.board, "--board", int, "COLSxROWS inner corners, e.g. 9x6")
         if len(board) != 2:
-            raise ValueError(f"--board: expected COLSxROWS inner corners, e.g. 9x6 (got {args.board!r})")
+            raise DataError(f"--board: expected COLSxROWS inner corners, e.g. 9x6 (got {args.board!r})")
     if args.air_fraction is not None and args.air_fraction < 0:
-        raise ValueError(f"--air-fraction: must be >= 0 (got {args.air_fraction})")
+        raise DataError(f"--air-fraction: must be >= 0 (got {args.air_fraction})")
     rows, setup = bench_methods(args.preset, args.noise, args.repeats, args.methods.split(",") if args.methods else None,
                                 water_views=water, air_fraction=args.air_fraction, board=tuple(board) if board else None)
     print(
@@ -229,7 +229,7 @@ def _run_methods(args) -> int:
         print(f"{r['method']:16s} {r['water_views']:6d} {r['air_views']:5d} {r['s_median']:8.3f} {1e3 * r['s_per_view']:8.2f} "
               f"{r['time_ratio_vs_zhang']:8.1f} {str(r['converged']):>10s} {rp:>10s}  {r['reason']}")
     if args.json:
-        from scenes.io import atomic_write_json
+        from uwbench.core.files import atomic_write_json
 
         atomic_write_json(args.json, {"benchmark": "methods", "setup": setup, "rows": rows})
     return 0
@@ -260,19 +260,18 @@ def bench_sweep(worker_counts=(1, 2), repeats: int = 1, progress: bool = False, 
     (first submit to last result) and ``start_s`` the cluster's start, in this process only (NaN for a
     command). In this process the 1-worker runs find every module imported by the runs before them
     (the first of all excepted), and each cluster's workers are forks of the fork server the first
-    cluster started (bench.forkserver), which has them imported too; a command pays its imports,
+    cluster started (bench.runtime.forkserver), which has them imported too; a command pays its imports,
     and starts its own server, on any worker count. Speed-ups are against the same repeat's first
     worker count: a repeat's runs follow each other, so a change in the machine's load between repeats
     cancels out. ``sweep_text``: another sweep file's text to time (the tests' small one).
     """
-    import os
     import subprocess
     import sys
     import tempfile
     import time
     from pathlib import Path
 
-    from . import sweep as sw
+    from uwbench.bench.harness import sweep as sw
 
     rows, frames = [], []
     with tempfile.TemporaryDirectory(prefix="uwbench-bench-sweep-") as tmp:
@@ -288,15 +287,12 @@ def bench_sweep(worker_counts=(1, 2), repeats: int = 1, progress: bool = False, 
                 # read them (as a user's second sweep of a scene does); none writes where it was started.
                 t0 = time.perf_counter()
                 if processes:
-                    cmd = [sys.executable, "-m", "bench.cli", "sweep", str(path), "--out", str(out),
+                    cmd = [sys.executable, "-m", "uwbench.bench.cli", "sweep", str(path), "--out", str(out),
                            "--captures", str(Path(tmp) / "captures"), "--workers", str(n), "--quiet"]
-                    # This checkout first, the caller's own path kept: the command runs the code being timed.
-                    pythonpath = os.pathsep.join(p for p in (str(Path(__file__).resolve().parents[1]),
-                                                             os.environ.get("PYTHONPATH")) if p)
-                    done = subprocess.run(cmd, capture_output=True, text=True, cwd=tmp,
-                                          env={**os.environ, "PYTHONPATH": pythonpath})
+                    # The same interpreter imports the same uwbench installation: the code being timed.
+                    done = subprocess.run(cmd, capture_output=True, text=True, cwd=tmp)
                     if done.returncode != 0:
-                        raise RuntimeError(f"bench sweep: `{' '.join(cmd)}` failed: {done.stderr.strip()[-500:]}")
+                        raise RunError(f"bench sweep: `{' '.join(cmd)}` failed: {done.stderr.strip()[-500:]}")
                 else:
                     sw.run_sweep(path, out, captures=Path(tmp) / "captures", workers=n, progress=progress,
                                  timings=timings)
@@ -377,9 +373,10 @@ def _run_sweep(args) -> int:
                   f"{s['wall_at_task_speed_min']:.2f}-{s['wall_at_task_speed_max']:.2f}): each repeat's wall speed-up "
                   "had its tasks run as fast as on 1 worker (the cluster's own costs kept; the host's noise taken out)")
     if args.json:
-        from scenes.io import atomic_write_json
+        from uwbench.core.files import atomic_write_json
 
-        atomic_write_json(args.json, {"benchmark": "sweep", "runs": "processes" if processes else "in-process", "rows": rows, "speedups": {str(k): v for k, v in speedups.items()}})
+        atomic_write_json(args.json, {"benchmark": "sweep", "runs": "processes" if processes else "in-process", "rows": rows,
+                                       "speedups": {str(k): v for k, v in speedups.items()}})
     return 0
 
 
@@ -389,12 +386,12 @@ def run(what: str, args) -> int:
     if what == "sweep":
         return _run_sweep(args)
     if what != "render":
-        raise ValueError(f"unknown benchmark {what!r}")
-    from scenes.render import mitsuba_versions
+        raise DataError(f"unknown benchmark {what!r}")
+    from uwbench.scenes.render import mitsuba_versions
 
     n_views = _parse_list(args.views, "--views", int, "one positive number of views for render") if args.views else [3]
     if len(n_views) != 1:
-        raise ValueError(f"--views: render takes one number of views (got {args.views!r})")
+        raise DataError(f"--views: render takes one number of views (got {args.views!r})")
     rows = bench_render(spp=args.spp, n_views=n_views[0], scale=args.scale)
     v = mitsuba_versions()
     w, h = round(1920 * args.scale), round(1080 * args.scale)
@@ -407,7 +404,7 @@ def run(what: str, args) -> int:
             f"{r['max_px']:8.4f} {r['failed_views']:7d}"
         )
     if args.json:
-        from scenes.io import atomic_write_json
+        from uwbench.core.files import atomic_write_json
 
         atomic_write_json(args.json, {"benchmark": "render", "versions": v, "rows": rows})
     return 0

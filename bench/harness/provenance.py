@@ -31,14 +31,14 @@ def git_state() -> tuple[str, bool | None]:
 def versions() -> dict:
     import pandas as pd
 
-    from methods.fileio import versions as method_versions
-    from scenes.render import mitsuba_versions
+    from uwbench.methods.versions import versions as method_versions
+    from uwbench.scenes.render import mitsuba_versions
 
     return {**method_versions(), "pandas": pd.__version__, **mitsuba_versions()}
 
 
 def provenance(experiment: str, started: float, setups: dict) -> dict:
-    from .metrics import METRICS, SPLITS
+    from uwbench.bench.harness.metrics import METRICS, SPLITS
 
     sha, dirty = git_state()
     return {

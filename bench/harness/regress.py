@@ -11,7 +11,7 @@ of that method's metric), never more than MAX_TOL of the unit. Spreads are max -
   - three render configurations, which change the pixels' last bits the way another CPU does
     (scenes.render): UWBENCH_LLVM_WIDTH=8 (the portable default), =4, and UWBENCH_LLVM_TARGET=native
     at 16 lanes (this AVX-512 machine's default before the target was pinned); and
-  - for sun_ga, the only random method, GA seeds 0-4 (ci gates their median, bench.experiments).
+  - for sun_ga, the only random method, GA seeds 0-4 (ci gates their median, bench.harness.experiments).
 Measured on the ci experiment (2 scenes, 11 method runs each, Intel rocketlake, 2 cores):
   - deterministic methods: reprojection <= 2.4e-4 px (floor 0.01), normal <= 0.0017 deg (floor
     0.005 or 10 %), d0 <= 0.013 mm and points3d <= 0.010 mm (floor 0.05), bashar's d0 (a model
@@ -35,7 +35,7 @@ So floor or 10 % covers every other deterministic number by >= 2x; MEASURED_SPRE
 Methods wrapping an optional package (methods.REQUIRES: aquacal) that is not installed are not
 checked, and the report says so (NOT CHECKED), rather than counting their values as missing;
 ``--update`` refuses to run without them, since the new baseline would drop their values.
-Not gated (bench.experiments.NOT_GATED): sun_ga's d0, which its perpendicular model cannot
+Not gated (bench.harness.experiments.NOT_GATED): sun_ga's d0, which its perpendicular model cannot
 identify (it trades off against t and n_glass), its normal (fixed: the angle is the true tilt) and
 its train reprojection under Sun's protocol (chaotic across seeds and kernel widths).
 """
@@ -45,6 +45,8 @@ from __future__ import annotations
 import json
 import math
 from pathlib import Path
+
+from uwbench.core.errors import DataError
 
 DEFAULT_BASELINE = Path("reports/baseline/ci.json")
 SCHEMA = "uwbench.baseline/1"
@@ -76,7 +78,7 @@ RULE = {
 _KEYS = ("scene", "method", "metric")
 
 
-class BaselineError(ValueError):
+class BaselineError(DataError):
     """A baseline file that cannot be used: the message names the file, the field and the fix."""
 
 
@@ -112,7 +114,7 @@ def compare(now: list[dict], baseline: dict) -> tuple[list[dict], list[dict]]:
 
 def not_installed() -> dict[str, str]:
     """{method: its optional package} for the methods whose package is missing here (methods.REQUIRES)."""
-    import methods
+    from uwbench import methods
 
     have = set(methods.available())
     return {m: pkg for m, pkg in methods.REQUIRES.items() if m not in have}

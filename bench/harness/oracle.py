@@ -9,10 +9,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from methods.calibration import Calibration
-from methods.camera import CameraModel
-from methods.observations import Observations, load_observations
-from methods.residuals import compute_residuals
+from uwbench.methods.calibration import Calibration
+from uwbench.methods.camera import CameraModel
+from uwbench.methods.observations import Observations, load_observations
+from uwbench.methods.residuals import compute_residuals
 
 
 def truth_cameras(truth: dict) -> list[CameraModel]:

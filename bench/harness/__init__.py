@@ -1,0 +1,1 @@
+"""The truth-reading harness: metrics, the truth oracle, the paper experiments, sweeps, conditions, regress, reports."""

@@ -1,0 +1,2 @@
+"""The bottom layer every room may use: the project's error base class, atomic files and JSON, and the
+content-hash cache. It imports no other part of uwbench."""
