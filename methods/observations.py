@@ -15,12 +15,12 @@ the partial form by its schema instead of misreading it.
 from __future__ import annotations
 
 import json
-import math
 from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
 
+from uwbench.core import contracts
 from uwbench.methods.errors import MethodError, ObservationsError
 
 OBS_SCHEMA = "uwbench.observations/1"
@@ -29,7 +29,7 @@ OBS_SCHEMAS = (OBS_SCHEMA, OBS_SCHEMA_PARTIAL)
 # A partial view must fix a board pose: at least this many corners, not all on one line.
 MIN_PARTIAL_CORNERS = 4
 # The sets a capture may hold: underwater views, and in-air views through the same housing.
-SETS = ("water", "air")
+SETS = contracts.SETS
 # A detected corner lies in its image; this much slack (px) beyond the outermost pixel centres
 # admits exact projections of corners on the border, nothing that was never seen.
 CORNER_SLACK_PX = 1.0
@@ -147,14 +147,6 @@ def _obs_error(src: str, where: str, msg: str) -> ObservationsError:
     return ObservationsError(f"{src}: {where}: {msg}")
 
 
-def _is_int(v) -> bool:
-    return isinstance(v, int) and not isinstance(v, bool)
-
-
-def _is_number(v, finite: bool = True) -> bool:
-    return isinstance(v, (int, float)) and not isinstance(v, bool) and (not finite or math.isfinite(v))
-
-
 def load_observations(src: str | Path | dict | Observations) -> Observations:
     """Observations from a path (observations.json or a folder holding one) or an already-parsed dict."""
     if isinstance(src, Observations):
@@ -181,46 +173,22 @@ def load_observations(src: str | Path | dict | Observations) -> Observations:
     for key in ("board", "cameras", "sets"):
         if key not in data:
             raise _obs_error(name, key, f"missing (required by {schema})")
-    b = data["board"]
-    if not (isinstance(b, dict) and _is_int(b.get("cols")) and _is_int(b.get("rows")) and _is_number(b.get("square_mm"))):
-        raise _obs_error(name, "board", f"needs integer cols, rows and a finite number square_mm (got {b!r})")
+    try:  # the fields observations.json shares with capture.json: declared once (uwbench.core.contracts)
+        b = contracts.check_board(data["board"])
+        cams = contracts.check_cameras(data["cameras"])
+        priors = contracts.check_priors(data.get("priors"))
+    except contracts.ContractError as exc:
+        raise _obs_error(name, exc.field, exc.what) from None
     board = Board(int(b["cols"]), int(b["rows"]), float(b["square_mm"]))
-    if board.cols < 2 or board.rows < 2 or not board.square_mm > 0:
-        raise _obs_error(name, "board", f"cols, rows >= 2 and square_mm > 0 required (got {b})")
-    cams = data["cameras"]
-    if not isinstance(cams, list) or not cams:
-        raise _obs_error(name, "cameras", "must be a non-empty list of {name, image_size}")
-    cameras = []
-    for i, c in enumerate(cams):
-        if not isinstance(c, dict) or not isinstance(c.get("name"), str):
-            raise _obs_error(name, f"cameras[{i}].name", "missing or not a string")
-        size = c.get("image_size")
-        if not (isinstance(size, list) and len(size) == 2 and all(_is_int(v) and v > 0 for v in size)):
-            raise _obs_error(name, f"cameras[{i}].image_size", f"must be [width, height] in pixels (got {size!r})")
-        cameras.append({"name": c["name"], "image_size": (size[0], size[1])})
+    cameras = [{"name": c["name"], "image_size": (c["image_size"][0], c["image_size"][1])} for c in cams]
     names = [c["name"] for c in cameras]
     size_of = {c["name"]: c["image_size"] for c in cameras}
-    if len(set(names)) != len(names):
-        raise _obs_error(name, "cameras[].name", "camera names must be unique")
-    if not isinstance(data.get("priors") or {}, dict):
-        raise _obs_error(name, "priors", "must be an object {n_air, n_glass, n_water[, t_mm, d0_mm]}")
-    priors = dict(data.get("priors") or {})
-    for key in ("n_air", "n_glass", "n_water"):
-        priors.setdefault(key, {"n_air": 1.0, "n_glass": 1.5, "n_water": 1.333}[key])
-        if not _is_number(priors[key]) or not priors[key] >= 1.0:
-            raise _obs_error(name, f"priors.{key}", f"must be a refractive index >= 1 (got {priors[key]!r})")
-    for key in ("t_mm", "d0_mm"):
-        if priors.get(key) is not None and not (_is_number(priors[key]) and priors[key] >= 0):
-            raise _obs_error(name, f"priors.{key}", f"must be a length >= 0 in mm, or null if unknown (got {priors[key]!r})")
-    if not isinstance(priors.get("shared_interface", False), bool):
-        raise _obs_error(name, "priors.shared_interface", f"must be true (every camera sees through one air|water plane) or "
-                                                          f"false (got {priors['shared_interface']!r})")
     sets = {}
     if not isinstance(data["sets"], dict):
         raise _obs_error(name, "sets", "must map set names ('air', 'water') to lists of views")
     for set_name, views in data["sets"].items():
         if set_name not in SETS:
-            raise _obs_error(name, f"sets.{set_name}", f"unknown set; expected one of {SETS}")
+            raise _obs_error(name, contracts.field_path("sets", set_name), f"unknown set; expected one of {SETS}")
         if not isinstance(views, list):
             raise _obs_error(name, f"sets.{set_name}", "must be a list of views")
         parsed = []
@@ -231,18 +199,18 @@ def load_observations(src: str | Path | dict | Observations) -> Observations:
             view = {}
             for cam, pts in v["corners"].items():
                 if cam not in names:
-                    raise _obs_error(name, f"{where}.corners.{cam}", f"camera not in cameras[] ({names})")
+                    raise _obs_error(name, contracts.field_path(f"{where}.corners", cam), f"camera not in cameras[] ({names})")
                 if pts is None:
                     view[cam] = None
                     continue
-                arr = _parse_corners(name, f"{where}.corners.{cam}", pts, board, schema)
+                arr = _parse_corners(name, contracts.field_path(f"{where}.corners", cam), pts, board, schema)
                 w, h = size_of[cam]
                 outside = (arr[:, 0] < -CORNER_SLACK_PX) | (arr[:, 0] > w - 1 + CORNER_SLACK_PX) | \
                           (arr[:, 1] < -CORNER_SLACK_PX) | (arr[:, 1] > h - 1 + CORNER_SLACK_PX)
                 if np.any(outside):
                     i = int(np.argmax(outside))
                     raise _obs_error(
-                        name, f"{where}.corners.{cam}[{i}]",
+                        name, contracts.field_path(f"{where}.corners", cam) + f"[{i}]",
                         f"({arr[i, 0]:.6g}, {arr[i, 1]:.6g}) lies outside the {w}x{h} image; corners are pixel coordinates "
                         "with (0, 0) the centre of the top-left pixel (check image_size, or use null for a failed detection)",
                     )
@@ -268,7 +236,7 @@ def _parse_corners(name: str, where: str, pts, board: Board, schema: str) -> np.
         if set(pts) != {"ids", "corners"}:
             raise _obs_error(name, where, f"a partial view is {{\"ids\": [k, ...], \"corners\": [[u, v], ...]}} (got keys {sorted(pts)})")
         ids, pts = pts["ids"], pts["corners"]
-        if not isinstance(ids, list) or not all(_is_int(k) for k in ids):
+        if not isinstance(ids, list) or not all(contracts.is_int(k) for k in ids):
             raise _obs_error(name, f"{where}.ids", "must be a list of integer corner indices k = j * cols + i")
         bad = [k for k in ids if not 0 <= k < board.n_corners]
         if bad:
@@ -281,7 +249,7 @@ def _parse_corners(name: str, where: str, pts, board: Board, schema: str) -> np.
     except (TypeError, ValueError):
         arr = np.zeros((0,))
     if arr.shape != (n, 2) or (isinstance(pts, list) and any(
-            not isinstance(q, list) or not all(_is_number(c, finite=False) for c in q) for q in pts)):
+            not isinstance(q, list) or not all(contracts.is_number(c, finite=False) for c in q) for q in pts)):
         what = (f"{board.n_corners} corners ({board.cols}x{board.rows})" if ids is None else f"{n} corners, one per id")
         raise _obs_error(name, where, f"expected {what} as [u, v] pairs, got shape {list(arr.shape)}; use null for a failed detection")
     if not np.all(np.isfinite(arr)):

@@ -17,6 +17,7 @@ import cv2
 import numpy as np
 
 from uwbench.bench.rig.detect import FIRST_SQUARES, CaptureError
+from uwbench.core import contracts
 from uwbench.core.errors import DataError
 from uwbench.core.files import atomic_write_json, read_json
 from uwbench.methods.observations import SETS
@@ -24,13 +25,12 @@ from uwbench.scenes.capture import CACHE_FILE, CAPTURE_SCHEMA
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff")
 SINGLE_CAMERA = "cam0"
-# What observations.json's priors default to (methods.observations): written out so the user sees them.
-DEFAULT_PRIORS = {"n_air": 1.0, "n_glass": 1.5, "n_water": 1.333}
-NUMBER_PRIORS = ("n_air", "n_glass", "n_water", "t_mm", "d0_mm")
-# shared_interface: every camera looks through one air|water plane (an array above a water surface),
-# the observations contract's priors.shared_interface; methods that model one plane (aquacal) need it.
-BOOL_PRIORS = ("shared_interface",)
-PRIOR_KEYS = NUMBER_PRIORS + BOOL_PRIORS
+# What observations.json's priors default to (uwbench.core.contracts): written out so the user sees them.
+DEFAULT_PRIORS = dict(contracts.DEFAULT_PRIORS)
+# shared_interface: every camera looks through one air|water plane (an array above a water surface);
+# methods that model one plane (aquacal) need it.
+BOOL_PRIORS = contracts.BOOL_PRIORS
+PRIOR_KEYS = contracts.PRIOR_KEYS
 _BOOLS = {"true": True, "false": False, "1": True, "0": False, "yes": True, "no": False}
 _BOARD_RE = re.compile(r"^\s*(\d+)\s*[xX×]\s*(\d+)\s*:\s*([0-9.eE+-]+)\s*$")
 
@@ -115,9 +115,9 @@ def parse_priors(pairs: list[str] | None) -> dict:
             value = float(text)
         except ValueError:
             raise DataError(f"--prior {pair!r}: {text.strip()!r} is not a number") from None
-        low, what = (1.0, "a refractive index >= 1") if key.startswith("n_") else (0.0, "a length >= 0 in mm")
-        if not math.isfinite(value) or value < low:
-            raise DataError(f"--prior {pair!r}: must be {what}")
+        rule = contracts.PRIOR_RULES[key]
+        if not (math.isfinite(value) and rule.ok(value)):
+            raise DataError(f"--prior {pair!r}: must be {rule.what}")
         priors[key] = value
     if priors["n_water"] < priors["n_air"]:
         raise DataError(f"--prior n_water={priors['n_water']:g}: less than n_air={priors['n_air']:g}; water is denser than air")

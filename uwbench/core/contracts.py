@@ -1,0 +1,130 @@
+"""The parts the file contracts share, declared once: the board, the cameras and the priors.
+
+capture.json (a user's photos, or a render's capture record) and observations.json carry the same
+board, camera and prior fields; ``uwbench import`` writes the priors from ``--prior`` pairs. Each
+field's rule is written here once, in words (the error messages and docs/formats.md use the same
+words; tests/test_contracts.py checks that the docs name every field) and as a check. A file's
+reader calls :func:`check_board`, :func:`check_cameras` and :func:`check_priors` and turns a
+:class:`ContractError` into its own error class, prefixed with the file's path.
+
+No schema library: the rules carry physical ranges and a fix in their messages, which a generic
+validator's messages do not, and importing one costs every command and worker start-up time
+(measured in docs/architecture.md, "File contracts").
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+
+from .errors import DataError
+
+SETS = ("water", "air")  # the sets a capture holds: underwater views, in-air views through the same housing
+BOARD_TYPES = ("chess", "charuco")
+DEFAULT_PRIORS = {"n_air": 1.0, "n_glass": 1.5, "n_water": 1.333}  # what an absent index prior means
+INDEX_PRIORS = ("n_air", "n_glass", "n_water")
+LENGTH_PRIORS = ("t_mm", "d0_mm")  # nominal housing values (a datasheet); null: unknown
+BOOL_PRIORS = ("shared_interface",)  # every camera sees through one air|water plane (no glass)
+PRIOR_KEYS = INDEX_PRIORS + LENGTH_PRIORS + BOOL_PRIORS
+
+
+class ContractError(DataError):
+    """A field that breaks its rule; ``field`` is its dotted path, ``what`` the rule and the value seen."""
+
+    def __init__(self, field: str, what: str):
+        super().__init__(f"{field}: {what}")
+        self.field = field
+        self.what = what
+
+
+def field_path(prefix: str, key) -> str:
+    """``prefix.key`` for a plain key; ``prefix[repr]`` for one that would not read as a name (a key
+    with spaces, dots or control characters, which would also break a one-line message)."""
+    key = str(key)
+    return f"{prefix}.{key}" if key.isidentifier() or (key.replace("-", "_").isidentifier()) else f"{prefix}[{key!r}]"
+
+
+def is_int(v) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def is_number(v, finite: bool = True) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and (not finite or math.isfinite(v))
+
+
+@dataclass(frozen=True)
+class Rule:
+    """One field: its name, its rule in words, and the check."""
+
+    field: str
+    what: str
+    ok: Callable[[object], bool]
+    nullable: bool = False  # null (None) is allowed: unknown
+
+    def accepts(self, value) -> bool:
+        return (self.nullable and value is None) or self.ok(value)
+
+    def check(self, value, where: str) -> None:
+        if not self.accepts(value):
+            null = ", or null if unknown" if self.nullable else ""
+            raise ContractError(where, f"must be {self.what}{null}, got {value!r}")
+
+
+BOARD_RULES = (
+    Rule("cols", "an integer >= 2 (inner corners)", lambda v: is_int(v) and v >= 2),
+    Rule("rows", "an integer >= 2 (inner corners)", lambda v: is_int(v) and v >= 2),
+    Rule("square_mm", "a positive number of mm", lambda v: is_number(v) and v > 0),
+)
+CAMERA_RULES = (
+    Rule("name", "a non-empty string", lambda v: isinstance(v, str) and bool(v)),
+    Rule("image_size", "[width, height] in pixels", lambda v: isinstance(v, list) and len(v) == 2 and all(is_int(x) and x > 0 for x in v)),
+)
+PRIOR_RULES = {
+    **{k: Rule(k, "a refractive index >= 1", lambda v: is_number(v) and v >= 1.0) for k in INDEX_PRIORS},
+    **{k: Rule(k, "a length >= 0 in mm", lambda v: is_number(v) and v >= 0, nullable=True) for k in LENGTH_PRIORS},
+    **{k: Rule(k, "true (every camera sees through one air|water plane) or false", lambda v: isinstance(v, bool)) for k in BOOL_PRIORS},
+}
+
+
+def check_board(board, where: str = "board") -> dict:
+    """The board object's cols, rows and square_mm checked (its other keys are the reader's)."""
+    if not isinstance(board, dict):
+        raise ContractError(where, "required, an object with cols, rows, square_mm")
+    for rule in BOARD_RULES:
+        rule.check(board.get(rule.field), f"{where}.{rule.field}")
+    kind = board.get("type", "chess")
+    if kind not in BOARD_TYPES:
+        raise ContractError(f"{where}.type", f"must be one of {list(BOARD_TYPES)}, got {kind!r}")
+    return board
+
+
+def check_cameras(cameras, where: str = "cameras") -> list[dict]:
+    """The cameras list checked: each {name, image_size}, the names unique."""
+    if not isinstance(cameras, list) or not cameras:
+        raise ContractError(where, "required, a non-empty list of {name, image_size}")
+    for i, c in enumerate(cameras):
+        if not isinstance(c, dict):
+            raise ContractError(f"{where}[{i}]", "must be an object {name, image_size}")
+        for rule in CAMERA_RULES:
+            rule.check(c.get(rule.field), f"{where}[{i}].{rule.field}")
+    names = [c["name"] for c in cameras]
+    if len(set(names)) != len(names):
+        dup = next(n for n in names if names.count(n) > 1)
+        raise ContractError(f"{where}[].name", f"must be unique ({dup!r} is given twice)")
+    return cameras
+
+
+def check_priors(priors, where: str = "priors") -> dict:
+    """The priors object checked, the index defaults filled in (a new dict)."""
+    if priors is None:
+        priors = {}
+    if not isinstance(priors, dict):
+        raise ContractError(where, "must be an object {n_air, n_glass, n_water[, t_mm, d0_mm, shared_interface]}")
+    out = dict(priors)
+    for key in INDEX_PRIORS:
+        out.setdefault(key, DEFAULT_PRIORS[key])
+    for key, rule in PRIOR_RULES.items():
+        if key in out:
+            rule.check(out[key], f"{where}.{key}")
+    return out
