@@ -1,4 +1,4 @@
-"""The AquaCal peer (issue 17): the adapter's conversions, its refusals, and AquaCal on our renders."""
+"""The AquaCal peer: the adapter's conversions, its refusals, and AquaCal on our renders."""
 
 from __future__ import annotations
 
@@ -68,7 +68,7 @@ def test_scenes_aquacal_cannot_model_are_refused_with_the_reason(edit, fragment)
 
 @pytest.mark.slow
 def test_aquacal_recovers_the_rendered_shared_plane(tmp_path, variant):
-    """Issue 17's acceptance: normal error <= 0.1 deg and d0 error <= 0.5 mm from detected corners.
+    """The peer's acceptance: normal error <= 0.1 deg and d0 error <= 0.5 mm from detected corners.
 
     Full resolution, 6 underwater + 8 in-air views, ~30 s, the same in CI's reduced slow run: AquaCal
     takes its intrinsics from the in-air views alone, and with fewer of them, or at half resolution,

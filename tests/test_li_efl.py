@@ -1,4 +1,4 @@
-"""li_efl (issue 11): the equivalent focal length model is the in-air camera plus refraction at the
+"""li_efl: the equivalent focal length model is the in-air camera plus refraction at the
 optical centre, not a second Zhang calibration."""
 
 from __future__ import annotations

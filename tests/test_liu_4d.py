@@ -1,4 +1,4 @@
-"""liu_4d (issues 5, 11): 4D rays, the robust initial values, the refinement, the underwater rig, the glass equivalent."""
+"""liu_4d: 4D rays, the robust initial values, the refinement, the underwater rig, the glass equivalent."""
 
 from __future__ import annotations
 
@@ -115,7 +115,7 @@ def test_refined_air_layer_stays_positive():
         liu_4d.refine(views, base.Board(14, 11, 60.0).points(), n_true, -1.0, 1.0, 1.333)
 
 
-# --------------------------------------------------------------------------- noisy data, tilted ports (issue 11)
+# --------------------------------------------------------------------------- noisy data, tilted ports
 
 # Liu's hidden case: ports tilted 2°, sigma = 0.1 px corner noise, boards at 1.3-2.3 m. Liu's 60 mm board
 # does not fit both views of this converging rig at 1.3 m; 40 mm squares do.

@@ -1,4 +1,4 @@
-"""The method interface and the calibrators of issue 3, on synthetic corners from scenes.optics."""
+"""The method interface and the first calibrators (zhang, li_efl, bashar_linear, refractive_ba), on synthetic corners from scenes.optics."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Rigs of N cameras (issue 17): specs, the calibration contract, refractive_ba and zhang, metrics.
+"""Rigs of N cameras: specs, the calibration contract, refractive_ba and zhang, metrics.
 
 Synthetic observations (exact corner projections, scenes.synthetic): fast, and what detection
 cannot isolate. The renders of the 4-camera preset are checked against the optics with every

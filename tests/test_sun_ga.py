@@ -1,4 +1,4 @@
-"""sun_ga (issue 4): Sun's model against the truth optics, the GA, and the three strategies."""
+"""sun_ga: Sun's model against the truth optics, the GA, and the three strategies."""
 
 from __future__ import annotations
 
