@@ -319,7 +319,7 @@ def test_each_detector_finds_the_photos_corners(small_rig, detector):
 
 
 def test_a_corner_on_the_wrong_saddle_is_caught(small_rig):
-    from uwbench.bench.rig.detect import _off_grid
+    from uwbench.bench.rig.chessboard import _off_grid
 
     _, truth = small_rig
     for view in truth["sets"]["water"]:
@@ -489,7 +489,7 @@ def test_own_photos_end_to_end_recover_port_and_baseline(tmp_path, capsys):
 def test_the_fast_check_goes_first_and_the_full_search_stays_last(small_rig, monkeypatch):
     """auto: findChessboardCorners with the fast check, then SB, then the full search; each only if
     the ones before found nothing. A grid the fast check lets through is the full search's grid."""
-    import uwbench.bench.rig.detect as D
+    import uwbench.bench.rig.chessboard as D
 
     root, truth = small_rig
     img = read_linear(root / "photos" / "water" / "left" / "pair0.jpg")

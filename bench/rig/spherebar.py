@@ -264,7 +264,8 @@ def measure_posture(calib, outlines: dict[str, list[Outline]], medium: str = "wa
 
 def _spherebar_meta(capture_dir: Path) -> tuple[dict, dict | None]:
     """capture.json's spherebar postures (images verified against the render's manifest) and truth.json's, if any."""
-    from uwbench.bench.rig.detect import load_capture_meta, verify_capture
+    from uwbench.bench.rig.capture_files import verify_capture
+    from uwbench.bench.rig.capture_meta import load_capture_meta
     from uwbench.core.files import sha256_file
     from uwbench.scenes.capture import CACHE_FILE, load_truth
 
@@ -302,7 +303,7 @@ def _spherebar_meta(capture_dir: Path) -> tuple[dict, dict | None]:
 
 def detect_capture_outlines(capture_dir: str | Path) -> dict:
     """{"postures": [{camera: [Outline, Outline]}], "truth": truth.json's spherebar or None} of a capture."""
-    from uwbench.bench.rig.detect import read_linear
+    from uwbench.bench.rig.capture_files import read_linear
 
     capture_dir = Path(capture_dir)
     meta, truth = _spherebar_meta(capture_dir)
