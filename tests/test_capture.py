@@ -1,6 +1,7 @@
 import dataclasses
 import json
 import os
+from pathlib import Path
 
 from uwbench.bench.cli import main
 from uwbench.bench.rig.detect import detect_capture
@@ -80,7 +81,8 @@ def test_noise_levels_in_one_pass_match_each_alone(tmp_path, variant):
     per image (the documented image-noise model)."""
     import numpy as np
 
-    from uwbench.bench.rig.detect import SETS, detect_capture_variants, detect_corners, read_linear
+    from uwbench.bench.rig.detect import detect_capture_variants, detect_corners, read_linear
+    from uwbench.methods.observations import SETS
 
     spec = tiny_spec()
     render_capture(spec, tmp_path, progress=False)
@@ -103,28 +105,87 @@ def test_two_threads_asking_for_one_capture_detect_it_once(tmp_path, variant, mo
     """`uwbench run paper` detects in a background thread what the main thread may ask for too: the
     second caller waits for the first's detection and takes its file instead of detecting again."""
     import threading
-    import time as _time
 
-    import uwbench.bench.rig.detect as D
+    import uwbench.bench.rig.observations_cache as cache
 
     render_capture(tiny_spec(), tmp_path, progress=False)
-    detected = []
-    real = D.detect_capture_variants
+    detected, lock_was_held = [], []
+    first_detecting, second_at_the_lock = threading.Event(), threading.Event()
+    real_detect, real_lock = cache.detect_capture_variants, cache._detect_lock
 
-    def slow(capture_dir, stale, *args, **kwargs):
+    class WatchedLock:
+        """The capture's lock, noting for each caller whether another held it when it came."""
+
+        def __init__(self, lock):
+            self.lock = lock
+
+        def locked(self):
+            return self.lock.locked()
+
+        def __enter__(self):
+            lock_was_held.append(self.lock.locked())
+            if len(lock_was_held) == 2:
+                second_at_the_lock.set()
+            self.lock.acquire()
+
+        def __exit__(self, *exc):
+            self.lock.release()
+
+    def detect_holding_on(capture_dir, stale, *args, **kwargs):
         if stale:
             detected.append([name for _, _, name in stale])
-            _time.sleep(0.3)  # long enough for the other thread to arrive meanwhile
-        return real(capture_dir, stale, *args, **kwargs)
+            first_detecting.set()
+            second_at_the_lock.wait(timeout=10)  # finish only once the other caller is at the lock
+        return real_detect(capture_dir, stale, *args, **kwargs)
 
-    monkeypatch.setattr(D, "detect_capture_variants", slow)
+    monkeypatch.setattr(cache, "detect_capture_variants", detect_holding_on)
+    monkeypatch.setattr(cache, "_detect_lock", lambda capture_dir: WatchedLock(real_lock(capture_dir)))
     paths = []
-    threads = [threading.Thread(target=lambda: paths.append(D.ensure_observations(tmp_path, progress=False))) for _ in range(2)]
-    for t in threads:
-        t.start()
-    for t in threads:
-        t.join()
+
+    def ask():
+        paths.append(cache.ensure_observations(tmp_path, progress=False))
+
+    first = threading.Thread(target=ask)
+    first.start()
+    assert first_detecting.wait(timeout=60)
+    second = threading.Thread(target=ask)  # arrives while the first is detecting
+    second.start()
+    first.join()
+    second.join()
+    assert lock_was_held == [False, True]  # the second caller found the first's detection running and waited
     assert detected == [["observations.json"]] and paths == [tmp_path / "observations.json"] * 2
+
+
+def _rig_modules_detection_imports() -> set[str]:
+    """The bench/rig files that uwbench.bench.rig.detect imports, directly or through one another
+    (module level and inside functions), itself included."""
+    import ast
+
+    from uwbench.bench.rig import detect
+
+    rig = Path(detect.__file__).parent
+    seen, todo = set(), ["detect"]
+    while todo:
+        name = todo.pop()
+        if name in seen:
+            continue
+        seen.add(name)
+        for node in ast.walk(ast.parse((rig / f"{name}.py").read_text())):
+            modules = [node.module or ""] if isinstance(node, ast.ImportFrom) else [a.name for a in getattr(node, "names", [])]
+            for module in modules if isinstance(node, (ast.Import, ast.ImportFrom)) else []:
+                if module.startswith("uwbench.bench.rig."):
+                    todo.append(module.split(".")[3])
+    return {f"{name}.py" for name in seen}
+
+
+def test_the_detector_revision_covers_every_module_detection_imports():
+    from uwbench.bench.rig import source_record
+
+    fingerprinted = {p.name for p in source_record.detection_sources()}
+    imported = _rig_modules_detection_imports()
+    assert {"detect.py", "chessboard.py", "charuco.py", "capture_detection.py", "observations_cache.py"} <= imported
+    assert imported <= fingerprinted, imported - fingerprinted
+    assert not fingerprinted & set(source_record.NOT_DETECTION)
 
 
 def _count_sampling(monkeypatch, synthetic) -> list:

@@ -57,8 +57,22 @@ def test_bad_charuco_boards_are_refused_naming_the_field(board, fragment):
 
 
 def test_an_even_charuco_board_is_allowed_its_ids_order_it():
-    spec = parse_spec(_data({"cols": 8, "rows": 6, "square_mm": 30, "type": "charuco"}))
-    assert (spec.board.cols + spec.board.rows) % 2 == 0
+    """cols + rows even is refused for a chessboard (turned by 180 degrees it looks the same) and
+    allowed for a ChArUco board, whose marker ids number the corners: detected on the board's own
+    texture, every corner id lands on that corner, not on the one the turn would put there."""
+    import cv2
+
+    with pytest.raises(SpecError, match="cols \\+ rows must be odd"):
+        parse_spec(_data({"cols": 8, "rows": 6, "square_mm": 30}))
+    board = parse_spec(_data({"cols": 8, "rows": 6, "square_mm": 30, "type": "charuco"})).board
+    assert (board.cols, board.rows, board.type) == (8, 6, "charuco")
+    px_per_square = 15
+    shrink = px_per_square / charuco_texels_per_square(board)
+    img = cv2.resize(board_texture(board, 0.05), None, fx=shrink, fy=shrink, interpolation=cv2.INTER_AREA)  # rows along board y
+    det = detect_charuco(img.astype(np.float32), board)
+    assert det.corners is not None, det.reason
+    expected = (board.corners_board[:, :2] / board.square_mm + board.margin_squares + 1) * px_per_square - 0.5
+    assert np.isfinite(det.corners).all() and np.abs(det.corners - expected).max() < 0.05
 
 
 def test_our_corner_order_is_opencvs_charuco_numbering():
