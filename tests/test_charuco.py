@@ -1,4 +1,4 @@
-"""ChArUco boards and partial views (issue 17): the spec, OpenCV's corner numbering, the
+"""ChArUco boards and partial views: the spec, OpenCV's corner numbering, the
 observations contract's partial form, every method on views with corners missing, and detection
 of rendered ChArUco captures against the truth."""
 
@@ -221,7 +221,7 @@ def _render_and_detect(spec, path):
 
 @pytest.fixture(scope="module")
 def half_res_capture(tmp_path_factory, variant):
-    """(spec, folder, observations) of the issue-17 capture at half resolution, 2 + 2 views: rendered
+    """(spec, folder, observations) of the ChArUco preset's capture at half resolution, 2 + 2 views: rendered
     and detected once for the tests that only read it."""
     spec = scaled(load_spec(CHARUCO), REDUCED_SCALE)
     spec = dataclasses.replace(spec, views=dataclasses.replace(spec.views, water=2, air=2))
@@ -229,8 +229,8 @@ def half_res_capture(tmp_path_factory, variant):
     return spec, path, _render_and_detect(spec, path)
 
 
-def test_a_rendered_charuco_capture_detects_to_the_issues_limits(half_res_capture):
-    """Issue 17: >= 95 % of the corners found, mean |detected - true| <= 0.02 px (half resolution)."""
+def test_a_rendered_charuco_capture_finds_95_percent_of_its_corners_within_0_02_px(half_res_capture):
+    """>= 95 % of the corners found, mean |detected - true| <= 0.02 px (half resolution)."""
     _, path, obs = half_res_capture
     assert obs["board"]["type"] == "charuco"
     found, e = _corner_stats(path)
@@ -289,7 +289,7 @@ def test_a_board_half_out_of_the_image_detects_its_visible_corners(variant):
 @pytest.mark.peers
 @pytest.mark.slow
 def test_aquacal_and_refractive_ba_calibrate_from_charuco_detections(tmp_path, variant):
-    """AquaCal end to end from our ChArUco images (issue 17), and refractive_ba on the same corners."""
+    """AquaCal end to end from our ChArUco images, and refractive_ba on the same corners."""
     pytest.importorskip("aquacal")
     from uwbench.bench.harness.metrics import score
 
@@ -344,15 +344,17 @@ def test_charuco_photos_import_and_detect_as_partial_views(tmp_path, capsys, var
     assert main(["import", str(photos), "--board", "charuco:9x6:30:DICT_4X4_50:0.7", "--prior", "shared_interface=true"]) == 0
     assert main(["detect", str(photos), "--quiet"]) == 0
     obs = json.loads((photos / "observations.json").read_text())
-    assert obs["schema"] in (OBS_SCHEMA, OBS_SCHEMA_PARTIAL) and obs["board"]["type"] == "charuco" and not obs["failures"]
+    assert obs["schema"] == OBS_SCHEMA_PARTIAL and obs["board"]["type"] == "charuco" and not obs["failures"]
     n = spec.board.cols * spec.board.rows
-    errs = []
+    errs, partial = [], 0
     for s, views in truth["sets"].items():
         for k, view in enumerate(views):
             for cam, true in view["corners"].items():
                 found = corners_from_json(obs["sets"][s][k]["corners"][cam], n)
                 ok = np.isfinite(found[:, 0])
+                partial += not ok.all()
                 errs.append(np.linalg.norm(found[ok] - np.asarray(true)[ok], axis=1))
+    assert partial > 0  # some image misses corners: the partial form is what carried them
     e = np.concatenate(errs)
     assert e.size >= 0.95 * n * 3 * 2 and e.mean() <= 0.02 and e.max() <= 0.1, (e.size, e.mean(), e.max())
     assert load_observations(photos / "observations.json").priors["shared_interface"] is True

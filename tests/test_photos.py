@@ -28,7 +28,7 @@ from uwbench.scenes.synthetic import synthetic_capture
 
 from .conftest import slow_reduced
 
-# A stereo rig like the issue's: 640 x 480 pairs, a printed 9 x 6 board, tilted ports, glass known.
+# A stereo rig like a user's: 640 x 480 pairs, a printed 9 x 6 board, tilted ports, glass known.
 RIG = """name = "photo-rig"
 seed = 11
 [board]
@@ -243,6 +243,11 @@ def test_import_shared_interface_prior_reaches_the_observations(tmp_path, capsys
     obs = {"schema": "uwbench.observations/1", "board": {"cols": 9, "rows": 6, "square_mm": 30.0},
            "cameras": [{"name": "left", "image_size": [48, 32]}], "priors": priors, "sets": {"water": []}}
     assert load_observations(obs).priors["shared_interface"] is True
+    # And detection copies them: the grey images have no board, but the file detect writes carries them.
+    assert main(["detect", str(tmp_path), "--quiet"]) == 0
+    detected = load_observations(tmp_path / "observations.json")
+    assert detected.priors["shared_interface"] is True and detected.priors["t_mm"] == 0.0
+    capsys.readouterr()
     # One camera never shares a plane with another: refused, naming the prior.
     _write_images(tmp_path / "single" / "water", ["a.png"])
     assert main(["import", str(tmp_path / "single"), "--board", "9x6:30", "--prior", "shared_interface=true", "--quiet"]) == 1
@@ -319,9 +324,9 @@ def test_each_detector_finds_the_photos_corners(small_rig, detector):
 
 
 def test_a_corner_on_the_wrong_saddle_is_caught(small_rig):
-    from uwbench.bench.rig.chessboard import _off_grid
+    from uwbench.bench.rig.chessboard import DETECT_BLUR_SIGMA_PX, _off_grid, _refine
 
-    _, truth = small_rig
+    root, truth = small_rig
     for view in truth["sets"]["water"]:
         for uv in view["corners"].values():
             grid = np.asarray(uv).reshape(6, 9, 2)
@@ -331,6 +336,15 @@ def test_a_corner_on_the_wrong_saddle_is_caught(small_rig):
                 bad[j, i] += 0.8 * (grid[1, 1] - grid[0, 0])  # ~0.8 of a diagonal: a neighbouring saddle
                 off = _off_grid(bad)
                 assert off.argmax() == j * 9 + i and off.max() > 0.5
+    # Refinement keeps a corner the finder put on the diagonal neighbour's saddle there: the image
+    # fails, naming that corner.
+    img = read_linear(root / "photos" / "water" / "left" / "pair0.jpg")
+    grid = np.asarray(truth["sets"]["water"][0]["corners"]["left"]).reshape(6, 9, 2)
+    assert _refine(grid.reshape(-1, 2), img, 9, 6, DETECT_BLUR_SIGMA_PX)[0] is not None
+    bad = grid.copy()
+    bad[2, 4] = grid[3, 5]
+    corners, why = _refine(bad.reshape(-1, 2), img, 9, 6, DETECT_BLUR_SIGMA_PX)
+    assert corners is None and why.startswith("corner 22 lies") and "off the grid its neighbours predict" in why, why
 
 
 def test_board_partly_outside_the_image_fails_with_its_reason(small_rig, tmp_path):

@@ -156,7 +156,7 @@ def test_bar_that_cannot_fit_is_rejected_at_spec_time():
         _spec_with_bar(postures_n=3)
 
 
-def test_posture_whose_sphere_leaves_the_image_is_refused():
+def test_a_posture_whose_sphere_leaves_the_image_does_not_fit():
     spec = load_spec("liu2022-sim")
     p = sample_postures(spec)[0]
     assert fits(spec, p.centres, p.radii)
@@ -223,10 +223,14 @@ def test_sphere_metrics_and_the_gate_fails_if_the_spacing_error_regresses():
     assert same == []
 
 
-def test_measure_cli_refuses_bad_arguments(tmp_path):
+def test_measure_cli_refuses_bad_arguments(tmp_path, capsys):
     from uwbench.bench.cli import main
 
     assert main(["measure", str(tmp_path / "none"), "--calibration", "truth"]) == 2
     assert main(["measure", str(tmp_path), "--calibration", str(tmp_path / "missing.json")]) == 2
-    # A folder that is not a sphere-bar capture is a data error (exit 1), named.
+    capsys.readouterr()
+    # A folder that is not a rendered capture (no truth.json for --calibration truth) is a data error
+    # (exit 1), named.
     assert main(["measure", str(tmp_path), "--calibration", "truth"]) == 1
+    err = capsys.readouterr().err
+    assert f"{tmp_path}: no truth.json" in err and len(err.strip().splitlines()) == 1, err
