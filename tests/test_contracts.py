@@ -4,6 +4,7 @@ them, and docs/formats.md against them."""
 from __future__ import annotations
 
 import copy
+import json
 import re
 from pathlib import Path
 
@@ -38,6 +39,31 @@ def test_each_rule_names_its_field_in_the_readers_error(edit, field):
     with pytest.raises(ObservationsError) as exc:
         load_observations(data)
     assert f"<observations>: {field}: must be" in str(exc.value)
+
+
+@pytest.mark.parametrize("edit, field", [
+    (lambda d: d["board"].update(cols=2.5), "board.cols"),
+    (lambda d: d["board"].update(square_mm=0), "board.square_mm"),
+    (lambda d: d["cameras"][0].update(image_size=[640]), "cameras[0].image_size"),
+    (lambda d: d["cameras"].append(dict(d["cameras"][0])), "cameras[].name"),
+    (lambda d: d["priors"].update(n_water=0.5), "priors.n_water"),
+    (lambda d: d["priors"].update(t_mm="8"), "priors.t_mm"),
+])
+def test_capture_json_and_observations_json_give_the_same_verdict(tmp_path, edit, field):
+    """One rule, one verdict: the same bad field is refused by both readers, named alike."""
+    from uwbench.bench.rig.detect import CaptureError, load_capture_meta
+
+    obs = copy.deepcopy(GOOD)
+    edit(obs)
+    capture = {"schema": "uwbench.capture/1", "board": obs["board"], "cameras": obs["cameras"], "priors": obs["priors"],
+               "sets": {"water": [{"images": {"cam0": "water/0.png"}}]}}
+    (tmp_path / "capture.json").write_text(json.dumps(capture))
+    with pytest.raises(CaptureError) as from_capture:
+        load_capture_meta(tmp_path)
+    with pytest.raises(ObservationsError) as from_observations:
+        load_observations(obs)
+    assert f"capture.json: {field}: must be" in str(from_capture.value)
+    assert f"<observations>: {field}: must be" in str(from_observations.value)
 
 
 def test_priors_defaults_and_nulls():

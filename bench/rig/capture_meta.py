@@ -4,9 +4,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import numpy as np
-
 from uwbench.bench.rig.detection import DEFAULT_FIRST_SQUARE, FIRST_SQUARES, CaptureError
+from uwbench.core import contracts
 from uwbench.core.files import read_json
 from uwbench.methods.observations import SETS
 from uwbench.scenes.capture import CAPTURE_SCHEMA
@@ -30,19 +29,15 @@ def load_capture_meta(capture_dir: str | Path) -> dict:
         raise _fail(path, "top level", "must be a JSON object")
     if meta.get("schema", CAPTURE_SCHEMA) != CAPTURE_SCHEMA:
         raise _fail(path, "schema", f"expected 'uwbench.capture/1', got {meta.get('schema')!r}")
-    board = meta.get("board")
-    if not isinstance(board, dict):
-        raise _fail(path, "board", "required, an object with cols, rows, square_mm")
-    for key in ("cols", "rows"):
-        v = board.get(key)
-        if isinstance(v, bool) or not isinstance(v, int) or v < 2:
-            raise _fail(path, f"board.{key}", f"must be an integer >= 2 (inner corners), got {v!r}")
-    sq = board.get("square_mm")
-    if isinstance(sq, bool) or not isinstance(sq, (int, float)) or not np.isfinite(sq) or sq <= 0:
-        raise _fail(path, "board.square_mm", f"must be a positive number of mm, got {sq!r}")
+    try:  # the fields capture.json shares with observations.json: declared once (uwbench.core.contracts)
+        board = contracts.check_board(meta.get("board"))
+        contracts.check_cameras(meta.get("cameras"))
+        if not isinstance(meta.get("priors"), dict):
+            raise contracts.ContractError("priors", "required, an object with n_air, n_glass, n_water")
+        contracts.check_priors(meta["priors"])
+    except contracts.ContractError as exc:
+        raise _fail(path, exc.field, exc.what) from None
     kind = board.get("type", "chess")
-    if kind not in ("chess", "charuco"):
-        raise _fail(path, "board.type", f"must be 'chess' or 'charuco', got {kind!r}")
     if kind == "charuco":
         from uwbench.scenes.spec import SpecError, _parse_board
 
@@ -57,25 +52,15 @@ def load_capture_meta(capture_dir: str | Path) -> dict:
     if board.get("first_square", DEFAULT_FIRST_SQUARE) not in FIRST_SQUARES:
         raise _fail(path, "board.first_square", f"must be one of {list(FIRST_SQUARES)} (the colour of the square diagonally "
                     f"outside corner 0), got {board.get('first_square')!r}")
-    cams = meta.get("cameras")
-    if not isinstance(cams, list) or not cams:
-        raise _fail(path, "cameras", "required, a non-empty list of {name, image_size}")
-    for i, c in enumerate(cams):
-        if not isinstance(c, dict) or not isinstance(c.get("name"), str) or not c["name"]:
-            raise _fail(path, f"cameras[{i}].name", "required, a non-empty string")
-        size = c.get("image_size")
-        if not (isinstance(size, list) and len(size) == 2 and all(isinstance(v, int) and not isinstance(v, bool) and v > 0 for v in size)):
-            raise _fail(path, f"cameras[{i}].image_size", f"must be [width, height] in pixels, got {size!r}")
+    cams = meta["cameras"]
     names = [c["name"] for c in cams]
-    if not isinstance(meta.get("priors"), dict):
-        raise _fail(path, "priors", "required, an object with n_air, n_glass, n_water")
     sets = meta.get("sets")
     if not isinstance(sets, dict) or not sets:
         raise _fail(path, "sets", f"required, an object of {list(SETS)} lists of views")
     root = capture_dir.resolve()
     for set_name, views in sets.items():
         if set_name not in SETS:
-            raise _fail(path, f"sets.{set_name}", f"unknown set; sets are {list(SETS)}")
+            raise _fail(path, contracts.field_path("sets", set_name), f"unknown set; sets are {list(SETS)}")
         if not isinstance(views, list):
             raise _fail(path, f"sets.{set_name}", "must be a list of views {images: {camera: path}}")
         for k, v in enumerate(views):
@@ -83,7 +68,7 @@ def load_capture_meta(capture_dir: str | Path) -> dict:
             if not isinstance(imgs, dict) or not imgs:
                 raise _fail(path, f"sets.{set_name}[{k}].images", "required, an object {camera: relative image path}")
             for cam, rel in imgs.items():
-                where = f"sets.{set_name}[{k}].images.{cam}"
+                where = contracts.field_path(f"sets.{set_name}[{k}].images", cam)
                 if cam not in names:
                     raise _fail(path, where, f"camera {cam!r} is not in cameras ({names})")
                 if not isinstance(rel, str) or not rel or Path(rel).is_absolute() or not (root / rel).resolve().is_relative_to(root):
