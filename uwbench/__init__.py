@@ -9,9 +9,13 @@ The installed namespace has three rooms by stage and one bottom layer:
 - ``uwbench.core``: what every room may use (errors, atomic files, JSON, content-hash caches).
 """
 
-from importlib import metadata as _metadata
+def __getattr__(name: str):
+    # The version is looked up on first use: importlib.metadata costs every command ~80 ms at import.
+    if name == "__version__":
+        from importlib import metadata
 
-try:
-    __version__ = _metadata.version("uwbench")
-except _metadata.PackageNotFoundError:  # imported from a source tree that was never installed
-    __version__ = "0+unknown"
+        try:
+            return metadata.version("uwbench")
+        except metadata.PackageNotFoundError:  # a source tree that was never installed
+            return "0+unknown"
+    raise AttributeError(f"module 'uwbench' has no attribute {name!r}")
