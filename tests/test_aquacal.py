@@ -73,7 +73,7 @@ def test_aquacal_recovers_the_rendered_shared_plane(tmp_path, variant):
     Full resolution, 6 underwater + 8 in-air views, ~30 s, the same in CI's reduced slow run: AquaCal
     takes its intrinsics from the in-air views alone, and with fewer of them, or at half resolution,
     its d0 and normal miss these limits (measured: 5 air views, d0 -0.42 mm; half resolution, 8 + 6
-    views, normal 0.12 deg), while the limits are the issue's.
+    views, normal 0.12 deg), while the limits were set before measuring, not tuned to pass.
     """
     spec = _spec("aquacal-2cam", water=6, air=8)
     render_capture(spec, tmp_path, progress=False)

@@ -22,7 +22,7 @@ from uwbench.scenes.spec import (
     scaled,
 )
 
-BIAS_PX = 0.02  # the limit on the mean detected - true offset vector
+BIAS_PX = 0.02  # the limit on the mean detected - true offset vector (the render integrity check's mean limit)
 
 
 def _preset_data(name="sun2024"):

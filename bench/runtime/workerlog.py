@@ -4,7 +4,7 @@ needs a cluster, does not).
 
 A worker whose cluster is closing can log "Failed to communicate with scheduler during heartbeat"
 with a traceback (a heartbeat that was under way when the worker closed its connections; Dask's
-issue 7105; seen here on 2 of some 60 closes, both while `uwbench bench sweep` ran): an error
+GitHub issue dask/distributed#7105; seen here on 2 of some 60 closes, both while `uwbench bench sweep` ran): an error
 printed after a sweep that succeeded. A failed heartbeat of a worker that is still running is left
 as it is: that one means the scheduler went away.
 """
