@@ -4,8 +4,9 @@
   view's camera_from_board and the exact projections of its corners (scenes.optics, not detections).
 - capture.json (``uwbench.capture/1``): what a user of a real rig would know — board geometry,
   camera names and sizes, priors, image paths. Detection reads this, never truth.json.
-- .uwbench-cache.json: the cache key (content hash of the resolved spec + renderer revision +
-  Mitsuba version and variant) and the SHA-256 of every file above. A repeat with the same key and
+- .uwbench-cache.json: the cache key (uwbench.core.cache.content_key of the resolved spec, the
+  renderer's code fingerprint, Mitsuba's version, variant and ISA) and the SHA-256 of every file
+  above. A repeat with the same key and
   intact files is a cache hit; any mismatch (a truncated image, an edited truth.json) rebuilds.
 
 Every file is written atomically. Images are rendered one by one and recorded in the manifest as
@@ -28,19 +29,33 @@ from uwbench.core import cache, files
 from uwbench.core.errors import DataError
 from uwbench.scenes import dispersion
 from uwbench.scenes.poses import camera_from_board, sample_poses, true_corners, true_corners_by_band
-from uwbench.scenes.spec import SceneSpec
+from uwbench.scenes.spec_model import SceneSpec
 from uwbench.scenes.sphere_bar import sample_postures
 
-# The code that determines a capture's pixels and files; its fingerprint is part of the cache key.
-RENDERER_SOURCES = ("render.py", "optics.py", "poses.py", "capture.py", "spec.py", "sphere_bar.py", "dispersion.py")
-
+# The modules of scenes/ (paths relative to it) left out of the renderer's fingerprint, each because
+# it provably changes no capture's pixels or files and no spec's exact views. Every other module,
+# subfolders included, is fingerprinted: a new module counts until it is listed here with its reason.
+FINGERPRINT_EXCLUDED = (
+    # It stores and reads back the views truth_views (here) makes from scenes.poses' poses, and adds
+    # corner noise to copies of them: it computes none of them. Its file format has its own schema.
+    "synthetic.py",
+)
 
 _RENDER_LOCK = threading.Lock()
 
 
+def renderer_sources() -> list[Path]:
+    """The code that determines a capture's pixels and files and a spec's exact views: every module
+    under scenes/, found recursively, but FINGERPRINT_EXCLUDED."""
+    return cache.package_sources(Path(__file__).parent, exclude=FINGERPRINT_EXCLUDED)
+
+
 @lru_cache(maxsize=1)
 def renderer_fingerprint() -> str:
-    return cache.code_fingerprint(Path(__file__).parent / name for name in RENDERER_SOURCES)
+    """code_fingerprint of renderer_sources(): part of every capture's and views file's key."""
+    return cache.code_fingerprint(renderer_sources())
+
+
 SETS = ("water", "air")
 TRUTH_SCHEMA = "uwbench.truth/1"
 CAPTURE_SCHEMA = "uwbench.capture/1"
@@ -59,7 +74,7 @@ def _versions() -> dict:
     import cv2
     import scipy
 
-    from uwbench.scenes.render import mitsuba_versions
+    from uwbench.scenes.render_backend import mitsuba_versions
 
     v = {"uwbench_renderer": renderer_fingerprint()[:16], "numpy": np.__version__, "scipy": scipy.__version__}
     v["opencv"] = cv2.__version__
@@ -69,17 +84,16 @@ def _versions() -> dict:
 
 
 def cache_key(spec: SceneSpec) -> str:
-    from uwbench.scenes.render import mitsuba_versions
+    """The capture's content key: everything its pixels and truth depend on."""
+    from uwbench.scenes.render_backend import mitsuba_versions
 
     m = mitsuba_versions()
     # The kernels' ISA changes the pixels' last bits (the vector width does): part of the key.
     isa = {k: m["isa"].get(k) for k in ("backend", "target_cpu", "target_features", "vector_width")}
-    blob = json.dumps(
+    return cache.content_key(
         {"spec": spec.to_dict(), "renderer": renderer_fingerprint(), "mitsuba": m["mitsuba"], "drjit": m["drjit"],
-         "variant": m["variant"], "isa": isa, "numpy": np.__version__, "opencv": _opencv_version()},
-        sort_keys=True,
+         "variant": m["variant"], "isa": isa, "numpy": np.__version__, "opencv": _opencv_version()}
     )
-    return files.sha256_bytes(blob.encode())
 
 
 def _camera_truth(cam) -> dict:
@@ -134,17 +148,15 @@ def _verify(out: Path, key: str) -> tuple[bool, str]:
         return False, "spec or renderer changed"
     if not manifest.get("complete"):
         return False, "previous render did not finish"
-    for rel, digest in manifest.get("files", {}).items():
-        p = out / rel
-        if not p.is_file() or files.sha256_file(p) != digest:
-            return False, f"{rel} is missing or altered"
+    damage = cache.verify_digests(out, manifest.get("files", {}))
+    if damage is not None:
+        return False, damage
     return True, ""
 
 
 def _kept(out: Path, rel: str, old: dict, manifest: dict) -> bool:
     """Keep an image an interrupted render of the same key left behind, if its hash still matches."""
-    p = out / rel
-    if rel in old and p.is_file() and files.sha256_file(p) == old[rel]:
+    if rel in old and cache.verify_digests(out, {rel: old[rel]}) is None:
         manifest["files"][rel] = old[rel]
         return True
     return False
@@ -156,7 +168,7 @@ def _store(out: Path, rel: str, manifest: dict, manifest_path: Path, render_spec
     The sample pattern and the sensor noise are both drawn from ``seed`` (set, view, camera), so an
     image does not depend on which others were rendered before it (a resumed render is the same).
     """
-    from uwbench.scenes.render import apply_sensor
+    from uwbench.scenes.render_sensor import apply_sensor
 
     img = render(int(np.random.SeedSequence(seed).generate_state(1)[0]))
     img = apply_sensor(img, render_spec, np.random.default_rng(seed))
@@ -173,7 +185,8 @@ def render_capture(spec: SceneSpec, out: str | Path, *, force: bool = False, pro
     """
     from tqdm import tqdm
 
-    from uwbench.scenes.render import Renderer, select_variant
+    from uwbench.scenes.render import Renderer
+    from uwbench.scenes.render_backend import select_variant
 
     out = Path(out)
     if out.exists() and not out.is_dir():

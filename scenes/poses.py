@@ -16,7 +16,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from uwbench.scenes import dispersion, optics
-from uwbench.scenes.spec import SceneSpec, SpecError, bowed_points
+from uwbench.scenes.spec_model import SceneSpec, SpecError, bowed_points
 
 _BATCH = 64
 _MAX_TRIES = 4096

@@ -19,8 +19,8 @@ import numpy as np
 from uwbench.core.errors import DataError
 from uwbench.scenes import optics
 
-if TYPE_CHECKING:  # spec.py calls placeable() while validating: no import back at run time
-    from uwbench.scenes.spec import SceneSpec
+if TYPE_CHECKING:  # spec_checks.py calls placeable() while validating: no import back at run time
+    from uwbench.scenes.spec_model import SceneSpec
 
 _BATCH = 64
 _MAX_TRIES = 8192

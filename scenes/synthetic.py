@@ -7,28 +7,25 @@ cameras and truth are the same as a render of the spec would have (``truth.json`
 
 from __future__ import annotations
 
-import json
-import logging
 import pickle
 from pathlib import Path
 
 import numpy as np
 
-from uwbench.core import files
+from uwbench.core import cache
 from uwbench.core.errors import DataError
 from uwbench.scenes.capture import capture_record, renderer_fingerprint, sample_all_poses, truth_record, truth_views
-from uwbench.scenes.spec import SceneSpec
-
-log = logging.getLogger("uwbench.synthetic")
+from uwbench.scenes.spec_model import SceneSpec
 
 # The noise-free views of the last few specs, by content hash, pickled (each call gets its own copy).
 # Sampling the poses is most of a synthetic capture's cost (0.16 s for sun2024, 0.67 s for liu2022-sim,
 # 5.2 s for liu2022-tank), and a sweep asks for the same spec's views once per noise level and seed.
 _VIEWS_CACHE: dict[str, bytes] = {}
 _VIEWS_CACHE_SIZE = 8
-# On disk (a cache folder's .views/KEY.json), the views are shared by processes (a sweep's workers)
-# and kept between runs: written once per spec, read by every process that needs them.
-VIEWS_SCHEMA = "uwbench.views/1"
+# On disk (a cache folder's .views/KEY.json, a uwbench.core.cache.JsonRecordCache entry), the views
+# are shared by processes (a sweep's workers) and kept between runs: written once per spec, read by
+# every process that needs them.
+VIEWS_SCHEMA = "uwbench.views/2"
 VIEWS_DIR = ".views"
 _SHARED: set[tuple[str, str]] = set()  # (spec content hash, absolute cache folder): its file read or written here
 
@@ -36,39 +33,27 @@ _SHARED: set[tuple[str, str]] = set()  # (spec content hash, absolute cache fold
 def views_key(spec: SceneSpec) -> str:
     """The views file's key: the resolved spec, the code that samples poses and projects corners
     (the renderer's fingerprint covers it) and numpy's version (its RNG and float maths)."""
-    blob = json.dumps({"spec": spec.content_hash(), "code": renderer_fingerprint(), "numpy": np.__version__}, sort_keys=True)
-    return files.sha256_bytes(blob.encode())[:32]
+    return cache.content_key({"spec": spec.content_hash(), "code": renderer_fingerprint(), "numpy": np.__version__}, 32)
 
 
 def views_path(spec: SceneSpec, cache_dir: str | Path) -> Path:
     return Path(cache_dir) / VIEWS_DIR / f"{views_key(spec)}.json"
 
 
-def _payload(views) -> bytes:
-    return json.dumps(views, separators=(",", ":")).encode()  # floats as repr: they read back bit for bit
+def _views_cache(path: Path) -> cache.JsonRecordCache:
+    """The views files of ``path``'s folder (a views_path): entry KEY is the file KEY.json."""
+    return cache.JsonRecordCache(path.parent, VIEWS_SCHEMA)
 
 
 def _read_views(path: Path, key: str):
-    """The views stored at ``path`` when the file is whole and its key and checksum match; else None."""
-    if not path.is_file():
-        return None
-    try:
-        record = files.read_json(path)
-        views = record["views"]
-        if record.get("schema") != VIEWS_SCHEMA or record.get("key") != key or record.get("sha256") != files.sha256_bytes(_payload(views)):
-            raise ValueError("its key or checksum does not match")
-    except (OSError, ValueError, KeyError, TypeError) as exc:
-        log.info("%s: not a valid views file (%s); sampling the views again", path, exc)
-        return None
-    return views
+    """The views stored at ``path`` when the file is whole and its schema, key and checksum match;
+    else None (the caller samples them again)."""
+    return _views_cache(path).get(key)
 
 
 def _store_views(path: Path, key: str, views) -> None:
-    record = {"schema": VIEWS_SCHEMA, "key": key, "sha256": files.sha256_bytes(_payload(views)), "views": views}
-    try:
-        files.atomic_write_bytes(path, json.dumps(record, separators=(",", ":")).encode())
-    except OSError as exc:  # a cache that cannot be written costs time, never the result
-        log.warning("%s; the views are not cached", exc)
+    """Write the views atomically; a folder that cannot be written costs time, never the result."""
+    _views_cache(path).put(key, views)
 
 
 def views_cached(views_file: str | Path) -> bool:

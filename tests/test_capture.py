@@ -178,10 +178,10 @@ def test_synthetic_views_on_disk_are_read_bit_for_bit_and_a_damaged_file_is_samp
     monkeypatch.setattr(synthetic, "_VIEWS_CACHE", {})  # another process: nothing in memory
     again = synthetic.exact_views(spec, tmp_path)
     assert sampled == [spec.name] and again == first
-    assert synthetic._payload(again) == synthetic._payload(first)  # every float bit for bit
+    assert json.dumps(again) == json.dumps(first)  # every float bit for bit
     record = json.loads(path.read_text())
     edited = json.loads(path.read_text())
-    edited["views"]["water"][0]["corners"][spec.cameras[0].name][0][0] += 1e-9
+    edited["payload"]["water"][0]["corners"][spec.cameras[0].name][0][0] += 1e-9
     for damaged in (json.dumps(edited), json.dumps({**record, "key": "0" * 32}), path.read_text()[:-40]):
         path.write_text(damaged)
         monkeypatch.setattr(synthetic, "_VIEWS_CACHE", {})
