@@ -44,10 +44,10 @@ FINGERPRINT_EXCLUDED = (
 _RENDER_LOCK = threading.Lock()
 
 
-def renderer_sources() -> list[Path]:
+def renderer_sources(root: str | Path | None = None) -> list[Path]:
     """The code that determines a capture's pixels and files and a spec's exact views: every module
-    under scenes/, found recursively, but FINGERPRINT_EXCLUDED."""
-    return cache.package_sources(Path(__file__).parent, exclude=FINGERPRINT_EXCLUDED)
+    under ``root`` (this room's folder), found recursively, but FINGERPRINT_EXCLUDED."""
+    return cache.package_sources(Path(__file__).parent if root is None else root, exclude=FINGERPRINT_EXCLUDED)
 
 
 @lru_cache(maxsize=1)

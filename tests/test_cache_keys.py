@@ -79,3 +79,44 @@ def test_lockstep_calibrations_are_cached_one_by_one_and_an_experiment_deals_the
     assert ran == [[3, 4]]  # seeds 0 and 1 came from the cache; one worker: one lockstep job
     assert got["s1"].extra["sun_parameters"] == together[1]["extra"]["sun_parameters"]
     assert got["zhang"].method == "zhang" and got["s4"].extra["lockstep"]["runs"] == 2
+
+
+def test_the_renderer_fingerprint_covers_every_scenes_module_but_the_listed_exclusions():
+    """Every scenes/**/*.py is fingerprinted or excluded by name, never both, and no exclusion is stale."""
+    from pathlib import Path
+
+    from uwbench.scenes import capture
+
+    root = Path(capture.__file__).parent
+    every = {p.relative_to(root).as_posix() for p in root.rglob("*.py")}
+    fingerprinted = {p.relative_to(root).as_posix() for p in capture.renderer_sources()}
+    excluded = set(capture.FINGERPRINT_EXCLUDED)
+    assert excluded <= every, f"stale exclusions: {sorted(excluded - every)}"
+    assert fingerprinted | excluded == every and not fingerprinted & excluded
+    assert {"render.py", "render_backend.py", "render_scene.py", "render_trace.py", "render_sensor.py", "render_textures.py",
+            "spec.py", "spec_model.py", "spec_parse.py", "spec_checks.py", "spec_values.py", "spec_scaling.py", "poses.py",
+            "optics.py", "capture.py", "dispersion.py", "sphere_bar.py"} <= fingerprinted
+
+
+def test_a_module_added_to_the_scenes_room_or_dropped_from_it_changes_the_renderer_fingerprint(tmp_path):
+    """A module in a subfolder is found (a flat glob would miss it) and changes the fingerprint; so
+    does one removed; an excluded module changes nothing."""
+    import shutil
+    from pathlib import Path
+
+    from uwbench.scenes import capture
+
+    room = tmp_path / "scenes"
+    shutil.copytree(Path(capture.__file__).parent, room, ignore=shutil.ignore_patterns("__pycache__", "presets"))
+    base = code_fingerprint(capture.renderer_sources(room))
+    assert base == capture.renderer_fingerprint()
+    (room / "synthetic.py").write_text("X = 1\n")
+    assert code_fingerprint(capture.renderer_sources(room)) == base
+    (room / "sub").mkdir()
+    (room / "sub" / "new_part.py").write_text("X = 1\n")
+    assert room / "sub" / "new_part.py" in capture.renderer_sources(room)
+    assert code_fingerprint(capture.renderer_sources(room)) != base
+    (room / "sub" / "new_part.py").unlink()
+    assert code_fingerprint(capture.renderer_sources(room)) == base
+    (room / "render_sensor.py").unlink()
+    assert code_fingerprint(capture.renderer_sources(room)) != base
