@@ -43,7 +43,7 @@ def test_lockstep_calibrations_are_cached_one_by_one_and_an_experiment_deals_the
     """calibrate_cached_many stores each calibration under its own key (what calibrate_cached
     would store), and Context.calibrate reads the cached ones and runs the rest together."""
     from tests.synth import observations, spec_with
-    from uwbench.bench.harness import experiments, pipeline
+    from uwbench.bench.harness import experiment_context, pipeline
     from uwbench.bench.runtime import executor
     from uwbench.methods import sun_ga
 
@@ -70,9 +70,9 @@ def test_lockstep_calibrations_are_cached_one_by_one_and_an_experiment_deals_the
             ran.append([o["seed"] for o in options])
         return real(method, paths, options, cache_dir)
 
-    monkeypatch.setattr(experiments, "calibrate_cached_many", spy)
-    ctx = experiments.Context(out=tmp_path / "out", root=tmp_path, workers=1, progress=False)
-    monkeypatch.setattr(experiments.Context, "cache", property(lambda self: cache))
+    monkeypatch.setattr(experiment_context, "calibrate_cached_many", spy)
+    ctx = experiment_context.Context(out=tmp_path / "out", root=tmp_path, workers=1, progress=False)
+    monkeypatch.setattr(experiment_context.Context, "cache", property(lambda self: cache))
     jobs = {f"s{s}": ("sun_ga", obs, {"strategy": 3, "seed": s, "generations": 10}) for s in (0, 1, 3, 4)}
     jobs["zhang"] = ("zhang", obs, {"set": "air"})
     got = ctx.calibrate(jobs, "test")

@@ -79,7 +79,7 @@ def _paper_with(monkeypatch, tmp_path, fail_background=False):
     import threading
     import time as _time
 
-    from uwbench.bench.harness import experiments
+    from uwbench.bench.harness import experiments, paper_run
 
     events = []
 
@@ -100,8 +100,8 @@ def _paper_with(monkeypatch, tmp_path, fail_background=False):
             raise RuntimeError("render failed")
         events.append(("background", condition, tuple(name for name, _ in scenes)))
 
-    monkeypatch.setattr(experiments, "paper_condition", fake_condition)
-    monkeypatch.setattr(experiments, "paper_captures", fake_captures)
+    monkeypatch.setattr(paper_run, "paper_condition", fake_condition)
+    monkeypatch.setattr(paper_run, "paper_captures", fake_captures)
     ctx = experiments.Context(out=tmp_path, root=tmp_path, progress=False, conditions=("clean", "tank"))
     return events, experiments.paper(ctx)
 

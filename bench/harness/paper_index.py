@@ -1,0 +1,131 @@
+"""reports/paper/README.md: the index of the paper experiment's files, the tables of every condition side
+by side, the metric definitions, the setups and the provenance.
+"""
+
+from __future__ import annotations
+
+import json
+
+import pandas as pd
+
+from uwbench.bench.harness import report
+from uwbench.bench.harness.conditions import CONDITIONS
+from uwbench.bench.harness.experiment_context import Context
+from uwbench.bench.harness.metrics import METRICS, SPLITS
+
+PAPER_FILES = [  # (files, what, conditions it exists under)
+    (["sun_tables_3_4_6.md"], "per-image re-projection of sun_ga strategies 1, 2, 3 on sun2024 (Sun Tables 3, 4, 6)", CONDITIONS),
+    (["sun_table7.md"], "every method on sun2024: Average Error, RMSE, Re-projection, train and held-out, beside Sun's Table 7, "
+     "plus truth-based errors", CONDITIONS),
+    (["sun_table7_tilted.md"], "the same on sun2024-tilted (port tilted 3°): what the axial-port assumption costs", CONDITIONS),
+    (["liu_table1.md"], "liu_4d on liu2022-sim: normal and d0, truth / initial / optimized, held-out re-projection (Liu Table 1)",
+     CONDITIONS),
+    (["liu_fig6.png", "liu_fig6.csv"], "held-out re-projection vs corner noise (px) and vs image noise (grey levels), every "
+     "method (Liu Fig. 6)", CONDITIONS),
+    (["liu_fig8.png", "liu_fig8.csv"], "3D point X/Y/Z errors, max and SD, σ = 1 px, every stereo method (Liu Fig. 8; "
+     "synthetic points, no images: one condition-free run)", ("clean",)),
+    (["liu_table4.md", "liu_table4_metrics.csv", "liu_table4_spacing.png"], "the ball bar under water, 10 postures: d1, d2, "
+     "d_is and their errors per method, beside Liu's Table 4; VDI/VDE 2634-2 P_F, P_S", CONDITIONS),
+    (["sun_fig15_corner_errors.png"], "per-corner error scatter per method (Sun Fig. 15)", CONDITIONS),
+    (["sun_ga_convergence.png"], "GA best/mean fitness per generation (Sun Figs. 6, 9, 12)", CONDITIONS),
+]
+T7_SIDE_BY_SIDE = [("Re-projection train", "train reproj px"), ("Re-projection held-out", "held-out reproj px"),
+                   ("normal err deg", "normal err deg"), ("d0 err mm", "d0 err mm")]
+
+
+def _files_table(conds) -> list[str]:
+    lines = ["| what | " + " | ".join(conds) + " |", "| --- |" + " --- |" * len(conds)]
+    for files, what, where in PAPER_FILES:
+        cells = []
+        for c in conds:
+            d = "" if c == "clean" else f"{c}/"
+            cells.append(", ".join(f"[{f}]({d}{f})" for f in files) if c in where else "—")
+        lines.append(f"| {what} | " + " | ".join(cells) + " |")
+    return lines
+
+
+def _table7_side_by_side(result: dict, key: str) -> pd.DataFrame:
+    """Sun's Table 7 numbers of every condition in one table (and the paper's, on real photos)."""
+    conds = [c for c in CONDITIONS if c in result]
+    tabs = {c: result[c]["table7"][key]["table"].set_index("method") for c in conds}
+    rows = []
+    for m in tabs[conds[0]].index:
+        row = {"method": m}
+        if "paper Avg/RMSE/Reproj" in tabs[conds[0]].columns:
+            row["paper train reproj px (real photos)"] = (tabs[conds[0]].loc[m, "paper Avg/RMSE/Reproj"].split("/")[-1] or "—")
+        for col, short in T7_SIDE_BY_SIDE:
+            for c in conds:
+                row[f"{short} ({c})"] = tabs[c].loc[m, col] if m in tabs[c].index else None
+        rows.append(row)
+    return pd.DataFrame(rows)
+
+
+SPHERE_SIDE_BY_SIDE = [("sphere_spacing_error_mean_abs_mm", "spacing mean |error|"), ("sphere_spacing_error_sd_mm", "spacing SD"),
+                       ("sphere_diameter_error_mean_abs_mm", "diameter mean |error|")]
+
+
+def _spherebar_side_by_side(result: dict) -> pd.DataFrame | None:
+    conds = [c for c in CONDITIONS if c in result and result[c].get("table4")]
+    if not conds:
+        return None
+    rows = {}
+    for c in conds:
+        df = result[c]["table4"]["metrics"]
+        for metric, short in SPHERE_SIDE_BY_SIDE:
+            sel = df[(df["metric"] == metric) & (df["view"] == "all")]
+            for m, v in zip(sel["method"], sel["value"]):
+                rows.setdefault(m, {"method": m})[f"{short} ({c})"] = float(v)
+    return pd.DataFrame(list(rows.values()))
+
+
+def write_paper_index(ctx: Context, result: dict, prov: dict) -> None:
+    """reports/paper/README.md: the index of every condition's files, Table 7 side by side, definitions, setups, provenance."""
+    conds = [c for c in CONDITIONS if c in result]
+    lines = [
+        "# uwbench — the seed papers' tables and figures, regenerated from renders",
+        "",
+        "Regenerate with `uwbench run paper` (both conditions; `--condition clean` or `--condition tank` for one). Renders "
+        "and calibrations are cached; a warm rerun only rescores.",
+        "",
+        "Conditions: **clean** = noise-free renders of the scenes as their presets define them (the files at the top of this "
+        "folder); **tank** = the same scenes, rig, views and seeds imaged under the tank presets' physics (sensor noise, "
+        "8-bit JPEG, defocus, forward-scatter PSF, vignetting, a 0.5–1.5 mm board bow, coastal water with lamp "
+        "backscatter; files in `tank/`, every table header states the parameters). The papers' numbers are from real "
+        "photos; the tank condition is what brings ours to their magnitude.",
+        "",
+    ] + _files_table(conds) + [
+        "",
+        "[provenance.json](provenance.json): git SHA, package versions, renderer variant, wall time, every scene's setup and seed.",
+        "",
+    ]
+    for key, label in (("sun2024", "sun2024"), ("sun2024-tilted", "sun2024-tilted (port tilted 3°)")):
+        lines += [f"## Sun Table 7 on {label}, every condition (px, deg, mm; train = the 10 calibration images, "
+                  "held-out = 5 more; sun_ga: median [min–max] over GA seeds 0–4)", "",
+                  report.markdown_table(_table7_side_by_side(result, key), floatfmt=".4f"), ""]
+    bar = _spherebar_side_by_side(result)
+    if bar is not None:
+        lines += ["## Liu Table 4, the ball bar, every condition (mm; measured − true over the 10 postures)", "",
+                  report.markdown_table(bar, floatfmt=".3f"), ""]
+    lines += [
+        "## Metric definitions (e = observed − predicted pixel)",
+        "",
+        "| metric | unit | definition |",
+        "| --- | --- | --- |",
+    ]
+    lines += [f"| {k} | {u} | {d.replace('|', chr(92) + '|')} |" for k, (u, d) in METRICS.items()]
+    lines += ["", "Splits of the pixel metrics:", ""] + [f"- **{k}**: {d}" for k, d in SPLITS.items()]
+    lines += ["", "## Setups and seeds", "", "| scene | seed | cameras | views (water/air) | distance (mm) | board |", "| --- | --- | --- | --- | --- | --- |"]
+    for name, s in prov["setups"].items():
+        cams = ", ".join(f"{c['name']} {c['image_size'][0]}×{c['image_size'][1]} tilt {c['tilt_deg']:g}°" for c in s["cameras"])
+        b = s["board"]
+        lines.append(f"| {name} | {s['seed']} | {cams} | {s['views']['water']}/{s['views']['air']} | "
+                     f"{s['views']['distance_mm'][0]:g}–{s['views']['distance_mm'][1]:g} | {b['cols']}×{b['rows']} × {b['square_mm']:g} mm |")
+    lines += [
+        "", "Synthetic sweeps (liu_fig6 corner noise, liu_fig8) use the exact corner projections of the same specs plus "
+        "seeded Gaussian noise (seed 0); the image-noise sweep adds seeded Gaussian noise (seed 0) to the rendered images "
+        "before detection. sun_ga in Sun's tables: median [min–max] over GA seeds 0–4 (the convergence "
+        "figure: seed 0); GA seed 0 elsewhere.",
+        "", "## Provenance", "", "```json",
+        json.dumps({k: prov[k] for k in ("git_sha", "git_dirty", "versions", "machine", "wall_s")}, indent=1), "```", "",
+    ]
+    report.write_text(ctx.out / "README.md", "\n".join(lines))
