@@ -155,6 +155,41 @@ def test_results_of_another_sweep_are_set_aside_not_mixed(tmp_path):
     assert len(list((tmp_path / "out" / "stale").rglob("*.parquet"))) == 2  # the 0.5 px tasks, kept aside
 
 
+def test_a_result_file_with_a_flipped_byte_is_run_again(tmp_path):
+    """Each result file's SHA-256 is recorded beside it: a file that no longer matches is not finished,
+    so its task runs again (and its rows are the same as before), while the others are kept."""
+    path = _write(tmp_path, TINY.format(extra="").replace('["zhang", "liu_4d", "truth"]', '["truth"]'))
+    out = tmp_path / "out"
+    first = sw.run_sweep(path, out, workers=1, progress=False, figures=False)
+    before = sw.read_results(out).drop(columns=["runtime_s"]).sort_values(["task", "metric", "set", "split", "camera"])
+    damaged = sorted((out / "results").glob("*.parquet"))[0]
+    data = bytearray(damaged.read_bytes())
+    data[len(data) // 2] ^= 0x01
+    damaged.write_bytes(bytes(data))
+    assert sw.finished_keys(out / "results") == {t.key for t in first.tasks} - {damaged.stem}
+    again = sw.run_sweep(path, out, workers=1, progress=False, figures=False, resume=True)
+    assert (again.ran, again.skipped) == (1, len(first.tasks) - 1)
+    assert sw.finished_keys(out / "results") == {t.key for t in first.tasks}
+    after = sw.read_results(out).drop(columns=["runtime_s"]).sort_values(["task", "metric", "set", "split", "camera"])
+    pd.testing.assert_frame_equal(after.reset_index(drop=True), before.reset_index(drop=True))
+
+
+def test_a_result_file_uwbench_did_not_write_is_moved_aside_never_deleted(tmp_path):
+    """Stale results are deleted (stale="delete", the paper's sweep cache) only where their SHA-256 shows
+    uwbench wrote them; any other file in results/ is moved to stale/ instead."""
+    path = _write(tmp_path, TINY.format(extra="").replace('["zhang", "liu_4d", "truth"]', '["truth"]'))
+    out = tmp_path / "out"
+    sw.run_sweep(path, out, workers=1, progress=False, figures=False)
+    ours = sorted((out / "results").glob("*.parquet"))[0]
+    foreign = out / "results" / "0123456789abcdef0123456789abcdef.parquet"
+    foreign.write_bytes(ours.read_bytes())  # a Parquet file with no SHA-256 record beside it
+    other = _write(tmp_path, TINY.format(extra="").replace('["zhang", "liu_4d", "truth"]', '["truth"]').replace("0.5]", "0.25]"))
+    sw.run_sweep(other, out, workers=1, progress=False, figures=False, stale="delete")
+    assert not foreign.exists()
+    assert [p.name for p in (out / "stale").rglob("*.parquet")] == [foreign.name]
+    assert not ours.exists() or ours.stem in {t.key for t in sw.plan(sw.load_sweep(other))}
+
+
 @settings(max_examples=60, deadline=None)
 @given(floats=st.lists(st.one_of(st.none(), st.floats(allow_nan=True, allow_infinity=True), st.integers(-2**53, 2**53))),
        ints=st.lists(st.one_of(st.none(), st.integers(-2**63, 2**63 - 1))),
