@@ -1,0 +1,100 @@
+"""The ``uwbench`` commands of the harness: run (an experiment), regress (the CI gate), sweep, bench.
+
+Each takes the parsed arguments and returns the exit code; an expected error is raised
+(uwbench.core.errors) and reported by bench.cli.main in one line.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+from uwbench.core.errors import UsageError
+
+
+def cmd_run(args) -> int:
+    from uwbench.bench.harness.experiments import run
+
+    conditions = None if args.condition in (None, "both") else [args.condition]
+    if args.condition and args.experiment != "paper":
+        raise UsageError(f"--condition: only `uwbench run paper` has imaging conditions (got {args.experiment})")
+    ctx, _ = run(args.experiment, args.out, args.captures, args.workers, args.scheduler, progress=not args.quiet,
+                 conditions=conditions)
+    wall = time.perf_counter() - ctx.started
+    print(f"{ctx.out}: {args.experiment} done in {wall:.1f} s")
+    for p in sorted(ctx.out.glob("*")) + sorted(ctx.out.glob("*/*")):
+        if p.is_file():
+            print(f"  {p}")
+    return 0
+
+
+def cmd_regress(args) -> int:
+    from uwbench.bench.harness import regress
+    from uwbench.bench.harness.experiments import gate_values, run
+    from uwbench.core.files import atomic_write_json
+
+    path = Path(args.baseline) if args.baseline else regress.DEFAULT_BASELINE
+    # A missing or malformed baseline is reported before minutes of rendering, not after.
+    baseline = None if args.update else regress.load_baseline(path)
+    missing = regress.not_installed()
+    if args.update and missing and path.exists():
+        # Rewriting a baseline here would drop the missing methods' values, and the gate with them; a new
+        # baseline (or one that never gated them) loses nothing.
+        gated = {v.get("method") for v in regress.load_baseline(path)["values"]}
+        if gated & set(missing):
+            raise regress.BaselineError(f"{path}: --update needs every method it gates installed; {', '.join(sorted(gated & set(missing)))} "
+                                        f"is not (pip install -e '.[peers]'), so the rewritten baseline would stop gating it")
+    ctx, df = run("ci", args.out, args.captures, args.workers, args.scheduler, progress=not args.quiet)
+    now = gate_values(df)
+    if args.update:
+        atomic_write_json(path, regress.make_baseline(now, ctx.provenance))
+        without = f"; not in it: {', '.join(missing)} (not installed)" if missing else ""
+        print(f"{path}: baseline rewritten with {len(now)} values{without} (review the diff before committing)")
+        return 0
+    checked, skipped = regress.without_methods(baseline, missing)
+    code, text = regress.report(*regress.compare(now, checked), checked, path, skipped)
+    print(text)
+    return code
+
+
+def cmd_sweep(args) -> int:
+    from uwbench.bench.harness import sweep as sw
+    from uwbench.bench.runtime.executor import JobPool
+
+    if args.list:
+        for name in sw.builtin_names():
+            print(f"{name:16s} {sw.builtin_summary(name)}")
+        return 0
+    if not args.sweep:
+        raise UsageError("give a sweep file or a built-in sweep's name (`uwbench sweep --list` lists them)")
+    path = sw.resolve_sweep_path(args.sweep)
+    if path is None:
+        raise UsageError(f"{args.sweep!r} is neither a sweep file nor a built-in sweep; built-ins: {', '.join(sw.builtin_names())}")
+    out = Path(args.out) if args.out else None
+    if out is not None and out.exists() and not out.is_dir():
+        raise UsageError(f"--out {out}: is an existing file; give a folder (new, or the sweep's to resume)")
+    # The worker processes start now, before this process imports the methods and plans the sweep, so
+    # their start (~1 s) overlaps that instead of following it.
+    pool = JobPool(args.workers, args.scheduler).start()
+    try:
+        r = sw.run_sweep(path, out, captures=args.captures, workers=args.workers, scheduler=args.scheduler,
+                         resume=args.resume, progress=not args.quiet, pool=pool, close_pool=True)
+    finally:
+        pool.close()
+    rows = sw.read_results(r.out)
+    conv = rows[rows["metric"] == "converged"]
+    failed = int((conv["value"] == 0).sum())
+    print(f"{r.out}: sweep {r.sweep.name}: {len(r.tasks)} tasks ({r.ran} run, {r.skipped} already finished) in "
+          f"{r.wall_s:.1f} s; {failed} did not converge")
+    for p in [r.out / "results", r.out / "summary.csv", *r.figures, r.out / "provenance.json"]:
+        print(f"  {p}")
+    return 0
+
+
+def cmd_bench(args) -> int:
+    from uwbench.bench.harness import benchmarks
+
+    try:
+        return benchmarks.run(args.what, args)
+    except ValueError as exc:  # the benchmarks parse their list flags (--views 10,30,60): a usage error
+        raise UsageError(str(exc)) from None
