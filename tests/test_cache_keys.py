@@ -79,3 +79,45 @@ def test_lockstep_calibrations_are_cached_one_by_one_and_an_experiment_deals_the
     assert ran == [[3, 4]]  # seeds 0 and 1 came from the cache; one worker: one lockstep job
     assert got["s1"].extra["sun_parameters"] == together[1]["extra"]["sun_parameters"]
     assert got["zhang"].method == "zhang" and got["s4"].extra["lockstep"]["runs"] == 2
+
+
+def test_an_edited_calibration_cache_entry_is_recomputed(tmp_path):
+    """A cached calibration carries its checksum (uwbench.core.cache.JsonRecordCache): an entry edited on
+    disk is not trusted but computed again, and the fresh entry replaces it."""
+    import json
+
+    from tests.synth import observations, spec_with
+    from uwbench.bench.harness import pipeline
+
+    obs = tmp_path / "obs.json"
+    pipeline.write_observations(observations(spec_with("sun2024"), noise_px=0.2)[1], obs)
+    cache = tmp_path / "cache"
+    first = pipeline.calibrate_cached("zhang", obs, {"set": "air"}, cache)
+    (entry,) = cache.glob("zhang-*.json")
+    assert pipeline.cached_calibration("zhang", obs, {"set": "air"}, cache) == first
+    record = json.loads(entry.read_text())
+    record["payload"]["cameras"][0]["K"][0][0] += 1.0  # a plausible edit: the calibration still loads
+    entry.write_text(json.dumps(record))
+    assert pipeline.cached_calibration("zhang", obs, {"set": "air"}, cache) is None
+    again = pipeline.calibrate_cached("zhang", obs, {"set": "air"}, cache)
+    assert again["cameras"] == first["cameras"] and again["extra"]["cache_key"] == first["extra"]["cache_key"]
+    assert pipeline.cached_calibration("zhang", obs, {"set": "air"}, cache) == again
+    entry.write_bytes(entry.read_bytes()[:-10])  # a truncated entry: recomputed too
+    assert pipeline.cached_calibration("zhang", obs, {"set": "air"}, cache) is None
+
+
+def test_the_methods_code_fingerprint_covers_every_module_of_methods_and_core(monkeypatch):
+    """The calibration and sweep keys fingerprint every .py of uwbench.methods and uwbench.core, subfolders
+    included: a module left out (a hand-kept list, a flat glob) would let its change reuse stale results."""
+    from pathlib import Path
+
+    import uwbench.core.cache as cache_module
+    from uwbench import core, methods
+    from uwbench.bench.harness import pipeline
+
+    seen = []
+    monkeypatch.setattr(cache_module, "code_fingerprint", lambda paths: seen.extend(Path(p) for p in paths) or "fingerprint")
+    assert pipeline.methods_code_hash.__wrapped__() == "fingerprint"
+    want = {p for pkg in (methods, core) for p in Path(pkg.__file__).parent.rglob("*.py")}
+    assert {"calibration.py", "cache.py", "sun_ga.py"} <= {p.name for p in want}
+    assert set(seen) == want

@@ -3,24 +3,24 @@
 - :func:`prepare` renders a spec into ``root/NAME`` (scenes.capture's verified cache) and detects
   it (bench.rig.detect.ensure_observations: redone only when the capture or the detector changed).
 - :func:`calibrate_cached` runs one method on one observations file (:func:`calibrate_cached_many`
-  several, in lockstep where the method can), cached under
-  ``root/.calibrations/`` by SHA-256 of (the observations' content as canonical JSON, the method,
-  its resolved options, the source of every methods/*.py file, and the versions of the libraries
-  the methods call: Python, numpy, scipy, OpenCV — a new LAPACK or OpenCV can move an optimum).
-  Content, not file bytes, and resolved options, not the ones given: the same calibration asked
-  for from a file or from memory (a sweep task, :func:`calibrate_cached_obs`), with an option
-  given or left at its default, is one entry. A cached file is used only if it loads, passes the
-  schema check and carries the same key; anything else is recomputed. Atomic writes, so a killed
-  sweep resumes.
+  several, in lockstep where the method can), cached under ``root/.calibrations/METHOD-KEY.json``
+  (a uwbench.core.cache.JsonRecordCache) by the content key (:func:`cache_key`) of the observations'
+  content, the method, its resolved options, the code of every module of uwbench.methods and
+  uwbench.core, and the versions of the libraries the methods call: Python, numpy, scipy, OpenCV (a
+  new LAPACK or OpenCV can move an optimum). Content, not file bytes, and resolved options, not the
+  ones given: the same calibration asked for from a file or from memory (a sweep task,
+  :func:`calibrate_cached_obs`), with an option given or left at its default, is one entry. An entry
+  is used only if its checksum, schema and key match and it passes the calibration schema check;
+  an edited or damaged one is recomputed. Atomic writes, so a killed sweep resumes.
 """
 
 from __future__ import annotations
 
-import hashlib
 import json
 from functools import lru_cache
 from pathlib import Path
 
+from uwbench.core.cache import JsonRecordCache
 from uwbench.methods.calibration import Calibration
 from uwbench.methods.errors import CalibrationFileError
 from uwbench.methods.observations import load_observations
@@ -61,14 +61,21 @@ def _resolved_options(method: str, options: dict) -> dict:
 
 def cache_key(obs: str | Path | dict, method: str, options: dict) -> str:
     """The calibration cache key of ``method`` on observations ``obs`` (a file or its parsed dict)."""
+    from uwbench.core.cache import content_key
     from uwbench.methods.versions import versions
 
     if not isinstance(obs, dict):
         obs = json.loads(Path(obs).read_text())
-    content = json.dumps(obs, sort_keys=True, separators=(",", ":")).encode()
-    blob = json.dumps({"method": method, "options": _resolved_options(method, options), "code": methods_code_hash(),
-                       "versions": versions()}, sort_keys=True, default=str).encode()
-    return hashlib.sha256(content + b"\0" + blob).hexdigest()
+    return content_key({"observations": obs, "method": method, "options": _resolved_options(method, options),
+                        "code": methods_code_hash(), "versions": versions()})
+
+
+# The calibration cache's record schema (uwbench.core.cache.JsonRecordCache); its payload is a calibration.json.
+CALIBRATION_CACHE_SCHEMA = "uwbench.calibration-cache/1"
+
+
+def _cache(method: str, cache_dir: str | Path) -> JsonRecordCache:
+    return JsonRecordCache(cache_dir, CALIBRATION_CACHE_SCHEMA, prefix=f"{method}-")
 
 
 def _read(obs_path: str | Path) -> dict:
@@ -99,26 +106,27 @@ def calibrate_cached_many(method: str, obs_paths: list, options: list[dict], cac
                         progress=job_progress)
 
 
-def _lookup(method: str, obs: dict, options: dict, cache_dir: str | Path) -> tuple[str, Path, dict | None]:
-    """(key, path, the cached calibration.json as a dict or None) of ``method`` on ``obs``."""
+def _lookup(method: str, obs: dict, options: dict, cache_dir: str | Path) -> tuple[str, JsonRecordCache, dict | None]:
+    """(key, the method's cache, the cached calibration.json as a dict or None) of ``method`` on ``obs``."""
     key = cache_key(obs, method, options)
-    path = Path(cache_dir) / f"{method}-{key[:20]}.json"
-    if path.is_file():
+    cache = _cache(method, cache_dir)
+    data = cache.get(key)  # None unless the entry is whole and its checksum matches
+    if data is not None:
         try:
-            data = json.loads(path.read_text())
-            Calibration.from_dict(data, str(path))
-            if data.get("extra", {}).get("cache_key") == key:
-                return key, path, data
-        except (json.JSONDecodeError, CalibrationFileError):
-            pass
-    return key, path, None
+            Calibration.from_dict(data, str(cache.path(key)))
+        except CalibrationFileError:
+            return key, cache, None
+        if not isinstance(data.get("extra"), dict) or data["extra"].get("cache_key") != key:
+            return key, cache, None
+    return key, cache, data
 
 
-def _store(calib: Calibration, key: str, path: Path, source: str) -> dict:
+def _store(calib: Calibration, key: str, cache: JsonRecordCache, source: str) -> dict:
     calib.extra["cache_key"] = key
     calib.extra["observations"] = source
-    calib.save(path)
-    return calib.to_dict()
+    data = calib.to_dict()
+    cache.put(key, data)
+    return data
 
 
 def _cached_many(method: str, entries: list[tuple], cache_dir: str | Path, errors: str = "raise", progress=None) -> list:
@@ -131,10 +139,10 @@ def _cached_many(method: str, entries: list[tuple], cache_dir: str | Path, error
     out: list[dict | None] = []
     misses = []
     for obs, load_from, opts, source in entries:
-        key, path, data = _lookup(method, obs, opts, cache_dir)
+        key, cache, data = _lookup(method, obs, opts, cache_dir)
         out.append(data)
         if data is None:
-            misses.append((len(out) - 1, key, path, load_from, opts, source))
+            misses.append((len(out) - 1, key, cache, load_from, opts, source))
     if misses:
         calibrate = methods.get(method).calibrate
         lockstep = getattr(calibrate, "lockstep", None)
@@ -152,8 +160,8 @@ def _cached_many(method: str, entries: list[tuple], cache_dir: str | Path, error
             if progress is not None:
                 progress((hits + f * len(misses)) / n)
 
-        for (i, key, path, _, _, source), calib in zip(misses, lockstep(jobs, errors=errors, progress=share)):
-            out[i] = calib if isinstance(calib, Exception) else _store(calib, key, path, source)
+        for (i, key, cache, _, _, source), calib in zip(misses, lockstep(jobs, errors=errors, progress=share)):
+            out[i] = calib if isinstance(calib, Exception) else _store(calib, key, cache, source)
     return out
 
 
