@@ -32,7 +32,7 @@ CI_METRICS = {  # metric -> (set, split): what the gate compares
 }
 CI_SPHEREBAR_POSTURES = 3
 CI_SPHEREBAR_METHODS = ["refractive_ba"]  # plus the truth oracle
-# The peer's row (issue 17): AquaCal needs a shared-plane rig. Half resolution, 4 train + 2 held-out
+# The peer's row: AquaCal needs a shared-plane rig. Half resolution, 4 train + 2 held-out
 # underwater views and 4 in-air ones keep it to seconds; the gate compares stability, not accuracy.
 CI_PEER_METHODS = ["aquacal", "refractive_ba"]
 

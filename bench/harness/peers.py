@@ -1,4 +1,4 @@
-"""``uwbench run peers``: AquaCal against refractive_ba, zhang and the truth on the shared-plane rigs (issue 17).
+"""``uwbench run peers``: AquaCal against refractive_ba, zhang and the truth on the shared-plane rigs.
 
 Two conditions on each shared-plane preset (aquacal-2cam, aquacal-4cam):
 - rendered: the preset rendered and detected (``uwbench detect``), every method calibrated on all

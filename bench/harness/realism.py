@@ -1,6 +1,6 @@
 """``uwbench run realism``: what each imaging effect does to the detected corners, against the truth.
 
-For every effect (issue 13: distance in turbid water, f-number, exposure, JPEG quality, laminate
+For every effect (distance in turbid water, f-number, exposure, JPEG quality, laminate
 glare under the lamps, background clutter, and the whole tank condition) and strength, a few water views of a preset are rendered with the effect
 alone, through the spec's sensor, and detected with both OpenCV detectors (``classic``:
 findChessboardCorners + cornerSubPix; ``sb``: findChessboardCornersSB). Per condition and detector:

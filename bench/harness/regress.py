@@ -26,7 +26,7 @@ Measured on the ci experiment (2 scenes, 11 method runs each, Intel rocketlake, 
     Re-measured after sun_ga's Newton solve of Eq. 10 changed (paraxial start, stop at convergence:
     the GA's float32 trajectories differ in the last bits): held-out 0.0623 / 0.0618 / 0.0752 px
     (spread 0.0134, unchanged); every other gated value bit-identical to the previous baseline.
-  - aquacal-2cam at half resolution (issue 17's peer row; 4 train + 2 held-out views): AquaCal is
+  - aquacal-2cam at half resolution (the peer's row; 4 train + 2 held-out views): AquaCal is
     deterministic (two runs in one process bit-identical); across widths 8 / 4 / native 16 its d0
     error 0.731 / 0.716 / 0.713 mm (spread 0.018, tolerance 10 % = 0.073), normal 0.0418-0.0420 deg
     (1.5e-4), fx 0.490 px (0.0023), points3d 1.288 mm (0.0061), reprojection <= 1.6e-5 px;
