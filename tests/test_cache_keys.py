@@ -43,7 +43,7 @@ def test_lockstep_calibrations_are_cached_one_by_one_and_an_experiment_deals_the
     """calibrate_cached_many stores each calibration under its own key (what calibrate_cached
     would store), and Context.calibrate reads the cached ones and runs the rest together."""
     from tests.synth import observations, spec_with
-    from uwbench.bench.harness import experiments, pipeline
+    from uwbench.bench.harness import experiment_context, pipeline
     from uwbench.bench.runtime import executor
     from uwbench.methods import sun_ga
 
@@ -70,9 +70,9 @@ def test_lockstep_calibrations_are_cached_one_by_one_and_an_experiment_deals_the
             ran.append([o["seed"] for o in options])
         return real(method, paths, options, cache_dir)
 
-    monkeypatch.setattr(experiments, "calibrate_cached_many", spy)
-    ctx = experiments.Context(out=tmp_path / "out", root=tmp_path, workers=1, progress=False)
-    monkeypatch.setattr(experiments.Context, "cache", property(lambda self: cache))
+    monkeypatch.setattr(experiment_context, "calibrate_cached_many", spy)
+    ctx = experiment_context.Context(out=tmp_path / "out", root=tmp_path, workers=1, progress=False)
+    monkeypatch.setattr(experiment_context.Context, "cache", property(lambda self: cache))
     jobs = {f"s{s}": ("sun_ga", obs, {"strategy": 3, "seed": s, "generations": 10}) for s in (0, 1, 3, 4)}
     jobs["zhang"] = ("zhang", obs, {"set": "air"})
     got = ctx.calibrate(jobs, "test")
@@ -120,3 +120,45 @@ def test_a_module_added_to_the_scenes_room_or_dropped_from_it_changes_the_render
     assert code_fingerprint(capture.renderer_sources(room)) == base
     (room / "render_sensor.py").unlink()
     assert code_fingerprint(capture.renderer_sources(room)) != base
+
+
+def test_an_edited_calibration_cache_entry_is_recomputed(tmp_path):
+    """A cached calibration carries its checksum (uwbench.core.cache.JsonRecordCache): an entry edited on
+    disk is not trusted but computed again, and the fresh entry replaces it."""
+    import json
+
+    from tests.synth import observations, spec_with
+    from uwbench.bench.harness import pipeline
+
+    obs = tmp_path / "obs.json"
+    pipeline.write_observations(observations(spec_with("sun2024"), noise_px=0.2)[1], obs)
+    cache = tmp_path / "cache"
+    first = pipeline.calibrate_cached("zhang", obs, {"set": "air"}, cache)
+    (entry,) = cache.glob("zhang-*.json")
+    assert pipeline.cached_calibration("zhang", obs, {"set": "air"}, cache) == first
+    record = json.loads(entry.read_text())
+    record["payload"]["cameras"][0]["K"][0][0] += 1.0  # a plausible edit: the calibration still loads
+    entry.write_text(json.dumps(record))
+    assert pipeline.cached_calibration("zhang", obs, {"set": "air"}, cache) is None
+    again = pipeline.calibrate_cached("zhang", obs, {"set": "air"}, cache)
+    assert again["cameras"] == first["cameras"] and again["extra"]["cache_key"] == first["extra"]["cache_key"]
+    assert pipeline.cached_calibration("zhang", obs, {"set": "air"}, cache) == again
+    entry.write_bytes(entry.read_bytes()[:-10])  # a truncated entry: recomputed too
+    assert pipeline.cached_calibration("zhang", obs, {"set": "air"}, cache) is None
+
+
+def test_the_methods_code_fingerprint_covers_every_module_of_methods_and_core(monkeypatch):
+    """The calibration and sweep keys fingerprint every .py of uwbench.methods and uwbench.core, subfolders
+    included: a module left out (a hand-kept list, a flat glob) would let its change reuse stale results."""
+    from pathlib import Path
+
+    import uwbench.core.cache as cache_module
+    from uwbench import core, methods
+    from uwbench.bench.harness import pipeline
+
+    seen = []
+    monkeypatch.setattr(cache_module, "code_fingerprint", lambda paths: seen.extend(Path(p) for p in paths) or "fingerprint")
+    assert pipeline.methods_code_hash.__wrapped__() == "fingerprint"
+    want = {p for pkg in (methods, core) for p in Path(pkg.__file__).parent.rglob("*.py")}
+    assert {"calibration.py", "cache.py", "sun_ga.py"} <= {p.name for p in want}
+    assert set(seen) == want
