@@ -1,7 +1,7 @@
 """The ``uwbench`` command line: the parser and :func:`main` (exit codes, the one-line error contract).
 
-The commands' implementations live by room: bench.cli_rig (presets, render, detect, import, show,
-compare, calibrate, measure, methods) and bench.cli_harness (run, regress, sweep, bench).
+The commands' implementations live by room: bench.cli.rig_commands (presets, render, detect, import, show,
+compare, calibrate, measure, methods) and bench.cli.harness_commands (run, regress, sweep, bench).
 """
 
 from __future__ import annotations
@@ -11,7 +11,7 @@ import logging
 import math
 import sys
 
-from uwbench.bench import cli_harness, cli_rig
+from uwbench.bench.cli import harness_commands, rig_commands
 from uwbench.core.errors import UsageError, UwbenchError
 
 log = logging.getLogger("uwbench.cli")
@@ -60,7 +60,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", required=True)
 
     s = sub.add_parser("presets", help="list the scene presets")
-    s.set_defaults(func=cli_rig.cmd_presets)
+    s.set_defaults(func=rig_commands.cmd_presets)
 
     s = sub.add_parser("render", help="render a capture (images + truth.json) from a spec or preset")
     s.add_argument("spec", help="a preset name (see `uwbench presets`) or a scene spec .toml")
@@ -68,14 +68,14 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--scale", type=_positive_float, default=1.0, help="resolution factor, e.g. 0.25 for quick looks")
     s.add_argument("--force", action="store_true", help="re-render even on a cache hit")
     s.add_argument("--quiet", action="store_true", help="no progress bar")
-    s.set_defaults(func=cli_rig.cmd_render)
+    s.set_defaults(func=rig_commands.cmd_render)
 
     s = sub.add_parser("detect", help="detect corners in a capture -> observations.json")
     s.add_argument("capture", help="a capture folder")
     s.add_argument("--detector", choices=["auto", "classic", "sb"], default="auto",
                    help="classic: findChessboardCorners + cornerSubPix; sb: findChessboardCornersSB; auto: classic, then SB [auto]")
     s.add_argument("--quiet", action="store_true", help="no progress bar")
-    s.set_defaults(func=cli_rig.cmd_detect)
+    s.set_defaults(func=rig_commands.cmd_detect)
 
     s = sub.add_parser("import", help="write capture.json for your own photos in DIR/water/<camera>/ (and DIR/air/<camera>/)")
     s.add_argument("folder", metavar="DIR", help="the folder holding water/ (and air/)")
@@ -88,17 +88,17 @@ def build_parser() -> argparse.ArgumentParser:
                         "mostly is) [auto]")
     s.add_argument("--force", action="store_true", help="replace a different capture.json")
     s.add_argument("--quiet", action="store_true", help="no progress bar")
-    s.set_defaults(func=cli_rig.cmd_import)
+    s.set_defaults(func=rig_commands.cmd_import)
 
     s = sub.add_parser("show", help="a calibration.json in words: cameras, ports, baseline, residuals, warnings")
     s.add_argument("calibration", metavar="CAL.json")
     s.add_argument("--plot", metavar="FILE.png", help="also draw the residual vectors and per-view residuals here")
     s.add_argument("--observations", metavar="OBS.json", help="the observations for --plot [beside CAL.json]")
-    s.set_defaults(func=cli_rig.cmd_show)
+    s.set_defaults(func=rig_commands.cmd_show)
 
     s = sub.add_parser("compare", help="several calibration.json side by side, with differences from the first")
     s.add_argument("calibrations", nargs="+", metavar="CAL.json")
-    s.set_defaults(func=cli_rig.cmd_compare)
+    s.set_defaults(func=rig_commands.cmd_compare)
 
     s = sub.add_parser("calibrate", help="run one calibrator on a capture or observations.json -> calibration.json")
     s.add_argument("input", help="a capture folder (detected if needed) or an observations.json")
@@ -107,16 +107,16 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--opt", action="append", metavar="KEY=VALUE", help="a method option; repeatable")
     s.add_argument("--out", help="calibration.json path (default INPUT/calibration_METHOD.json)")
     s.add_argument("--quiet", action="store_true", help="no progress bar")
-    s.set_defaults(func=cli_rig.cmd_calibrate)
+    s.set_defaults(func=rig_commands.cmd_calibrate)
 
     s = sub.add_parser("measure", help="measure a capture's sphere bar with a calibration -> uwbench.spherebar/1 JSON")
     s.add_argument("capture", help="a capture folder rendered from a spec with [sphere_bar]")
     s.add_argument("--calibration", required=True, help="a calibration.json, or 'truth' for the true cameras (the floor)")
     s.add_argument("--out", help="output JSON (default CAPTURE/spherebar_NAME.json)")
-    s.set_defaults(func=cli_rig.cmd_measure)
+    s.set_defaults(func=rig_commands.cmd_measure)
 
     s = sub.add_parser("methods", help="list the calibrators, their assumptions and options")
-    s.set_defaults(func=cli_rig.cmd_methods)
+    s.set_defaults(func=rig_commands.cmd_methods)
 
     def _runner_args(s):
         s.add_argument("--out", help="report folder (default reports/EXPERIMENT)")
@@ -133,13 +133,13 @@ def build_parser() -> argparse.ArgumentParser:
                    help="paper: the imaging condition(s) to regenerate the tables under (default both: clean renders, and "
                         "the same scenes under the tank presets' sensor, lens, water and lamps, in OUT/tank/)")
     _runner_args(s)
-    s.set_defaults(func=cli_harness.cmd_run)
+    s.set_defaults(func=harness_commands.cmd_run)
 
     s = sub.add_parser("regress", help="run ci and compare with the committed baseline; exit 1 on any regression")
     s.add_argument("--baseline", help="baseline file (default reports/baseline/ci.json)")
     s.add_argument("--update", action="store_true", help="rewrite the baseline from this run (deliberately)")
     _runner_args(s)
-    s.set_defaults(func=cli_harness.cmd_regress)
+    s.set_defaults(func=harness_commands.cmd_regress)
 
     s = sub.add_parser("sweep", help="run a sweep: every method over scene keys, method options or noise, with figures")
     s.add_argument("sweep", nargs="?", help="a sweep .toml or a built-in sweep's name (see --list)")
@@ -150,7 +150,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--scheduler", help="a Dask scheduler address (tcp://host:8786) instead of a local cluster")
     s.add_argument("--resume", action="store_true", help="continue the sweep already in --out (it must be the same sweep)")
     s.add_argument("--quiet", action="store_true", help="no progress bars")
-    s.set_defaults(func=cli_harness.cmd_sweep)
+    s.set_defaults(func=harness_commands.cmd_sweep)
 
     s = sub.add_parser("bench", help="performance benchmarks")
     s.add_argument("what", choices=["render", "methods", "sweep"], help="render: s/image and corner error of the renderers; "
@@ -170,7 +170,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--processes", action="store_true", help="sweep: time `uwbench sweep` commands, a fresh process "
                    "each (as a user runs them: every run pays its imports), instead of sweeps in this process")
     s.add_argument("--json", help="also write the table as JSON here")
-    s.set_defaults(func=cli_harness.cmd_bench)
+    s.set_defaults(func=harness_commands.cmd_bench)
     return p
 
 
@@ -223,6 +223,3 @@ def main(argv: list[str] | None = None) -> int:
         return fail(1, f"internal error (a bug in uwbench, please report it): {type(exc).__module__}.{type(exc).__name__}: "
                        f"{err} (rerun with -v for the traceback)")
 
-
-if __name__ == "__main__":
-    sys.exit(main())
