@@ -6,6 +6,7 @@ Every rule walks the packages recursively, so a module moved into a subfolder st
 from __future__ import annotations
 
 import ast
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -123,3 +124,18 @@ def test_a_room_imported_by_its_folder_name_is_refused():
     copy of every class (isinstance checks across the copies fail), so it is refused with the fix."""
     done = subprocess.run([sys.executable, "-c", "import methods"], cwd=ROOT, capture_output=True, text=True)
     assert done.returncode != 0 and "import uwbench.methods" in done.stderr
+
+
+def test_the_architecture_doc_lists_every_module():
+    """docs/architecture.md's "Modules by room" names every module of every room, and nothing that is gone."""
+    text = (ROOT / "docs" / "architecture.md").read_text()
+    section = text[text.index("### Modules by room"):text.index("## Import rules")]
+    listed = set()
+    for block in section.split("\n**`")[1:]:
+        room = block.split("`", 1)[0]
+        listed |= {f"{room}.{name}" for name in re.findall(r"^\| `(\w+)` \|", block, flags=re.M)}
+    have = {m for m in _modules() if m.count(".") >= 2 or m.startswith("uwbench.core.")}
+    # the rooms' own packages are the headings; the methods' registry (its __init__) is a module of its own
+    have = (have - {"uwbench.bench.rig", "uwbench.bench.harness", "uwbench.bench.runtime", "uwbench.bench.cli"}) | {"uwbench.methods.__init__"}
+    assert sorted(have - listed) == [], "modules missing from docs/architecture.md"
+    assert sorted(listed - have) == [], "docs/architecture.md lists modules that are gone"
