@@ -12,7 +12,7 @@ infeasible populations), so every sun_ga result is the same with either:
   select, written in numpy's order (no fused multiply-add, no reassociation; LLVM keeps both
   without fast-math flags);
 - the rotations' sines and cosines and the float64 mean over the corners stay in numpy;
-- the Newton step and the distortion to pixels are sun_ga.newton_step and sun_ga.distorted_pixels,
+- the Newton step and the distortion to pixels are sun_model.newton_step and sun_model.distorted_pixels,
   run on drjit arrays (one function each for both);
 - Newton's loop on Eq. 10 keeps numpy's rule: every corner steps until no corner is pending.
   A kernel takes a few steps, keeps each step's result and a bit mask of the corners still pending

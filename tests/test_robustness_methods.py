@@ -182,7 +182,7 @@ def test_a_stereo_rig_without_a_baseline_is_warned_about():
 
 
 def test_newton_loops_raise_instead_of_returning_unconverged_values():
-    from uwbench.methods import flatport, sun_ga
+    from uwbench.methods import flatport, sun_model
     from uwbench.methods.errors import ModelError
     from uwbench.scenes import optics
 
@@ -198,6 +198,6 @@ def test_newton_loops_raise_instead_of_returning_unconverged_values():
     with pytest.raises(optics.OpticsError, match="did not converge"):
         optics.solve_inner_radius(r, a, tport)
     with pytest.raises(ModelError, match="did not converge"):
-        sun_ga.solve_r_a(r, a, 20.0, 10.0, 1.5, 1.333)
-    lax = sun_ga.solve_r_a(r, a, 20.0, 10.0, 1.5, 1.333, strict=False)
+        sun_model.solve_r_a(r, a, 20.0, 10.0, 1.5, 1.333)
+    lax = sun_model.solve_r_a(r, a, 20.0, 10.0, 1.5, 1.333, strict=False)
     assert np.isfinite(lax[0]) and np.isnan(lax[1])

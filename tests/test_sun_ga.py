@@ -7,22 +7,22 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from tests.synth import observations, spec_with
-from uwbench.methods import sun_ga, sun_ga_kernel
+from uwbench.methods import sun_ga, sun_ga_kernel, sun_model
 from uwbench.scenes import optics
 
 
 def test_euler_matrix_is_the_zyx_product():
     rng = np.random.default_rng(0)
     for psi, theta, phi in rng.uniform(-np.pi, np.pi, (20, 3)):
-        R = sun_ga.euler_zyx_matrix(psi, theta, phi)
+        R = sun_model.euler_zyx_matrix(psi, theta, phi)
         ref = Rotation.from_euler("ZYX", [psi, theta, phi]).as_matrix()
         assert np.abs(R - ref).max() < 1e-14
-        np.testing.assert_allclose(sun_ga.matrix_to_euler_zyx(R), Rotation.from_matrix(ref).as_euler("ZYX"), atol=1e-12)
+        np.testing.assert_allclose(sun_model.matrix_to_euler_zyx(R), Rotation.from_matrix(ref).as_euler("ZYX"), atol=1e-12)
     # The fitness's six entries (R's first two columns) are the matrix's, bit for bit, in float32 and float64.
     for dtype in (np.float32, np.float64):
         angles = rng.uniform(-np.pi, np.pi, (3, 50, 4)).astype(dtype)
-        rows = sun_ga.euler_zyx_rows(*angles)
-        full = sun_ga.euler_zyx_matrix(*angles)
+        rows = sun_model.euler_zyx_rows(*angles)
+        full = sun_model.euler_zyx_matrix(*angles)
         assert rows.dtype == full.dtype == dtype
         assert np.array_equal(rows, full[..., (0, 0, 1, 1, 2, 2), (0, 1, 0, 1, 0, 1)].transpose(2, 0, 1))
 
@@ -38,7 +38,7 @@ def test_sun_newton_projection_equals_the_truth_optics(h, t, n_g, n_w):
     o, d = optics.backproject(np.stack([u.ravel(), v.ravel()], 1), K, dist, port)
     X = o + d * rng.uniform(300, 1200, (len(d), 1))
     uv_true = optics.project(X, K, dist, port)
-    uv_sun = sun_ga.sun_project(X, h, t, n_g, n_w, K, dist)
+    uv_sun = sun_model.sun_project(X, h, t, n_g, n_w, K, dist)
     assert np.abs(uv_sun - uv_true).max() < 1e-9
 
 
@@ -264,9 +264,9 @@ def _fitness_case(n_views: int, seed: int):
     exts, uvs = [], []
     for _ in range(n_views):
         ext = np.r_[rng.normal(0, 0.3, 3), rng.normal(0, 80, 2), rng.uniform(400, 1500)]
-        X = pts @ sun_ga.euler_zyx_matrix(*ext[:3]).T + ext[3:]
+        X = pts @ sun_model.euler_zyx_matrix(*ext[:3]).T + ext[3:]
         exts.append(ext)
-        uvs.append(sun_ga.sun_project(X, *refraction, K, dist) + rng.normal(0, 0.2, (len(pts), 2)))
+        uvs.append(sun_model.sun_project(X, *refraction, K, dist) + rng.normal(0, 0.2, (len(pts), 2)))
     lo = np.r_[np.tile([-np.pi] * 3 + [-1500.0] * 3, n_views), 1.0, 0.0, 1.4, 1.3]
     hi = np.r_[np.tile([np.pi] * 3 + [1500.0] * 3, n_views), 100.0, 30.0, 1.9, 1.4]
     return pts, uvs, K, dist, np.r_[np.concatenate(exts), refraction], lo, hi, rng
