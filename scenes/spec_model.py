@@ -157,7 +157,7 @@ class RenderSpec:
     bit_depth: int = 16  # quantisation of the stored PNG (8..16)
     white_level: float = 0.85  # stored value of the white squares, fraction of full scale
     black_level: float = 0.05  # radiance of the black squares relative to the white ones
-    # Realism keys (issue 13). Each is off at its default, and to_dict leaves defaults out, so a
+    # Realism keys (the imaging effects). Each is off at its default, and to_dict leaves defaults out, so a
     # spec without them keeps the dict (and cache key) it had before they existed.
     exposure: float = 1.0  # irradiance multiplier: electrons at white = exposure * white_level * full_well_e
     dark_signal_e: float = 0.0  # mean dark signal per pixel, electrons (EMVA 1288 mu_d)

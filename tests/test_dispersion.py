@@ -1,4 +1,4 @@
-"""Chromatic dispersion (issue 13): the indices per band follow their cited fits, a spec without
+"""Chromatic dispersion: the indices per band follow their cited fits, a spec without
 dispersion is unchanged, the image is the response-weighted sum of full per-band renders, and the
 detected corners sit on the response-weighted per-band truth, not on the reference wavelength's."""
 
@@ -34,7 +34,7 @@ def _data(render=None, preset="sun2024"):
 
 
 def test_water_follows_daimon_masumura():
-    # The issue's values (Daimon & Masumura 2007 at 20 C), to their printed digits.
+    # Daimon & Masumura 2007's values at 20 C, to their printed digits.
     for nm, n in ((450, 1.3396), (550, 1.3347), (650, 1.3317)):
         assert dispersion.water_index_dm2007(nm) == pytest.approx(n, abs=6e-5)
     # Through the spec's value at the reference, with the fit's slope.

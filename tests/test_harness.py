@@ -1,4 +1,4 @@
-"""Issue 6: the truth oracle, the metrics, and the CI gate (proven able to fail)."""
+"""The truth oracle, the metrics, and the CI gate (proven able to fail)."""
 
 from __future__ import annotations
 

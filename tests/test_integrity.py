@@ -1,6 +1,6 @@
 """The ground truth is proven against the pixels: corners detected in every rendered image must
 sit on the analytic projections of the true optics. If this fails, the renderer or the optics is
-wrong; the thresholds are the issue's, not tuned to pass."""
+wrong; the thresholds were set before measuring, not tuned to pass."""
 
 import dataclasses
 import json
@@ -66,7 +66,7 @@ def test_every_preset_matches_the_optics(preset, tmp_path, variant):
     err, missing = corner_errors(tmp_path)
     assert not missing, f"detection failed on {missing}"
     n_images = (spec.views.water + spec.views.air) * len(spec.cameras)
-    if spec.board.is_charuco:  # markers too small to decode lose a few corners; issue 17 asks >= 95 %
+    if spec.board.is_charuco:  # markers too small to decode lose a few corners; >= 95 % must be found
         assert err.size >= 0.95 * n_images * spec.board.cols * spec.board.rows
     else:
         assert err.size == n_images * spec.board.cols * spec.board.rows
@@ -94,7 +94,7 @@ def test_full_resolution_matches_the_optics(preset, variant):
                 seen_fractions.append(seen.mean())
                 e = np.linalg.norm(det.corners[seen] - true_corners(spec, ci, set_name, R, t)[seen], axis=1)
                 assert e.mean() <= MEAN_PX and e.max() <= MAX_PX, (set_name, cam.name, e.mean(), e.max())
-    # Issue 17's >= 95 % is the capture's: in-air view 2 of left keeps 49 of 54 (0.907), its last
+    # The >= 95 % is the capture's: in-air view 2 of left keeps 49 of 54 (0.907), its last
     # column's markers lie outside the frame and ChArUco corners are found through their markers.
     assert np.mean(seen_fractions) >= 0.95 and min(seen_fractions) >= 0.9, seen_fractions
 

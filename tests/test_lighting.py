@@ -1,4 +1,4 @@
-"""Lit boards and backgrounds (issue 13): a matte or laminated board under the lamps, and a textured
+"""Lit boards and backgrounds: a matte or laminated board under the lamps, and a textured
 wall or floor behind it. Off by default without changing a spec; the shading follows the lamp's
 inverse square, cosine and the water's attenuation; the glare sits where the lamp mirrors; the board
 occludes the background; the truth still holds on the lit images."""

@@ -1,4 +1,4 @@
-"""bench.harness.metrics (issue 11): the train_refit split and the 3D points' common frame."""
+"""bench.harness.metrics: the train_refit split and the 3D points' common frame."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""``uwbench run peers`` (issue 17): the shared-plane comparison's tables, files and the missing-package path."""
+"""``uwbench run peers``: the shared-plane comparison's tables, files and the missing-package path."""
 
 from __future__ import annotations
 

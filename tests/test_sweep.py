@@ -1,4 +1,4 @@
-"""Issue 14: `uwbench sweep` — plan validation, tidy Parquet rows, resume after SIGKILL, real Dask processes."""
+"""`uwbench sweep`: plan validation, tidy Parquet rows, resume after SIGKILL, real Dask processes."""
 
 from __future__ import annotations
 

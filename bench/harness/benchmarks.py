@@ -6,7 +6,7 @@ perspective sensor has no lens distortion) in one process:
 - ``uniform``: the same tracer, brute-force jittered-stratified ``--spp`` samples in every pixel;
 - ``mitsuba-path``: Mitsuba's own path integrator and perspective sensor, ``--spp`` samples;
 - ``tank``: the default tracer under sun2024-tank's conditions (water, lamps, defocus, bowed
-  board, and its sensor model, included in the time): the issue asks for <= 3x ``default``;
+  board, and its sensor model, included in the time): the target is <= 3x ``default``;
 - ``tank+dispersion``: the same with ``[render] dispersion`` (three band renders per image).
 Corner error = mean / max Euclidean distance (px) between detected corners (bench.rig.detect) and the
 exact projections (scenes.optics), over all corners of the views (with dispersion: the

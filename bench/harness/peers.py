@@ -238,7 +238,7 @@ def write_peers_index(ctx, result: dict, prov: dict) -> None:
 
     setup = result["setup"]
     lines = [
-        "# uwbench — AquaCal vs refractive_ba vs zhang on the shared-plane rigs (issue 17)",
+        "# uwbench — AquaCal vs refractive_ba vs zhang on the shared-plane rigs",
         "",
         "Regenerate with `uwbench run peers` (renders and calibrations are cached; a warm rerun only rescores). "
         f"This run's wall time: {prov['wall_s']:.0f} s.",
