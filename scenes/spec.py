@@ -19,8 +19,8 @@ from uwbench.scenes.spec_checks import (
     MIN_SPHERE_DIAMETER_PX,
     NAME_PATTERN,
     NAME_RULE,
-    _image_border_rays,
     check_scene_name,
+    image_border_rays,
     port_plane_in_rig,
 )
 from uwbench.scenes.spec_model import (
@@ -47,7 +47,7 @@ from uwbench.scenes.spec_model import (
     WaterSpec,
     bowed_points,
 )
-from uwbench.scenes.spec_parse import MAX_CAMERAS, _parse_board, charuco_dictionary_names, charuco_markers_needed, parse_spec
+from uwbench.scenes.spec_parse import MAX_CAMERAS, charuco_dictionary_names, charuco_markers_needed, parse_board_table, parse_spec
 from uwbench.scenes.spec_scaling import ScaleError, scaled
 
 __all__ = [
@@ -55,7 +55,7 @@ __all__ = [
     "DEFAULT_MARKER_RATIO", "DISPERSION_KEYS", "FINISH_KINDS", "MAX_CAMERAS", "MAX_IMAGE_PIXELS", "MIN_IMAGE_SIDE_PX",
     "MIN_SPHERE_DIAMETER_PX", "NAME_PATTERN", "NAME_RULE", "PRESET_DIR", "REALISM_RENDER_DEFAULTS", "RENDER_MODES",
     "BackgroundSpec", "BoardSpec", "CameraSpec", "FinishSpec", "LightSpec", "PriorsSpec", "RenderSpec", "ScaleError",
-    "SceneSpec", "SpecError", "SphereBarSpec", "ViewsSpec", "WaterSpec", "_image_border_rays", "_parse_board",
+    "SceneSpec", "SpecError", "SphereBarSpec", "ViewsSpec", "WaterSpec", "image_border_rays", "parse_board_table",
     "bowed_points", "charuco_dictionary_names", "charuco_markers_needed", "check_scene_name", "load_spec", "parse_spec",
     "port_plane_in_rig", "preset_names", "preset_summary", "scaled",
 ]

@@ -48,7 +48,7 @@ def _check_pixel_budget(width: int, height: int, where: str, fix: str = "use a s
         )
 
 
-def _image_border_rays(cam: CameraSpec) -> np.ndarray:
+def image_border_rays(cam: CameraSpec) -> np.ndarray:
     """Unit lines of sight (n, 3) through the image border and centre: the field of view's extremes."""
     width, height = cam.image_size
     u = np.linspace(0, width - 1, 17)
@@ -72,7 +72,7 @@ def _check_port_transmits(cam: CameraSpec, w: str):
         return
     try:
         with np.errstate(all="ignore"):
-            cos = _image_border_rays(cam) @ np.asarray(port.normal)
+            cos = image_border_rays(cam) @ np.asarray(port.normal)
     except optics.OpticsError as exc:  # the border's denser points than _check_lens_fold's
         raise SpecError(f"{w}.dist: {exc}; use smaller coefficients") from None
     if not np.all(np.isfinite(cos)):  # NaN would pass every comparison below

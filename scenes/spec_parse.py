@@ -73,7 +73,7 @@ def parse_spec(data: dict, source: str = "<spec>") -> SceneSpec:
         raise SpecError(f"description: must be a string (got {description!r:.60})")
     if "board" not in data:
         raise SpecError("board: required table [board] with cols, rows, square_mm")
-    board = _parse_board(data["board"])
+    board = parse_board_table(data["board"])
     cams_raw = data.get("cameras")
     if not isinstance(cams_raw, list) or not 1 <= len(cams_raw) <= MAX_CAMERAS:
         got = f"got {len(cams_raw)}" if isinstance(cams_raw, list) else "missing"
@@ -139,7 +139,7 @@ def charuco_markers_needed(cols: int, rows: int) -> int:
     return (cols + 1) * (rows + 1) // 2
 
 
-def _parse_board(t: dict) -> BoardSpec:
+def parse_board_table(t: dict) -> BoardSpec:
     w = "board"
     if not isinstance(t, dict):
         raise SpecError("board: required table [board] with cols, rows, square_mm")

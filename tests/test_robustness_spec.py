@@ -144,9 +144,9 @@ def test_tir_boundary_follows_snell():
     spec = load_spec("sun2024")
     import numpy as np
 
-    from uwbench.scenes.spec import _image_border_rays
+    from uwbench.scenes.spec import image_border_rays
 
-    cos_min = float((_image_border_rays(spec.cameras[0]) @ np.array(spec.cameras[0].port.normal)).min())
+    cos_min = float((image_border_rays(spec.cameras[0]) @ np.array(spec.cameras[0].port.normal)).min())
     n_limit = 1.49 / math.sqrt(1 - cos_min**2)  # n_air at which the widest ray just reaches TIR in the glass
     for n_air, ok in ((n_limit * 0.99, True), (n_limit * 1.01, False)):
         data = preset_data("sun2024")

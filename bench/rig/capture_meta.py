@@ -39,10 +39,10 @@ def load_capture_meta(capture_dir: str | Path) -> dict:
         raise _fail(path, exc.field, exc.what) from None
     kind = board.get("type", "chess")
     if kind == "charuco":
-        from uwbench.scenes.spec import SpecError, _parse_board
+        from uwbench.scenes.spec import SpecError, parse_board_table
 
         try:  # the spec's own checks of a ChArUco board (dictionary name, markers enough, ratio)
-            _parse_board({k: board[k] for k in ("cols", "rows", "square_mm", "type", "dictionary", "marker_ratio") if k in board})
+            parse_board_table({k: board[k] for k in ("cols", "rows", "square_mm", "type", "dictionary", "marker_ratio") if k in board})
         except SpecError as exc:
             raise _fail(path, "board", f"{exc}") from None
     elif (board["cols"] + board["rows"]) % 2 == 0:

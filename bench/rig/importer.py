@@ -41,7 +41,7 @@ def parse_charuco_board(text: str) -> dict:
     COLS x ROWS count inner corners, as for a chessboard (OpenCV's CharucoBoard of 10 x 7 squares is
     9x6); DICTIONARY is the ArUco dictionary's OpenCV name, MARKER_RATIO the marker side over the square side.
     """
-    from uwbench.scenes.spec import SpecError, _parse_board
+    from uwbench.scenes.spec import SpecError, parse_board_table
 
     parts = (text or "").split(":")
     example = "e.g. charuco:9x6:30:DICT_4X4_50:0.7"
@@ -57,7 +57,7 @@ def parse_charuco_board(text: str) -> dict:
     board = {"cols": int(m.group(1)), "rows": int(m.group(2)), "square_mm": square, "type": "charuco",
              "dictionary": parts[3].strip(), "marker_ratio": ratio}
     try:  # the spec's own checks: dictionary name, markers enough for the board, ratio range
-        _parse_board(dict(board))
+        parse_board_table(dict(board))
     except SpecError as exc:
         raise DataError(f"--board {text!r}: {exc}") from None
     return board
