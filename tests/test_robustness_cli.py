@@ -11,6 +11,7 @@ import pytest
 
 from uwbench.bench.cli import main
 from uwbench.core import files
+from uwbench.core.errors import DataError, UsageError
 from uwbench.scenes.capture import CACHE_FILE
 
 TINY = """name = "tiny"
@@ -274,3 +275,26 @@ def test_atomic_writes_respect_the_umask(tmp_path, umask):
     finally:
         os.umask(old)
     assert (tmp_path / "f.bin").stat().st_mode & 0o777 == 0o666 & ~umask
+
+
+def _raising(exc):
+    def command(args):
+        raise exc
+    return command
+
+
+@pytest.mark.parametrize("exc, code, shown_as_bug", [
+    (DataError("x.json: board: bad"), 1, False),
+    (UsageError("--flag: bad"), 2, False),
+    (ValueError("math domain error"), 1, True),
+    (KeyError("cam0"), 1, True),
+])
+def test_an_unexpected_exception_is_shown_as_a_bug_and_an_expected_one_as_itself(monkeypatch, capsys, exc, code, shown_as_bug):
+    """Only uwbench's own errors (uwbench.core.errors) are reported as bad input; anything else is a bug
+    in uwbench, said so, in one line, with how to get the traceback."""
+    from uwbench.bench.cli import rig_commands
+
+    monkeypatch.setattr(rig_commands, "cmd_presets", _raising(exc))
+    assert main(["presets"]) == code
+    line = one_line_error(capsys.readouterr().err, "presets")
+    assert ("internal error (a bug in uwbench" in line and "rerun with -v for the traceback" in line) == shown_as_bug
