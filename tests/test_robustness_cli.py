@@ -298,3 +298,12 @@ def test_an_unexpected_exception_is_shown_as_a_bug_and_an_expected_one_as_itself
     assert main(["presets"]) == code
     line = one_line_error(capsys.readouterr().err, "presets")
     assert ("internal error (a bug in uwbench" in line and "rerun with -v for the traceback" in line) == shown_as_bug
+
+
+def test_a_reader_that_closes_the_pipe_gets_no_error_message():
+    """`uwbench methods | head -1`: the pipe closes early; that is not an error to print."""
+    import subprocess
+    import sys
+
+    done = subprocess.run(f"{sys.executable} -m uwbench.bench.cli methods | head -c 10", shell=True, capture_output=True, text=True)
+    assert done.stdout and done.stderr == ""

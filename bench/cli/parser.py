@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import logging
 import math
+import os
 import sys
 
 from uwbench.bench.cli import harness_commands, rig_commands
@@ -204,6 +205,10 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         return int(args.func(args) or 0)
+    except BrokenPipeError:  # the reader went away (`uwbench methods | head`): nothing to report
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())  # so the interpreter's final flush does not fail again
+        return 141  # 128 + SIGPIPE, as a shell reports a command killed by it
     except KeyboardInterrupt:
         what = "images already rendered are kept" if args.command == "render" else "nothing half-written was kept"
         print(f"uwbench {args.command}: interrupted; rerun to resume ({what})", file=sys.stderr)
