@@ -17,12 +17,17 @@ from pathlib import Path
 SCHEMA = "uwbench.provenance/1"
 
 
-def git_state() -> tuple[str, bool | None]:
-    """(HEAD's SHA, uncommitted changes present) of the checkout this code runs from."""
-    here = Path(__file__).resolve().parent
+def git_state(checkout: str | Path | None = None) -> tuple[str, bool | None]:
+    """(HEAD's SHA, uncommitted changes present) of the checkout this code runs from (or ``checkout``).
+
+    The committed reports/ folder is left out of the check: a run rewrites its own reports there
+    before it records its provenance, and that is not a change to what produced them.
+    """
+    here = Path(checkout) if checkout is not None else Path(__file__).resolve().parent
     try:
         sha = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True, cwd=here).stdout.strip()
-        dirty = bool(subprocess.run(["git", "status", "--porcelain"], capture_output=True, text=True, cwd=here).stdout.strip())
+        status = ["git", "status", "--porcelain", "--", ":/", ":(top,exclude)reports"]
+        dirty = bool(subprocess.run(status, capture_output=True, text=True, check=True, cwd=here).stdout.strip())
     except (subprocess.CalledProcessError, FileNotFoundError):
         return "unknown (not a git checkout)", None
     return sha, dirty
