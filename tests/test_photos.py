@@ -391,6 +391,53 @@ def test_a_reimport_makes_the_observations_stale(small_rig, tmp_path, capsys):
     assert json.loads((photos / "observations.json").read_text())["board"]["square_mm"] == 30.0
 
 
+def _one_pair_capture(root, photos):
+    for cam in ("left", "right"):
+        (photos / "water" / cam).mkdir(parents=True)
+        (photos / "water" / cam / "pair0.jpg").write_bytes((root / "photos" / "water" / cam / "pair0.jpg").read_bytes())
+    assert main(["import", str(photos), "--board", "9x6:25", "--quiet"]) == 0
+    assert main(["detect", str(photos), "--quiet"]) == 0
+
+
+def test_calibrating_an_observations_file_of_reimported_photos_is_refused(small_rig, tmp_path, capsys):
+    """`calibrate OBS.json` after `import --force` with another board: the old corners are not used."""
+    root, _ = small_rig
+    photos = tmp_path / "p"
+    _one_pair_capture(root, photos)
+    assert main(["import", str(photos), "--board", "9x6:30", "--force", "--quiet"]) == 0
+    capsys.readouterr()
+    assert main(["calibrate", str(photos / "observations.json"), "--method", "zhang", "--quiet"]) == 1
+    err = capsys.readouterr().err
+    assert "detected from an earlier" in err and f"uwbench detect {photos}" in err
+
+
+def test_a_photo_replaced_under_its_name_is_detected_again(small_rig, tmp_path, capsys):
+    root, _ = small_rig
+    photos = tmp_path / "p"
+    _one_pair_capture(root, photos)
+    before = json.loads((photos / "observations.json").read_text())
+    assert set(before["source"]["images"]) == {"water/left/pair0.jpg", "water/right/pair0.jpg"}
+    # The other camera's photo under this name: same size, other corners.
+    (photos / "water" / "left" / "pair0.jpg").write_bytes((photos / "water" / "right" / "pair0.jpg").read_bytes())
+    capsys.readouterr()
+    main(["calibrate", str(photos), "--method", "zhang", "--quiet"])
+    assert "the photo water/left/pair0.jpg changed since its corners were detected" in capsys.readouterr().err
+    after = json.loads((photos / "observations.json").read_text())
+    assert after["sets"]["water"][0]["corners"]["left"] == after["sets"]["water"][0]["corners"]["right"]
+    assert after["sets"]["water"][0]["corners"]["left"] != before["sets"]["water"][0]["corners"]["left"]
+
+
+def test_photos_are_detected_again_by_a_new_detector(small_rig, tmp_path, monkeypatch):
+    from uwbench.bench.rig import observations_cache
+
+    root, _ = small_rig
+    photos = tmp_path / "p"
+    _one_pair_capture(root, photos)
+    assert observations_cache.stale_reason(photos, photos / "observations.json") == ""
+    monkeypatch.setattr(observations_cache, "detector_revision", lambda: "another")
+    assert "made by another detector" in observations_cache.stale_reason(photos, photos / "observations.json")
+
+
 def test_capture_json_first_square_is_checked(small_rig, tmp_path, capsys):
     root, _ = small_rig
     photos = tmp_path / "p"

@@ -190,7 +190,8 @@ def _observations_for(src: Path, quiet: bool) -> Path:
         raise UsageError(f"{src}: no such file or folder; give a capture folder or an observations.json")
     data = read_json(src)  # a ValueError naming the file, where json's own would not
     source = data.get("source") if isinstance(data, dict) else None
-    if isinstance(source, dict) and source.get("capture_key") is not None:
+    # A render's observations, or a user's photos' beside their capture.json: stale ones are refused.
+    if isinstance(source, dict) and (source.get("capture_key") is not None or (src.parent / "capture.json").is_file()):
         if why := stale_reason(src.parent, src):
             raise DataError(f"{why}; detect again with `uwbench detect {src.parent}` (or `uwbench calibrate {src.parent}`)")
     return src

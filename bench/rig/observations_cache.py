@@ -12,7 +12,7 @@ from pathlib import Path
 
 from uwbench.bench.rig.capture_detection import detect_capture_variants
 from uwbench.bench.rig.capture_files import manifest_key
-from uwbench.bench.rig.source_record import detector_revision, observation_source
+from uwbench.bench.rig.source_record import detector_revision, observation_source, photo_digests
 from uwbench.core.files import read_json, sha256_file
 
 
@@ -20,8 +20,8 @@ def stale_reason(capture_dir: str | Path, obs_path: str | Path) -> str:
     """Why ``obs_path`` no longer describes the capture's images ("" when it still does).
 
     A rendered capture's manifest key changes with every re-render; a user's own photos have no
-    key, and their observations are stale when capture.json changed (``uwbench import`` again).
-    Photos replaced under the same names are not seen: detect again after replacing any.
+    key, and their observations are stale when capture.json changed (``uwbench import`` again),
+    when a photo changed (its SHA-256 is recorded at detection), or when the detector did.
     """
     capture_dir = Path(capture_dir)
     key = manifest_key(capture_dir)
@@ -36,6 +36,16 @@ def stale_reason(capture_dir: str | Path, obs_path: str | Path) -> str:
         was = src.get("capture_json")
         if was is not None and meta_path.is_file() and was != sha256_file(meta_path):
             return f"{obs_path} was detected from an earlier {meta_path} (imported again since)"
+        if not meta_path.is_file():
+            return ""
+        if src.get("detector_revision") != detector_revision():
+            return f"{obs_path} was made by another detector ({src.get('detector_revision')}; now {detector_revision()})"
+        before, now = src.get("images"), photo_digests(capture_dir)
+        if not isinstance(before, dict):
+            return f"{obs_path} does not record its photos' digests (detected by an older uwbench)"
+        changed = next((rel for rel in sorted(set(before) | set(now)) if before.get(rel) != now.get(rel)), None)
+        if changed is not None:
+            return f"{obs_path}: the photo {changed} changed since its corners were detected"
         return ""
     if src.get("capture_key") != key:
         return f"{obs_path} was detected from another render of {capture_dir} (capture key {str(src.get('capture_key'))[:12]}, now {key[:12]})"

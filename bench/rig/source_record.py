@@ -44,7 +44,7 @@ def observation_source(capture_dir: Path, capture_key: str | None, detector: str
     render key, that they were imported again (another board, priors or set of images).
     """
     path = capture_dir / "capture.json"
-    return {
+    record = {
         "capture_key": capture_key,
         "capture_json": sha256_file(path) if path.is_file() else None,
         "detector_revision": detector_revision(),
@@ -52,3 +52,19 @@ def observation_source(capture_dir: Path, capture_key: str | None, detector: str
         "intensity_noise_gray": intensity_noise_gray,
         "noise_seed": noise_seed if intensity_noise_gray > 0 else None,
     }
+    if capture_key is None:  # a user's photos: no render manifest vouches for them, so their own digests do
+        record["images"] = photo_digests(capture_dir)
+    return record
+
+
+def photo_digests(capture_dir: Path) -> dict[str, str | None]:
+    """{relative path: SHA-256} of every image capture.json lists (None for one that is missing): a
+    photo replaced under the same name changes its digest."""
+    from uwbench.core.files import read_json
+
+    try:
+        meta = read_json(capture_dir / "capture.json")
+        rels = sorted({rel for views in meta["sets"].values() for v in views for rel in v["images"].values()})
+    except (OSError, ValueError, KeyError, TypeError, AttributeError):
+        return {}
+    return {rel: sha256_file(capture_dir / rel) if (capture_dir / rel).is_file() else None for rel in rels}
