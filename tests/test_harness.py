@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from tests.synth import observations, spec_with
+from uwbench.bench.harness import regress
 from uwbench.bench.harness.metrics import METRICS, score, summary
 from uwbench.bench.harness.oracle import truth_calibration
 from uwbench.methods.flatport import Port
@@ -121,6 +122,7 @@ def test_gate_fails_when_the_baseline_claims_better_accuracy(gate):
     data = json.loads(baseline.read_text())
     better = next(v for v in data["values"] if v["method"] == "refractive_ba" and v["metric"] == "reprojection_px@held_out")
     better["value"] = better["value"] - better["tolerance"] - 1e-6  # claims more accuracy than the tolerance allows
+    better["tolerance"] = regress.default_tolerance(better["metric"], better["value"], better["method"])  # as the rule records it
     assert better["value"] > 0
     copy = root / "better.json"
     copy.write_text(json.dumps(data))

@@ -128,6 +128,9 @@ BAD = {
     "missing field": (_mutated(lambda b: b["values"][1].pop("tolerance")), "lacks ['tolerance']"),
     "wrong schema": (_mutated(lambda b: b.update(schema="uwbench.baseline/0")), "schema: must be"),
     "not JSON": ("{ this is not json", "not a JSON file"),
+    "tolerance edited": (_mutated(lambda b: b["values"][2].update(tolerance=b["values"][2]["tolerance"] * 3)), "is not what the rule gives"),
+    "rule edited": (_mutated(lambda b: b["rule"].update(rel=0.9)), "rule.rel: differs from this uwbench's tolerance rule"),
+    "rule ceiling edited": (_mutated(lambda b: b["rule"]["max_tolerance"].update(mm=1e8)), "rule.max_tolerance"),
 }
 
 

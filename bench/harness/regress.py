@@ -205,6 +205,11 @@ def load_baseline(path: str | Path) -> dict:
         raise BaselineError(f"{p}: rule: missing (the tolerance rule the values were made with); {fix}")
     _check_rule(p, data["rule"])
     rule = data["rule"]
+    code_rule = json.loads(json.dumps(RULE))
+    if rule != code_rule:
+        changed = next(k for k in sorted(set(rule) | set(code_rule)) if rule.get(k) != code_rule.get(k))
+        raise BaselineError(f"{p}: rule.{changed}: differs from this uwbench's tolerance rule ({code_rule.get(changed)!r}); the "
+                            f"file records the rule the gate applies, it does not set it; {fix}")
     values = data.get("values")
     if not isinstance(values, list) or not values:
         raise BaselineError(f"{p}: values: must be a non-empty list of {{scene, method, metric, value, tolerance}} "
@@ -239,4 +244,8 @@ def load_baseline(path: str | Path) -> dict:
         if value > 0 and tol > MAX_REL * value and tol > rule["abs_floor"][u] + 1e-12:
             raise BaselineError(f"{where}.tolerance: {tol:g} is more than {MAX_REL:g} x the value {value:g} "
                                 f"for {'/'.join(key)}: it would gate nothing; {fix}")
+        want = default_tolerance(v["metric"], value, v["method"])
+        if not math.isclose(tol, want, rel_tol=1e-9, abs_tol=1e-12):
+            raise BaselineError(f"{where}.tolerance: {tol:g} is not what the rule gives for {'/'.join(key)} = {value:g} "
+                                f"({want:g}): the tolerances are this uwbench's rule, recorded in the file, not set by it; {fix}")
     return data
