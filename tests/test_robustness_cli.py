@@ -307,3 +307,15 @@ def test_a_reader_that_closes_the_pipe_gets_no_error_message():
 
     done = subprocess.run(f"{sys.executable} -m uwbench.bench.cli methods | head -c 10", shell=True, capture_output=True, text=True)
     assert done.stdout and done.stderr == ""
+
+
+@pytest.mark.parametrize("argv, command, has_out", [(["detect", "somewhere"], "cmd_detect", False),
+                                                    (["render", "sun2024"], "cmd_render", True)])
+def test_a_file_system_error_suggests_out_only_to_a_command_that_has_it(monkeypatch, capsys, argv, command, has_out):
+    from uwbench.bench.cli import rig_commands
+
+    monkeypatch.setattr(rig_commands, command, _raising(PermissionError(13, "Permission denied", "somewhere/x.json")))
+    assert main(argv) == 1
+    line = one_line_error(capsys.readouterr().err, argv[0])
+    assert "somewhere/x.json: Permission denied (check the folder's permissions" in line
+    assert ("--out" in line) == has_out

@@ -179,14 +179,16 @@ def _one_line(text: str) -> str:
     return " ".join(str(text).split())
 
 
-def _os_error_message(exc: OSError) -> str:
+def _os_error_message(exc: OSError, has_out: bool) -> str:
+    """The file system's error in one line, with the fix; ``--out`` is suggested only to a command that has it."""
     text = exc.strerror or str(exc)
     if exc.filename and str(exc.filename) not in text:
         text = f"{exc.filename}: {text}"
+    elsewhere = ", or write elsewhere with --out" if has_out else ""
     if isinstance(exc, PermissionError):
-        text += " (check the folder's permissions, or write elsewhere with --out)"
+        text += f" (check the folder's permissions{elsewhere})"
     elif getattr(exc, "errno", None) == 28:  # ENOSPC
-        text += " (free some disk space, or write elsewhere with --out)"
+        text += f" (free some disk space{elsewhere})"
     return text
 
 
@@ -220,7 +222,7 @@ def main(argv: list[str] | None = None) -> int:
     except MemoryError:
         return fail(1, "out of memory; use a smaller --scale or fewer views (or a machine with more memory)")
     except OSError as exc:  # the file system's word: a missing file, a full disk, a permission
-        return fail(1, _os_error_message(exc))
+        return fail(1, _os_error_message(exc, has_out=hasattr(args, "out")))
     except Exception as exc:  # noqa: BLE001 - anything else is a bug in uwbench, shown as one, in one line
         if args.verbose:
             log.error("traceback", exc_info=True)
