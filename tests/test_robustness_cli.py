@@ -319,3 +319,9 @@ def test_a_file_system_error_suggests_out_only_to_a_command_that_has_it(monkeypa
     line = one_line_error(capsys.readouterr().err, argv[0])
     assert "somewhere/x.json: Permission denied (check the folder's permissions" in line
     assert ("--out" in line) == has_out
+
+
+def test_an_unknown_method_name_is_a_usage_error_everywhere(capsys):
+    assert main(["bench", "methods", "--methods", "nope"]) == 2
+    line = one_line_error(capsys.readouterr().err, "bench")
+    assert "unknown method 'nope'; methods: zhang" in line
