@@ -92,6 +92,15 @@ class Observations:
         """Indices of the views of ``set_name`` where ``cam``'s corners were found."""
         return [k for k, v in enumerate(self.views(set_name)) if v.get(cam) is not None]
 
+    def of_camera(self, name: str) -> Observations:
+        """The observations of one camera of a rig: what a monocular method calibrates (every view keeps its
+        index; the views where this camera saw no board are None, as in the rig's file)."""
+        if name not in self.camera_names:
+            raise ObservationsError(f"{self.source}: has no camera {name!r} (cameras: {', '.join(self.camera_names)})")
+        cameras = [c for c in self.cameras if c["name"] == name]
+        sets = {s: [{name: v.get(name)} for v in views] for s, views in self.sets.items()}
+        return replace(self, cameras=cameras, sets=sets, source=f"{self.source} (camera {name})")
+
     def subset(self, set_name: str, keep: list[int]) -> Observations:
         sets = dict(self.sets)
         sets[set_name] = [self.sets[set_name][k] for k in keep]

@@ -429,7 +429,8 @@ def _calibrate(obs: Observations, o: dict):
     strategy = o["strategy"]
     obs.require_full_views(NAME)  # Sun's per-image errors and fitness are over each image's full grid
     if len(obs.cameras) != 1:
-        raise MethodError(f"{NAME}: Sun's method calibrates one camera; these observations have {len(obs.cameras)}")
+        raise MethodError(f"{NAME}: Sun's method calibrates one camera; these observations have {len(obs.cameras)} "
+                          f"({', '.join(obs.camera_names)}): calibrate one of them (uwbench calibrate --camera NAME)")
     generations = o["generations"] or (2000 if strategy == 1 else 500)
     cam = obs.camera_names[0]
     K, dist, air_poses, _, _ = zhang.calibrate_camera(obs, "air", cam, dist_terms=o["dist_terms"], method=NAME)

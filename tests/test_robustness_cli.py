@@ -325,3 +325,19 @@ def test_an_unknown_method_name_is_a_usage_error_everywhere(capsys):
     assert main(["bench", "methods", "--methods", "nope"]) == 2
     line = one_line_error(capsys.readouterr().err, "bench")
     assert "unknown method 'nope'; methods: zhang" in line
+
+
+def test_a_monocular_method_calibrates_one_camera_of_a_rig(tmp_path, capsys):
+    """sun_ga refuses a stereo capture with the way out; --camera NAME calibrates that camera alone."""
+    from tests.synth import observations, spec_with
+    from uwbench.bench.harness.pipeline import write_observations
+
+    obs = write_observations(observations(spec_with("liu2022-sim", water=4, air=4))[1], tmp_path / "observations.json")
+    fast = ["--opt", "generations=20", "--opt", "population=20", "--quiet"]  # strategy 3, a short GA: converges, coarsely
+    assert main(["calibrate", str(obs), "--method", "sun_ga", *fast]) == 1
+    assert "calibrate one of them (uwbench calibrate --camera NAME)" in capsys.readouterr().err
+    assert main(["calibrate", str(obs), "--method", "sun_ga", "--camera", "right", *fast]) == 0
+    calib = json.loads((tmp_path / "calibration_sun_ga_right.json").read_text())
+    assert [c["name"] for c in calib["cameras"]] == ["right"]
+    assert main(["calibrate", str(obs), "--method", "sun_ga", "--camera", "middle", *fast]) == 2
+    assert "--camera middle: not a camera of" in one_line_error(capsys.readouterr().err, "calibrate")

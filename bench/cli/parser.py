@@ -106,6 +106,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--method", required=True, help="a method name (see `uwbench methods`)")
     s.add_argument("--set", choices=["water", "air"], help="the set a single-set method (zhang) calibrates on")
     s.add_argument("--opt", action="append", metavar="KEY=VALUE", help="a method option; repeatable")
+    s.add_argument("--camera", metavar="NAME", help="calibrate this camera of a rig alone (a monocular method on a stereo "
+                                                    "capture); the default output then ends in _NAME")
     s.add_argument("--out", help="calibration.json path (default INPUT/calibration_METHOD.json)")
     s.add_argument("--quiet", action="store_true", help="no progress bar")
     s.set_defaults(func=rig_commands.cmd_calibrate)

@@ -246,9 +246,14 @@ def cmd_calibrate(args) -> int:
             raise UsageError(f"--set: {args.method} always uses both sets (the in-air views are its prior); --set applies to zhang")
         opts["set"] = args.set
     base = src if src.is_dir() else src.parent
-    out = Path(args.out) if args.out else base / f"calibration_{args.method}.json"
+    suffix = f"_{args.camera}" if args.camera else ""
+    out = Path(args.out) if args.out else base / f"calibration_{args.method}{suffix}.json"
     _check_calibration_out(out, [src, src / "observations.json"] if src.is_dir() else [src], args.method)
     obs = load_observations(_observations_for(src, args.quiet))
+    if args.camera:
+        if args.camera not in obs.camera_names:
+            raise UsageError(f"--camera {args.camera}: not a camera of {obs.source} (cameras: {', '.join(obs.camera_names)})")
+        obs = obs.of_camera(args.camera)
     with _elapsed_ticker(f"{args.method}: calibrating on {_views_summary(obs)}", quiet=args.quiet):
         calib = mod.calibrate(obs, **opts)
     try:
