@@ -10,27 +10,30 @@ import time
 from pathlib import Path
 
 from uwbench.core.errors import UsageError
+from uwbench.core.locks import LOCK_NAME, command_line, output_lock
 
 
 def cmd_run(args) -> int:
-    from uwbench.bench.harness.experiments import run
+    from uwbench.bench.harness.experiments import EXPERIMENTS, run
 
     conditions = None if args.condition in (None, "both") else [args.condition]
     if args.condition and args.experiment != "paper":
         raise UsageError(f"--condition: only `uwbench run paper` has imaging conditions (got {args.experiment})")
-    ctx, _ = run(args.experiment, args.out, args.captures, args.workers, args.scheduler, progress=not args.quiet,
-                 conditions=conditions)
+    out = Path(args.out) if args.out else EXPERIMENTS[args.experiment][1]
+    with output_lock(out, command_line("run")):
+        ctx, _ = run(args.experiment, out, args.captures, args.workers, args.scheduler, progress=not args.quiet,
+                     conditions=conditions)
     wall = time.perf_counter() - ctx.started
     print(f"{ctx.out}: {args.experiment} done in {wall:.1f} s")
     for p in sorted(ctx.out.glob("*")) + sorted(ctx.out.glob("*/*")):
-        if p.is_file():
+        if p.is_file() and p.name != LOCK_NAME:
             print(f"  {p}")
     return 0
 
 
 def cmd_regress(args) -> int:
     from uwbench.bench.harness import regress
-    from uwbench.bench.harness.experiments import gate_values, run
+    from uwbench.bench.harness.experiments import EXPERIMENTS, gate_values, run
     from uwbench.core.files import atomic_write_json
 
     path = Path(args.baseline) if args.baseline else regress.DEFAULT_BASELINE
@@ -44,7 +47,9 @@ def cmd_regress(args) -> int:
         if gated & set(missing):
             raise regress.BaselineError(f"{path}: --update needs every method it gates installed; {', '.join(sorted(gated & set(missing)))} "
                                         f"is not (pip install -e '.[peers]'), so the rewritten baseline would stop gating it")
-    ctx, df = run("ci", args.out, args.captures, args.workers, args.scheduler, progress=not args.quiet)
+    out = Path(args.out) if args.out else EXPERIMENTS["ci"][1]
+    with output_lock(out, command_line("regress")):
+        ctx, df = run("ci", out, args.captures, args.workers, args.scheduler, progress=not args.quiet)
     now = gate_values(df)
     if args.update:
         atomic_write_json(path, regress.make_baseline(now, ctx.provenance))
@@ -77,8 +82,13 @@ def cmd_sweep(args) -> int:
     # their start (~1 s) overlaps that instead of following it.
     pool = JobPool(args.workers, args.scheduler).start()
     try:
-        r = sw.run_sweep(path, out, captures=args.captures, workers=args.workers, scheduler=args.scheduler,
-                         resume=args.resume, progress=not args.quiet, pool=pool, close_pool=True)
+        sweep = path
+        if out is None:  # run_sweep's default folder, resolved here to lock it (the sweep file names it)
+            sweep = sw.load_sweep(path)
+            out = Path("sweeps") / sweep.name
+        with output_lock(out, command_line("sweep")):
+            r = sw.run_sweep(sweep, out, captures=args.captures, workers=args.workers, scheduler=args.scheduler,
+                             resume=args.resume, progress=not args.quiet, pool=pool, close_pool=True)
     finally:
         pool.close()
     rows = sw.read_results(r.out)

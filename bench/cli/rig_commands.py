@@ -13,6 +13,7 @@ import time
 from pathlib import Path
 
 from uwbench.core.errors import DataError, UsageError
+from uwbench.core.locks import command_line, output_lock
 
 # Files that belong to a capture (or are its inputs): a calibration written over one loses data.
 _PROTECTED_NAMES = ("truth.json", "capture.json", ".uwbench-cache.json", "observations*.json")
@@ -42,7 +43,8 @@ def cmd_render(args) -> int:
     out = Path(args.out) if args.out else Path("captures") / spec.name
     if out.exists() and not out.is_dir():
         raise UsageError(f"--out {out}: is an existing file; give a folder (new, or a capture to update)")
-    summary = render_capture(spec, out, force=args.force, progress=not args.quiet)
+    with output_lock(out, command_line("render")):
+        summary = render_capture(spec, out, force=args.force, progress=not args.quiet)
     if summary["cached"]:
         print(f"{out}: cache hit ({summary['wall_s']:.2f} s, verified)")
     else:
@@ -61,7 +63,8 @@ def cmd_detect(args) -> int:
     if args.detector != "auto" and load_capture_meta(args.capture)["board"].get("type") == "charuco":
         raise UsageError(f"--detector {args.detector}: finds chessboards, but {args.capture} has a ChArUco board, found by its "
                          "markers; leave --detector out (or give --detector auto)")
-    obs = detect_capture(args.capture, progress=not args.quiet, detector=args.detector)
+    with output_lock(args.capture, command_line("detect"), flag=None):
+        obs = detect_capture(args.capture, progress=not args.quiet, detector=args.detector)
     n = sum(1 for views in obs["sets"].values() for v in views for c in v["corners"].values() if c is not None)
     board = obs["board"]
     how = f"ChArUco {board['dictionary']}" if board.get("type") == "charuco" else f"square (0, 0) {board['first_square']}"
@@ -82,7 +85,9 @@ def cmd_import(args) -> int:
         raise UsageError(str(exc)) from None
     if not Path(args.folder).is_dir():
         raise UsageError(f"{args.folder}: no such folder; give the folder that holds water/<camera>/ (and air/<camera>/)")
-    result = import_photos(args.folder, board, priors, first_square=args.first_square, force=args.force, progress=not args.quiet)
+    with output_lock(args.folder, command_line("import"), flag=None):
+        result = import_photos(args.folder, board, priors, first_square=args.first_square, force=args.force,
+                               progress=not args.quiet)
     cap = result["capture"]
     cams = ", ".join(f"{c['name']} {c['image_size'][0]} x {c['image_size'][1]}" for c in cap["cameras"])
     sets = ", ".join(f"{s} {len(v)} views" for s, v in cap["sets"].items())
