@@ -173,6 +173,20 @@ with output_lock(sys.argv[1], "uwbench sweep s"):
         os.kill(child, signal.SIGKILL)
 
 
+def test_a_file_system_without_locks_writes_unlocked_with_a_warning(tmp_path, monkeypatch, caplog):
+    import errno
+    import types
+
+    def no_locks(fd, op):
+        raise OSError(errno.ENOLCK, "No locks available")
+
+    monkeypatch.setattr(locks, "fcntl", types.SimpleNamespace(flock=no_locks, LOCK_EX=2, LOCK_NB=4, LOCK_UN=8))
+    ran = []
+    with output_lock(tmp_path, "uwbench render"):
+        ran.append(True)
+    assert ran and "without the one-writer check" in caplog.text
+
+
 def test_the_command_line_is_the_users_where_uwbench_is_the_program(monkeypatch):
     monkeypatch.setattr(sys, "argv", ["/home/u/.venv/bin/uwbench", "render", "sun2024", "--out", "captures/my x"])
     assert locks.command_line("render") == "uwbench render sun2024 --out 'captures/my x'"

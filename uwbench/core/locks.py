@@ -88,6 +88,18 @@ def _write_holder(fd: int, command: str) -> None:
     os.pwrite(fd, data, 0)
 
 
+def _try_lock(fd: int, path: Path) -> bool:
+    """Take the exclusive lock without waiting: False where another process holds it. A file system
+    without locks (some network mounts) is warned about and taken as unlocked: True."""
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError as exc:
+        if exc.errno in (errno.EWOULDBLOCK, errno.EAGAIN):
+            return False
+        log.warning("%s: cannot lock (%s); writing without the one-writer check", path, exc.strerror or exc)
+    return True
+
+
 @contextlib.contextmanager
 def output_lock(folder: str | Path, command: str, *, flag: str | None = "--out") -> Iterator[Path]:
     """Hold the exclusive write lock of ``folder`` (created if missing) for the ``with`` block.
@@ -106,16 +118,10 @@ def output_lock(folder: str | Path, command: str, *, flag: str | None = "--out")
     path = folder / LOCK_NAME
     fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o666)  # never O_TRUNC: the holder's record stays readable
     try:
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError as exc:
-            if exc.errno not in (errno.EWOULDBLOCK, errno.EAGAIN, errno.EACCES):
-                log.warning("%s: cannot lock (%s); writing without the one-writer check", path, exc.strerror or exc)
-                yield path
-                return
+        if not _try_lock(fd, path):
             named = f"{flag} {folder}" if flag else str(folder)
             raise UsageError(f"{named}: another uwbench is writing this folder ({_holder_text(_read_all(fd))}); "
-                             "wait for it to finish or write elsewhere") from None
+                             "wait for it to finish or write elsewhere")
         _HELD.add(fd)
         try:
             _write_holder(fd, command)
@@ -124,6 +130,7 @@ def output_lock(folder: str | Path, command: str, *, flag: str | None = "--out")
             with contextlib.suppress(OSError):
                 os.ftruncate(fd, 0)  # no holder now; the file stays, so every writer locks the same inode
             _HELD.discard(fd)
-            fcntl.flock(fd, fcntl.LOCK_UN)
+            with contextlib.suppress(OSError):  # closing the descriptor below releases it in any case
+                fcntl.flock(fd, fcntl.LOCK_UN)
     finally:
         os.close(fd)
