@@ -6,6 +6,7 @@ model, the poses of every view, residuals, standard deviations and method extras
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -17,6 +18,66 @@ from uwbench.methods.errors import CalibrationFileError, MethodError
 from uwbench.methods.numerics import intersect_rays
 
 CALIB_SCHEMA = "uwbench.calibration/1"
+# A stored normal is the unit vector a Port was built with (flatport checks 1e-6); a hand-written
+# one that is not unit is refused rather than silently normalised into another port.
+_UNIT_NORMAL_TOL = 1e-6
+_PORT_KEYS = "normal, d0_mm, t_mm, n_air, n_glass, n_water"
+
+
+def _finite_number(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def _numbers(v, shape: tuple[int, ...]) -> np.ndarray | None:
+    """``v`` as a finite float array of ``shape`` (booleans and text refused), else None."""
+    def ok(x):
+        return isinstance(x, list) and all(ok(y) for y in x) if isinstance(x, list) else _finite_number(x)
+    if not ok(v):
+        return None
+    a = np.asarray(v, dtype=float)
+    return a if a.shape == shape else None
+
+
+def _check_port(port, where: str) -> None:
+    """The flat-port fields of one camera: what the refraction model needs to be a port at all."""
+    if not isinstance(port, dict):
+        raise CalibrationFileError(f"{where}: must be an object with {_PORT_KEYS}, or null for a pinhole model")
+    n = _numbers(port.get("normal"), (3,))
+    if n is None or abs(float(np.linalg.norm(n)) - 1.0) > _UNIT_NORMAL_TOL or n[2] <= 0:
+        raise CalibrationFileError(f"{where}.normal: must be 3 finite numbers, a unit vector with n_z > 0 (camera -> water), "
+                                   f"got {port.get('normal')!r}")
+    rules = (("d0_mm", lambda v: v > 0, "a finite number > 0 (mm, centre to glass)"),
+             ("t_mm", lambda v: v >= 0, "a finite number >= 0 (mm, glass thickness)"),
+             ("n_air", lambda v: v >= 1, "a finite refractive index >= 1"),
+             ("n_glass", lambda v: v >= 1, "a finite refractive index >= 1"),
+             ("n_water", lambda v: v >= 1, "a finite refractive index >= 1"))
+    for key, good, what in rules:
+        if key == "n_air" and key not in port:
+            continue  # optional: 1.0
+        v = port.get(key)
+        if not _finite_number(v) or not good(v):
+            raise CalibrationFileError(f"{where}.{key}: must be {what}, got {v!r}")
+
+
+def _check_camera(cam, where: str) -> None:
+    """Types and values of one cameras[] entry (CameraModel.from_dict then builds it)."""
+    if not isinstance(cam, dict):
+        raise CalibrationFileError(f"{where}: must be an object (name, image_size, K, dist, port, rig_from_camera)")
+    if not isinstance(cam.get("name"), str) or not cam["name"]:
+        raise CalibrationFileError(f"{where}.name: must be a non-empty string, got {cam.get('name')!r}")
+    size = cam.get("image_size")
+    if not (isinstance(size, list) and len(size) == 2
+            and all(isinstance(v, int) and not isinstance(v, bool) and v > 0 for v in size)):
+        raise CalibrationFileError(f"{where}.image_size: must be [width, height] in pixels, two integers > 0, got {size!r}")
+    K = _numbers(cam.get("K"), (3, 3))
+    if K is None or K[0, 0] <= 0 or K[1, 1] <= 0 or np.abs(K[2] - (0.0, 0.0, 1.0)).max() > 1e-9:
+        raise CalibrationFileError(f"{where}.K: must be a 3x3 camera matrix [[fx, s, cx], [0, fy, cy], [0, 0, 1]] of finite "
+                                   f"numbers with fx, fy > 0, got {cam.get('K')!r:.80}")
+    dist = cam.get("dist", [0] * 5)
+    if _numbers(dist, (5,)) is None and _numbers(dist, (4,)) is None:
+        raise CalibrationFileError(f"{where}.dist: must be 4 or 5 finite numbers (k1, k2, p1, p2[, k3]), got {dist!r:.80}")
+    if cam.get("port") is not None:
+        _check_port(cam["port"], f"{where}.port")
 
 
 @dataclass
@@ -98,10 +159,26 @@ class Calibration:
         for key in ("method", "converged", "cameras", "views"):
             if key not in d:
                 raise CalibrationFileError(f"{source}: {key}: missing (required by {CALIB_SCHEMA})")
+        if not isinstance(d["method"], str) or not d["method"]:
+            raise CalibrationFileError(f"{source}: method: must be the method's name, a non-empty string, got {d['method']!r}")
+        if not isinstance(d["converged"], bool):
+            raise CalibrationFileError(f"{source}: converged: must be true or false (a JSON boolean), got {d['converged']!r}")
+        runtime = d.get("runtime_s", 0.0)
+        if not _finite_number(runtime) or runtime < 0:
+            raise CalibrationFileError(f"{source}: runtime_s: must be a finite number of seconds >= 0, got {runtime!r}")
         if not isinstance(d["cameras"], list):
             raise CalibrationFileError(f"{source}: cameras: must be a list")
+        if d["converged"] and not d["cameras"]:
+            raise CalibrationFileError(f"{source}: cameras: a converged calibration needs at least one camera, got none")
+        for i, c in enumerate(d["cameras"]):
+            _check_camera(c, f"{source}: cameras[{i}]")
         cams = [CameraModel.from_dict(c, f"{source}: cameras[{i}]") for i, c in enumerate(d["cameras"])]
         names = {c.name for c in cams}
+        if len(names) < len(cams):
+            dup = next(c.name for i, c in enumerate(cams) if c.name in {o.name for o in cams[:i]})
+            raise CalibrationFileError(f"{source}: cameras: the name {dup!r} appears twice; each camera needs its own name")
+        if not isinstance(d["views"], dict) or not all(isinstance(vs, list) for vs in d["views"].values()):
+            raise CalibrationFileError(f"{source}: views: must map each set to a list of views")
         views = {}
         for s, vs in d["views"].items():
             out = []
@@ -115,7 +192,7 @@ class Calibration:
                 out.append({cam: pose_from_dict(p, f"{source}: views.{s}[{k}].camera_from_board.{cam}") for cam, p in cfb.items()})
             views[s] = out
         return cls(
-            d["method"], d.get("options", {}), cams, views, float(d.get("runtime_s", 0.0)), bool(d["converged"]),
+            d["method"], d.get("options", {}), cams, views, float(runtime), d["converged"],
             d.get("reason", ""), d.get("residuals", {}), d.get("std", {}), d.get("extra", {}),
             {s: list(v) for s, v in d.get("held_out", {}).items()},
         )
