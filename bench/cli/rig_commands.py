@@ -107,23 +107,23 @@ def _load_calibrations(paths: list[str]) -> list:
 
 
 def cmd_show(args) -> int:
-    from uwbench.bench.rig.show import default_observations, residual_plot, show_text
+    from uwbench.bench.rig.show import check_observations_match, check_plot_path, default_observations, residual_plot, show_text
     from uwbench.methods.observations import load_observations
 
     (calib,) = _load_calibrations([args.calibration])
+    if args.plot:
+        check_plot_path(Path(args.plot))  # before printing: a refused flag is the whole answer
     print(show_text(calib, f"{args.calibration}:"))
     if args.plot:
         out = Path(args.plot)
-        if out.suffix.lower() != ".png" or out.is_dir():
-            raise UsageError(f"--plot {out}: give a .png file path, e.g. --plot residuals.png")
         obs_path = Path(args.observations) if args.observations else default_observations(Path(args.calibration), calib)
         if not obs_path.is_file():
             raise UsageError(f"{obs_path}: no observations to plot the residuals of; pass --observations OBS.json "
                              "(the file the calibration was made from)")
+        if not calib.cameras:
+            raise DataError(f"{args.calibration}: has no cameras to plot ({calib.method} did not converge: {calib.reason})")
         obs = load_observations(obs_path)
-        missing = [c.name for c in calib.cameras if c.name not in obs.camera_names]
-        if missing:
-            raise DataError(f"{obs_path}: has no camera {missing[0]!r} of {args.calibration}; pass the observations it was made from")
+        check_observations_match(calib, obs, obs_path, args.calibration)
         print(f"{residual_plot(calib, obs, out, f'{Path(args.calibration).name}: {calib.method} residuals')}: residual plot written")
     return 0
 
@@ -295,8 +295,10 @@ def cmd_measure(args) -> int:
         calib = Calibration.load(args.calibration)
         if not calib.converged:
             raise DataError(f"{args.calibration}: the calibration did not converge ({calib.reason}); nothing to measure with")
+        spherebar.check_calibration_fits(calib, cap, str(args.calibration))
     outlines = spherebar.detect_capture_outlines(cap)
     result = spherebar.measure(calib, outlines, scene=cap.name, calibration=str(args.calibration))
+    spherebar.measured_or_raise(result, str(args.calibration))  # nothing written: a record of failures only
     from uwbench.core.files import atomic_write_json
 
     atomic_write_json(out, result)

@@ -16,7 +16,13 @@ from pathlib import Path
 
 import numpy as np
 
+from uwbench.core.errors import DataError, UsageError
 from uwbench.methods.calibration import Calibration
+
+# Files whose presence marks a folder as a capture (its images live in set/camera subfolders).
+_CAPTURE_MARKERS = ("capture.json", ".uwbench-cache.json")
+# matplotlib's PNGs carry this tEXt key/value: an existing file without it is not a plot of ours.
+_PLOT_SIGNATURE = b"Software\x00Matplotlib"
 
 
 @dataclass
@@ -131,8 +137,12 @@ def _fmt(f: Field) -> str:
 def show_text(calib: Calibration, title: str) -> str:
     """The human summary of one calibration."""
     fields = calibration_fields(calib)
+    warnings = [f for f in fields if f.key.startswith("warning.")]
+    fields = [f for f in fields if not f.key.startswith("warning.")]
     width = max(len(f.label) for f in fields)
-    lines = [title, f"  {'options':{width}s}  " + ", ".join(f"{k}={v}" for k, v in sorted(calib.options.items()))]
+    # Warnings first, in capitals: a fit that is wrong must not read like one that is right.
+    lines = [title] + [f"  WARNING: {f.value}" for f in warnings]
+    lines.append(f"  {'options':{width}s}  " + ", ".join(f"{k}={v}" for k, v in sorted(calib.options.items())))
     lines += [f"  {f.label:{width}s}  {_fmt(f)}" for f in fields]
     return "\n".join(lines)
 
@@ -161,6 +171,46 @@ def compare_text(calibs: list[Calibration], names: list[str]) -> str:
             rows.append(["warning"] + ["" if j != i else str(w) for j in range(len(calibs))])
     widths = [max(len(r[j]) for r in rows) for j in range(len(rows[0]))]
     return "\n".join("  ".join(cell.ljust(widths[j]) for j, cell in enumerate(r)).rstrip() for r in rows)
+
+
+def check_plot_path(out: Path) -> None:
+    """Refuse a --plot path that is not a new .png or a residual plot, or that lies in a capture's image folders."""
+    if out.suffix.lower() != ".png" or out.is_dir():
+        raise UsageError(f"--plot {out}: give a .png file path, e.g. --plot residuals.png")
+    target = out.resolve()
+    for folder in target.parents:
+        if any((folder / m).is_file() for m in _CAPTURE_MARKERS):
+            if target.parent != folder:
+                raise UsageError(f"--plot {out}: is inside the image folders of the capture {folder}; writing there would "
+                                 f"replace or add a capture image; write the plot elsewhere, e.g. --plot {folder / 'residuals.png'}")
+            break
+    if out.is_file():
+        with open(out, "rb") as f:
+            head = f.read(4096)
+        if _PLOT_SIGNATURE not in head:
+            raise UsageError(f"--plot {out}: exists and is not a plot written by uwbench (matplotlib); give a new file "
+                             f"such as {out.with_name('residuals.png')}")
+
+
+def camera_mismatch(calib: Calibration, cameras: dict[str, tuple[int, int]]) -> str | None:
+    """Why a calibration does not belong to cameras {name: (width, height)}, or None when every one of its
+    cameras is there with its image size."""
+    for cam in calib.cameras:
+        if cam.name not in cameras:
+            return f"has no camera {cam.name!r} of the calibration (it has {', '.join(map(repr, cameras)) or 'none'})"
+        if tuple(cameras[cam.name]) != tuple(cam.image_size):
+            w, h = cameras[cam.name]
+            return (f"camera {cam.name!r} has {w} x {h} px images, the calibration was made for "
+                    f"{cam.image_size[0]} x {cam.image_size[1]} px")
+    return None
+
+
+def check_observations_match(calib: Calibration, obs, obs_path, cal_path) -> None:
+    """Refuse observations of another rig or image size: their residuals against this calibration are nonsense."""
+    why = camera_mismatch(calib, {c["name"]: tuple(c["image_size"]) for c in obs.cameras})
+    if why:
+        raise DataError(f"{obs_path}: {why}; these observations are not the ones {cal_path} was made from: pass its own "
+                        "with --observations")
 
 
 def default_observations(cal_path: Path, calib: Calibration) -> Path:

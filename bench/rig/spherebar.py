@@ -301,6 +301,32 @@ def _spherebar_meta(capture_dir: Path) -> tuple[dict, dict | None]:
     return meta, truth
 
 
+def check_calibration_fits(calib, capture_dir: str | Path, calibration: str) -> None:
+    """Refuse a calibration of another rig or image size for this capture: its rays would measure nonsense."""
+    from uwbench.bench.rig.capture_meta import load_capture_meta
+    from uwbench.bench.rig.show import camera_mismatch
+
+    capture_dir = Path(capture_dir)
+    cameras = {c["name"]: tuple(c["image_size"]) for c in load_capture_meta(capture_dir)["cameras"]}
+    why = camera_mismatch(calib, cameras)
+    if why:
+        raise MeasureError(f"{calibration}: not a calibration of this rig: {capture_dir / 'capture.json'} {why}; "
+                           "calibrate this rig (`uwbench calibrate`) or give --calibration truth")
+    if len([c for c in calib.cameras if c.name in cameras]) < 2:
+        raise MeasureError(f"{calibration}: has cameras {[c.name for c in calib.cameras]}; a sphere bar is measured with "
+                           f"two cameras of the rig ({', '.join(cameras)}): give a stereo calibration")
+
+
+def measured_or_raise(result: dict, calibration: str) -> None:
+    """Raise a one-line MeasureError when no posture of ``result`` (measure's record) was measured."""
+    rows = result["postures"]
+    if rows and any(r.get("ok") for r in rows):
+        return
+    first = next((r["reason"] for r in rows if not r.get("ok")), "the capture has no postures")
+    raise MeasureError(f"{result.get('capture') or 'capture'}: none of its {len(rows)} sphere-bar postures could be measured "
+                       f"with {calibration} (posture 1: {first}); check that the calibration is of this rig")
+
+
 def detect_capture_outlines(capture_dir: str | Path) -> dict:
     """{"postures": [{camera: [Outline, Outline]}], "truth": truth.json's spherebar or None} of a capture."""
     from uwbench.bench.rig.capture_files import read_linear
