@@ -25,7 +25,7 @@ from uwbench.methods.calibration import Calibration
 from uwbench.methods.camera import Pose
 from uwbench.methods.errors import MethodError, ModelError, OptionError
 from uwbench.methods.observations import load_observations
-from uwbench.methods.residuals import compute_residuals, estimate_rig_pose
+from uwbench.methods.residuals import compute_residuals, estimate_rig_pose, view_errors
 from uwbench.methods.versions import versions
 
 
@@ -127,9 +127,44 @@ def held_out_indices(spec: str, n_views: int) -> list[int]:
 MIN_BASELINE_MM = 1.0
 
 
-def _sanity_warnings(calib: Calibration) -> list[str]:
+# Corner detection leaves ~0.1 px of noise on a sharp board and under 0.5 px on blurred, noisy
+# photos, and a model that suits the rig fits to about that (the ci experiment: every method but
+# sun_ga under Sun's own protocol stays under 0.6 px). A train RMSE above this is 4x the worst
+# detection noise: the data is wrong (a view's corners in reversed order, cameras or water/air
+# sets swapped give 30-40 px) or the model cannot describe the rig.
+RESIDUAL_WARN_RMSE_PX = 2.0
+WORST_VIEWS_NAMED = 3
+
+
+def worst_train_views(calib: Calibration, obs, n: int = WORST_VIEWS_NAMED) -> list[tuple[str, int, str, float]]:
+    """The ``n`` (set, view, camera, RMSE px) of the train views with the largest residual RMSE, worst first."""
+    rows = []
+    for s, poses in calib.views.items():
+        held = set(calib.held_out.get(s, []))
+        for k in range(len(poses)):
+            if k in held:
+                continue
+            for cam, e in view_errors(calib, obs, s, k).items():
+                if len(e):
+                    rmse = float(np.sqrt(np.mean(np.sum(np.asarray(e, float) ** 2, axis=1))))
+                    rows.append((s, k, cam, rmse if math.isfinite(rmse) else math.inf))
+    return sorted(rows, key=lambda r: -r[3])[:n]
+
+
+def _residual_warning(calib: Calibration, obs) -> list[str]:
+    """A warning when the train RMSE is far above what corner detection gives, naming the worst views."""
+    rmse = calib.residuals.get("rmse_px")
+    if rmse is None or not rmse > RESIDUAL_WARN_RMSE_PX:
+        return []
+    worst = ", ".join(f"{s}[{k}] {cam} {e:.3g} px" for s, k, cam, e in worst_train_views(calib, obs))
+    return [f"train residual rmse {rmse:.3g} px is far above corner detection noise (under 0.5 px; warned above "
+            f"{RESIDUAL_WARN_RMSE_PX:g} px): the fit does not reproduce the corners; check each view's corner order, that "
+            f"cameras and sets (water/air) are not swapped, and that the model suits the rig; worst views: {worst or 'none'}"]
+
+
+def _sanity_warnings(calib: Calibration, obs) -> list[str]:
     """What a converged calibration should not look like, as warnings (the data may be wrong)."""
-    out = []
+    out = _residual_warning(calib, obs)
     centres = {c.name: c.rig_from_camera[1] for c in calib.cameras}
     names = list(centres)
     for i, a in enumerate(names):
@@ -213,7 +248,7 @@ def method_entry(name: str, options: dict[str, Option], primary_set: Callable[[d
                     calib.reason = (f"the fitted model does not reproduce the train corners (rmse {rmse}): it cannot map some "
                                     "of them; check that the sets are not swapped (water/air) and the corners are in pixels")
                 if calib.converged:
-                    calib.extra.setdefault("warnings", []).extend(_sanity_warnings(calib))
+                    calib.extra.setdefault("warnings", [])[:0] = _sanity_warnings(calib, obs)  # first: they say the data may be wrong
             except (MethodError, ModelError, np.linalg.LinAlgError, cv2.error) as exc:
                 msg = str(exc).strip().splitlines()[-1] if isinstance(exc, cv2.error) else str(exc)
                 calib = Calibration.failed(name, opts, f"{type(exc).__name__}: {msg}")

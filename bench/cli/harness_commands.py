@@ -52,7 +52,8 @@ def cmd_regress(args) -> int:
         print(f"{path}: baseline rewritten with {len(now)} values{without} (review the diff before committing)")
         return 0
     checked, skipped = regress.without_methods(baseline, missing)
-    code, text = regress.report(*regress.compare(now, checked), checked, path, skipped)
+    code, text = regress.report(*regress.compare(now, checked), checked, path, skipped,
+                                regress.gated_warnings(ctx.warnings, checked))
     print(text)
     return code
 

@@ -75,6 +75,9 @@ def ci(ctx: Context) -> pd.DataFrame:
             for seed in seeds.get(m, (None,)):
                 jobs[(sc["spec"].name, m, seed)] = (m, sc["obs"], opts | ({} if seed is None else {"seed": seed}))
     runs = ctx.calibrate(jobs, "ci calibrations")
+    for (scene_name, m, seed), c in runs.items():
+        for w in c.extra.get("warnings", []) or []:
+            ctx.warnings.setdefault((scene_name, m), []).append(w if seed is None else f"seed {seed}: {w}")
     frames = []
     for sc, methods in scenes:
         name = sc["spec"].name

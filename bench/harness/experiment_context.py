@@ -40,6 +40,7 @@ class Context:
     started: float = field(default_factory=time.perf_counter)
     setups: dict = field(default_factory=dict)
     provenance: dict | None = None  # computed once, when the run ends (bench.harness.provenance)
+    warnings: dict = field(default_factory=dict)  # {(scene, method): its calibrations' warnings} (ci; regress shows them)
 
     @property
     def cache(self) -> Path:

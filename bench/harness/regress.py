@@ -127,17 +127,33 @@ def without_methods(baseline: dict, missing: dict[str, str]) -> tuple[dict, dict
     return {**baseline, "values": kept}, {m: n for m, n in skipped.items() if n}
 
 
+WARNINGS_SHOWN = 3  # per (scene, method): the rest are counted, and are in its calibration files
+
+
+def gated_warnings(warnings: dict[tuple[str, str], list[str]], baseline: dict) -> dict[tuple[str, str], list[str]]:
+    """The calibrations' warnings {(scene, method): [warning]} of the pairs ``baseline`` gates, in its order."""
+    gated = dict.fromkeys((b["scene"], b["method"]) for b in baseline["values"])
+    return {k: list(dict.fromkeys(warnings[k])) for k in gated if warnings.get(k)}
+
+
 def report(bad: list[dict], new: list[dict], baseline: dict, path: str | Path,
-           skipped: dict[str, int] | None = None) -> tuple[int, str]:
+           skipped: dict[str, int] | None = None, warnings: dict[tuple[str, str], list[str]] | None = None) -> tuple[int, str]:
     """(exit code, text) of a comparison: 0 with "no regression", else 1 with one line per regression.
 
     ``skipped``: {method: gated values not checked} for methods whose optional package is not
-    installed: said first and loudly, but not a regression of the code under test.
+    installed: said first and loudly, but not a regression of the code under test. ``warnings``:
+    {(scene, method): the calibrations' warnings} (gated_warnings): shown, since a fit that warns
+    may pass the gate for the wrong reason, but not a regression either (the exit code ignores them).
     """
     lines = [f"uwbench regress: {len(baseline['values'])} gated values from {path}; rule: {baseline['rule']['regression']}"]
     for m, n in (skipped or {}).items():
         lines.append(f"  NOT CHECKED: {n} gated values of {m}: its package is not installed "
                      "(pip install -e '.[peers]'; CI installs it)")
+    for (scene_name, method), ws in (warnings or {}).items():
+        for w in ws[:WARNINGS_SHOWN]:
+            lines.append(f"  WARNING {scene_name}/{method}: {w}")
+        if len(ws) > WARNINGS_SHOWN:
+            lines.append(f"  WARNING {scene_name}/{method}: {len(ws) - WARNINGS_SHOWN} more in its calibration files")
     if new:
         lines.append(f"  {len(new)} values not in the baseline (not gated): "
                      + ", ".join(f"{r['scene']}/{r['method']}/{r['metric']}" for r in new[:8]))
