@@ -59,6 +59,7 @@ def cmd_regress(args) -> int:
 
 def cmd_sweep(args) -> int:
     from uwbench.bench.harness import sweep as sw
+    from uwbench.bench.harness.sweep_file import check_file_size
     from uwbench.bench.runtime.executor import JobPool
 
     if args.list:
@@ -73,12 +74,16 @@ def cmd_sweep(args) -> int:
     out = Path(args.out) if args.out else None
     if out is not None and out.exists() and not out.is_dir():
         raise UsageError(f"--out {out}: is an existing file; give a folder (new, or the sweep's to resume)")
+    # Counted from the file's axes alone: a sweep too large is refused, and no more workers start than
+    # it has tasks, before any does.
+    n_tasks = check_file_size(path, args.max_tasks)
     # The worker processes start now, before this process imports the methods and plans the sweep, so
     # their start (~1 s) overlaps that instead of following it.
-    pool = JobPool(args.workers, args.scheduler).start()
+    pool = JobPool(args.workers, args.scheduler, jobs=n_tasks).start()
     try:
         r = sw.run_sweep(path, out, captures=args.captures, workers=args.workers, scheduler=args.scheduler,
-                         resume=args.resume, progress=not args.quiet, pool=pool, close_pool=True)
+                         resume=args.resume, progress=not args.quiet, pool=pool, close_pool=True,
+                         max_tasks=args.max_tasks)
     finally:
         pool.close()
     rows = sw.read_results(r.out)

@@ -150,6 +150,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--workers", type=_positive_int, help="Dask worker processes (default: one per core; 1 = no Dask)")
     s.add_argument("--scheduler", help="a Dask scheduler address (tcp://host:8786) instead of a local cluster")
     s.add_argument("--resume", action="store_true", help="continue the sweep already in --out (it must be the same sweep)")
+    s.add_argument("--max-tasks", type=_positive_int, metavar="N",
+                   help="plan a sweep of up to N tasks (default 10000; a larger one is refused before it is planned)")
     s.add_argument("--quiet", action="store_true", help="no progress bars")
     s.set_defaults(func=harness_commands.cmd_sweep)
 

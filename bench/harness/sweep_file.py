@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from uwbench.core.errors import DataError
+from uwbench.core.errors import DataError, UsageError
 
 SWEEP_SCHEMA = "uwbench.sweep/1"
 
@@ -41,6 +41,11 @@ ALTERNATIVES = {
     "distance_mm": ("distance_levels_mm",), "distance_levels_mm": ("distance_mm",),
     "rig_from_camera": ("camera_from_rig",), "camera_from_rig": ("rig_from_camera",),
 }
+# Most tasks a sweep plans unless asked for more (--max-tasks, run_sweep's max_tasks). Planning parses
+# every variant and hashes every task (~3-5 ms a task) and keeps them all in memory before the first
+# one runs: 10 000 tasks plan in under a minute, a 1000 x 1000 grid would take an hour and gigabytes
+# with nothing to show. The count comes from the axes' lengths, so a refusal costs nothing.
+MAX_TASKS = 10_000
 FILE_KEYS = {"name", "description", "scene", "scale", "methods", "seeds", "mode", "source", "axes", "options"}
 
 
@@ -77,12 +82,82 @@ class Sweep:
     path: str
     text: str = field(repr=False, default="")
 
+    def check_size(self, max_tasks: int | None = None) -> int:
+        """The sweep's task count (an upper bound: see :func:`task_count`); SweepError over ``max_tasks``."""
+        lengths = {a.key: len(a.values) for a in self.axes}
+        return check_task_count(self.path, self.mode, lengths, len(self.methods), len(self.seeds), max_tasks)
+
     def definition(self) -> dict:
         """What the sweep is, as plain data (DIR/sweep.json; a --resume must find the same)."""
         return {"schema": SWEEP_SCHEMA, "name": self.name, "description": self.description, "scene": self.scene,
                 "scene_data": self.scene_data, "scale": self.scale, "methods": self.methods, "seeds": self.seeds,
                 "mode": self.mode, "source": self.source, "axes": {a.key: list(a.values) for a in self.axes},
                 "options": self.options}
+
+
+def task_count(mode: str, lengths: dict[str, int], n_methods: int, n_seeds: int) -> int:
+    """Tasks of a sweep from its axes' lengths: a grid their product, a zip their common length, times the
+    methods and the seeds. An upper bound: an axis a method ignores does not multiply that method's tasks."""
+    if mode == "zip":
+        variants = max(lengths.values(), default=1)
+    else:
+        variants = math.prod(lengths.values())
+    return variants * n_methods * n_seeds
+
+
+def check_max_tasks(max_tasks) -> int:
+    """``max_tasks`` as given (None: MAX_TASKS); UsageError unless it is an integer >= 1."""
+    if max_tasks is None:
+        return MAX_TASKS
+    if isinstance(max_tasks, bool) or not isinstance(max_tasks, int) or max_tasks < 1:
+        raise UsageError(f"--max-tasks (max_tasks): must be an integer >= 1 (got {max_tasks!r})")
+    return max_tasks
+
+
+def check_task_count(where: str, mode: str, lengths: dict[str, int], n_methods: int, n_seeds: int,
+                     max_tasks: int | None = None) -> int:
+    """The task count (:func:`task_count`); SweepError naming it, what makes it and the fix when over the limit."""
+    limit = check_max_tasks(max_tasks)
+    n = task_count(mode, lengths, n_methods, n_seeds)
+    if n <= limit:
+        return n
+    if not lengths:
+        axes = "no axes"
+    elif mode == "zip":
+        axes = f"zip of {len(lengths)} axes of {max(lengths.values())} values"
+    else:
+        axes = "grid of " + " x ".join(f"{json.dumps(k)} ({v})" for k, v in lengths.items())
+    what = f"{axes} x {n_methods} method{'s' * (n_methods != 1)} x {n_seeds} seed{'s' * (n_seeds != 1)}"
+    raise SweepError(f"{where}: {n} tasks ({what}) is over the limit of {limit}; give --max-tasks {n} "
+                     "(max_tasks= in Python) to plan them all, or fewer axis values, methods or seeds")
+
+
+def check_file_size(path: str | Path, max_tasks: int | None = None) -> int | None:
+    """The task count of a sweep file from its axes' lengths alone, refused over ``max_tasks`` as
+    :meth:`Sweep.check_size` does, before the file is checked or anything else is loaded (the CLI
+    sizes its worker pool by it). None where the file is not a well-formed sweep: load_sweep says why."""
+    limit = check_max_tasks(max_tasks)
+    try:
+        data = tomllib.loads(Path(path).read_bytes().decode("utf-8"))
+    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError):
+        return None
+    axes, mode = data.get("axes", {}), data.get("mode", "grid")
+    meths, seeds = data.get("methods"), data.get("seeds", 1)
+    if not isinstance(axes, dict) or not all(isinstance(v, list) and v for v in axes.values()) or mode not in MODES:
+        return None
+    if meths is None:
+        n_methods = len(_all_methods())
+    elif isinstance(meths, list) and meths:
+        n_methods = len(meths)
+    else:
+        return None
+    if isinstance(seeds, int) and not isinstance(seeds, bool) and 1 <= seeds <= 10_000:
+        n_seeds = seeds
+    elif isinstance(seeds, list) and seeds:
+        n_seeds = len(seeds)
+    else:
+        return None
+    return check_task_count(str(path), mode, {k: len(v) for k, v in axes.items()}, n_methods, n_seeds, limit)
 
 
 def builtin_names() -> list[str]:

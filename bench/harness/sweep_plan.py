@@ -107,8 +107,12 @@ def _task_key(base: dict, payload: dict) -> str:
     return hashlib.sha256(json.dumps({**base, **payload}, sort_keys=True, default=str).encode()).hexdigest()[:32]
 
 
-def plan(sweep: Sweep) -> list[Task]:
-    """Every task of the sweep, validated (a bad variant or option raises before anything runs)."""
+def plan(sweep: Sweep, max_tasks: int | None = None) -> list[Task]:
+    """Every task of the sweep, validated (a bad variant or option raises before anything runs).
+
+    A sweep of more than ``max_tasks`` tasks (default sweep_file.MAX_TASKS) is refused first, from its
+    axes' lengths, before any variant is built."""
+    sweep.check_size(max_tasks)
     by_key = {a.key: a for a in sweep.axes}
     variants: dict[str, tuple] = {}
     render_keys: dict[str, str] = {}

@@ -107,7 +107,7 @@ class SweepRun:
 def run_sweep(sweep: Sweep | str | Path, out: str | Path | None = None, *, captures: str | Path = "captures",
               workers: int | None = None, scheduler: str | None = None, resume: bool = False, progress: bool = True,
               stale: str = "move", timings: dict | None = None, figures: bool = True, pool=None,
-              close_pool: bool = False, calibrations: str | Path | None = None) -> SweepRun:
+              close_pool: bool = False, calibrations: str | Path | None = None, max_tasks: int | None = None) -> SweepRun:
     """Run (or resume) a sweep into ``out``: results/, summary.csv, one figure per metric, provenance.json.
 
     Finished tasks (a readable results/KEY.parquet) are skipped. Result files of keys that are not
@@ -120,12 +120,15 @@ def run_sweep(sweep: Sweep | str | Path, out: str | Path | None = None, *, captu
     through, shared with other calibrations of the same observations (the paper's). The rows are
     the same either way but for the re-fit metrics (split train_refit): they start from the poses
     as stored in calibration.json and may move in the last digits (measured: <= 3e-8 relative).
+    ``max_tasks``: the most tasks to plan (default sweep_file.MAX_TASKS); a larger sweep is refused
+    (SweepError) before anything starts. This run's own workers are no more than its tasks.
     """
     from uwbench.bench.runtime.executor import JobPool
 
     started = time.perf_counter()
     sweep = sweep if isinstance(sweep, Sweep) else load_sweep(sweep)
     out = Path(out) if out else Path("sweeps") / sweep.name
+    n_tasks = sweep.check_size(max_tasks)
     definition = sweep.definition()
     if resume:
         prev = out / "sweep.json"
@@ -136,22 +139,22 @@ def run_sweep(sweep: Sweep | str | Path, out: str | Path | None = None, *, captu
                              "to run this one there (finished tasks that still match are kept)")
     own_pool = pool is None or close_pool
     if pool is None:  # the workers start while the sweep is planned and its inputs prepared
-        pool = JobPool(workers, scheduler).start()
+        pool = JobPool(workers, scheduler, jobs=n_tasks).start()
     try:
         return _run_planned(sweep, out, definition, Path(captures), pool, own_pool, progress, stale, timings, figures, calibrations,
-                            started, workers, scheduler)
+                            started, workers, scheduler, max_tasks)
     finally:
         if own_pool:
             pool.close()
 
 
 def _run_planned(sweep, out, definition, captures, pool, own_pool, progress, stale, timings, figures, calibrations, started, workers,
-                 scheduler) -> SweepRun:
+                 scheduler, max_tasks) -> SweepRun:
     from uwbench.bench.harness.pipeline import expected_cost
     from uwbench.bench.runtime.executor import map_jobs
     from uwbench.core.files import atomic_write_json
 
-    tasks = plan(sweep)
+    tasks = plan(sweep, max_tasks)
     dtypes = axis_dtypes(sweep.axes)
     results = out / "results"
     results.mkdir(parents=True, exist_ok=True)

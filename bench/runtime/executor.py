@@ -15,9 +15,14 @@ from __future__ import annotations
 
 import contextlib
 import functools
+import logging
 import os
 from collections.abc import Callable
 from typing import Any
+
+from uwbench.core.errors import UsageError
+
+log = logging.getLogger("uwbench.executor")
 
 # Environment of every local worker process: one thread per BLAS / OpenMP pool (set before numpy loads).
 SINGLE_THREAD_ENV = {k: "1" for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS",
@@ -157,16 +162,57 @@ def connect(scheduler: str):
                       "start one with `dask scheduler` and workers with `dask worker ADDRESS`, or drop --scheduler") from None
 
 
-def _resolve(workers: int | None, scheduler: str | None) -> tuple[int, str | None]:
+def usable_cpus() -> int:
+    """The CPUs this process may run on (its affinity mask, e.g. a container's or taskset's share)."""
+    try:
+        return len(os.sched_getaffinity(0)) or 1
+    except AttributeError:  # no sched_getaffinity (macOS, Windows)
+        return os.cpu_count() or 1
+
+
+def check_workers(value, name: str) -> int:
+    """A worker count as given (an int, or the text of an environment variable); UsageError naming
+    ``name`` and the value unless it is an integer >= 1."""
+    n = value
+    if isinstance(value, str):
+        try:
+            n = int(value.strip())
+        except ValueError:
+            n = None
+    if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+        raise UsageError(f"{name}: must be an integer >= 1 (got {value!r}); give the number of worker processes, "
+                         "1 to run in this process")
+    return n
+
+
+def _resolve(workers: int | None, scheduler: str | None, jobs: int | None = None) -> tuple[int, str | None]:
+    """(worker count, scheduler address or None). Local workers are no more than the usable CPUs and
+    ``jobs`` (a warning says so when more were asked for): each is a process of a single-threaded job,
+    and more of them than cores only share the cores, while every one costs its start and its memory.
+    A scheduler's workers are its own: the count is not capped."""
     scheduler = scheduler or os.environ.get("UWBENCH_SCHEDULER") or None
-    workers = workers or int(os.environ.get("UWBENCH_WORKERS", 0)) or os.cpu_count() or 1
-    return workers, scheduler
+    env = os.environ.get("UWBENCH_WORKERS", "")
+    if workers is not None:
+        asked, source = check_workers(workers, "workers (--workers)"), "workers"
+    elif env.strip():
+        asked, source = check_workers(env, "UWBENCH_WORKERS"), "UWBENCH_WORKERS"
+    else:
+        asked, source = usable_cpus(), None
+    if scheduler is not None:
+        return asked, scheduler
+    cpus = usable_cpus()
+    cap = min(cpus, jobs) if jobs else cpus
+    if asked > cap:
+        if source is not None:
+            why = f"this process may use {cpus} CPUs" if cap == cpus else f"there are {jobs} jobs"
+            log.warning("%s=%d: starting %d local workers, as %s (a --scheduler's workers are not capped)",
+                        source, asked, cap, why)
+        asked = cap
+    return asked, scheduler
 
 
 def _start_client(workers: int, scheduler: str | None):
     """(client, cluster or None): a client of ``scheduler``, or of a new LocalCluster of ``workers`` processes."""
-    import logging
-
     from dask.distributed import Client, LocalCluster
 
     logging.getLogger("distributed").setLevel(logging.ERROR)
@@ -193,11 +239,12 @@ class JobPool:
 
     Started on first use and closed on exit: a run of many small batches pays for the worker
     processes (their start and imports, ~1-3 s) once, not once per batch. ``workers=1`` (no
-    scheduler) never starts one: its batches run in the calling process.
+    scheduler) never starts one: its batches run in the calling process. ``jobs``: the most jobs it
+    will run at once, where known (a sweep's tasks): no more local workers start than that.
     """
 
-    def __init__(self, workers: int | None = None, scheduler: str | None = None):
-        self.workers, self.scheduler = _resolve(workers, scheduler)
+    def __init__(self, workers: int | None = None, scheduler: str | None = None, jobs: int | None = None):
+        self.workers, self.scheduler = _resolve(workers, scheduler, jobs)
         self._client = self._cluster = None
         self._starting = None  # a Future of (client, cluster) while start() runs in the background
         self._closing = None  # the thread of close_in_background while it runs
