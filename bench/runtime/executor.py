@@ -171,8 +171,8 @@ def usable_cpus() -> int:
 
 
 def check_workers(value, name: str) -> int:
-    """A worker count as given (an int, or the text of an environment variable); UsageError naming
-    ``name`` and the value unless it is an integer >= 1."""
+    """A worker count as given (an int, or the text of the environment variable ``name``); UsageError
+    naming where it came from and the value unless it is an integer >= 1."""
     n = value
     if isinstance(value, str):
         try:
@@ -180,8 +180,9 @@ def check_workers(value, name: str) -> int:
         except ValueError:
             n = None
     if isinstance(n, bool) or not isinstance(n, int) or n < 1:
-        raise UsageError(f"{name}: must be an integer >= 1 (got {value!r}); give the number of worker processes, "
-                         "1 to run in this process")
+        given = f"{name}={value}" if isinstance(value, str) else f"{name}={value!r}"
+        raise UsageError(f"{given}: the number of worker processes must be an integer >= 1 (1 runs the jobs in "
+                         "this process); leave it out for one per CPU")
     return n
 
 
@@ -193,7 +194,7 @@ def _resolve(workers: int | None, scheduler: str | None, jobs: int | None = None
     scheduler = scheduler or os.environ.get("UWBENCH_SCHEDULER") or None
     env = os.environ.get("UWBENCH_WORKERS", "")
     if workers is not None:
-        asked, source = check_workers(workers, "workers (--workers)"), "workers"
+        asked, source = check_workers(workers, "workers"), "--workers"
     elif env.strip():
         asked, source = check_workers(env, "UWBENCH_WORKERS"), "UWBENCH_WORKERS"
     else:
@@ -205,8 +206,8 @@ def _resolve(workers: int | None, scheduler: str | None, jobs: int | None = None
     if asked > cap:
         if source is not None:
             why = f"this process may use {cpus} CPUs" if cap == cpus else f"there are {jobs} jobs"
-            log.warning("%s=%d: starting %d local workers, as %s (a --scheduler's workers are not capped)",
-                        source, asked, cap, why)
+            log.warning("%d workers asked for (%s): starting %d local worker processes, as %s "
+                        "(a --scheduler's workers are not capped)", asked, source, cap, why)
         asked = cap
     return asked, scheduler
 
