@@ -9,8 +9,10 @@ images is reported now, naming the file, not halfway through detection.
 
 from __future__ import annotations
 
-import math
+import os
 import re
+import sys
+import tempfile
 from pathlib import Path
 
 import cv2
@@ -32,6 +34,12 @@ DEFAULT_PRIORS = dict(contracts.DEFAULT_PRIORS)
 BOOL_PRIORS = contracts.BOOL_PRIORS
 PRIOR_KEYS = contracts.PRIOR_KEYS
 _BOOLS = {"true": True, "false": False, "1": True, "0": False, "yes": True, "no": False}
+# What each number prior is, for the fix in its error.
+_PRIOR_FIXES = {
+    **{k: "give the medium's index at visible light" for k in contracts.INDEX_PRIORS},
+    "t_mm": "give the port glass's thickness in mm (0 for none), or leave it out if unknown",
+    "d0_mm": "give the distance in mm from the lens to the port's inner face, or leave it out if unknown",
+}
 _BOARD_RE = re.compile(r"^\s*(\d+)\s*[xX×]\s*(\d+)\s*:\s*([0-9.eE+-]+)\s*$")
 
 
@@ -54,8 +62,9 @@ def parse_charuco_board(text: str) -> dict:
         raise DataError(f"--board {text!r}: the square side (mm) and the marker ratio must be numbers, {example}") from None
     if not m:
         raise DataError(f"--board {text!r}: {parts[1]!r} is not COLSxROWS (inner corners), {example}")
-    board = {"cols": int(m.group(1)), "rows": int(m.group(2)), "square_mm": square, "type": "charuco",
+    board = {"cols": _corner_count(m.group(1)), "rows": _corner_count(m.group(2)), "square_mm": square, "type": "charuco",
              "dictionary": parts[3].strip(), "marker_ratio": ratio}
+    _check_board_bounds(text, board)
     try:  # the spec's own checks: dictionary name, markers enough for the board, ratio range
         parse_board_table(dict(board))
     except SpecError as exc:
@@ -73,20 +82,38 @@ def parse_board(text: str) -> dict:
     m = _BOARD_RE.match(text or "")
     if not m:
         raise DataError(f"--board {text!r}: expected COLSxROWS:SQUARE_MM, inner corners and the square side in mm, e.g. 9x6:25")
-    cols, rows = int(m.group(1)), int(m.group(2))
+    cols, rows = _corner_count(m.group(1)), _corner_count(m.group(2))
     try:
         square = float(m.group(3))
     except ValueError:
         raise DataError(f"--board {text!r}: {m.group(3)!r} is not a number of mm, e.g. 9x6:25") from None
-    if cols < 2 or rows < 2:
-        raise DataError(f"--board {text!r}: cols and rows count inner corners (where four squares meet) and must be >= 2")
+    board = {"cols": cols, "rows": rows, "square_mm": square}
+    _check_board_bounds(text, board)
     if (cols + rows) % 2 == 0:
         raise DataError(f"--board {text!r}: cols + rows must be odd: a {cols} x {rows} board looks the same turned by 180 "
                          f"degrees, so its corners cannot be ordered alike in every view; count the inner corners again "
                          f"(a board of 10 x 7 squares has 9 x 6) or print a board such as 9x6")
-    if not math.isfinite(square) or square <= 0:
-        raise DataError(f"--board {text!r}: the square side must be a positive number of mm (measure the printed board)")
-    return {"cols": cols, "rows": rows, "square_mm": square}
+    return board
+
+
+def _corner_count(digits: str) -> int:
+    """The digits of a corner count as an int; a run too long for int() (over 4300 digits) is as out of range as 10**9."""
+    return int(digits) if len(digits) <= 9 else 10**9
+
+
+def _check_board_bounds(text: str, board: dict) -> None:
+    """The board's physical bounds (uwbench.core.contracts, the same capture.json's reader applies), as --board errors."""
+    cols, rows, square = board["cols"], board["rows"], board["square_mm"]
+    most = contracts.BOARD_MAX_CORNERS_PER_SIDE
+    if cols < 2 or rows < 2:
+        raise DataError(f"--board {text!r}: cols and rows count inner corners (where four squares meet) and must be >= 2")
+    if cols > most or rows > most:
+        raise DataError(f"--board {text!r}: cols and rows count inner corners (where four squares meet), at most {most} "
+                        f"per side; count them again (a board of 10 x 7 squares has 9 x 6)")
+    if not contracts.in_range(square, *contracts.SQUARE_MM_RANGE):
+        lo, hi = contracts.SQUARE_MM_RANGE
+        raise DataError(f"--board {text!r}: the square side must be a positive number of mm from {lo:g} to {hi:g}, "
+                        f"got {square:g}; measure the printed board's square side in mm (25 mm is 25, not 0.025)")
 
 
 def parse_priors(pairs: list[str] | None) -> dict:
@@ -116,8 +143,8 @@ def parse_priors(pairs: list[str] | None) -> dict:
         except ValueError:
             raise DataError(f"--prior {pair!r}: {text.strip()!r} is not a number") from None
         rule = contracts.PRIOR_RULES[key]
-        if not (math.isfinite(value) and rule.ok(value)):
-            raise DataError(f"--prior {pair!r}: must be {rule.what}")
+        if not rule.ok(value):
+            raise DataError(f"--prior {pair!r}: {key} must be {rule.what}; {_PRIOR_FIXES[key]}")
         priors[key] = value
     if priors["n_water"] < priors["n_air"]:
         raise DataError(f"--prior n_water={priors['n_water']:g}: less than n_air={priors['n_air']:g}; water is denser than air")
@@ -137,10 +164,27 @@ def _entries(folder: Path) -> list[Path]:
     return sorted(p for p in folder.iterdir() if not p.name.startswith("."))  # .DS_Store and the like
 
 
+def _usable_entries(folder: Path) -> list[Path]:
+    """The entries of a set or camera folder, each a readable file or folder: one that is neither would
+    otherwise be skipped (a camera folder that is a broken link: the rig silently loses that camera) or
+    block the decoder (a named pipe)."""
+    entries = _entries(folder)
+    for p in entries:
+        _refuse_unusable(p)
+    return entries
+
+
+def _refuse_unusable(p: Path) -> None:
+    if p.is_symlink() and not p.exists():  # exists() follows the link
+        raise CaptureError(f"{p}: a symbolic link to {os.readlink(p)}, which does not exist; fix the link or remove it")
+    if p.exists() and not (p.is_dir() or p.is_file()):
+        raise CaptureError(f"{p}: neither a file nor a folder (a pipe, socket or device); remove it from the photo folder")
+
+
 def _camera_folders(root: Path, set_name: str) -> dict[str, Path]:
     """{camera: folder of its images} for DIR/SET: sub-folders per camera, or the images directly (cam0)."""
     folder = root / set_name
-    entries = _entries(folder)
+    entries = _usable_entries(folder)
     dirs = [p for p in entries if p.is_dir()]
     files = [p for p in entries if p.is_file()]
     if dirs and files:
@@ -155,7 +199,7 @@ def _camera_folders(root: Path, set_name: str) -> dict[str, Path]:
 
 def _images_by_stem(folder: Path) -> dict[str, Path]:
     out: dict[str, Path] = {}
-    for p in _entries(folder):
+    for p in _usable_entries(folder):
         if p.is_dir():
             raise CaptureError(f"{p}: a folder inside a camera folder; the layout is SET/<camera>/<stem>.<ext>, move its images up")
         if p.suffix.lower() not in IMAGE_SUFFIXES:
@@ -168,15 +212,63 @@ def _images_by_stem(folder: Path) -> dict[str, Path]:
     return out
 
 
+# What the decoders print when they met damaged data but OpenCV still returns an image, the lost part
+# filled in (grey rows, a garbled band): libjpeg's warnings, and libtiff's errors as OpenCV logs them.
+_DAMAGE_SIGNS = ("Premature end of JPEG file", "Corrupt JPEG data", "TIFF_Error", "libpng error")
+
+
+def _decode(path: Path) -> tuple[np.ndarray | None, str]:
+    """cv2.imread of the whole image and what its decoder printed on stderr meanwhile.
+
+    libjpeg reports a truncated or corrupt file only there (OpenCV returns the image regardless),
+    so file descriptor 2 is caught around the one decode; what is not a sign of damage is passed on.
+    """
+    try:
+        sys.stderr.flush()
+        saved = os.dup(2)
+    except (OSError, ValueError):  # no stderr to catch: decode without the check
+        return cv2.imread(str(path), cv2.IMREAD_UNCHANGED), ""
+    with tempfile.TemporaryFile() as caught:
+        os.dup2(caught.fileno(), 2)
+        try:
+            img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+        caught.seek(0)
+        said = caught.read().decode("utf-8", "replace")
+    return img, said
+
+
+def _damage(said: str) -> str | None:
+    """The decoder's first line that says the data was damaged, without OpenCV's log prefix."""
+    for line in said.splitlines():
+        for sign in _DAMAGE_SIGNS:
+            if sign in line:
+                return line[line.index(sign):].strip()
+    return None
+
+
 def _image_size(path: Path) -> tuple[int, int]:
     """[width, height] of an image detection can read, decoding it fully (a truncated file fails here)."""
-    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    img, said = _decode(path)
+    damage = _damage(said)
+    if img is not None and damage is None and said:
+        sys.stderr.write(said)
+    if img is not None and damage:
+        raise CaptureError(f"{path}: damaged, the decoder says {damage!r} (truncated or corrupted in copying); "
+                           "copy it again from the camera, or remove it")
     if img is None or img.size == 0:
         raise CaptureError(f"{path}: cannot be decoded as an image (truncated or not really {path.suffix}); re-export it or remove it")
     if img.dtype not in (np.uint8, np.uint16, np.float32):
         raise CaptureError(f"{path}: {img.dtype} pixels; save it as 8- or 16-bit (or float TIFF)")
     if img.ndim == 3 and img.shape[2] not in (1, 3, 4):
         raise CaptureError(f"{path}: {img.shape[2]} channels; save it as grey or colour (RGB)")
+    if img.dtype == np.float32:
+        bad = int(img.size - np.count_nonzero(np.isfinite(img)))
+        if bad:
+            raise CaptureError(f"{path}: {bad} of {img.size} pixel values are NaN or infinite; no corner can be found "
+                               "where they are: export it again with every pixel a number (or as 8- or 16-bit)")
     return int(img.shape[1]), int(img.shape[0])
 
 
@@ -188,6 +280,8 @@ def scan_photos(root: str | Path, progress: bool = False) -> tuple[list[dict], d
     if not root.is_dir():
         raise CaptureError(f"{root}: no such folder; give the folder that holds water/ (and air/)")
     unknown = [p.name for p in _entries(root) if p.is_dir() and p.name not in SETS]
+    for set_name in SETS:  # an air/ that is a broken link would leave the in-air views out silently
+        _refuse_unusable(root / set_name)
     if not (root / "water").is_dir():
         extra = f" (found folders: {', '.join(unknown)})" if unknown else ""
         raise CaptureError(f"{root}: no water/ folder{extra}; put the underwater images in {root}/water/<camera>/ "

@@ -71,18 +71,45 @@ class Rule:
             raise ContractError(where, f"must be {self.what}{null}, got {value!r}")
 
 
+# Physical bounds: a number outside them is a typo or a unit slip, never a rig, and accepted it only
+# sends a calibrator to a meaningless optimum (n_water = 1000 "converges" at 133 px). They are as wide
+# as a spec's own checks (uwbench.scenes.spec), so a render's capture record always passes its reader.
+# Inner corners per side: a spec's limit; OpenCV needs some pixels per square, so even an 8K image
+# resolves no more, and cols x rows sizes every view's corner array.
+BOARD_MAX_CORNERS_PER_SIDE = 200
+# A printed or etched board's square side: under 0.5 mm no lens sees a corner through a port; over a
+# metre no board is carried into the water.
+SQUARE_MM_RANGE = (0.5, 1000.0)
+# One range for every index: air (1.0003), water (1.33 to 1.35 in sea water), the oils and immersion
+# liquids a housing may sit in (1.4 to 1.8: a water-only range would refuse them), and every port
+# material (acrylic 1.49, glass 1.45 to 1.9, sapphire 1.77, diamond 2.42). The spec's own limit.
+INDEX_RANGE = (1.0, 3.0)
+# t_mm: a flat port's glass, tens of mm even at full ocean depth. d0_mm: a port's inner face is tens
+# of mm from the lens, but one air|water plane below a camera array (shared_interface) can be metres away.
+LENGTH_MAX_MM = {"t_mm": 500.0, "d0_mm": 5000.0}
+
+
+def in_range(v, lo: float, hi: float) -> bool:
+    return is_number(v) and lo <= v <= hi
+
+
 BOARD_RULES = (
-    Rule("cols", "an integer >= 2 (inner corners)", lambda v: is_int(v) and v >= 2),
-    Rule("rows", "an integer >= 2 (inner corners)", lambda v: is_int(v) and v >= 2),
-    Rule("square_mm", "a positive number of mm", lambda v: is_number(v) and v > 0),
+    Rule("cols", f"an integer >= 2 and <= {BOARD_MAX_CORNERS_PER_SIDE} (inner corners)",
+         lambda v: is_int(v) and 2 <= v <= BOARD_MAX_CORNERS_PER_SIDE),
+    Rule("rows", f"an integer >= 2 and <= {BOARD_MAX_CORNERS_PER_SIDE} (inner corners)",
+         lambda v: is_int(v) and 2 <= v <= BOARD_MAX_CORNERS_PER_SIDE),
+    Rule("square_mm", f"a positive number of mm from {SQUARE_MM_RANGE[0]:g} to {SQUARE_MM_RANGE[1]:g} (the printed square side)",
+         lambda v: in_range(v, *SQUARE_MM_RANGE)),
 )
 CAMERA_RULES = (
     Rule("name", "a non-empty string", lambda v: isinstance(v, str) and bool(v)),
     Rule("image_size", "[width, height] in pixels", lambda v: isinstance(v, list) and len(v) == 2 and all(is_int(x) and x > 0 for x in v)),
 )
 PRIOR_RULES = {
-    **{k: Rule(k, "a refractive index >= 1", lambda v: is_number(v) and v >= 1.0) for k in INDEX_PRIORS},
-    **{k: Rule(k, "a length >= 0 in mm", lambda v: is_number(v) and v >= 0, nullable=True) for k in LENGTH_PRIORS},
+    **{k: Rule(k, f"a refractive index from {INDEX_RANGE[0]:g} to {INDEX_RANGE[1]:g} (air 1.0, water 1.333, glass about 1.5)",
+               lambda v: in_range(v, *INDEX_RANGE)) for k in INDEX_PRIORS},
+    **{k: Rule(k, f"a length >= 0 and <= {LENGTH_MAX_MM[k]:g} in mm", lambda v, hi=LENGTH_MAX_MM[k]: in_range(v, 0.0, hi),
+               nullable=True) for k in LENGTH_PRIORS},
     **{k: Rule(k, "true (every camera sees through one air|water plane) or false", lambda v: isinstance(v, bool)) for k in BOOL_PRIORS},
 }
 
