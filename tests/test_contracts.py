@@ -48,6 +48,15 @@ def test_each_rule_names_its_field_in_the_readers_error(edit, field):
     (lambda d: d["cameras"].append(dict(d["cameras"][0])), "cameras[].name"),
     (lambda d: d["priors"].update(n_water=0.5), "priors.n_water"),
     (lambda d: d["priors"].update(t_mm="8"), "priors.t_mm"),
+    # The physical bounds: a typo or a unit slip, refused alike.
+    (lambda d: d["board"].update(cols=99999999999), "board.cols"),
+    (lambda d: d["board"].update(rows=201), "board.rows"),
+    (lambda d: d["board"].update(square_mm=1e-300), "board.square_mm"),
+    (lambda d: d["board"].update(square_mm=1001), "board.square_mm"),
+    (lambda d: d["priors"].update(n_water=1000), "priors.n_water"),
+    (lambda d: d["priors"].update(n_glass=3.01), "priors.n_glass"),
+    (lambda d: d["priors"].update(t_mm=1e300), "priors.t_mm"),
+    (lambda d: d["priors"].update(d0_mm=5001), "priors.d0_mm"),
 ])
 def test_capture_json_and_observations_json_give_the_same_verdict(tmp_path, edit, field):
     """One rule, one verdict: the same bad field is refused by both readers, named alike."""

@@ -3,8 +3,9 @@
 Layout (docs/formats.md#your-own-photos): ``DIR/water/<camera>/<stem>.<ext>`` and optionally
 ``DIR/air/<camera>/...``; a single camera may leave the ``<camera>`` level out (camera ``cam0``).
 One view is one file stem: the images of the cameras with that stem were taken together. Every
-image is decoded once here, so an unreadable file or a size that differs from its camera's other
-images is reported now, naming the file, not halfway through detection.
+image is decoded once, in full, here, so an unreadable or damaged file, pixels that are not numbers
+or a size that differs from its camera's other images is reported now, naming the file, not halfway
+through detection.
 """
 
 from __future__ import annotations
