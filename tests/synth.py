@@ -39,3 +39,35 @@ def spec_with(preset: str = "sun2024-tilted", *, tilt_deg=None, azimuth_deg=0.0,
 
 def observations(spec, noise_px: float = 0.0, seed: int = 0):
     return synthetic_capture(spec, noise_px, seed)
+
+
+# A 160 x 90 single-camera scene that renders in a second: for the command-line tests.
+TINY_SPEC = """name = "tiny"
+seed = {seed}
+[board]
+cols = 9
+rows = 6
+square_mm = 25.0
+[[cameras]]
+name = "cam0"
+image_size = [160, 90]
+hfov_deg = 70.0
+[cameras.port]
+d0_mm = 20.0
+t_mm = 10.0
+[views]
+water = {water}
+air = 0
+distance_mm = [500.0, 780.0]
+max_board_tilt_deg = 30.0
+margin_px = 3
+[render]
+edge_spp = 16
+"""
+
+
+def write_tiny_spec(folder, seed=3, water=3) -> str:
+    """TINY_SPEC with this seed and number of water views, written into ``folder``; its path."""
+    p = folder / f"tiny{seed}.toml"
+    p.write_text(TINY_SPEC.format(seed=seed, water=water))
+    return str(p)

@@ -19,30 +19,9 @@ from uwbench.core import locks
 from uwbench.core.errors import UsageError
 from uwbench.core.locks import LOCK_NAME, output_lock
 
-ROOT = Path(__file__).resolve().parents[1]
+from .synth import write_tiny_spec
 
-TINY_SPEC = """name = "tiny"
-seed = 3
-[board]
-cols = 9
-rows = 6
-square_mm = 25.0
-[[cameras]]
-name = "cam0"
-image_size = [160, 90]
-hfov_deg = 70.0
-[cameras.port]
-d0_mm = 20.0
-t_mm = 10.0
-[views]
-water = 2
-air = 0
-distance_mm = [500.0, 780.0]
-max_board_tilt_deg = 30.0
-margin_px = 3
-[render]
-edge_spp = 16
-"""
+ROOT = Path(__file__).resolve().parents[1]
 
 TINY_SWEEP = """
 scene = "sun2024"
@@ -104,8 +83,7 @@ def _refusal(err: str, command: str, folder_named: str) -> re.Match:
 def capture(tmp_path_factory, variant):
     """A rendered 2-view 160 x 90 capture (not detected)."""
     folder = tmp_path_factory.mktemp("locks")
-    spec = folder / "tiny.toml"
-    spec.write_text(TINY_SPEC)
+    spec = Path(write_tiny_spec(folder, seed=3, water=2))
     assert main(["render", str(spec), "--out", str(folder / "cap"), "--quiet"]) == 0
     return spec, folder / "cap"
 

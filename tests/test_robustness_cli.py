@@ -14,34 +14,7 @@ from uwbench.core import files
 from uwbench.core.errors import DataError, UsageError
 from uwbench.scenes.capture import CACHE_FILE
 
-TINY = """name = "tiny"
-seed = {seed}
-[board]
-cols = 9
-rows = 6
-square_mm = 25.0
-[[cameras]]
-name = "cam0"
-image_size = [160, 90]
-hfov_deg = 70.0
-[cameras.port]
-d0_mm = 20.0
-t_mm = 10.0
-[views]
-water = {water}
-air = 0
-distance_mm = [500.0, 780.0]
-max_board_tilt_deg = 30.0
-margin_px = 3
-[render]
-edge_spp = 16
-"""
-
-
-def write_spec(folder, seed=3, water=3):
-    p = folder / f"tiny{seed}.toml"
-    p.write_text(TINY.format(seed=seed, water=water))
-    return str(p)
+from .synth import write_tiny_spec as write_spec
 
 
 def one_line_error(err, command):
