@@ -18,6 +18,7 @@ from uwbench.core.errors import UsageError
 # name -> module; the order is the order tables list them in.
 REGISTRY = {
     "zhang": "uwbench.methods.zhang",
+    "lavest": "uwbench.methods.lavest",
     "li_efl": "uwbench.methods.li_efl",
     "bashar_linear": "uwbench.methods.bashar_linear",
     "sun_ga": "uwbench.methods.sun_ga",

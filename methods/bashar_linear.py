@@ -16,12 +16,16 @@ each point on the side of its image, and orthonormality completes R up to the si
 row (both candidates are kept for stage 2). This stage is exact for a perpendicular port, for
 any d0, glass and indices (tests check it).
 
-Stage 2 — the approximate linear model of the radial equation
-    r_w = d tan(theta_a) + t tan(theta_g) + (Z - d - t) tan(theta_w),   Z = r3 . P + t_z,
-with tan(theta_g), tan(theta_w) replaced by their series in tan(theta_a) = |(x, y)|,
-tan(theta) ~ m tan(theta_a) (1 - (1 - m^2) tan^2(theta_a) / 2), m = n_air / n (third order: to
-first order d is inseparable from every view's t_z). With n_glass, n_water from the priors and t
-from the priors (0 if absent), this is linear in (t_z of every view, d): one least-squares solve.
+Stage 2 — the linear model of the radial equation
+    r_w = d tan(theta_a) + t tan(theta_g) + (Z - d - t) tan(theta_w),   Z = r3 . P + t_z.
+With n_glass, n_water and t known (the priors; t = 0 if absent), tan(theta_g) and tan(theta_w) are
+known functions of tan(theta_a) = |(x, y)|, so the equation is linear in (t_z of every view, d):
+one least-squares solve. ``radial_model`` says how those tangents are computed:
+- ``exact`` (default): by Snell's law, tan(theta) = s / sqrt(1 - s^2), s = m sin(theta_a), m = n_air / n;
+- ``series``: a third-order truncation, tan(theta) ~ m tan(theta_a) (1 - (1 - m^2) tan^2(theta_a) / 2)
+  (to first order d is inseparable from every view's t_z). The published text calls its model an
+  approximation without printing it; this truncation is our reading, kept as its own row. It is
+  about 2.7 % wrong at the corners of the sun2024 images, which biases d by tens of mm.
 The R candidate with the smaller stage-2 residual is kept per view.
 """
 
@@ -35,11 +39,12 @@ from uwbench.methods.camera import invert
 from uwbench.methods.flatport import Port
 
 NAME = "bashar_linear"
-SUMMARY = "radial-alignment linear pose + linear (series) radial model for t_z and d0; perpendicular port"
+SUMMARY = "radial-alignment linear pose + linear radial model for t_z and d0 (exact or series tangents); perpendicular port"
 ASSUMPTIONS = "port perpendicular to the optical axis; indices and glass thickness from the priors"
 OPTIONS = {
     "dist_terms": Option(5, "distortion terms of the in-air zhang prior: 0, 1, 2, 4 or 5", choices=(0, 1, 2, 4, 5)),
-    "radial_model": Option("series", "stage 2's tan(theta_g), tan(theta_w): 'series' (the published approximation) or 'exact'",
+    "radial_model": Option("exact", "stage 2's tan(theta_g), tan(theta_w): 'exact' (known indices keep it linear) or "
+                                    "'series' (a third-order truncation in tan(theta_a), our reading of the approximation)",
                            choices=("series", "exact")),
 }
 
@@ -86,7 +91,7 @@ def _exact_tan(tau: np.ndarray, m: float) -> np.ndarray:
 
 def radial_linear_fit(
     views: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]], n_air: float, n_glass: float, n_water: float, t_mm: float,
-    tan_model=_series_tan,
+    tan_model=_exact_tan,
 ) -> tuple[np.ndarray, float, np.ndarray]:
     """Stage 2: (t_z per view, d, residuals) from [(R, t_xy, xy, board_pts)] by one linear solve."""
     rows, rhs = [], []
@@ -110,7 +115,7 @@ def radial_linear_fit(
 
 
 @method_entry(NAME, OPTIONS)
-def calibrate(obs: Observations, *, dist_terms: int = 5, radial_model: str = "series") -> Calibration:
+def calibrate(obs: Observations, *, dist_terms: int = 5, radial_model: str = "exact") -> Calibration:
     obs.require_full_views(NAME)  # the closed-form stages use every view's full grid
     if radial_model not in ("series", "exact"):
         raise MethodError(f"{NAME}: radial_model must be 'series' or 'exact' (got {radial_model!r})")

@@ -1,29 +1,16 @@
-"""li_efl — the equivalent focal length model (Li, Xie, Zhuang 2018; Lavest, Rives, Lapresté 2000).
+"""li_efl — the equivalent focal length model (Li, Xie, Zhuang 2018), as Sun et al. 2024 describe it.
 
 A reconstruction: no public text or code of Li et al. (Measurement 122, 275-283, 2018) was found;
-this follows how Sun et al. 2024 (J. Mar. Sci. Eng. 12, 842) and later papers describe it. The
-underwater camera is the in-air camera with the refraction absorbed into an *equivalent focal
-length*; it is NOT Zhang's calibration on the underwater corners (with an intrinsic guess that
-converges to Zhang's own optimum, which is no different method).
+this follows how Sun et al. 2024 (J. Mar. Sci. Eng. 12, 842) describe it: a pinhole camera whose
+focal length and radial distortion are fitted under water, the rest kept from the in-air
+calibration. One fitted focal scale s (fx, fy = s x the in-air ones), radial k1_w, k2_w fitted
+under water; principal point, p1, p2 and k3 kept from air; the board poses estimated jointly
+(scipy least squares, started from s = n_w / n_a, the paraxial k1_w, k2_w and lavest's poses).
 
-Variants (option ``variant``):
-
-- ``centre`` (default): in-air K and distortion (in-air zhang) kept exactly; the refraction is
-  placed at the optical centre, sin(theta_air) = (n_w / n_a) sin(theta_water), so the focal length
-  grows with the viewing angle: f_eq = f tan(theta_a) / tan(theta_w) ~ n_w f (1 + (n_w^2 - 1)/2 r^2 + ...)
-  with r = tan(theta_w) (paraxially f n_w, Lavest 2000). Only the board poses are estimated.
-  The model is written in the calibration.json contract as a flat port with t = 0 and
-  d0 = CENTRE_D0_MM (1e-9 mm; methods.flatport needs d0 > 0): the water ray then starts
-  1e-9 mm x tan(theta_a) from the optical centre, which moves a corner by ~1e-9 px at the
-  benchmark's distances — exact for every harness tool (project, backproject, triangulate), unlike a
-  pinhole whose polynomial distortion can only approximate the tan/sin mapping.
-- ``scaled``: a pinhole; one fitted focal scale s (fx, fy = s x the in-air ones), radial k1_w, k2_w
-  fitted under water, principal point, p1, p2 and k3 kept from air; poses estimated jointly
-  (scipy least squares, started from s = n_w / n_a and the paraxial k1_w, k2_w).
-
-Both ignore d0 and the glass: the real rays leave the port off the optical centre, a parallax that
-the poses absorb only near the calibration distance, so the error grows away from it.
-A stereo rig keeps its in-air rig transform.
+Its sibling reading, refraction placed exactly at the optical centre with no underwater parameter
+fitted (Lavest 2000's x n rule), is the method ``lavest`` (methods/lavest.py). Both ignore d0 and
+the glass: the real rays leave the port off the optical centre, a parallax that the poses absorb
+only near the calibration distance. A stereo rig keeps its in-air rig transform.
 """
 
 from __future__ import annotations
@@ -33,34 +20,17 @@ from scipy.optimize import least_squares
 from scipy.sparse import lil_matrix
 from scipy.spatial.transform import Rotation
 
-from uwbench.methods import zhang
-from uwbench.methods.base import Calibration, CameraModel, MethodError, ModelError, Observations, Option, estimate_rig_pose, method_entry
-from uwbench.methods.flatport import Port
+from uwbench.methods import lavest
+from uwbench.methods.base import Calibration, CameraModel, MethodError, ModelError, Observations, Option, method_entry
 from uwbench.methods.residuals import rig_from_board_to_cameras
 
 NAME = "li_efl"
-SUMMARY = "equivalent focal length: the in-air camera, refraction at the optical centre (or one fitted focal scale)"
-ASSUMPTIONS = ("in-air intrinsics and distortion hold under water; refraction at the optical centre "
-               "(port distance and glass ignored, perpendicular port)")
+SUMMARY = "equivalent focal length (Li 2018 as Sun 2024 describes it): one fitted focal scale and k1, k2 under water"
+ASSUMPTIONS = ("a pinhole under water: the in-air principal point and tangential terms hold, the focal length "
+               "and radial terms absorb the refraction (port distance and glass ignored, perpendicular port)")
 OPTIONS = {
-    "variant": Option("centre", "'centre': in-air K and distortion fixed, sin(theta_a) = n_w/n_a sin(theta_w) at the "
-                                "optical centre, poses only; 'scaled': one fitted focal scale + k1_w, k2_w, principal "
-                                "point kept", choices=("centre", "scaled")),
     "dist_terms": Option(5, "distortion terms of the in-air zhang prior: 0, 1, 2, 4 or 5", choices=(0, 1, 2, 4, 5)),
 }
-
-# The flat-port model's d0 for "refraction at the optical centre": small enough that the ray's
-# offset (d0 tan(theta_a)) is invisible (< 1e-8 px), large enough for float64 Newton.
-CENTRE_D0_MM = 1e-9
-
-
-def _water_poses(cams: list[CameraModel], obs: Observations) -> list[dict]:
-    pts = obs.board.points()
-    views = []
-    for v in obs.views("water"):
-        views.append(estimate_rig_pose(cams, v, pts, "water") if any(c is not None for c in v.values()) else {})
-    return views
-
 
 def _fit_scaled(cams: list[CameraModel], obs: Observations, views: list[dict], n_ratio: float):
     """Joint least squares of (s, k1_w, k2_w) per camera and one rig pose per view; rig from air fixed."""
@@ -120,7 +90,7 @@ def _fit_scaled(cams: list[CameraModel], obs: Observations, views: list[dict], n
     sol = least_squares(residual, x0, jac_sparsity=sparsity, method="trf", x_scale="jac", xtol=1e-10, ftol=1e-10,
                         gtol=1e-10, max_nfev=1000)
     if not np.all(np.isfinite(sol.x)):
-        raise MethodError(f"{NAME}: the scaled variant's least squares diverged (non-finite parameters)")
+        raise MethodError(f"{NAME}: the least squares diverged (non-finite parameters)")
     ms = models(sol.x)
     out = [{} for _ in views]
     for j, k in enumerate(seen):
@@ -132,24 +102,15 @@ def _fit_scaled(cams: list[CameraModel], obs: Observations, views: list[dict], n
 
 
 @method_entry(NAME, OPTIONS)
-def calibrate(obs: Observations, *, variant: str = "centre", dist_terms: int = 5) -> Calibration:
+def calibrate(obs: Observations, *, dist_terms: int = 5) -> Calibration:
     obs.require_full_views(NAME)  # the equivalent-focal-length fit stacks every view's full grid
     pr = obs.priors
     n_ratio = pr["n_water"] / pr["n_air"]
-    air_cams, _, _, _ = zhang.calibrate_rig(obs, "air", dist_terms, method=NAME)
-    obs.require_views("water", air_cams[0].name, 1, NAME)
-    port = Port((0.0, 0.0, 1.0), CENTRE_D0_MM, 0.0, pr["n_air"], pr["n_air"], pr["n_water"])
-    centre = [CameraModel(c.name, c.image_size, c.K, c.dist, port, c.rig_from_camera) for c in air_cams]
-    views = _water_poses(centre, obs)
-    extra = {"variant": variant, "n_water_over_n_air": n_ratio,
-             "K_air": {c.name: c.K for c in air_cams}, "dist_air": {c.name: c.dist for c in air_cams}}
-    if variant == "centre":
-        extra["model"] = (f"flat port with d0 = {CENTRE_D0_MM:g} mm, t = 0, n_water = {pr['n_water']:g}: refraction at "
-                          "the optical centre; K and distortion are the in-air ones")
-        return Calibration(NAME, {}, centre, {"water": views}, extra=extra)
+    air_cams, _, views = lavest.centre_model(obs, dist_terms, NAME)
     cams, views, scaled, ok, msg = _fit_scaled(air_cams, obs, views, n_ratio)
-    extra["model"] = "pinhole: K = in-air K with fx, fy x focal_scale; k1, k2 fitted under water; cx, cy, p1, p2, k3 in-air"
-    extra["scaled"] = scaled
+    extra = {"n_water_over_n_air": n_ratio, "K_air": {c.name: c.K for c in air_cams}, "dist_air": {c.name: c.dist for c in air_cams},
+             "model": "pinhole: K = in-air K with fx, fy x focal_scale; k1, k2 fitted under water; cx, cy, p1, p2, k3 in-air",
+             "scaled": scaled}
     calib = Calibration(NAME, {}, cams, {"water": views}, extra=extra)
     if not ok:
         calib.converged, calib.reason = False, f"{NAME}: least squares did not converge ({msg})"

@@ -1,5 +1,5 @@
-"""li_efl: the equivalent focal length model is the in-air camera plus refraction at the
-optical centre, not a second Zhang calibration."""
+"""lavest and li_efl: the in-air camera plus refraction at the optical centre (lavest), and the
+fitted equivalent focal length (li_efl); neither is a second Zhang calibration."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from tests.synth import observations, spec_with
-from uwbench.methods import li_efl, zhang
+from uwbench.methods import lavest, li_efl, zhang
 from uwbench.methods.errors import OptionError
 from uwbench.methods.flatport import pixels_from_directions
 
@@ -21,14 +21,14 @@ def sun():
 def runs(sun):
     _, obs = sun
     return {"air": zhang.calibrate(obs, set="air"), "water": zhang.calibrate(obs, set="water"),
-            "centre": li_efl.calibrate(obs), "scaled": li_efl.calibrate(obs, variant="scaled")}
+            "centre": lavest.calibrate(obs), "scaled": li_efl.calibrate(obs)}
 
 
 def test_default_keeps_the_in_air_camera_and_puts_refraction_at_the_centre(runs, sun):
     air, c = runs["air"].cameras[0], runs["centre"].cameras[0]
     assert runs["centre"].converged, runs["centre"].reason
     assert np.array_equal(c.K, air.K) and np.array_equal(c.dist, air.dist)
-    assert c.port.d0_mm == li_efl.CENTRE_D0_MM and c.port.t_mm == 0.0 and c.port.n_water == sun[1]["priors"]["n_water"]
+    assert c.port.d0_mm == lavest.CENTRE_D0_MM and c.port.t_mm == 0.0 and c.port.n_water == sun[1]["priors"]["n_water"]
 
 
 def test_centre_model_is_snell_at_the_optical_centre(runs, sun):
@@ -49,9 +49,9 @@ def test_centre_model_is_snell_at_the_optical_centre(runs, sun):
     assert np.abs(o).max() < 1e-8 and np.abs(dw - X / np.linalg.norm(X, axis=1, keepdims=True)).max() < 1e-9
 
 
-def test_li_efl_is_not_zhang(runs):
+def test_lavest_is_not_zhang(runs):
     zw, li = runs["water"], runs["centre"]
-    # Zhang absorbs refraction into a larger fx; li_efl keeps the in-air fx.
+    # Zhang absorbs refraction into a larger fx; lavest keeps the in-air fx.
     assert zw.cameras[0].K[0, 0] - li.cameras[0].K[0, 0] > 300
     # Different models, different residuals on the same corners: Zhang's free intrinsics fit better.
     assert li.residuals["reprojection_px"] > 2 * zw.residuals["reprojection_px"]
@@ -60,7 +60,7 @@ def test_li_efl_is_not_zhang(runs):
     assert np.abs(pv_li - pv_z).max() > 0.05
 
 
-def test_scaled_variant_fits_one_focal_scale_and_keeps_the_principal_point(runs, sun):
+def test_li_efl_fits_one_focal_scale_and_keeps_the_principal_point(runs, sun):
     air, s = runs["air"].cameras[0], runs["scaled"]
     assert s.converged, s.reason
     K = s.cameras[0].K
@@ -73,15 +73,16 @@ def test_scaled_variant_fits_one_focal_scale_and_keeps_the_principal_point(runs,
     assert s.residuals["reprojection_px"] < runs["centre"].residuals["reprojection_px"]
 
 
-def test_stereo_rig_keeps_its_in_air_transform():
+@pytest.mark.parametrize("method", [lavest, li_efl])
+def test_stereo_rig_keeps_its_in_air_transform(method):
     _, obs = observations(spec_with("liu2022-sim", water=4, air=4))
-    c = li_efl.calibrate(obs)
+    c = method.calibrate(obs)
     air = zhang.calibrate(obs, set="air")
     assert c.converged, c.reason
     for a, b in zip(c.cameras, air.cameras):
         assert np.array_equal(a.rig_from_camera[0], b.rig_from_camera[0]) and np.array_equal(a.rig_from_camera[1], b.rig_from_camera[1])
 
 
-def test_bad_variant_is_an_option_error(sun):
-    with pytest.raises(OptionError, match="variant: 'zoom' is not one of centre, scaled"):
-        li_efl.calibrate(sun[1], variant="zoom")
+def test_the_old_variant_option_is_refused_with_the_method_that_took_its_place(sun):
+    with pytest.raises(OptionError, match="variant"):
+        li_efl.calibrate(sun[1], variant="centre")

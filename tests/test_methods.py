@@ -147,7 +147,7 @@ def test_zhang_recovers_in_air_intrinsics():
 
 def test_li_efl_scaled_focal_length_is_about_n_water_times_air():
     truth, obs = observations(spec_with("sun2024"))
-    c = li_efl.calibrate(obs, variant="scaled")
+    c = li_efl.calibrate(obs)
     fx_air = truth["cameras"][0]["K"][0][0]
     n_w = truth["cameras"][0]["port"]["n_water"]
     assert c.converged and c.cameras[0].port is None
