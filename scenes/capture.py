@@ -281,7 +281,7 @@ def _render_spherebar(spec, out: Path, postures, bar_truth, old: dict, manifest:
         if _kept(out, rel, old, manifest):
             continue
         if renderer_ci != ci:
-            renderer, renderer_ci = SphereRenderer(cam, spec.render, spec.water, spec.lights), ci
+            renderer, renderer_ci = SphereRenderer.for_spec(spec, cam), ci
         R, t = cam.camera_from_rig
         # Seeded as a third set, after water (0) and air (1).
         _store(out, rel, manifest, manifest_path, spec.render, [spec.seed, len(SETS), k, ci],

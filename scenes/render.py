@@ -43,9 +43,23 @@ from uwbench.scenes.render_backend import (
     mitsuba_versions,
     select_variant,
 )
-from uwbench.scenes.render_scene import _Lighting, _port_shapes, _Scene, _sphere_transform, build_scene, set_board_pose
+from uwbench.scenes.render_scene import (
+    _background_shape,
+    _Lighting,
+    _port_shapes,
+    _Scene,
+    _sphere_transform,
+    build_scene,
+    set_board_pose,
+)
 from uwbench.scenes.render_sensor import apply_sensor, vignetting_profile
-from uwbench.scenes.render_textures import background_texture, board_texture, charuco_texels_per_square, charuco_texture
+from uwbench.scenes.render_textures import (
+    background_texture,
+    board_texture,
+    charuco_texels_per_square,
+    charuco_texture,
+    sphere_texture,
+)
 from uwbench.scenes.render_trace import (
     _trace_path,
     _trace_refract,
@@ -359,44 +373,71 @@ class Renderer:
 class SphereRenderer(Renderer):
     """Renders the ball bar's spheres, under water, for one camera; reuse it across postures.
 
-    Each sphere is a uniform ``area`` emitter (a matte sphere under uniform all-round light looks
-    the same) in front of a black background: the outline is a pure silhouette edge, box-filtered
-    by the same adaptive supersampling as the board's squares, at the board's white level.
+    Each sphere carries a seeded speckle (render_textures.sphere_texture: dark dots on a light matte
+    surface) so that a stereo matcher finds its surface; the texture is fixed in the rig frame, so
+    both cameras see the same dot at the same point of the sphere. Without lamps each sphere is an
+    ``area`` emitter whose radiance is its albedo (a matte sphere under even all-round light looks
+    the same): the white parts at the board's white level, in front of a black background, the
+    outline a pure silhouette edge box-filtered by the same adaptive supersampling as the board's
+    squares. With lamps (``lights``; a tank) the spheres are matte surfaces lit by them instead (refract
+    mode: _shade, with shadows; path mode: Mitsuba's diffuse BSDF), in front of the scene's
+    ``background`` if it has one: the outline then fades where the surface turns from the lamps.
     """
 
     N_SPHERES = 2
 
     def __init__(self, cam: CameraSpec, render: RenderSpec, water: WaterSpec | None = None,
-                 lights: tuple[LightSpec, ...] = ()):
+                 lights: tuple[LightSpec, ...] = (), *, radii_mm: tuple[float, ...] = (75.0, 75.0),
+                 background: BackgroundSpec | None = None, seed: int = 0):
         import mitsuba as mi
 
         select_variant()
         self.cam, self.set_name, self.board, self.render_spec = cam, "water", None, render
-        self.medium = make_medium(cam, "water", water, lights)
-        self._bands = _band_renderers(cam, "water", render, lambda c, r: SphereRenderer(c, r, water, lights))
+        self._bands = _band_renderers(cam, "water", render, lambda c, r: SphereRenderer(
+            c, r, water, lights, radii_mm=radii_mm, background=background, seed=seed))
         if self._bands is not None:
             return
-        self.lighting = None  # the spheres stay even emitters
+        lit = bool(lights)
+        self.lighting = _Lighting(None, background if lit else None, seed, matte_emitters=True) if lit else None
+        self.medium = make_medium(cam, "water", water, lights, lit=lit)
+        path_mode = render.mode == "path"
         port = optics.port_for_set(cam.port, "water")
         shapes = {"type": "scene"}
         for i in range(self.N_SPHERES):
-            shapes[f"sphere{i}"] = {
+            albedo = {"type": "bitmap", "bitmap": mi.Bitmap(sphere_texture(float(radii_mm[i]), seed, i, cam.camera_from_rig[0])[:, :, None]),
+                      "filter_type": "bilinear", "wrap_mode": "clamp", "raw": True}
+            shape = {
                 "type": "sphere",
                 # Placed far behind the camera until the first posture is set.
                 "to_world": mi.ScalarTransform4f(_sphere_transform(np.array([0.0, 0.0, -1e6 * (i + 1)]), 1.0)),
-                "bsdf": {"type": "diffuse", "reflectance": {"type": "rgb", "value": 0.0}},
-                "emitter": {"type": "area", "radiance": {"type": "rgb", "value": 1.0}},
             }
-        port_shapes, n_interfaces = _port_shapes(cam, port, self.medium if render.mode == "path" else None)
+            if lit and path_mode:
+                shape["bsdf"] = {"type": "diffuse", "reflectance": albedo}
+            else:  # refract mode shades the emitter's albedo itself when lit (render_trace._shade)
+                shape["bsdf"] = {"type": "diffuse", "reflectance": {"type": "rgb", "value": 0.0}}
+                shape["emitter"] = {"type": "area", "radiance": albedo}
+            shapes[f"sphere{i}"] = shape
+        if self.lighting is not None and background is not None:
+            shapes["background"] = _background_shape(cam, self.lighting, path_mode)
+        port_shapes, n_interfaces = _port_shapes(cam, port, self.medium if path_mode else None)
         shapes.update(port_shapes)
         scene = mi.load_dict(shapes)
+        if self.lighting is not None:
+            self.lighting.bind(scene)
         params = mi.traverse(scene)
         self._sphere_keys = [f"sphere{i}.to_world" for i in range(self.N_SPHERES)]
         self.sc = _Scene(scene, params, "", n_interfaces)
         self._init_rays()
 
+    @classmethod
+    def for_spec(cls, spec, cam: CameraSpec) -> SphereRenderer:
+        """The sphere renderer of ``spec``'s camera ``cam``: its bar's radii, the water, lamps and background."""
+        radii = tuple(d / 2.0 for d in spec.sphere_bar.diameters_mm)
+        return cls(cam, spec.render, spec.water, spec.lights, radii_mm=radii, background=spec.background, seed=spec.seed)
+
     def render_spheres(self, centres_cam: np.ndarray, radii_mm: np.ndarray, seed: int = 0) -> np.ndarray:
-        """Linear image (h, w) float32, spheres at render.white_level, for sphere centres in this camera's frame."""
+        """Linear image (h, w) float32, emitter spheres' white at render.white_level, for sphere centres in this
+        camera's frame."""
         import mitsuba as mi
 
         if self._bands is not None:

@@ -167,12 +167,16 @@ def build_scene(cam: CameraSpec, set_name: str, board: BoardSpec, render: Render
 
 @dataclass
 class _Lighting:
-    """A lit board ([finish], None: the emitter board) and a background plane, for one camera of the water set."""
+    """A lit board ([finish], None: the emitter board) or lit matte spheres, and a background plane, for one camera of
+    the water set."""
 
     finish: FinishSpec | None
     background: BackgroundSpec | None
     seed: int  # the scene seed: the background's texture
     background_ptr: object = None  # the background shape in the built scene (refract mode tells hits apart by it)
+    # The emitters other than the background are matte surfaces of that albedo lit by the lamps (the
+    # ball bar's spheres), not a board: no finish, and they cast shadows on each other.
+    matte_emitters: bool = False
 
     def bind(self, scene):
         import mitsuba as mi
@@ -329,6 +333,8 @@ def set_board_pose(sc: _Scene, R: np.ndarray, t: np.ndarray, board: BoardSpec):
 
 
 def _sphere_transform(centre_cam: np.ndarray, radius_mm: float) -> np.ndarray:
+    """4x4 of Mitsuba's unit sphere -> a sphere of ``radius_mm`` at ``centre_cam`` (no rotation: Mitsuba's
+    sphere takes none; render_textures.sphere_texture turns the texture instead)."""
     M = np.eye(4) * radius_mm
     M[3, 3] = 1.0
     M[:3, 3] = centre_cam

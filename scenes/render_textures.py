@@ -1,4 +1,5 @@
-"""Textures the renderer maps onto its shapes: the chessboard, the ChArUco board, the seeded background."""
+"""Textures the renderer maps onto its shapes: the chessboard, the ChArUco board, the seeded background, the
+ball bar's speckled spheres."""
 
 from __future__ import annotations
 
@@ -107,3 +108,61 @@ def background_texture(bg: BackgroundSpec, seed: int) -> np.ndarray:
             dv = (v - cv + size / 2) % size - size / 2
             rel[du * du + dv * dv < radius * radius] = 1.0 + c * rng.choice([-0.6, 0.6])
     return np.clip(bg.albedo * rel, 0.0, 1.0).astype(np.float32)
+
+
+# The ball bar's speckle: dark dots on a light matte sphere, for stereo matching on its surface.
+# The albedo stays within [_SPHERE_DOT_ALBEDO, 1]: every sphere pixel is brighter than halfway
+# to a black background, and a dot's own edge (a step of 1 - 0.55) is weaker than the outline's
+# (>= 0.55), so the outline's derivative maximum stays the outline (bench.rig.spherebar).
+_SPHERE_DOT_ALBEDO = 0.55
+_SPHERE_DOT_RADIUS_MM = (3.0, 6.0)  # 2-4 px at 3 m behind a flat port: blobs a SIFT detector finds
+_SPHERE_DOT_COVER = 0.35  # fraction of the surface inside dots (before overlaps)
+_SPHERE_TEXELS = (512, 1024)  # (theta, phi) texels: ~0.46 mm at the equator of a 150 mm sphere
+
+
+def sphere_texture(radius_mm: float, seed: int, index: int, rotation: np.ndarray | None = None) -> np.ndarray:
+    """Sphere ``index``'s albedo in Mitsuba's sphere parametrisation, (theta rows, phi columns), float32.
+
+    Dots are placed on the sphere itself (uniform random centres in the rig frame, radii uniform in
+    _SPHERE_DOT_RADIUS_MM, measured along the surface), then sampled at each texel's direction, so
+    they stay round on the sphere however the (theta, phi) grid squeezes them near the poles. Texel
+    (row i, column j) is theta = pi (i + 0.5) / rows, phi = 2 pi (j + 0.5) / columns, local
+    direction (sin theta cos phi, sin theta sin phi, cos theta); ``rotation`` (camera_from_rig's R)
+    turns the rig-frame dots into the camera frame the sphere is placed in, so every camera of the
+    rig sees the same dot at the same point.
+    """
+    rng = np.random.default_rng([seed, 0x5B1E, index])
+    lo, hi = (r / radius_mm for r in _SPHERE_DOT_RADIUS_MM)  # angular radii, rad
+    mean_cap = np.pi * (lo * lo + lo * hi + hi * hi) / 3.0  # mean of pi a^2 over a uniform in [lo, hi]
+    n = max(1, round(_SPHERE_DOT_COVER * 4.0 * np.pi / mean_cap))
+    centres = rng.normal(size=(n, 3))
+    centres /= np.linalg.norm(centres, axis=1, keepdims=True)
+    radii = rng.uniform(lo, hi, n)
+    if rotation is not None:
+        centres = centres @ np.asarray(rotation, float).T
+    rows, cols = _SPHERE_TEXELS
+    theta = np.pi * (np.arange(rows) + 0.5) / rows
+    phi = 2.0 * np.pi * (np.arange(cols) + 0.5) / cols
+    tex = np.ones((rows, cols), dtype=np.float32)
+    c_theta = np.arccos(np.clip(centres[:, 2], -1.0, 1.0))
+    c_phi = np.arctan2(centres[:, 1], centres[:, 0]) % (2.0 * np.pi)
+    for c, ct, cp, a in zip(centres, c_theta, c_phi, radii):
+        # The dot's band of rows, and its columns (all of them where the band reaches a pole).
+        r0, r1 = np.searchsorted(theta, ct - a), np.searchsorted(theta, ct + a)
+        if r0 >= r1:
+            continue
+        reach = np.sin(a) / max(np.sin(theta[r0:r1]).min(), 1e-12)
+        if reach >= 1.0:
+            js = np.arange(cols)
+        else:
+            half = np.arcsin(reach)
+            js = np.arange(int(np.floor((cp - half) / (2 * np.pi) * cols - 0.5)),
+                           int(np.ceil((cp + half) / (2 * np.pi) * cols - 0.5)) + 1) % cols
+        st = np.sin(theta[r0:r1])[:, None]
+        d = np.stack([st * np.cos(phi[js])[None], st * np.sin(phi[js])[None],
+                      np.broadcast_to(np.cos(theta[r0:r1])[:, None], (r1 - r0, len(js)))], axis=-1)
+        inside = d @ c > np.cos(a)
+        patch = tex[r0:r1, js]
+        patch[inside] = _SPHERE_DOT_ALBEDO
+        tex[r0:r1, js] = patch
+    return tex

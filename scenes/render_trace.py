@@ -244,13 +244,15 @@ def _ggx_coat(f: FinishSpec, n, wi, wo, cos_i, cos_o):
 
 
 def _shade(lighting: _Lighting, medium, scene, si, d, albedo, hit):
-    """Radiance leaving lit surfaces towards the camera, at refract-mode hits (board or background).
+    """Radiance leaving lit surfaces towards the camera, at refract-mode hits (board or background, or the
+    ball bar's matte spheres: ``lighting.matte_emitters``).
 
     ``albedo`` is the emitter's texture value at the hit. Each lamp adds albedo / pi x its irradiance
     (inverse square, the cosine at the surface, the spot cone, exp(-c r) over the lamp's leg through
     the water); the laminate adds its GGX glare; ``ambient`` adds albedo x ambient. The background
     sees a lamp only where the board does not shadow it (a shadow ray); a plane board cannot shadow
-    itself from lamps on its lit side. An emitter board keeps its radiance unshaded.
+    itself from lamps on its lit side. An emitter board keeps its radiance unshaded. Matte spheres are
+    albedo / pi x irradiance, shadowed (a shadow ray) where the other sphere hides a lamp.
     """
     import drjit as dr
     import mitsuba as mi
@@ -268,18 +270,21 @@ def _shade(lighting: _Lighting, medium, scene, si, d, albedo, hit):
     ambient = 0.0 if f is None else f.ambient
     irr = dr.zeros(mi.Float, dr.width(albedo)) + ambient * math.pi  # irradiance in lamp units: L = albedo E / pi
     glare = dr.zeros(mi.Float, dr.width(albedo))
+    shadowed = on_bg | (hit if lighting.matte_emitters else mi.Bool(False))
     for lamp in medium.lamps_cam:
         E, r, travel = _lamp_irradiance(lamp, si.p)
         wi = -travel
         cos_i = dr.maximum(dr.dot(n, wi), 0.0)
         E_n = E * cos_i * dr.exp(-medium.c * r)
-        if lighting.background_ptr is not None:
-            shadow = scene.ray_test(si.spawn_ray_to(mi.Point3f(*lamp[0])), on_bg)
-            E_n = dr.select(on_bg & shadow, 0.0, E_n)
+        if lighting.background_ptr is not None or lighting.matte_emitters:
+            shadow = scene.ray_test(si.spawn_ray_to(mi.Point3f(*lamp[0])), shadowed)
+            E_n = dr.select(shadowed & shadow, 0.0, E_n)
         irr += E_n
         if f is not None and f.kind == "glossy":
             glare += dr.select(on_board & (cos_i > 0) & (cos_o > 0), _ggx_coat(f, n, wi, wo, cos_i, cos_o) * E_n, 0.0)
     lit = albedo * irr / math.pi
+    if lighting.matte_emitters:
+        return dr.select(hit, lit, 0.0)
     board_lit = lit * (1.0 if f is None else f.albedo) + glare
     out = dr.select(on_bg, lit, dr.select(on_board, board_lit if f is not None else albedo, albedo))
     return dr.select(hit, out, 0.0)

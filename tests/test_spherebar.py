@@ -186,7 +186,7 @@ def test_measurement_on_a_render_with_the_truth_oracle_meets_the_floor(variant):
         outlines = {}
         for cam in spec.cameras:
             R, t = cam.camera_from_rig
-            img = SphereRenderer(cam, spec.render).render_spheres(p.centres @ R.T + t, p.radii)
+            img = SphereRenderer.for_spec(spec, cam).render_spheres(p.centres @ R.T + t, p.radii)
             outlines[cam.name] = find_outlines(img, 2, cam.name)
         m = measure_posture(calib, outlines, "water", p.centres)
         spacing.append(m["spacing_mm"] - np.linalg.norm(p.centres[1] - p.centres[0]))

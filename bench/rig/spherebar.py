@@ -253,8 +253,13 @@ def measure_posture(calib, outlines: dict[str, list[Outline]], medium: str = "wa
         d = np.concatenate([r[1] for r in rays])
         fit = fit_sphere(o, d, starts[s])
         spheres.append(fit)
+    return labelled_like_truth(spheres, true_centres)
+
+
+def labelled_like_truth(spheres: list[dict], true_centres: np.ndarray | None) -> dict:
+    """{"spheres", "spacing_mm"} of two fitted spheres, in the truth's order (the pairing with the nearer true
+    centres) when the true centres are known."""
     if true_centres is not None:
-        # Label the spheres as the truth does: the pairing with the nearer true centres.
         swap = (np.linalg.norm(spheres[0]["centre"] - true_centres[1]) + np.linalg.norm(spheres[1]["centre"] - true_centres[0])
                 < np.linalg.norm(spheres[0]["centre"] - true_centres[0]) + np.linalg.norm(spheres[1]["centre"] - true_centres[1]))
         if swap:
@@ -351,19 +356,30 @@ def detect_capture_outlines(capture_dir: str | Path) -> dict:
 
 def measure(calib, outlines: dict, *, scene: str = "", calibration: str = "") -> dict:
     """The ``uwbench.spherebar/1`` record of one calibration on a capture's outlines (detect_capture_outlines)."""
+    return spherebar_record(calib, outlines, measure_posture, scene=scene, calibration=calibration,
+                            measurement={"mode": "silhouette"},
+                            extra={"edge_detector": {"blur_sigma_px": EDGE_BLUR_SIGMA_PX, "curvature_corrected": True}})
+
+
+def spherebar_record(calib, detected: dict, measure_one, *, scene: str, calibration: str, measurement: dict,
+                     extra: dict | None = None) -> dict:
+    """The ``uwbench.spherebar/1`` record of one calibration: ``measure_one(calib, posture, "water", true_centres)``
+    (a posture of ``detected["postures"]``) gives each posture's {"spheres": [fit, fit], "spacing_mm"}, each fit with
+    "centre", "radius", "residuals" (its samples' distances from the sphere) and "converged"."""
     from uwbench.methods.flatport import ModelError
 
-    truth = outlines["truth"]
+    truth = detected["truth"]
     if truth is not None:
         d_true = [float(v) for v in truth["diameters_mm"]]
         s_true = float(truth["spacing_mm"])
+    samples = measurement.get("samples", "rays")
     rows = []
-    for k, per_cam in enumerate(outlines["postures"]):
+    for k, per_cam in enumerate(detected["postures"]):
         tc = np.array(truth["postures"][k]["centres_rig_mm"]) if truth is not None else None
         entry = {"posture": k + 1}
         try:
-            m = measure_posture(calib, per_cam, "water", tc)
-        except (ModelError, np.linalg.LinAlgError, ValueError) as exc:
+            m = measure_one(calib, per_cam, "water", tc)
+        except (ModelError, MeasureError, np.linalg.LinAlgError, ValueError) as exc:
             entry.update(ok=False, reason=f"{type(exc).__name__}: {exc}")
             rows.append(entry)
             continue
@@ -375,14 +391,15 @@ def measure(calib, outlines: dict, *, scene: str = "", calibration: str = "") ->
         entry["centres_mm"] = [s1["centre"].tolist(), s2["centre"].tolist()]
         if tc is not None:
             entry["centre_errors_mm"] = [float(np.linalg.norm(s["centre"] - c)) for s, c in zip((s1, s2), tc)]
-        entry["fit"] = [{"rays": int(len(s["residuals"])), "rms_mm": float(np.sqrt(np.mean(s["residuals"] ** 2))),
+        entry["fit"] = [{samples: int(len(s["residuals"])), "rms_mm": float(np.sqrt(np.mean(s["residuals"] ** 2))),
                          "max_abs_mm": float(np.abs(s["residuals"]).max()),
-                         "form_mm": float(s["residuals"].max() - s["residuals"].min()), "converged": s["converged"]}
+                         "form_mm": float(s["residuals"].max() - s["residuals"].min()), "converged": s["converged"],
+                         **s.get("counts", {})}
                         for s in (s1, s2)]
         rows.append(entry)
-    out = {"schema": SCHEMA, "scene": scene, "capture": outlines.get("capture", ""), "method": calib.method,
+    out = {"schema": SCHEMA, "scene": scene, "capture": detected.get("capture", ""), "method": calib.method,
            "calibration": calibration, "medium": "water", "frame": "the calibration's rig frame (its first camera's)",
-           "edge_detector": {"blur_sigma_px": EDGE_BLUR_SIGMA_PX, "curvature_corrected": True}, "postures": rows}
+           "measurement": measurement, **(extra or {}), "postures": rows}
     if truth is not None:
         out["true"] = {"diameters_mm": d_true, "spacing_mm": s_true}
         ok = [r for r in rows if r.get("ok")]
