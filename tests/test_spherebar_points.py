@@ -129,3 +129,98 @@ def test_the_outline_fit_still_meets_its_floor_on_the_textured_render(rendered_p
     assert abs(m["spacing_mm"] - np.linalg.norm(p.centres[1] - p.centres[0])) < 0.1
     for s, rad in zip(m["spheres"], p.radii):
         assert abs(2 * s["radius"] - 2 * rad) < 0.15
+
+
+def _lit_tank_spec(noise: bool):
+    """liu2022-sim under its tank conditions; without noise: clear water, no sensor effects (the shading alone)."""
+    import dataclasses
+
+    from uwbench.bench.harness.conditions import condition_spec
+
+    spec = condition_spec("liu2022-sim", "tank")
+    if noise:
+        return spec
+    render = dataclasses.replace(spec.render, noise=False, gamma=1.0, bit_depth=16, jpeg_quality=0, vignetting=0.0,
+                                 aperture_mm=0.0, psf_sigma_px=0.0)
+    return dataclasses.replace(spec, render=render, water=None, background=None)
+
+
+def test_lamp_lit_spheres_are_lambertian_in_clear_water(variant):
+    """A tank's spheres are lit by its lamps, not emitters: the rendered radiance is albedo / pi x the lamps' irradiance.
+
+    Expected per pixel from the truth's own ray (port refraction included) hitting the true sphere:
+    sum over lamps of intensity pi 1e6 / r^2 x cos(incidence), in white-radiance units. The ratio of
+    image to expected is the albedo there: 1 on the sphere's white, 0.55 in its dots.
+    """
+    from uwbench.bench.harness.oracle import truth_cameras
+    from uwbench.scenes.capture import _camera_truth
+    from uwbench.scenes.render import SphereRenderer
+    from uwbench.scenes.render_textures import _SPHERE_DOT_ALBEDO
+    from uwbench.scenes.sphere_bar import sample_postures
+
+    spec = _lit_tank_spec(noise=False)
+    p = sample_postures(spec)[0]
+    cam = spec.cameras[0]  # the rig frame is the left camera's
+    renderer = SphereRenderer.for_spec(spec, cam)
+    img = renderer.render_spheres(p.centres, p.radii).astype(np.float64)
+    truth_cam = truth_cameras({"cameras": [_camera_truth(cam)]})[0]
+    v, u = np.nonzero(img > 0)
+    o, d = truth_cam.backproject(np.stack([u, v], 1).astype(float), "water")
+    d = d / np.linalg.norm(d, axis=1, keepdims=True)
+    expected = np.zeros(len(u))
+    hit = np.zeros(len(u), bool)
+    for C, R in zip(p.centres, p.radii):
+        w = o - C
+        b = np.einsum("ij,ij->i", w, d)
+        disc = b * b - (np.einsum("ij,ij->i", w, w) - R * R)
+        ok = (disc > 0) & ~hit
+        s = -b - np.sqrt(np.where(ok, disc, 0.0))
+        X = o + s[:, None] * d
+        n = (X - C) / R
+        E = np.zeros(len(u))
+        for lamp in spec.lights:
+            to_lamp = np.asarray(lamp.position_mm) - X
+            r = np.linalg.norm(to_lamp, axis=1)
+            E += lamp.intensity * np.pi * 1e6 / r**2 * np.maximum(np.einsum("ij,ij->i", n, to_lamp / r[:, None]), 0.0)
+        expected = np.where(ok, E / np.pi * spec.render.white_level, expected)
+        hit |= ok
+    # Pixels well inside a sphere, away from the outline (mixed pixels) and the lamps' terminator.
+    flat = hit & (expected > 0.2 * expected.max())
+    ratio = img[v, u][flat] / expected[flat]
+    near_white, near_dot = np.abs(ratio - 1.0) < 0.03, np.abs(ratio - _SPHERE_DOT_ALBEDO) < 0.03
+    assert near_white.mean() > 0.5 and near_dot.mean() > 0.1, (near_white.mean(), near_dot.mean())
+    # The rest are the dots' edges, mixed pixels between the two albedos (measured: 17 %).
+    assert (near_white | near_dot).mean() > 0.75
+    assert abs(np.median(ratio[near_white]) - 1.0) < 0.005 and abs(np.median(ratio[near_dot]) - _SPHERE_DOT_ALBEDO) < 0.005
+
+
+@pytest.mark.slow  # ~12 s: two full-size tank renders
+def test_truth_point_cloud_measures_the_bar_under_tank_conditions(variant, tmp_path):
+    """The tank's images (noise, JPEG, defocus, water, lamps, the wall): the point chain with the true rays still
+    measures the bar (measured on postures 1-3: spacing -1.6, +1.3, +0.1 mm; the outline fit fails there)."""
+    from uwbench.bench.harness.oracle import truth_cameras
+    from uwbench.bench.rig.capture_files import read_linear
+    from uwbench.methods.calibration import Calibration
+    from uwbench.scenes.capture import _camera_truth, _encode_png
+    from uwbench.scenes.render import SphereRenderer
+    from uwbench.scenes.render_sensor import apply_sensor
+    from uwbench.scenes.sphere_bar import sample_postures
+
+    spec = _lit_tank_spec(noise=True)
+    p = sample_postures(spec)[0]
+    images = {}
+    for cam in spec.cameras:
+        R, t = cam.camera_from_rig
+        img = SphereRenderer.for_spec(spec, cam).render_spheres(p.centres @ R.T + t, p.radii)
+        img = apply_sensor(img, spec.render, np.random.default_rng([0, 7]))
+        (tmp_path / f"{cam.name}.png").write_bytes(_encode_png(img, spec.render.bit_depth))
+        images[cam.name] = read_linear(tmp_path / f"{cam.name}.png")
+    truth = Calibration("truth", {}, truth_cameras({"cameras": [_camera_truth(c) for c in spec.cameras]}), {})
+    outlines = {c: find_outlines(img, 2, c) for c, img in images.items()}
+    matches = sp.stereo_matches(images, outlines)
+    m = sp.measure_posture_points(truth, matches, "water", p.centres)
+    assert abs(m["spacing_mm"] - np.linalg.norm(p.centres[1] - p.centres[0])) < 2.5
+    for X in sp.sphere_points(truth, matches):
+        r = np.min([np.abs(np.linalg.norm(X - c, axis=1) - rad) for c, rad in zip(p.centres, p.radii)], axis=0)
+        assert np.median(r) < 1.0, np.median(r)
+

@@ -41,6 +41,7 @@ EDGE_BLUR_SIGMA_PX = 1.0
 _PROFILE_HALF_PX = 4.0  # search +-4 px along the normal around the ellipse: the blob's contour is within 1 px
 _PROFILE_STEP_PX = 0.05
 _MIN_BLOB_PX = 50  # smaller blobs are noise, not a sphere
+_MASK_BLUR_SIGMA_PX = 2.0
 _FIT_LOSS_SCALE_MM = 0.2  # soft-L1 scale: outline residuals are ~0.01 mm noise-free, a stray edge is mm
 
 
@@ -150,10 +151,14 @@ def find_outlines(img: np.ndarray, n: int = 2, where: str = "image", curvature_c
     """The ``n`` largest bright blobs' outlines, ordered by blob size (largest first)."""
     import cv2
 
-    lo, hi = float(np.percentile(img, 1)), float(img.max())
+    lo = float(np.percentile(img, 1))
+    hi = float(cv2.GaussianBlur(img.astype(np.float32), (0, 0), _MASK_BLUR_SIGMA_PX, borderType=cv2.BORDER_REPLICATE).max())
     if hi - lo <= 0.05:
         raise MeasureError(f"{where}: no bright sphere against the background (contrast {hi - lo:.3f} of full scale)")
-    mask = (img > 0.5 * (lo + hi)).astype(np.uint8)
+    # The blob mask only seeds the edge search: thresholded on a smoothed copy, so that sensor noise on a
+    # lit background (a tank's wall under the veil) does not join into blobs.
+    smooth = cv2.GaussianBlur(img.astype(np.float32), (0, 0), _MASK_BLUR_SIGMA_PX, borderType=cv2.BORDER_REPLICATE)
+    mask = (smooth > 0.5 * (lo + hi)).astype(np.uint8)
     count, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
     blobs = sorted(range(1, count), key=lambda i: -stats[i, cv2.CC_STAT_AREA])
     blobs = [i for i in blobs if stats[i, cv2.CC_STAT_AREA] >= _MIN_BLOB_PX][:n]

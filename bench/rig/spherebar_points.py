@@ -38,14 +38,14 @@ REGION_INSET = 0.85  # the feature region: the outline's ellipse scaled by this 
 RATIO = 0.8  # Lowe's ratio test
 UPSAMPLE = 2  # each sphere's region is enlarged this much before SIFT
 SIFT_CONTRAST = 0.02  # SIFT's contrast threshold (OpenCV's default 0.04 drops the fainter dots)
-MIN_SEEDS = 12  # SIFT matches on a sphere needed to fit the map that guides the dense matches
+MIN_SEEDS = 8  # SIFT matches on a sphere needed to fit the map that guides the dense matches
 SEED_KEEP_PX = 2.0  # seeds this far off the fitted quadratic map are mismatches
 DENSE_INSET = 0.92  # the dense matches' region: nearer the outline than the SIFT features'
 TRACK_SPACING_PX = 2  # corners to track at least this far apart
 # Lucas-Kanade window: a larger one averages over the sphere's curvature; measured with the truth on
 # liu2022-sim (2 postures): the diameter comes out short by 0.4-0.9 mm at 7 px, 0.6-2.8 at 11, 1.5-4.4 at 17.
 TRACK_WINDOW_PX = 7
-TRACK_ROUND_TRIP_PX = 0.05
+TRACK_ROUND_TRIP_PX = 0.2  # a tank's 8-bit noise needs 0.2 (0.05 keeps ~30 points a sphere there)
 MIN_POINTS = 12  # fewer matched points on a sphere than this: not measured
 RANSAC_TRIALS = 200
 RANSAC_INLIER_MM = 5.0  # a mismatch lands tens of mm off the sphere; triangulation noise is ~1 mm at 3 m
@@ -74,6 +74,20 @@ def _ellipse_mask(shape: tuple[int, int], outline, inset: float) -> np.ndarray:
     return mask
 
 
+def _stretch_range(img: np.ndarray, mask: np.ndarray) -> tuple[float, float]:
+    inside = img[mask > 0] if (mask > 0).any() else img.ravel()
+    lo, hi = (float(v) for v in np.percentile(inside, (0.5, 99.5)))
+    return lo, max(hi, lo + 1e-6)
+
+
+def _stretched(img: np.ndarray, mask: np.ndarray, span: tuple[float, float] | None = None) -> np.ndarray:
+    """8 bits spanning the sphere region's own brightness (0.5-99.5th percentiles inside ``mask``): SIFT's
+    contrast threshold and the tracker's thresholds are relative to 255, and a lamp-lit sphere at 3 m
+    fills a few grey levels above the water's veil."""
+    lo, hi = span or _stretch_range(img, mask)
+    return np.clip((img - lo) * (255.0 / (hi - lo)), 0, 255).astype(np.uint8)
+
+
 def _sift():
     import cv2
 
@@ -97,9 +111,7 @@ def sphere_features(img: np.ndarray, outlines: list, inset: float = REGION_INSET
         x1, y1 = min(w, int(o.centre[0] + a) + 1), min(h, int(o.centre[1] + a) + 1)
         crop = img[y0:y1, x0:x1].astype(np.float32)
         mask = _ellipse_mask(img.shape, o, inset)[y0:y1, x0:x1]
-        # 8 bits spanning the sphere's own brightness: SIFT's contrast threshold is relative to 255.
-        top = float(np.percentile(crop[mask > 0], 99.5)) if (mask > 0).any() else float(crop.max())
-        crop8 = np.clip(crop * (255.0 / max(top, 1e-6)), 0, 255)
+        crop8 = _stretched(crop, mask).astype(np.float32)
         big = cv2.resize(crop8, None, fx=UPSAMPLE, fy=UPSAMPLE, interpolation=cv2.INTER_CUBIC)
         big_mask = cv2.resize(mask, None, fx=UPSAMPLE, fy=UPSAMPLE, interpolation=cv2.INTER_NEAREST)
         kp, desc = sift.detectAndCompute(np.clip(big, 0, 255).astype(np.uint8), big_mask)
@@ -208,10 +220,9 @@ def dense_matches(img_a: np.ndarray, img_b: np.ndarray, outline_a, seeds: tuple[
     crop_a = img_a[y0:y1, x0:x1].astype(np.float32)
     warped_b = cv2.remap(img_b.astype(np.float32), mapped[..., 0].astype(np.float32), mapped[..., 1].astype(np.float32),
                          cv2.INTER_CUBIC, borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
-    top = max(float(np.percentile(crop_a, 99.5)), 1e-6)
-    to8 = lambda im: np.clip(im * (255.0 / top), 0, 255).astype(np.uint8)  # noqa: E731
-    a8, b8 = to8(crop_a), to8(warped_b)
     mask = _ellipse_mask(img_a.shape, outline_a, inset)[y0:y1, x0:x1]
+    lo, hi = _stretch_range(crop_a, mask)
+    a8, b8 = _stretched(crop_a, mask, (lo, hi)), _stretched(warped_b, mask, (lo, hi))
     corners = cv2.goodFeaturesToTrack(a8, maxCorners=2000, qualityLevel=0.01, minDistance=TRACK_SPACING_PX, mask=mask)
     if corners is None:
         return np.zeros((0, 2)), np.zeros((0, 2))
