@@ -211,6 +211,13 @@ def test_sphere_metrics_and_the_gate_fails_if_the_spacing_error_regresses():
     assert g["sphere_spacing_error_sd_mm"] == pytest.approx(np.std([0.02, -0.05, 0.03], ddof=1))
     assert g["sphere_spacing_error_rms_mm"] == pytest.approx(np.sqrt(np.mean(np.square([0.02, -0.05, 0.03]))))
     assert g["probing_form_mm"] == pytest.approx(0.2)
+    # VDI/VDE 2634-2's SD is the spacing error per posture; its acceptance value the largest in magnitude.
+    assert g["sphere_spacing_error_mm"] == pytest.approx(-0.05) and g["sphere_spacing_error_max_mm"] == pytest.approx(0.05)
+    per_posture = good[(good["metric"] == "sphere_spacing_error_mm") & (good["view"] != "all")]["value"]
+    assert per_posture.tolist() == pytest.approx([0.02, -0.05, 0.03])
+    assert set(good["set"]) == {"spherebar"}
+    points = sphere_rows(_result([0.02, -0.05, 0.03]) | {"measurement": {"mode": "point_cloud"}}, scene="liu")
+    assert set(points["set"]) == {"spherebar_points"}
     conv = pd.DataFrame([{"method": "refractive_ba", "scene": "liu", "set": "-", "split": "-", "view": "all", "camera": "all",
                           "metric": "converged", "value": 1.0, "unit": "bool"}])
     base = regress.make_baseline(gate_values(pd.concat([conv, good])), {})

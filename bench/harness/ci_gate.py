@@ -11,7 +11,7 @@ from uwbench.bench.harness import report
 from uwbench.bench.harness.experiment_context import MONO_METHODS, STEREO_METHODS, Context
 from uwbench.bench.harness.metrics import score
 from uwbench.bench.harness.oracle import truth_calibration
-from uwbench.bench.harness.paper_liu import measure_spherebar
+from uwbench.bench.harness.paper_liu_table4 import measure_spherebar
 from uwbench.bench.harness.pipeline import preset_spec as _spec
 from uwbench.bench.harness.pipeline import (
     scene,

@@ -262,26 +262,35 @@ def summary(df: pd.DataFrame, metric: str, set_name: str | None = None, split: s
 
 # --------------------------------------------------------------------------- sphere bar (bench.rig.spherebar)
 
-# Rows: set "spherebar", split "-", view = posture number (1-based) or "all", camera = "sphere1" /
-# "sphere2" for one sphere, "all" for the bar. The posture layout (seeded, scenes.sphere_bar) is
-# this suite's own convention: the VDI/VDE 2634-2 quantities are computed as that guideline
-# defines them, but this is not a conformance test.
+# Rows: set "spherebar" (the outline fit, bench.rig.spherebar) or "spherebar_points" (the stereo point
+# cloud, bench.rig.spherebar_points), split "-", view = posture number (1-based) or "all", camera =
+# "sphere1" / "sphere2" for one sphere, "all" for the bar. The posture layout (seeded,
+# scenes.sphere_bar) is this suite's own convention: the VDI/VDE 2634-2 quantities are computed as
+# that guideline defines them, but this is not a conformance test. Three statistics of the errors
+# over the postures are named apart: VDI/VDE 2634-2's SD is no standard deviation but the
+# sphere-spacing error itself (measured - calibrated distance, per posture), accepted on its largest
+# magnitude; Liu's "SD" is the RMS of his errors; the sample SD (n - 1) is the textbook one.
+SPHERE_SETS = {"silhouette": "spherebar", "point_cloud": "spherebar_points"}
 SPHERE_METRICS: dict[str, tuple[str, str]] = {
     "sphere_diameter_error_mm": ("mm", "sphere bar: fitted - true diameter of one sphere in one posture; view 'all': "
-                                       "the sample SD over postures and spheres"),
-    "sphere_spacing_error_mm": ("mm", "sphere bar: fitted - true centre distance in one posture (view = posture); "
-                                      "view 'all': the sample SD over the postures (VDI/VDE 2634-2 SD)"),
+                                       "the largest in magnitude (signed) over postures and spheres"),
+    "sphere_spacing_error_mm": ("mm", "sphere bar: fitted - true centre distance in one posture (view = posture): "
+                                      "VDI/VDE 2634-2's sphere-spacing error SD; view 'all': its acceptance value, the "
+                                      "largest in magnitude over the postures (signed)"),
     "sphere_diameter_error_sd_mm": ("mm", "sphere bar: sample SD (n - 1) of the diameter errors over postures and spheres"),
     "sphere_diameter_error_rms_mm": ("mm", "sphere bar: sqrt(mean error^2) of the diameter errors; what Liu's Table 4 "
                                            "calls SD (its 0.8 / 0.6 mm are the RMS of its printed errors)"),
     "sphere_diameter_error_max_mm": ("mm", "sphere bar: largest |diameter error|"),
     "sphere_diameter_error_mean_abs_mm": ("mm", "sphere bar: mean |diameter error|"),
-    "sphere_spacing_error_sd_mm": ("mm", "sphere bar: sample SD (n - 1) of the spacing errors over the postures"),
+    "sphere_spacing_error_sd_mm": ("mm", "sphere bar: sample SD (n - 1) of the spacing errors over the postures (not "
+                                         "VDI/VDE 2634-2's SD, see sphere_spacing_error_mm)"),
     "sphere_spacing_error_rms_mm": ("mm", "sphere bar: sqrt(mean error^2) of the spacing errors (Liu's 'SD', 1.2 mm)"),
-    "sphere_spacing_error_max_mm": ("mm", "sphere bar: largest |spacing error|"),
+    "sphere_spacing_error_max_mm": ("mm", "sphere bar: largest |spacing error|: VDI/VDE 2634-2's SD acceptance value, "
+                                          "unsigned"),
     "sphere_spacing_error_mean_abs_mm": ("mm", "sphere bar: mean |spacing error|"),
-    "probing_form_mm": ("mm", "VDI/VDE 2634-2 P_F for an outline fit: range (max - min) of the outline rays' distances "
-                              "from the fitted sphere, per sphere and posture; view 'all': the largest"),
+    "probing_form_mm": ("mm", "VDI/VDE 2634-2 P_F: range (max - min) of the fit's samples' distances from the fitted "
+                              "sphere (outline rays, or the point cloud's inlier points), per sphere and posture; view "
+                              "'all': the largest"),
     "probing_size_mm": ("mm", "VDI/VDE 2634-2 P_S: fitted - true diameter, per sphere and posture; view 'all': the "
                               "largest in magnitude (signed)"),
     "sphere_postures_measured": ("1", "sphere bar: postures measured (both spheres found in every image and fitted)"),
@@ -289,12 +298,19 @@ SPHERE_METRICS: dict[str, tuple[str, str]] = {
 METRICS.update(SPHERE_METRICS)
 
 
+def sphere_set(mode: str) -> str:
+    """The metrics' set of a sphere-bar measurement mode ("silhouette", "point_cloud")."""
+    return SPHERE_SETS[mode]
+
+
 def sphere_rows(result: dict, *, scene: str, method: str | None = None) -> pd.DataFrame:
-    """Tidy rows of one ``uwbench.spherebar/1`` measurement with truth (bench.rig.spherebar.measure)."""
+    """Tidy rows of one ``uwbench.spherebar/1`` measurement with truth (bench.rig.spherebar.measure, or
+    bench.rig.spherebar_points.measure_points: set "spherebar_points")."""
     method = method or result["method"]
+    set_name = sphere_set(result.get("measurement", {}).get("mode", "silhouette"))
 
     def row(view, camera, metric, value):
-        return _row(method, scene, "spherebar", "-", view, camera, metric, value)
+        return _row(method, scene, set_name, "-", view, camera, metric, value)
 
     ok = [p for p in result["postures"] if p.get("ok") and "spacing_error_mm" in p]
     rows = [row("all", "all", "sphere_postures_measured", len(ok))]
@@ -313,8 +329,8 @@ def sphere_rows(result: dict, *, scene: str, method: str | None = None) -> pd.Da
         d, s = np.array(d_err), np.array(s_err)
         sd = lambda v: float(np.std(v, ddof=1)) if len(v) > 1 else math.nan  # noqa: E731
         rows += [
-            row("all", "all", "sphere_diameter_error_mm", sd(d)),
-            row("all", "all", "sphere_spacing_error_mm", sd(s)),
+            row("all", "all", "sphere_diameter_error_mm", d[np.argmax(np.abs(d))]),
+            row("all", "all", "sphere_spacing_error_mm", s[np.argmax(np.abs(s))]),
             row("all", "all", "sphere_diameter_error_sd_mm", sd(d)),
             row("all", "all", "sphere_diameter_error_rms_mm", np.sqrt(np.mean(d**2))),
             row("all", "all", "sphere_diameter_error_max_mm", np.abs(d).max()),

@@ -11,7 +11,7 @@ import pandas as pd
 from uwbench.bench.harness import report
 from uwbench.bench.harness.conditions import CONDITIONS
 from uwbench.bench.harness.experiment_context import Context
-from uwbench.bench.harness.metrics import METRICS, SPLITS
+from uwbench.bench.harness.metrics import METRICS, SPHERE_SETS, SPLITS
 
 PAPER_FILES = [  # (files, what, conditions it exists under)
     (["sun_tables_3_4_6.md"], "per-image re-projection of sun_ga strategies 1, 2, 3 on sun2024 (Sun Tables 3, 4, 6)", CONDITIONS),
@@ -24,8 +24,9 @@ PAPER_FILES = [  # (files, what, conditions it exists under)
      "method (Liu Fig. 6)", CONDITIONS),
     (["liu_fig8.png", "liu_fig8.csv"], "3D point X/Y/Z errors, max and SD, σ = 1 px, every stereo method (Liu Fig. 8; "
      "synthetic points, no images: one condition-free run)", ("clean",)),
-    (["liu_table4.md", "liu_table4_metrics.csv", "liu_table4_spacing.png"], "the ball bar under water, 10 postures: d1, d2, "
-     "d_is and their errors per method, beside Liu's Table 4; VDI/VDE 2634-2 P_F, P_S", CONDITIONS),
+    (["liu_table4.md", "liu_table4_metrics.csv", "liu_table4_spacing.png", "liu_table4_spacing_points.png"], "the ball bar "
+     "under water, 10 postures: d1, d2, d_is and their errors per reading, measured from the outlines and from stereo "
+     "point clouds, beside Liu's Table 4; VDI/VDE 2634-2 P_F, P_S, SD", CONDITIONS),
     (["sun_fig15_corner_errors.png"], "per-corner error scatter per method (Sun Fig. 15)", CONDITIONS),
     (["sun_ga_convergence.png"], "GA best/mean fitness per generation (Sun Figs. 6, 9, 12)", CONDITIONS),
 ]
@@ -60,21 +61,28 @@ def _table7_side_by_side(result: dict, key: str) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
-SPHERE_SIDE_BY_SIDE = [("sphere_spacing_error_mean_abs_mm", "spacing mean |error|"), ("sphere_spacing_error_sd_mm", "spacing SD"),
-                       ("sphere_diameter_error_mean_abs_mm", "diameter mean |error|")]
+# Each column names its statistic: VDI/VDE 2634-2's SD is the spacing error itself, accepted on its largest
+# magnitude; Liu's "SD" is the RMS of his errors; the sample SD is the textbook one.
+SPHERE_SIDE_BY_SIDE = [("sphere_spacing_error_mean_abs_mm", "spacing mean |error|"),
+                       ("sphere_spacing_error_rms_mm", "spacing RMS (Liu's SD)"),
+                       ("sphere_spacing_error_max_mm", "spacing largest |error| (VDI/VDE 2634-2 SD)"),
+                       ("sphere_spacing_error_sd_mm", "spacing sample SD (n − 1)"),
+                       ("sphere_diameter_error_rms_mm", "diameter RMS (Liu's SD)")]
 
 
 def _spherebar_side_by_side(result: dict) -> pd.DataFrame | None:
+    """Table 4's statistics of every condition in one table: a row per reading and measurement mode."""
     conds = [c for c in CONDITIONS if c in result and result[c].get("table4")]
     if not conds:
         return None
     rows = {}
-    for c in conds:
-        df = result[c]["table4"]["metrics"]
-        for metric, short in SPHERE_SIDE_BY_SIDE:
-            sel = df[(df["metric"] == metric) & (df["view"] == "all")]
-            for m, v in zip(sel["method"], sel["value"]):
-                rows.setdefault(m, {"method": m})[f"{short} ({c})"] = float(v)
+    for mode, set_name in SPHERE_SETS.items():
+        for c in conds:
+            df = result[c]["table4"]["metrics"]
+            for metric, short in SPHERE_SIDE_BY_SIDE:
+                sel = df[(df["metric"] == metric) & (df["view"] == "all") & (df["set"] == set_name)]
+                for m, v in zip(sel["method"], sel["value"]):
+                    rows.setdefault((m, mode), {"method": m, "measurement": mode})[f"{short} ({c})"] = float(v)
     return pd.DataFrame(list(rows.values()))
 
 
@@ -104,7 +112,8 @@ def write_paper_index(ctx: Context, result: dict, prov: dict) -> None:
                   report.markdown_table(_table7_side_by_side(result, key), floatfmt=".4f"), ""]
     bar = _spherebar_side_by_side(result)
     if bar is not None:
-        lines += ["## Liu Table 4, the ball bar, every condition (mm; measured − true over the 10 postures)", "",
+        lines += ["## Liu Table 4, the ball bar, every condition and measurement (mm; measured − true over the 10 postures; "
+                  "silhouette = outline fit, point_cloud = stereo point cloud)", "",
                   report.markdown_table(bar, floatfmt=".3f"), ""]
     lines += [
         "## Metric definitions (e = observed − predicted pixel)",

@@ -1,13 +1,11 @@
 """Liu et al. 2022's tables and figures regenerated from renders: Table 1 (with Table 3's layout), Fig. 6
-(held-out re-projection vs noise, through the sweeps), Fig. 8 (3D point errors) and Table 4 (the ball bar).
+(held-out re-projection vs noise, through the sweeps) and Fig. 8 (3D point errors); Table 4 (the ball bar) is
+paper_liu_table4's.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import json
-import time
-from pathlib import Path
 
 import numpy as np
 import pandas as pd
@@ -18,7 +16,6 @@ from uwbench.bench.harness.experiment_context import MONO_METHODS, STEREO_METHOD
 from uwbench.bench.harness.metrics import score, summary
 from uwbench.bench.harness.oracle import truth_calibration
 from uwbench.bench.harness.pipeline import (
-    camera_subset,
     write_observations,
 )
 
@@ -30,19 +27,6 @@ LIU_TABLE2_RIG = {"R_a": (-0.046, 0.451, -0.017), "T_a": (-1147.532, 5.206, 257.
 LIU_TABLE3 = {"left": {"normal": (-0.0035, -0.0301, 0.9995), "d0_mm": 21.636},
               "right": {"normal": (0.0049, -0.0292, 0.9996), "d0_mm": 17.505},
               "R_w": (-0.045, 0.442, -0.030), "T_w": (-1148.776, 12.644, 252.121)}
-
-# Liu Table 4 (section 3.3): the ball bar under water, 10 postures (mm).
-LIU_TABLE4 = {
-    "d1": [149.76, 150.15, 151.24, 150.29, 150.68, 150.95, 150.73, 150.85, 150.92, 151.92],
-    "d1_error": [-0.4, 0.1, 1.1, 0.2, 0.6, 0.8, 0.6, 0.7, 0.8, 1.8],
-    "d2": [150.63, 150.97, 149.93, 150.15, 151.15, 150.62, 150.92, 150.72, 150.35, 149.27],
-    "d2_error": [0.5, 0.8, -0.20, 0.1, 1.1, 0.5, 0.8, 0.6, 0.2, -0.9],
-    "d_is": [499.16, 498.77, 498.93, 498.39, 499.51, 498.46, 499.27, 498.13, 498.73, 499.34],
-    "d_is_error": [1.4, 1.1, 1.2, 0.7, 1.8, 0.7, 1.6, 0.4, 1.0, 1.6],
-    "sd": {"d1": 0.8, "d2": 0.6, "d_is": 1.2},
-}
-SPHERE_STEREO_METHODS = ["zhang", "liu_4d", "refractive_ba"]  # measure as calibrated rigs
-SPHERE_MONO_METHODS = ["li_efl", "bashar_linear", "sun_ga"]  # per camera + zhang's in-air stereo extrinsics
 
 
 def _rig_rvec_t(camera_from_ref) -> tuple:
@@ -245,122 +229,3 @@ def liu_fig8(ctx: Context, sigma_px: float = 1.0, seed: int = 0) -> pd.DataFrame
     df.to_csv(ctx.out / "liu_fig8.csv", index=False)
     report.plot_fig8(df, ctx.out / "liu_fig8.png", sigma_px)
     return df
-
-
-def spherebar_calibrations(ctx: Context, sc: dict, held_out: str, desc: str, methods: list[str] | None = None) -> dict:
-    """{method: a rig Calibration} for the sphere bar: stereo methods as calibrated, mono methods composed.
-
-    Mono methods run on each camera's views alone (mono_subset) and are placed in the rig by zhang's
-    in-air stereo calibration (bench.rig.spherebar.compose_rig). The options match liu_fig6's, so the
-    calibrations it shares with Fig. 6's zero-noise tasks (the sweep calibrates through the same
-    cache) and with liu_table1 (refractive_ba) run once.
-    """
-    from uwbench.bench.rig.spherebar import compose_rig
-
-    methods = methods or SPHERE_STEREO_METHODS + SPHERE_MONO_METHODS
-    obs = sc["obs"]
-    opts = {"held_out": held_out}
-    jobs = {}
-    for m in methods:
-        if m in SPHERE_MONO_METHODS:
-            for cam in [c.name for c in sc["spec"].cameras]:
-                p = write_observations(camera_subset(json.loads(Path(obs).read_text()), cam),
-                                       ctx.root / "synthetic" / f"{Path(obs).parent.name}_{cam}.json")
-                jobs[(m, cam)] = (m, p, opts)
-        else:
-            jobs[m] = (m, obs, opts | ({"set": "water"} if m == "zhang" else {}))
-    if any(m in SPHERE_MONO_METHODS for m in methods):
-        jobs["zhang_air"] = ("zhang", obs, {"set": "air"})
-    runs = ctx.calibrate(jobs, desc)
-    out = {}
-    for m in methods:
-        if m in SPHERE_MONO_METHODS:
-            out[m] = compose_rig({c.name: runs[(m, c.name)] for c in sc["spec"].cameras}, runs["zhang_air"], m)
-        else:
-            out[m] = runs[m]
-    return out
-
-
-def measure_spherebar(sc: dict, calibs: dict, scene_label: str) -> tuple[dict, pd.DataFrame]:
-    """Every calibration (plus the truth oracle) measures the capture's sphere bar: results and tidy rows."""
-    from uwbench.bench.harness.metrics import _row, sphere_rows
-    from uwbench.bench.rig.spherebar import detect_capture_outlines, measure
-
-    outlines = detect_capture_outlines(sc["dir"])
-    calibs = dict(calibs) | {"truth": truth_calibration(sc["truth"])}
-    results, frames = {}, []
-    for m, c in calibs.items():
-        if not c.converged:
-            frames.append(pd.DataFrame([_row(m, scene_label, "spherebar", "-", "all", "all", "sphere_postures_measured", 0)]))
-            continue
-        results[m] = measure(c, outlines, scene=scene_label)
-        frames.append(sphere_rows(results[m], scene=scene_label, method=m))
-    return results, pd.concat(frames, ignore_index=True)
-
-
-def liu_table4(ctx: Context, liu: dict) -> dict:
-    """Liu's Table 4 regenerated: every method measures the rendered ball bar in its 10 postures."""
-    calibs = spherebar_calibrations(ctx, liu, "last:4", "liu table 4 calibrations")
-    t0 = time.perf_counter()
-    results, df = measure_spherebar(liu, calibs, liu["spec"].name)
-    measure_s = time.perf_counter() - t0
-    bar = liu["truth"]["spherebar"]
-    marks = "①②③④⑤⑥⑦⑧⑨⑩"
-    blocks = []
-    for m in list(calibs) + ["truth"]:
-        if m not in results:
-            blocks.append(f"## {m}\n\nnot measured: the calibration did not converge ({calibs[m].reason})\n")
-            continue
-        rows = []
-        for i, p in enumerate(results[m]["postures"]):
-            r = {"posture": marks[i] if i < len(marks) else str(i + 1)}
-            if p.get("ok"):
-                r.update({"d1": p["d1_mm"], "error d1": p["d1_error_mm"], "d2": p["d2_mm"], "error d2": p["d2_error_mm"],
-                          "d_is": p["spacing_mm"], "error d_is": p["spacing_error_mm"], "P_F max": max(f["form_mm"] for f in p["fit"])})
-            if i < 10:
-                r.update({"paper d1/error": f"{LIU_TABLE4['d1'][i]:.2f} / {LIU_TABLE4['d1_error'][i]:+.1f}",
-                          "paper d2/error": f"{LIU_TABLE4['d2'][i]:.2f} / {LIU_TABLE4['d2_error'][i]:+.1f}",
-                          "paper d_is/error": f"{LIU_TABLE4['d_is'][i]:.2f} / {LIU_TABLE4['d_is_error'][i]:+.1f}"})
-            rows.append(r)
-        g = df[(df["method"] == m) & (df["view"] == "all")].set_index("metric")["value"]
-        ok = [p for p in results[m]["postures"] if p.get("ok")]
-        for label, fn in (("SD (RMS, Liu's)", lambda e: float(np.sqrt(np.mean(np.square(e))))),
-                          ("SD (sample)", lambda e: float(np.std(e, ddof=1)) if len(e) > 1 else None)):
-            rows.append({"posture": label, "error d1": fn([p["d1_error_mm"] for p in ok]) if ok else None,
-                         "error d2": fn([p["d2_error_mm"] for p in ok]) if ok else None,
-                         "error d_is": fn([p["spacing_error_mm"] for p in ok]) if ok else None,
-                         **({"paper d1/error": f"SD {LIU_TABLE4['sd']['d1']}", "paper d2/error": f"SD {LIU_TABLE4['sd']['d2']}",
-                             "paper d_is/error": f"SD {LIU_TABLE4['sd']['d_is']}"} if label.startswith("SD (RMS") else {})})
-        how = ("composed: its mono calibration of each camera + zhang's in-air stereo extrinsics"
-               if m in SPHERE_MONO_METHODS else "the truth oracle: the measurement chain's own floor" if m == "truth"
-               else "calibrated as a stereo rig")
-        blocks.append(f"## {m} ({how})\n\n" + report.markdown_table(pd.DataFrame(rows), floatfmt=".3f")
-                      + f"\nVDI/VDE 2634-2: P_F (max) {g.get('probing_form_mm', float('nan')):.3f} mm, P_S (largest) "
-                        f"{g.get('probing_size_mm', float('nan')):+.3f} mm, spacing error SD {g.get('sphere_spacing_error_sd_mm', float('nan')):.3f} mm.\n")
-    text = report.header(
-        "Liu et al. 2022, Table 4 — the ball bar under water, 10 postures, every method" + condition_title(ctx),
-        [
-            condition_note(liu["spec"], ctx.condition),
-            f"Scene `{liu['spec'].name}` (rendered): two spheres of {bar['diameters_mm'][0]:g} and {bar['diameters_mm'][1]:g} mm, "
-            f"centres {bar['spacing_mm']:g} mm apart, bar centre {liu['spec'].sphere_bar.distance_mm[0]:g}–"
-            f"{liu['spec'].sphere_bar.distance_mm[1]:g} mm from the rig, {len(bar['postures'])} seeded postures (seed "
-            f"{liu['spec'].seed}, stream 2). The posture layout is this suite's own convention, not Liu's Fig. 14 and not a "
-            "VDI/VDE 2634-2 conformance test.",
-            "Measurement (bench.rig.spherebar, the same for every method): sub-pixel outline edges (derivative maximum of the image "
-            "blurred with σ = 1 px, corrected for the edge's curvature), every edge pixel back-projected with the method's own "
-            "`backproject`, sphere centre and radius by a robust fit of dist(C, ray) − R over the rays of both cameras.",
-            "Error = measured − true (mm). Liu's 'SD' is the RMS of his printed errors (0.85 / 0.65 / 1.23 → 0.8 / 0.6 / 1.2), "
-            "so both the RMS and the sample SD (n − 1) are given. P_F: range of the outline rays' distances from the fitted "
-            "sphere; P_S: fitted − true diameter.",
-            "Stereo methods (zhang on the underwater views, liu_4d, refractive_ba) measure as calibrated; the mono methods "
-            "(li_efl, bashar_linear, sun_ga with its default options) are composed into a rig: each camera's mono calibration plus "
-            "zhang's in-air stereo extrinsics, as a user of a mono method would use it on a stereo rig. Every method: 12 train "
-            "/ 4 held-out views.",
-            f"Paper columns: Liu's Table 4 (a real ball bar, ~3 m, point clouds fitted in Polyworks). Measurement wall time "
-            f"(outline detection and every method's fit, calibrations excluded): {measure_s:.1f} s.",
-        ],
-    )
-    report.write_text(ctx.out / "liu_table4.md", text + "\n".join(blocks))
-    report.write_text(ctx.out / "liu_table4_metrics.csv", df.to_csv(index=False))
-    report.plot_spherebar_spacing(results, ctx.out / "liu_table4_spacing.png")
-    return {"results": results, "metrics": df}

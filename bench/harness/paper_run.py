@@ -12,7 +12,8 @@ import sys
 from pathlib import Path
 
 from uwbench.bench.harness.experiment_context import Context
-from uwbench.bench.harness.paper_liu import liu_fig6, liu_fig8, liu_table1, liu_table4
+from uwbench.bench.harness.paper_liu import liu_fig6, liu_fig8, liu_table1
+from uwbench.bench.harness.paper_liu_table4 import liu_table4
 from uwbench.bench.harness.paper_sun import sun_table7, sun_tables
 from uwbench.bench.harness.pipeline import (
     _heldout_spec,

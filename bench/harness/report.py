@@ -143,8 +143,8 @@ def plot_fig8(df: pd.DataFrame, path: Path, sigma_px: float) -> None:
     save_figure(fig, path)
 
 
-def plot_spherebar_spacing(results: dict, path: Path) -> None:
-    """Liu Table 4 as a figure: the ball bar's spacing error per posture, one line per method."""
+def plot_spherebar_spacing(results: dict, path: Path, mode: str = "silhouette") -> None:
+    """Liu Table 4 as a figure: the ball bar's spacing error per posture, one line per method, for one measurement mode."""
     plt = _plt()
     fig, ax = plt.subplots(figsize=(9, 4.2))
     for m, r in results.items():
@@ -157,5 +157,5 @@ def plot_spherebar_spacing(results: dict, path: Path) -> None:
     ax.set_ylabel("spacing error d_is (mm), measured − true")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8, ncol=2)
-    ax.set_title("liu2022-sim ball bar (497.72 mm, ~3 m): spacing error per posture (Liu Table 4)")
+    ax.set_title(f"liu2022-sim ball bar (497.72 mm, ~3 m), {mode}: spacing error per posture (Liu Table 4)")
     save_figure(fig, path)

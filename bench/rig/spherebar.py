@@ -151,13 +151,12 @@ def find_outlines(img: np.ndarray, n: int = 2, where: str = "image", curvature_c
     """The ``n`` largest bright blobs' outlines, ordered by blob size (largest first)."""
     import cv2
 
-    lo = float(np.percentile(img, 1))
-    hi = float(cv2.GaussianBlur(img.astype(np.float32), (0, 0), _MASK_BLUR_SIGMA_PX, borderType=cv2.BORDER_REPLICATE).max())
-    if hi - lo <= 0.05:
-        raise MeasureError(f"{where}: no bright sphere against the background (contrast {hi - lo:.3f} of full scale)")
     # The blob mask only seeds the edge search: thresholded on a smoothed copy, so that sensor noise on a
     # lit background (a tank's wall under the veil) does not join into blobs.
     smooth = cv2.GaussianBlur(img.astype(np.float32), (0, 0), _MASK_BLUR_SIGMA_PX, borderType=cv2.BORDER_REPLICATE)
+    lo, hi = float(np.percentile(img, 1)), float(smooth.max())
+    if hi - lo <= 0.05:
+        raise MeasureError(f"{where}: no bright sphere against the background (contrast {hi - lo:.3f} of full scale)")
     mask = (smooth > 0.5 * (lo + hi)).astype(np.uint8)
     count, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
     blobs = sorted(range(1, count), key=lambda i: -stats[i, cv2.CC_STAT_AREA])

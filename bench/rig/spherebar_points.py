@@ -265,18 +265,22 @@ def fit_sphere_points(X: np.ndarray, *, seed: int = 0, trials: int = RANSAC_TRIA
     if len(X) < MIN_POINTS:
         raise MeasureError(f"{len(X)} matched points on a sphere, at least {MIN_POINTS} are needed")
     rng = np.random.default_rng(seed)
-    best = None
-    for _ in range(trials):
-        sample = X[rng.choice(len(X), 4, replace=False)]
-        try:
-            C, R = algebraic_sphere(sample)
-        except np.linalg.LinAlgError:
-            continue
-        inl = np.abs(np.linalg.norm(X - C, axis=1) - R) < ransac_mm
-        if best is None or inl.sum() > best.sum():
-            best = inl
-    if best is None or best.sum() < MIN_POINTS:
+    # Every trial's sphere through 4 random points at once: |x|^2 = 2 C.x + k is linear in (C, k).
+    mu = X.mean(axis=0)
+    Y = X - mu
+    picks = np.stack([rng.choice(len(X), 4, replace=False) for _ in range(trials)])
+    P = Y[picks]  # (trials, 4, 3)
+    A = np.concatenate([2.0 * P, np.ones((trials, 4, 1))], axis=2)
+    b = (P * P).sum(axis=2)
+    solvable = np.abs(np.linalg.det(A)) > 1e-9 * np.abs(P).max() ** 3
+    sol = np.linalg.solve(A[solvable], b[solvable][..., None])[..., 0]
+    C = sol[:, :3]
+    R = np.sqrt(np.maximum(sol[:, 3] + (C * C).sum(axis=1), 0.0))
+    counts = (np.abs(np.linalg.norm(Y[None] - C[:, None], axis=2) - R[:, None]) < ransac_mm).sum(axis=1)
+    if not len(counts) or counts.max() < MIN_POINTS:
         raise MeasureError(f"no sphere fits {MIN_POINTS} of the {len(X)} matched points within {ransac_mm:g} mm")
+    k = int(np.argmax(counts))
+    best = np.abs(np.linalg.norm(Y - C[k], axis=1) - R[k]) < ransac_mm
     C0, R0 = algebraic_sphere(X[best])
 
     def fun(x):
