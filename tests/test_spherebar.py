@@ -241,3 +241,30 @@ def test_measure_cli_refuses_bad_arguments(tmp_path, capsys):
     assert main(["measure", str(tmp_path), "--calibration", "truth"]) == 1
     err = capsys.readouterr().err
     assert f"{tmp_path}: no truth.json" in err and len(err.strip().splitlines()) == 1, err
+
+
+def test_table4_side_by_side_names_each_statistic_per_measurement():
+    from uwbench.bench.harness.paper_index import _spherebar_side_by_side
+
+    sil = sphere_rows(_result([0.02, -0.05, 0.03]), scene="liu", method="zhang")
+    pts = sphere_rows(_result([0.4, -1.0, 0.3]) | {"measurement": {"mode": "point_cloud"}}, scene="liu", method="zhang")
+    bar = _spherebar_side_by_side({"clean": {"table4": {"metrics": pd.concat([sil, pts], ignore_index=True)}}})
+    rows = bar.set_index("measurement")
+    assert list(rows.index) == ["silhouette", "point_cloud"]
+    assert rows.loc["silhouette", "spacing largest |error| (VDI/VDE 2634-2 SD) (clean)"] == pytest.approx(0.05)
+    assert rows.loc["point_cloud", "spacing largest |error| (VDI/VDE 2634-2 SD) (clean)"] == pytest.approx(1.0)
+    assert rows.loc["point_cloud", "spacing RMS (Liu's SD) (clean)"] == pytest.approx(np.sqrt(np.mean(np.square([0.4, -1.0, 0.3]))))
+    assert rows.loc["point_cloud", "spacing sample SD (n − 1) (clean)"] == pytest.approx(np.std([0.4, -1.0, 0.3], ddof=1))
+
+
+def test_table4_rows_give_liu_rms_and_the_sample_sd_apart():
+    from uwbench.bench.harness.paper_liu_table4 import LIU_TABLE4, _posture_rows
+
+    errors = [0.4, -1.0, 0.3]
+    rows = {r["posture"]: r for r in _posture_rows(_result(errors))}
+    assert rows["SD (RMS, Liu's)"]["error d_is"] == pytest.approx(np.sqrt(np.mean(np.square(errors))))
+    assert rows["sample SD (n − 1)"]["error d_is"] == pytest.approx(np.std(errors, ddof=1))
+    assert rows["①"]["error d_is"] == pytest.approx(0.4) and rows["③"]["error d_is"] == pytest.approx(0.3)
+    # Liu's printed SD is the RMS of his printed errors, not their sample SD.
+    assert round(np.sqrt(np.mean(np.square(LIU_TABLE4["d_is_error"]))), 1) == LIU_TABLE4["sd"]["d_is"]
+    assert round(float(np.std(LIU_TABLE4["d_is_error"], ddof=1)), 1) != LIU_TABLE4["sd"]["d_is"]
