@@ -388,13 +388,13 @@ class SphereRenderer(Renderer):
 
     def __init__(self, cam: CameraSpec, render: RenderSpec, water: WaterSpec | None = None,
                  lights: tuple[LightSpec, ...] = (), *, radii_mm: tuple[float, ...] = (75.0, 75.0),
-                 background: BackgroundSpec | None = None, seed: int = 0):
+                 background: BackgroundSpec | None = None, seed: int = 0, speckle: bool = True):
         import mitsuba as mi
 
         select_variant()
         self.cam, self.set_name, self.board, self.render_spec = cam, "water", None, render
         self._bands = _band_renderers(cam, "water", render, lambda c, r: SphereRenderer(
-            c, r, water, lights, radii_mm=radii_mm, background=background, seed=seed))
+            c, r, water, lights, radii_mm=radii_mm, background=background, seed=seed, speckle=speckle))
         if self._bands is not None:
             return
         lit = bool(lights)
@@ -404,8 +404,9 @@ class SphereRenderer(Renderer):
         port = optics.port_for_set(cam.port, "water")
         shapes = {"type": "scene"}
         for i in range(self.N_SPHERES):
-            albedo = {"type": "bitmap", "bitmap": mi.Bitmap(sphere_texture(float(radii_mm[i]), seed, i, cam.camera_from_rig[0])[:, :, None]),
-                      "filter_type": "bilinear", "wrap_mode": "clamp", "raw": True}
+            albedo = ({"type": "bitmap", "bitmap": mi.Bitmap(sphere_texture(float(radii_mm[i]), seed, i, cam.camera_from_rig[0])[:, :, None]),
+                       "filter_type": "bilinear", "wrap_mode": "clamp", "raw": True} if speckle
+                      else {"type": "rgb", "value": 1.0})
             shape = {
                 "type": "sphere",
                 # Placed far behind the camera until the first posture is set.
@@ -433,7 +434,8 @@ class SphereRenderer(Renderer):
     def for_spec(cls, spec, cam: CameraSpec) -> SphereRenderer:
         """The sphere renderer of ``spec``'s camera ``cam``: its bar's radii, the water, lamps and background."""
         radii = tuple(d / 2.0 for d in spec.sphere_bar.diameters_mm)
-        return cls(cam, spec.render, spec.water, spec.lights, radii_mm=radii, background=spec.background, seed=spec.seed)
+        return cls(cam, spec.render, spec.water, spec.lights, radii_mm=radii, background=spec.background, seed=spec.seed,
+                   speckle=spec.sphere_bar.speckle)
 
     def render_spheres(self, centres_cam: np.ndarray, radii_mm: np.ndarray, seed: int = 0) -> np.ndarray:
         """Linear image (h, w) float32, emitter spheres' white at render.white_level, for sphere centres in this

@@ -287,6 +287,9 @@ class SphereBarSpec:
     # The bar makes at least this angle with every camera's line of sight to its centre: a bar
     # seen end-on would put one sphere behind the other.
     min_sight_angle_deg: float = 40.0
+    # The spheres' matte speckle (scenes.render_textures.sphere_texture), for stereo point clouds;
+    # false: plain white spheres, the outline fit's sharpest floor.
+    speckle: bool = True
 
 
 @dataclass(frozen=True)

@@ -533,4 +533,12 @@ def _parse_sphere_bar(t: dict) -> SphereBarSpec:
         distance_mm=dist,
         margin_px=_num(t, "margin_px", w, default=d.margin_px, lo=0.0),
         min_sight_angle_deg=_num(t, "min_sight_angle_deg", w, default=d.min_sight_angle_deg, lo=10.0, hi=90.0),
+        speckle=_speckle(t, w, d.speckle),
     )
+
+
+def _speckle(t: dict, w: str, default: bool) -> bool:
+    on = t.get("speckle", default)
+    if not isinstance(on, bool):
+        raise SpecError(f"{w}.speckle: must be true or false (got {on!r})")
+    return on

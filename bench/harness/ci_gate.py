@@ -55,8 +55,13 @@ def _median_over_seeds(frames: list[pd.DataFrame]) -> pd.DataFrame:
 
 
 def _ci_spherebar(spec):
-    """The reduced sphere bar of the ci experiment: CI_SPHEREBAR_POSTURES postures."""
-    return dataclasses.replace(spec, sphere_bar=dataclasses.replace(spec.sphere_bar, postures=CI_SPHEREBAR_POSTURES))
+    """The reduced sphere bar of the ci experiment: CI_SPHEREBAR_POSTURES postures of plain spheres.
+
+    The gate measures the outline fit, whose floor the speckle raises (the truth at half scale: spacing
+    mean |error| 0.027 -> 0.090 mm over these postures), and the gate is for the fit's regressions.
+    """
+    return dataclasses.replace(spec, sphere_bar=dataclasses.replace(spec.sphere_bar, postures=CI_SPHEREBAR_POSTURES,
+                                                                    speckle=False))
 
 
 def ci(ctx: Context) -> pd.DataFrame:
