@@ -268,3 +268,16 @@ def test_table4_rows_give_liu_rms_and_the_sample_sd_apart():
     # Liu's printed SD is the RMS of his printed errors, not their sample SD.
     assert round(np.sqrt(np.mean(np.square(LIU_TABLE4["d_is_error"]))), 1) == LIU_TABLE4["sd"]["d_is"]
     assert round(float(np.std(LIU_TABLE4["d_is_error"], ddof=1)), 1) != LIU_TABLE4["sd"]["d_is"]
+
+
+def test_an_outline_whose_edges_failed_leaves_its_posture_unmeasured():
+    """find_outlines keeps a failed outline's blob ellipse (the point cloud's region) and the reason, and the outline
+    fit of its posture refuses it (tests/test_spherebar_points.py: a real tank render where the edges run off)."""
+    img = _box_filtered_disc(40.0, (100.0, 90.0))
+    ok = find_outlines(img, 1, "img")[0]
+    assert ok.failure == "" and abs(np.mean(ok.axes) - 40.0) < 0.05
+    failed = type(ok)(np.zeros((0, 2)), ok.centre, ok.axes, ok.angle_rad, failure="img: the outline's edges left the blob")
+    with pytest.raises(MeasureError, match="img: the outline's edges left the blob"):
+        measure_posture(None, {"left": [failed, ok], "right": [ok, ok]}, "water")
+    with pytest.raises(MeasureError, match="no bright sphere"):
+        measure_posture(None, {"left": "left.png: no bright sphere", "right": [ok, ok]}, "water")

@@ -57,6 +57,9 @@ class Outline:
     centre: np.ndarray  # ellipse centre, px
     axes: tuple[float, float]  # semi-axes, px
     angle_rad: float
+    # Why the sub-pixel edges could not be found ("" when they were): the ellipse is then the blob's
+    # own, good enough to say where the sphere is (the point-cloud mode's region), not to fit it.
+    failure: str = ""
 
 
 # --------------------------------------------------------------------------- outlines
@@ -129,12 +132,19 @@ def outline_edges(img: np.ndarray, start_points: np.ndarray, blur_sigma_px: floa
     if coefficients is None:
         coefficients = _blurred_coefficients(img, blur_sigma_px)
     centre, (a, b), ang = _fit_ellipse(start_points)
+    seed = (centre, a, b)
     for _ in range(2):
         n = max(64, int(math.ceil(math.pi * (a + b))))  # about one point per pixel of perimeter
         t = np.linspace(0.0, 2 * math.pi, n, endpoint=False)
         pts, nrm, _ = _ellipse_geometry(t, centre, a, b, ang)
         edges = pts + _edges_along_normals(coefficients, pts, nrm)[:, None] * nrm
         centre, (a, b), ang = _fit_ellipse(edges)
+    # Two searches of +-_PROFILE_HALF_PX move the ellipse at most twice that: more, and the edges
+    # followed some other edge (a tank wall's tiles behind a sphere whose limb fades from the lamps).
+    reach = 2 * _PROFILE_HALF_PX
+    if np.linalg.norm(centre - seed[0]) > reach or max(abs(a - seed[1]), abs(b - seed[2])) > reach:
+        raise MeasureError(f"the outline's edges left the blob (its ellipse {2 * seed[1]:.0f} x {2 * seed[2]:.0f} px became "
+                           f"{2 * a:.0f} x {2 * b:.0f} px): another edge is nearer than the sphere's")
     if not curvature_correction:
         return Outline(edges, centre, (a, b), ang)
     # Curvature correction along the refitted ellipse's normals (see the module docstring).
@@ -148,7 +158,8 @@ def outline_edges(img: np.ndarray, start_points: np.ndarray, blur_sigma_px: floa
 
 
 def find_outlines(img: np.ndarray, n: int = 2, where: str = "image", curvature_correction: bool = True) -> list[Outline]:
-    """The ``n`` largest bright blobs' outlines, ordered by blob size (largest first)."""
+    """The ``n`` largest bright blobs' outlines, ordered by blob size (largest first); one whose sub-pixel edges
+    cannot be found carries the reason (Outline.failure) and the blob's own ellipse."""
     import cv2
 
     # The blob mask only seeds the edge search: thresholded on a smoothed copy, so that sensor noise on a
@@ -172,7 +183,11 @@ def find_outlines(img: np.ndarray, n: int = 2, where: str = "image", curvature_c
             raise MeasureError(f"{where}: a sphere touches the image border; its outline is cut off")
         contours, _ = cv2.findContours((labels == i).astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
         pts = max(contours, key=len).reshape(-1, 2).astype(float)
-        out.append(outline_edges(img, pts, curvature_correction=curvature_correction, coefficients=coefficients))
+        try:
+            out.append(outline_edges(img, pts, curvature_correction=curvature_correction, coefficients=coefficients))
+        except MeasureError as exc:
+            centre, axes, ang = _fit_ellipse(pts)
+            out.append(Outline(np.zeros((0, 2)), centre, axes, ang, failure=f"{where}: {exc}"))
     return out
 
 
@@ -231,6 +246,9 @@ def _rig_rays(calib, cam: str, uv: np.ndarray, medium: str) -> tuple[np.ndarray,
 def measure_posture(calib, outlines: dict[str, list[Outline]], medium: str = "water",
                     true_centres: np.ndarray | None = None) -> dict:
     """Both spheres of one posture from their outlines {camera: [Outline, Outline]}, in the calibration's rig frame."""
+    failed = [v if isinstance(v, str) else next((o.failure for o in v if o.failure), "") for v in outlines.values()]
+    if any(failed):
+        raise MeasureError(next(f for f in failed if f))
     cams = [c for c in outlines if c in {m.name for m in calib.cameras}]
     if len(cams) < 2:
         raise MeasureError(f"the calibration has cameras {[m.name for m in calib.cameras]}, the images {list(outlines)}: "
@@ -337,7 +355,8 @@ def measured_or_raise(result: dict, calibration: str) -> None:
 
 
 def detect_capture_outlines(capture_dir: str | Path) -> dict:
-    """{"postures": [{camera: [Outline, Outline]}], "truth": truth.json's spherebar or None} of a capture."""
+    """{"postures": [{camera: [Outline, Outline]}], "truth": truth.json's spherebar or None} of a capture; an image
+    whose outlines cannot be found holds the reason instead (its posture is then not measured)."""
     from uwbench.bench.rig.capture_files import read_linear
 
     capture_dir = Path(capture_dir)
@@ -350,7 +369,10 @@ def detect_capture_outlines(capture_dir: str | Path) -> dict:
             img = read_linear(capture_dir / rel)
             if img.shape[::-1] != sizes[cam]:
                 raise MeasureError(f"{capture_dir / rel}: {img.shape[1]} x {img.shape[0]} px, capture.json says {sizes[cam]}")
-            per_cam[cam] = find_outlines(img, 2, str(capture_dir / rel))
+            try:
+                per_cam[cam] = find_outlines(img, 2, str(capture_dir / rel))
+            except MeasureError as exc:  # this posture is not measured; the others may be
+                per_cam[cam] = str(exc)
         postures.append(per_cam)
     if truth is not None and len(truth.get("postures", [])) != len(postures):
         raise MeasureError(f"{capture_dir}: truth.json has {len(truth.get('postures', []))} sphere-bar postures, capture.json "

@@ -310,6 +310,8 @@ def sphere_points(calib, matches: dict, medium: str = "water") -> list[np.ndarra
 
 def measure_posture_points(calib, matches: dict, medium: str = "water", true_centres: np.ndarray | None = None) -> dict:
     """Both spheres of one posture from their matched pixels (match_spheres), in the calibration's rig frame."""
+    if "error" in matches:
+        raise MeasureError(matches["error"])
     names = {c.name for c in calib.cameras}
     missing = [c for c in matches["cameras"] if c not in names]
     if missing:
@@ -347,6 +349,10 @@ def detect_capture_matches(capture_dir: str | Path, outlines: dict | None = None
         cams = [c for c in p["images"] if c in per_cam][:2]
         if len(cams) < 2:
             raise MeasureError(f"{capture_dir / 'capture.json'}: a sphere-bar posture needs images of two cameras")
+        failed = [per_cam[c] for c in cams if isinstance(per_cam[c], str)]
+        if failed:
+            postures.append({"cameras": tuple(cams), "error": failed[0]})
+            continue
         imgs = {c: read_linear(capture_dir / p["images"][c]) for c in cams}
         postures.append(stereo_matches(imgs, {c: per_cam[c] for c in cams}))
     return {"postures": postures, "truth": outlines["truth"], "capture": outlines.get("capture", str(capture_dir))}
