@@ -158,7 +158,7 @@ def _how(label: str, readings: dict) -> str:
 
 
 def liu_table4(ctx: Context, liu: dict, readings: tuple[Reading, ...] = TABLE4_READINGS) -> dict:
-    """Liu's Table 4 regenerated: every reading measures the rendered ball bar in its 10 postures, in both modes."""
+    """Liu's Table 4 regenerated: every reading measures the rendered ball bar in each of its postures, in both modes."""
     calibs = spherebar_calibrations(ctx, liu, HELD_OUT, "liu table 4 calibrations", readings)
     detected, detect_s = detect_spherebar(liu)
     measure_s = {}
@@ -187,7 +187,8 @@ def liu_table4(ctx: Context, liu: dict, readings: tuple[Reading, ...] = TABLE4_R
     from uwbench.bench.rig import spherebar_points as sp
 
     text = report.header(
-        "Liu et al. 2022, Table 4 — the ball bar under water, 10 postures, every method, two measurements" + condition_title(ctx),
+        f"Liu et al. 2022, Table 4 — the ball bar under water, {len(bar['postures'])} postures, every method, two measurements"
+        + condition_title(ctx),
         [
             condition_note(liu["spec"], ctx.condition),
             f"Scene `{liu['spec'].name}` (rendered): two spheres of {bar['diameters_mm'][0]:g} and {bar['diameters_mm'][1]:g} mm, "
@@ -195,7 +196,8 @@ def liu_table4(ctx: Context, liu: dict, readings: tuple[Reading, ...] = TABLE4_R
             f"{liu['spec'].sphere_bar.distance_mm[1]:g} mm from the rig, {len(bar['postures'])} seeded postures (seed "
             f"{liu['spec'].seed}, stream 2). The posture layout is this suite's own convention, not Liu's Fig. 14 and not a "
             "VDI/VDE 2634-2 conformance test. The spheres carry a seeded matte speckle (dark dots, albedo 0.55 on 1), the "
-            "same images for both measurements; under tank conditions they are lit by the tank's lamps in front of its wall.",
+            "same images for both measurements (the speckle raises the outline fit's floor a little: docs/rendering.md); "
+            "under tank conditions they are lit by the tank's lamps in front of its wall.",
             "Silhouette (bench.rig.spherebar, the same for every method): sub-pixel outline edges (derivative maximum of the "
             "image blurred with σ = 1 px, corrected for the edge's curvature), every edge pixel back-projected with the "
             "method's own `backproject`, sphere centre and radius by a robust fit of dist(C, ray) − R over the rays of both "
