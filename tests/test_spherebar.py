@@ -235,6 +235,7 @@ def test_measure_cli_refuses_bad_arguments(tmp_path, capsys):
 
     assert main(["measure", str(tmp_path / "none"), "--calibration", "truth"]) == 2
     assert main(["measure", str(tmp_path), "--calibration", str(tmp_path / "missing.json")]) == 2
+    assert main(["measure", str(tmp_path), "--calibration", "truth", "--mode", "surface"]) == 2
     capsys.readouterr()
     # A folder that is not a rendered capture (no truth.json for --calibration truth) is a data error
     # (exit 1), named.

@@ -115,7 +115,10 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("measure", help="measure a capture's sphere bar with a calibration -> uwbench.spherebar/1 JSON")
     s.add_argument("capture", help="a capture folder rendered from a spec with [sphere_bar]")
     s.add_argument("--calibration", required=True, help="a calibration.json, or 'truth' for the true cameras (the floor)")
-    s.add_argument("--out", help="output JSON (default CAPTURE/spherebar_NAME.json)")
+    s.add_argument("--out", help="output JSON (default CAPTURE/spherebar_NAME.json, point_cloud: spherebar_points_NAME.json)")
+    s.add_argument("--mode", choices=("silhouette", "point_cloud"), default="silhouette",
+                   help="silhouette: fit the spheres to their outlines' rays; point_cloud: to stereo points matched on "
+                        "their speckled surfaces (bench.rig.spherebar_points)")
     s.set_defaults(func=rig_commands.cmd_measure)
 
     s = sub.add_parser("methods", help="list the calibrators, their assumptions and options")

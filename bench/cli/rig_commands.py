@@ -290,7 +290,8 @@ def cmd_measure(args) -> int:
     if not oracle and not Path(args.calibration).is_file():
         raise UsageError(f"--calibration {args.calibration}: no such file; give a calibration.json (`uwbench calibrate`) or 'truth'")
     name = "truth" if oracle else Path(args.calibration).stem
-    out = Path(args.out) if args.out else cap / f"spherebar_{name}.json"
+    points = getattr(args, "mode", "silhouette") == "point_cloud"
+    out = Path(args.out) if args.out else cap / f"spherebar_{'points_' if points else ''}{name}.json"
     if out.is_dir():
         raise UsageError(f"--out {out}: is a folder; give a file path such as {out / f'spherebar_{name}.json'}")
     if any(fnmatch.fnmatch(out.name, pat) for pat in _PROTECTED_NAMES) or out.suffix.lower() in _IMAGE_SUFFIXES or (
@@ -308,7 +309,13 @@ def cmd_measure(args) -> int:
             raise DataError(f"{args.calibration}: the calibration did not converge ({calib.reason}); nothing to measure with")
         spherebar.check_calibration_fits(calib, cap, str(args.calibration))
     outlines = spherebar.detect_capture_outlines(cap)
-    result = spherebar.measure(calib, outlines, scene=cap.name, calibration=str(args.calibration))
+    if points:
+        from uwbench.bench.rig import spherebar_points
+
+        matches = spherebar_points.detect_capture_matches(cap, outlines)
+        result = spherebar_points.measure_points(calib, matches, scene=cap.name, calibration=str(args.calibration))
+    else:
+        result = spherebar.measure(calib, outlines, scene=cap.name, calibration=str(args.calibration))
     spherebar.measured_or_raise(result, str(args.calibration))  # nothing written: a record of failures only
     from uwbench.core.files import atomic_write_json
 

@@ -461,7 +461,12 @@ def table_text(result: dict) -> str:
     s = result.get("summary")
     if s:
         sd = lambda v: "—" if v is None else f"{v:.3f}"  # noqa: E731
-        lines.append(f"SD of errors: d1 {sd(s['d1_error_sd_mm'])}, d2 {sd(s['d2_error_sd_mm'])}, d_is {sd(s['spacing_error_sd_mm'])}; "
+        ok = [r for r in result["postures"] if r.get("ok")]
+        rms = lambda key: float(np.sqrt(np.mean([r[key] ** 2 for r in ok])))  # noqa: E731
+        lines.append(f"sample SD (n - 1) of errors: d1 {sd(s['d1_error_sd_mm'])}, d2 {sd(s['d2_error_sd_mm'])}, "
+                     f"d_is {sd(s['spacing_error_sd_mm'])}; RMS (Liu's 'SD'): d1 {rms('d1_error_mm'):.3f}, "
+                     f"d2 {rms('d2_error_mm'):.3f}, d_is {rms('spacing_error_mm'):.3f}")
+        lines.append(f"VDI/VDE 2634-2 SD (the spacing error; accepted on its largest |value|): {s['spacing_error_max_abs_mm']:.3f}; "
                      f"mean |error|: diameter {s['diameter_error_mean_abs_mm']:.3f}, spacing {s['spacing_error_mean_abs_mm']:.3f}")
     return "\n".join(lines) + "\n"
 
