@@ -162,6 +162,18 @@ def _residual_warning(calib: Calibration, obs) -> list[str]:
             f"cameras and sets (water/air) are not swapped, and that the model suits the rig; worst views: {worst or 'none'}"]
 
 
+def _refuse_off_image(calib: Calibration, obs) -> None:
+    """A fit whose train corners land farther from their detections than the image's diagonal does not
+    image the board (a GA solution with the board inside the glass or behind the camera, scored at
+    1e8 px): it is not converged, whatever the solver says."""
+    worst = calib.residuals.get("max_px")
+    diag = max(float(np.hypot(*obs.image_size(c))) for c in obs.camera_names)
+    if worst is not None and worst > diag:
+        calib.converged = False
+        calib.reason = (f"the fitted model does not image the board: a train corner is {worst:.3g} px from its detection, "
+                        f"more than the image diagonal ({diag:.0f} px)")
+
+
 def _sanity_warnings(calib: Calibration, obs) -> list[str]:
     """What a converged calibration should not look like, as warnings (the data may be wrong)."""
     out = _residual_warning(calib, obs)
@@ -247,6 +259,8 @@ def method_entry(name: str, options: dict[str, Option], primary_set: Callable[[d
                     calib.converged = False
                     calib.reason = (f"the fitted model does not reproduce the train corners (rmse {rmse}): it cannot map some "
                                     "of them; check that the sets are not swapped (water/air) and the corners are in pixels")
+                if calib.converged:
+                    _refuse_off_image(calib, obs)
                 if calib.converged:
                     calib.extra.setdefault("warnings", [])[:0] = _sanity_warnings(calib, obs)  # first: they say the data may be wrong
             except (MethodError, ModelError, np.linalg.LinAlgError, cv2.error) as exc:

@@ -342,15 +342,42 @@ def _fitness_fn(views_pts: list[np.ndarray], views_uv: list[np.ndarray], K, dist
     return fitness
 
 
+def _image_residuals(ext6, refraction, pts, uv, K, dist) -> np.ndarray:
+    """e = detected - predicted (N, 2, px) of one image with its extrinsics and the given refraction parameters."""
+    R = euler_zyx_matrix(*ext6[:3])
+    return uv - sun_project(pts @ R.T + ext6[3:], *refraction, K, dist)
+
+
 def _image_error(ext6, refraction, pts, uv, K, dist) -> float:
     """Mean |e| (px) of one image with its extrinsics and the given refraction parameters."""
-    R = euler_zyx_matrix(*ext6[:3])
-    pred = sun_project(pts @ R.T + ext6[3:], *refraction, K, dist)
-    return float(np.linalg.norm(pred - uv, axis=1).mean())
+    return float(np.linalg.norm(_image_residuals(ext6, refraction, pts, uv, K, dist), axis=1).mean())
+
+
+def own_fit_residuals(c: Calibration, obs) -> dict[int, np.ndarray]:
+    """{image: e (N, 2, px)} under the own-fit reading of Sun's protocol: each image with the extrinsics
+    AND the refraction parameters its own GA run ended with (strategies 2, 3; strategy 1 fits one set
+    for all images, so it is the carried reading's). Empty for a run that did not converge."""
+    if not c.converged:
+        return {}
+    obs = load_observations(obs)
+    camera = c.cameras[0]
+    own = {int(k): v for k, v in c.extra.get("per_image_refraction_at_own_fit", {}).items()}
+    p = camera.port
+    final = (p.d0_mm, p.t_mm, p.n_glass, p.n_water)
+    pts = obs.board.points()
+    out = {}
+    for k, v in enumerate(c.views["water"]):
+        if camera.name in v and obs.views("water")[k].get(camera.name) is not None:
+            R, t = v[camera.name]
+            ext6 = np.concatenate([matrix_to_euler_zyx(np.asarray(R, float)), np.asarray(t, float)])
+            out[k] = _image_residuals(ext6, own.get(k, final), pts, obs.views("water")[k][camera.name], camera.K, camera.dist)
+    return out
 
 
 PROTOCOLS = {
-    "none": "paper: each image scored with its own GA extrinsics and the final (last image's) refraction parameters",
+    "none": "paper (carried reading): each image scored with its own GA extrinsics and the final (last image's) refraction "
+            "parameters; the own-fit reading (each image with its own run's refraction too) is in "
+            "extra.per_image_reprojection_px_own_fit",
     "ga": "refit (ours): each image's extrinsics re-fitted by the GA with the final refraction parameters fixed",
     "lsq": "refit (ours): each image's extrinsics re-fitted by least squares with the final refraction parameters fixed",
 }
@@ -451,7 +478,7 @@ def _calibrate(obs: Observations, o: dict):
     # The paper's operators seed the prior knowledge as one individual (geatpy's prophet population);
     # the tuned set also spreads the carried refraction genes over the whole first population.
     spread_carry = o["operators"] == "tuned"
-    history, per_image_at_fit = [], []
+    history, per_image_at_fit, refraction_at_fit = [], [], {}
 
     if strategy == 3:
         # Zhang on the underwater images, refraction ignored (the paper's Table 5).
@@ -494,9 +521,11 @@ def _calibrate(obs: Observations, o: dict):
             best, best_f, hist = yield from _scored(fit, _ga_from(o, lo, hi, generations, rng).steps(init))
             ext[k] = best[:6]
             refraction = best[6:]
+            refraction_at_fit[int(k)] = [float(v) for v in refraction]
             per_image_at_fit.append(float(np.sqrt(best_f)))
             history.append({"images": [int(k)], **hist})
 
+    ext_at_fit = {k: ext[k].copy() for k in idx}
     h, t, n_g, n_w = (float(v) for v in refraction)
     port = Port((0.0, 0.0, 1.0), h, t, obs.priors["n_air"], n_g, n_w)
     camera = CameraModel(cam, obs.image_size(cam), K, dist, port)
@@ -533,6 +562,10 @@ def _calibrate(obs: Observations, o: dict):
         "per_image_tz_mm": {int(k): float(ext[k][5]) for k in idx},
         "final_extrinsics": mode,
         "per_image_rms_at_own_fit_px": per_image_at_fit,
+        # The own-fit reading of Sun's per-image tables: each image at the end of its own GA run.
+        "per_image_refraction_at_own_fit": refraction_at_fit,
+        "per_image_reprojection_px_own_fit": {int(k): _image_error(ext_at_fit[k], refraction_at_fit.get(int(k), refraction), pts,
+                                                                   uv[k], K, dist) for k in idx},
         "fitness_history": history,
         "fitness": "Eq. 23: mean over corners of du^2 + dv^2 (px^2)",
         "fitness_backend": sun_ga_kernel.backend(),  # drjit or numpy: the same numbers bit for bit

@@ -159,6 +159,33 @@ def test_strategy_3_paper_protocol_scores_each_image_with_its_own_ga_extrinsics(
     assert per_image[9] < np.median(list(per_image.values()))
 
 
+def test_the_own_fit_reading_scores_each_image_at_the_end_of_its_own_run(strategy3, perpendicular):
+    """Own-fit: image k with the extrinsics and refraction its own GA run ended with. The last image is the
+    same under both readings (its refraction is the final one); the earlier ones fit at least as well as
+    when they carry the last image's refraction, since each run kept its own best."""
+    c = strategy3["none"]
+    own, carried = c.extra["per_image_reprojection_px_own_fit"], c.extra["per_image_reprojection_px"]
+    res = sun_ga.own_fit_residuals(c, perpendicular[1])
+    assert sorted(res) == list(range(10))
+    np.testing.assert_allclose([np.linalg.norm(res[k], axis=1).mean() for k in range(10)], [own[k] for k in range(10)],
+                               rtol=0, atol=1e-9)
+    # Each run's fitness (Eq. 23) is the mean squared error: its square root is the image's own-fit RMSE
+    # (to 1e-3: the GA's fitness runs a fixed NEWTON_ITERS Newton steps, the residuals Newton to convergence).
+    np.testing.assert_allclose([np.sqrt(np.mean(np.sum(res[k] ** 2, axis=1))) for k in range(10)],
+                               c.extra["per_image_rms_at_own_fit_px"], rtol=1e-3)
+    assert own[9] == pytest.approx(carried[9], abs=1e-12)
+    assert np.mean(list(own.values())) < np.mean(list(carried.values()))
+
+
+def test_strategy_1_has_one_reading():
+    _, obs = observations(spec_with("sun2024", water=3, air=4))
+    c = sun_ga.calibrate(obs, strategy=1, generations=5, population=8)
+    if c.converged:
+        assert c.extra["per_image_reprojection_px_own_fit"] == pytest.approx(c.extra["per_image_reprojection_px"], abs=1e-12)
+    else:
+        assert "does not image the board" in c.reason or "cannot map" in c.reason
+
+
 def test_refit_is_ours_and_fits_better(strategy3, perpendicular, record_property):
     paper, refit = strategy3["none"], strategy3["lsq"]
     assert refit.extra["protocol"].startswith("refit (ours)")
@@ -207,16 +234,20 @@ def test_the_tables_show_the_per_image_errors_of_extra():
     ok = [s for s in seeds if refit[s]]
     vals = [refit[s][0] for s in ok]
     assert df.loc[0, "S3 re-fit (ours)"].startswith(f"{np.median(vals):.4f} [{min(vals):.4f}–{max(vals):.4f}]")
-    for k in (1, 2, 3):
+    columns = {(1, "per_image_reprojection_px"): "S1 ours"}
+    for k in (2, 3):
+        columns[(k, "per_image_reprojection_px")] = f"S{k} ours (carried)"
+        columns[(k, "per_image_reprojection_px_own_fit")] = f"S{k} ours (own-fit)"
+    for (k, key), col in columns.items():
         # A run that did not converge (its best individual cannot image a corner) is left out of the spread.
         ok = [s for s in seeds if runs[(k, s)].converged]
         assert ok
         for i in range(3):
-            vals = [runs[(k, s)].extra["per_image_reprojection_px"][i] for s in ok]
-            assert df.loc[i, f"S{k} ours"].startswith(f"{np.median(vals):.4f} [{min(vals):.4f}–{max(vals):.4f}]")
-            assert df.loc[i, f"S{k} ours"].endswith("]" if len(ok) == len(seeds) else f"({len(ok)}/{len(seeds)} seeds)")
-        means = [np.mean(list(runs[(k, s)].extra["per_image_reprojection_px"].values())) for s in ok]
-        assert df.loc[3, f"S{k} ours"].startswith(f"{np.median(means):.4f} [")
+            vals = [runs[(k, s)].extra[key][i] for s in ok]
+            assert df.loc[i, col].startswith(f"{np.median(vals):.4f} [{min(vals):.4f}–{max(vals):.4f}]")
+            assert df.loc[i, col].endswith("]" if len(ok) == len(seeds) else f"({len(ok)}/{len(seeds)} seeds)")
+        means = [np.mean(list(runs[(k, s)].extra[key].values())) for s in ok]
+        assert df.loc[3, col].startswith(f"{np.median(means):.4f} [")
     tz = [runs[(1, s)].extra["per_image_tz_mm"][0] for s in seeds if runs[(1, s)].converged]
     assert df.loc[0, "S1 GA t_z (mm)"].startswith(f"{np.median(tz):.4f} [{min(tz):.4f}–{max(tz):.4f}]")
     assert df.loc[0, "t_z true (mm)"] == truth["sets"]["water"][0]["camera_from_board"]["cam0"]["t"][2]

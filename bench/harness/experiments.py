@@ -45,7 +45,7 @@ from uwbench.bench.harness.paper_index import (
 )
 from uwbench.bench.harness.paper_liu import (
     LIU_FIG6_SEEDS,
-    LIU_FIG6_SWEEPS,
+    LIU_FIG6_SIGMAS,
     LIU_TABLE1,
     LIU_TABLE2_RIG,
     LIU_TABLE3,
@@ -90,7 +90,7 @@ from uwbench.core.files import atomic_write_json
 
 __all__ = [
     "CI_GA_SEEDS", "CI_METRICS", "CI_PEER_METHODS", "CI_SPHEREBAR_METHODS", "CI_SPHEREBAR_POSTURES", "Context",
-    "EXPERIMENTS", "LIU_FIG6_SEEDS", "LIU_FIG6_SWEEPS", "LIU_TABLE1", "LIU_TABLE2_RIG", "LIU_TABLE3", "LIU_TABLE4",
+    "EXPERIMENTS", "LIU_FIG6_SEEDS", "LIU_FIG6_SIGMAS", "LIU_TABLE1", "LIU_TABLE2_RIG", "LIU_TABLE3", "LIU_TABLE4",
     "MONO_METHODS", "NOT_GATED", "PAPER_FILES", "PAPER_SCENES", "SPHERE_MONO_METHODS", "SPHERE_SIDE_BY_SIDE",
     "SPHERE_STEREO_METHODS", "STEREO_METHODS", "SUN_GA_OPTIONS", "SUN_GA_SEEDS", "SUN_TABLE3", "SUN_TABLE4",
     "SUN_TABLE6", "SUN_TABLE7", "T7_SIDE_BY_SIDE", "TABLE7_OPTIONS", "_heldout_spec", "_table7_side_by_side", "ci",

@@ -12,6 +12,8 @@ from uwbench.bench.harness import report
 from uwbench.bench.harness.conditions import CONDITIONS
 from uwbench.bench.harness.experiment_context import Context
 from uwbench.bench.harness.metrics import METRICS, SPLITS
+from uwbench.bench.harness.paper_liu import LIU_FIG6_SEEDS
+from uwbench.bench.harness.paper_sun import SUN_GA_SEEDS
 
 PAPER_FILES = [  # (files, what, conditions it exists under)
     (["sun_tables_3_4_6.md"], "per-image re-projection of sun_ga strategies 1, 2, 3 on sun2024 (Sun Tables 3, 4, 6)", CONDITIONS),
@@ -20,10 +22,12 @@ PAPER_FILES = [  # (files, what, conditions it exists under)
     (["sun_table7_tilted.md"], "the same on sun2024-tilted (port tilted 3°): what the axial-port assumption costs", CONDITIONS),
     (["liu_table1.md"], "liu_4d on liu2022-sim: normal and d0, truth / initial / optimized, held-out re-projection (Liu Table 1)",
      CONDITIONS),
-    (["liu_fig6.png", "liu_fig6.csv"], "held-out re-projection vs corner noise (px) and vs image noise (grey levels), every "
-     "method (Liu Fig. 6)", CONDITIONS),
-    (["liu_fig8.png", "liu_fig8.csv"], "3D point X/Y/Z errors, max and SD, σ = 1 px, every stereo method (Liu Fig. 8; "
-     "synthetic points, no images: one condition-free run)", ("clean",)),
+    (["liu_fig6.md", "liu_fig6.png", "liu_fig6.csv"], "held-out re-projection vs corner noise (px), against the noisy and "
+     "the noise-free corners, median and 10–90 % band over the noise seeds, every stereo reading, the σ Liu's 0.078 px "
+     "implies (Liu Fig. 6; synthetic corners, no images: one condition-free run)", ("clean",)),
+    (["liu_fig8.md", "liu_fig8.png", "liu_fig8.csv"], "3D point X/Y/Z errors, max and SD, σ = 1 px, every stereo reading, "
+     "beside Liu's printed numbers and the σ that reconciles them (Liu Fig. 8; synthetic points, no images: one "
+     "condition-free run)", ("clean",)),
     (["liu_table4.md", "liu_table4_metrics.csv", "liu_table4_spacing.png"], "the ball bar under water, 10 postures: d1, d2, "
      "d_is and their errors per method, beside Liu's Table 4; VDI/VDE 2634-2 P_F, P_S", CONDITIONS),
     (["sun_fig15_corner_errors.png"], "per-corner error scatter per method (Sun Fig. 15)", CONDITIONS),
@@ -78,6 +82,38 @@ def _spherebar_side_by_side(result: dict) -> pd.DataFrame | None:
     return pd.DataFrame(list(rows.values()))
 
 
+def _seeds(seeds) -> str:
+    seeds = list(seeds)
+    return f"{seeds[0]}–{seeds[-1]}" if seeds == list(range(seeds[0], seeds[-1] + 1)) and len(seeds) > 2 else ", ".join(map(str, seeds))
+
+
+def _ratio_cell(value, paper: float) -> float | None:
+    """A table cell (a number, or 'median [min–max]') over the paper's value."""
+    if value is None:
+        return None
+    try:
+        v = float(str(value).split(" ")[0])
+    except ValueError:
+        return None
+    return v / paper
+
+
+def _magnitude_line(result: dict) -> str:
+    """One generated sentence: each row with a paper value, our train re-projection over Sun's, per condition."""
+    conds = [c for c in CONDITIONS if c in result]
+    tabs = {c: result[c]["table7"]["sun2024"]["table"].set_index("method") for c in conds}
+    parts = []
+    for m in tabs[conds[0]].index:
+        paper = tabs[conds[0]].loc[m].get("paper Avg/RMSE/Reproj", "")
+        if not paper:
+            continue
+        ref = float(paper.split("/")[-1])
+        ratios = [f"{c} ×{r:.2g}" for c in conds if (r := _ratio_cell(tabs[c].loc[m, "Re-projection train"], ref)) is not None]
+        parts.append(f"{m} " + ", ".join(ratios))
+    return ("Our sun2024 train re-projection over Sun's Table 7 (real photos), by row: " + "; ".join(parts) + " (1 = the "
+            "paper's magnitude; sun_ga rows: the seeds' median).") if parts else ""
+
+
 def write_paper_index(ctx: Context, result: dict, prov: dict) -> None:
     """reports/paper/README.md: the index of every condition's files, Table 7 side by side, definitions, setups, provenance."""
     conds = [c for c in CONDITIONS if c in result]
@@ -91,7 +127,7 @@ def write_paper_index(ctx: Context, result: dict, prov: dict) -> None:
         "folder); **tank** = the same scenes, rig, views and seeds imaged under the tank presets' physics (sensor noise, "
         "8-bit JPEG, defocus, forward-scatter PSF, vignetting, a 0.5–1.5 mm board bow, coastal water with lamp "
         "backscatter; files in `tank/`, every table header states the parameters). The papers' numbers are from real "
-        "photos; the tank condition is what brings ours to their magnitude.",
+        "photos. " + _magnitude_line(result),
         "",
     ] + _files_table(conds) + [
         "",
@@ -100,7 +136,7 @@ def write_paper_index(ctx: Context, result: dict, prov: dict) -> None:
     ]
     for key, label in (("sun2024", "sun2024"), ("sun2024-tilted", "sun2024-tilted (port tilted 3°)")):
         lines += [f"## Sun Table 7 on {label}, every condition (px, deg, mm; train = the 10 calibration images, "
-                  "held-out = 5 more; sun_ga: median [min–max] over GA seeds 0–4)", "",
+                  f"held-out = 5 more; sun_ga: median [min–max] over GA seeds {_seeds(SUN_GA_SEEDS)})", "",
                   report.markdown_table(_table7_side_by_side(result, key), floatfmt=".4f"), ""]
     bar = _spherebar_side_by_side(result)
     if bar is not None:
@@ -121,10 +157,12 @@ def write_paper_index(ctx: Context, result: dict, prov: dict) -> None:
         lines.append(f"| {name} | {s['seed']} | {cams} | {s['views']['water']}/{s['views']['air']} | "
                      f"{s['views']['distance_mm'][0]:g}–{s['views']['distance_mm'][1]:g} | {b['cols']}×{b['rows']} × {b['square_mm']:g} mm |")
     lines += [
-        "", "Synthetic sweeps (liu_fig6 corner noise, liu_fig8) use the exact corner projections of the same specs plus "
-        "seeded Gaussian noise (seed 0); the image-noise sweep adds seeded Gaussian noise (seed 0) to the rendered images "
-        "before detection. sun_ga in Sun's tables: median [min–max] over GA seeds 0–4 (the convergence "
-        "figure: seed 0); GA seed 0 elsewhere.",
+        "", "Synthetic inputs (liu_fig6 corner noise, liu_fig8) are the exact corner projections of the same specs plus "
+        f"seeded Gaussian noise (Fig. 6: noise seeds {_seeds(LIU_FIG6_SEEDS)}; Fig. 8: seed 0). The image-noise axis "
+        "(noise added to the rendered images before detection) is the built-in sweep `liu-fig6-image`, not part of this "
+        "run: Liu's Fig. 6 adds its noise to the corner data. sun_ga in "
+        f"Sun's tables: median [min–max] over GA seeds {_seeds(SUN_GA_SEEDS)} (the convergence figure: seed "
+        f"{SUN_GA_SEEDS[0]}); GA seed 0 elsewhere.",
         "", "## Provenance", "", "```json",
         json.dumps({k: prov[k] for k in ("git_sha", "git_dirty", "versions", "machine", "wall_s")}, indent=1), "```", "",
     ]

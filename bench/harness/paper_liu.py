@@ -13,10 +13,11 @@ import numpy as np
 import pandas as pd
 
 from uwbench.bench.harness import report
-from uwbench.bench.harness.conditions import condition_note, with_condition
-from uwbench.bench.harness.experiment_context import MONO_METHODS, STEREO_METHODS, Context, condition_title
+from uwbench.bench.harness.conditions import condition_note
+from uwbench.bench.harness.experiment_context import Context, condition_title
 from uwbench.bench.harness.metrics import score, summary
 from uwbench.bench.harness.oracle import truth_calibration
+from uwbench.bench.harness.paper_readings import LIU_4D, LIU_4D_SCREENED, STEREO_READINGS
 from uwbench.bench.harness.pipeline import (
     camera_subset,
     write_observations,
@@ -59,16 +60,20 @@ def _true_camera_from_left(truth: dict, cam: str):
     return Rc.T @ Rl, Rc.T @ (tl - tc)
 
 
+LIU_READINGS = (LIU_4D, LIU_4D_SCREENED)
+PAPER_COL = "paper (Table 1 truth / initial / optimized; Table 3)"
+
+
 def liu_table1(ctx: Context, liu: dict) -> dict:
     obs = liu["obs"]
-    runs = ctx.calibrate({"liu_4d": ("liu_4d", obs, {}), "refractive_ba": ("refractive_ba", obs, {"held_out": "last:4"})},
-                         "liu table 1")
-    c, rb = runs["liu_4d"], runs["refractive_ba"]
+    jobs = {r.label: (r.method, obs, r.options) for r in LIU_READINGS}
+    jobs["refractive_ba"] = ("refractive_ba", obs, {"held_out": "last:4"})
+    runs = ctx.calibrate(jobs, "liu table 1")
+    rb = runs["refractive_ba"]
     truth = liu["truth"]
-    df = score(c, obs, truth, scene=liu["spec"].name, method="liu_4d")
-    df_rb = score(rb, obs, truth, scene=liu["spec"].name, method="refractive_ba")
+    dfs = {lab: score(runs[lab], obs, truth, scene=liu["spec"].name, method=lab) for lab in jobs}
     tc_all = truth_calibration(truth, obs)
-    tc_all.held_out = {"water": list(c.held_out.get("water", []))}
+    tc_all.held_out = {"water": list(runs[LIU_4D.label].held_out.get("water", []))}
     df_truth = score(tc_all, obs, truth, scene=liu["spec"].name, method="truth")
 
     def g(frame, metric, split, set_name="water"):
@@ -77,53 +82,64 @@ def liu_table1(ctx: Context, liu: dict) -> dict:
 
     fmt = lambda v: "(" + ", ".join(f"{x:.4f}" for x in v) + ")"  # noqa: E731
     f3 = lambda v: "—" if v is None else f"{v:.4f}"  # noqa: E731
+
+    def cells(fn):
+        """{column: text} of every liu_4d reading's initial and optimized columns; fn(calibration, stage) -> text."""
+        out = {}
+        for r in LIU_READINGS:
+            c = runs[r.label]
+            for stage in ("initial", "optimized"):
+                out[f"{r.label} {stage}"] = fn(c, stage) if c.converged else ("not converged: " + c.reason if stage == "initial" else "")
+        return out
+
     rows = []
     for cam in ("left", "right"):
         tc = next(t for t in truth["cameras"] if t["name"] == cam)
-        init = c.extra["initial"][cam]
-        est = c.camera(cam).port
-        coef = c.extra["glass_equivalent"][cam]["coefficient"]
-        d0_equiv = tc["port"]["d0_mm"] + coef * tc["port"]["t_mm"]
         paper3 = LIU_TABLE3[cam]
-        rows.append({"camera": cam, "quantity": "normal n", "truth": fmt(tc["port"]["normal"]), "initial": fmt(init["normal"]),
-                     "optimized": fmt(est.normal), "refractive_ba": fmt(rb.camera(cam).port.normal),
-                     "paper (Table 1 truth / initial / optimized; Table 3)": " / ".join(fmt(LIU_TABLE1["normal"][k]) for k in ("truth", "initial", "optimized"))
-                     + f"; {fmt(paper3['normal'])}"})
+        rows.append({"camera": cam, "quantity": "normal n", "truth": fmt(tc["port"]["normal"]),
+                     **cells(lambda c, st, cam=cam: fmt(c.extra["initial"][cam]["normal"] if st == "initial" else c.camera(cam).port.normal)),
+                     "refractive_ba": fmt(rb.camera(cam).port.normal),
+                     PAPER_COL: " / ".join(fmt(LIU_TABLE1["normal"][k]) for k in ("truth", "initial", "optimized")) + f"; {fmt(paper3['normal'])}"})
+        coef = runs[LIU_4D.label].extra.get("glass_equivalent", {}).get(cam, {}).get("coefficient", 0.0)
+        d0_equiv = tc["port"]["d0_mm"] + coef * tc["port"]["t_mm"]
         rows.append({"camera": cam, "quantity": "d0 (mm)", "truth": f"{tc['port']['d0_mm']:.3f} (glass t {tc['port']['t_mm']:g} mm: "
-                     f"equivalent air layer {d0_equiv:.3f})", "initial": f"{init['d0_mm']:.3f}",
-                     "optimized": f"{est.d0_mm:.3f}", "refractive_ba": f"{rb.camera(cam).port.d0_mm:.3f}",
-                     "paper (Table 1 truth / initial / optimized; Table 3)": " / ".join(str(LIU_TABLE1["d0_mm"][k]) for k in ("truth", "initial", "optimized"))
-                     + f"; {paper3['d0_mm']}"})
-        rows.append({"camera": cam, "quantity": "initial values from", "truth": "", "initial":
-                     f"train view {init['from_view']} ({init['candidates_admissible']} of {init['candidates_tried']} views admissible)",
-                     "optimized": "", "refractive_ba": "", "paper (Table 1 truth / initial / optimized; Table 3)": "one image"})
+                     f"equivalent air layer {d0_equiv:.3f})",
+                     **cells(lambda c, st, cam=cam: f"{(c.extra['initial'][cam]['d0_mm'] if st == 'initial' else c.camera(cam).port.d0_mm):.3f}"),
+                     "refractive_ba": f"{rb.camera(cam).port.d0_mm:.3f}",
+                     PAPER_COL: " / ".join(str(LIU_TABLE1["d0_mm"][k]) for k in ("truth", "initial", "optimized")) + f"; {paper3['d0_mm']}"})
+        rows.append({"camera": cam, "quantity": "initial values from", "truth": "",
+                     **cells(lambda c, st, cam=cam: (f"train view {c.extra['initial'][cam]['from_view']} "
+                                                     f"({c.extra['initial'][cam]['candidates_admissible']} of "
+                                                     f"{c.extra['initial'][cam]['candidates_tried']} views admissible)") if st == "initial" else ""),
+                     "refractive_ba": "", PAPER_COL: "one image"})
     rv_true, t_true = _rig_rvec_t(_true_camera_from_left(truth, "right"))
     rv_rb, t_rb = _rig_rvec_t(compose_inv(rb.camera("right").rig_from_camera, rb.camera("left").rig_from_camera))
-    air, water = c.extra["stereo_air"], c.extra["stereo_water"]
     rows.append({"camera": "right from left", "quantity": "R (rotation vector, rad)", "truth": fmt(rv_true),
-                 "initial": f"in air (R_a): {fmt(air['rvec'])}", "optimized": f"under water (R_w): {fmt(water['rvec'])}",
-                 "refractive_ba": fmt(rv_rb), "paper (Table 1 truth / initial / optimized; Table 3)":
-                 f"R_a {fmt(LIU_TABLE2_RIG['R_a'])}; R_w {fmt(LIU_TABLE3['R_w'])}"})
+                 **cells(lambda c, st: f"in air (R_a): {fmt(c.extra['stereo_air']['rvec'])}" if st == "initial"
+                         else f"under water (R_w): {fmt(c.extra['stereo_water']['rvec'])}"),
+                 "refractive_ba": fmt(rv_rb), PAPER_COL: f"R_a {fmt(LIU_TABLE2_RIG['R_a'])}; R_w {fmt(LIU_TABLE3['R_w'])}"})
     rows.append({"camera": "right from left", "quantity": "T (mm)", "truth": fmt(t_true),
-                 "initial": f"in air (T_a): {fmt(air['T_mm'])}", "optimized": f"under water (T_w): {fmt(water['T_mm'])}",
-                 "refractive_ba": fmt(t_rb), "paper (Table 1 truth / initial / optimized; Table 3)":
-                 f"T_a {fmt(LIU_TABLE2_RIG['T_a'])}; T_w {fmt(LIU_TABLE3['T_w'])}"})
+                 **cells(lambda c, st: f"in air (T_a): {fmt(c.extra['stereo_air']['T_mm'])}" if st == "initial"
+                         else f"under water (T_w): {fmt(c.extra['stereo_water']['T_mm'])}"),
+                 "refractive_ba": fmt(t_rb), PAPER_COL: f"T_a {fmt(LIU_TABLE2_RIG['T_a'])}; T_w {fmt(LIU_TABLE3['T_w'])}"})
     b_true = float(np.linalg.norm(t_true))
     rows.append({"camera": "both", "quantity": "baseline error (mm)", "truth": f"{b_true:.3f} (true baseline)",
-                 "initial": f"{np.linalg.norm(air['T_mm']) - b_true:+.4f}", "optimized": f"{g(df, 'baseline_error_mm', '-', '-'):+.4f}",
-                 "refractive_ba": f"{g(df_rb, 'baseline_error_mm', '-', '-'):+.4f}", "paper (Table 1 truth / initial / optimized; Table 3)": ""})
-    init_px = np.mean([c.extra["initial"][k]["mean_reprojection_px"] for k in ("left", "right")])
+                 **cells(lambda c, st: f"{np.linalg.norm(c.extra['stereo_air']['T_mm']) - b_true:+.4f}" if st == "initial"
+                         else f"{g(dfs[c_label(c)], 'baseline_error_mm', '-', '-'):+.4f}"),
+                 "refractive_ba": f"{g(dfs['refractive_ba'], 'baseline_error_mm', '-', '-'):+.4f}", PAPER_COL: ""})
     for split, label in (("train", "mean reprojection, train, own poses (px)"),
                          ("train_refit", "mean reprojection, train, poses re-fit (px)"),
                          ("held_out", "mean reprojection, held out (px)")):
         rows.append({"camera": "both", "quantity": label, "truth": f3(g(df_truth, "reprojection_px", split)),
-                     "initial": f"{init_px:.4f}" if split == "train" else "",
-                     "optimized": f3(g(df, "reprojection_px", split)), "refractive_ba": f3(g(df_rb, "reprojection_px", split)),
-                     "paper (Table 1 truth / initial / optimized; Table 3)": "0 / 5.889 / 0.078" if split == "held_out" else ""})
+                     **cells(lambda c, st, split=split: (f"{np.mean([c.extra['initial'][k]['mean_reprojection_px'] for k in ('left', 'right')]):.4f}"
+                                                         if split == "train" else "") if st == "initial"
+                             else f3(g(dfs[c_label(c)], "reprojection_px", split))),
+                     "refractive_ba": f3(g(dfs["refractive_ba"], "reprojection_px", split)),
+                     PAPER_COL: "0 / 5.889 / 0.078" if split == "held_out" else ""})
     rows.append({"camera": "both", "quantity": "3D points, held out, mean error (mm)", "truth": f3(g(df_truth, "points3d_mean_mm", "held_out")),
-                 "initial": "", "optimized": f3(g(df, "points3d_mean_mm", "held_out")),
-                 "refractive_ba": f3(g(df_rb, "points3d_mean_mm", "held_out")), "paper (Table 1 truth / initial / optimized; Table 3)": ""})
-    opts = c.options
+                 **cells(lambda c, st: "" if st == "initial" else f3(g(dfs[c_label(c)], "points3d_mean_mm", "held_out"))),
+                 "refractive_ba": f3(g(dfs["refractive_ba"], "points3d_mean_mm", "held_out")), PAPER_COL: ""})
+    opts = runs[LIU_4D.label].options
     text = report.header(
         "Liu et al. 2022, Tables 1 and 3 — simulation: port normal, air thickness d0 and the underwater stereo extrinsics"
         + condition_title(ctx),
@@ -131,11 +147,12 @@ def liu_table1(ctx: Context, liu: dict) -> dict:
             condition_note(liu["spec"], ctx.condition),
             f"Scene `{liu['spec'].name}` (rendered, 2048×1536 stereo, 16 underwater + 12 in-air views at 1.5–2.5 m, detected), seed {liu['spec'].seed}; "
             "true normal (0, 0, 1), d0 30 mm, no glass, n_water 1.333.",
-            f"Protocol: liu_4d with init={opts.get('init')}, rig={opts.get('rig')}, held_out={opts.get('held_out')} (12 train, 4 held out). "
-            "initial: the linear coplanarity normal and linear d0 (Eq. 11–19) of the training view whose refinement fitted best "
-            "— every train view is a candidate, screened by a short refinement on 4 views, the winner refined on all 12; the paper "
-            "takes one image. optimized: after the forward-error refinement (Eq. 25) per camera, then jointly with the "
-            "underwater stereo extrinsics (R_w, T_w, started from the in-air R_a, T_a of cv2.stereoCalibrate).",
+            f"Protocol: liu_4d with rig={opts.get('rig')}, held_out={opts.get('held_out')} (12 train, 4 held out), under two "
+            f"readings of its initialisation, each its own columns: **{LIU_4D.label}** = {LIU_4D.what} (init=one_view, "
+            f"init_view={opts.get('init_view')}); **{LIU_4D_SCREENED.label}** = {LIU_4D_SCREENED.what} (init=every_view: a short "
+            "refinement on 4 views per candidate, the winner refined on all 12). initial: the linear coplanarity normal and "
+            "linear d0 (Eq. 11–19) of that view; optimized: after the forward-error refinement (Eq. 25) per camera, then jointly "
+            "with the underwater stereo extrinsics (R_w, T_w, started from the in-air R_a, T_a of cv2.stereoCalibrate).",
             "d0 truth: the true air gap; 'equivalent air layer' = the d0 Liu's glass-free model should find, d0 + c·t with c from "
             "the camera's training rays (liu_4d.glass_coefficient; here t = 0, so it is the true d0).",
             "Mean reprojection (mean ‖e‖, px): 'initial' = the 12 train views with the initial values (poses re-estimated); "
@@ -143,14 +160,19 @@ def liu_table1(ctx: Context, liu: dict) -> dict:
             "the rig rigid; held out = views 12–15, poses re-estimated the same way; 'truth' = the true model on the detected "
             "corners (the detection floor). 3D points: held-out corners triangulated, compared in the left camera's frame.",
             "refractive_ba: our joint bundle adjustment on the same 12/4 split (air + water views).",
-            "Paper columns: Liu's Table 1 (simulation; it added 'σ = 1 background light'; see liu_fig6: that cannot have been "
-            "1 px of corner noise, which gives ~1.5 px here) and its Table 3 (its real rig under water; R_a, T_a from its Table 2). "
+            "Paper columns: Liu's Table 1 (simulation; it added 'σ = 1 background light') and its Table 3 (its real rig under "
+            "water; R_a, T_a from its Table 2). Which corner noise Liu's 0.078 px held-out error implies: liu_fig6.md. "
             "Rotation vectors in rad, T in mm, right camera from left camera (X_right = R X_left + T).",
         ],
     )
     report.write_text(ctx.out / "liu_table1.md", text + report.markdown_table(pd.DataFrame(rows)))
-    df.to_csv(ctx.out / "liu_table1_metrics.csv", index=False)
+    pd.concat(list(dfs.values()), ignore_index=True).to_csv(ctx.out / "liu_table1_metrics.csv", index=False)
     return runs
+
+
+def c_label(c) -> str:
+    """The liu_4d reading a calibration ran under (its resolved init option)."""
+    return LIU_4D.label if c.options.get("init") == "one_view" else LIU_4D_SCREENED.label
 
 
 def compose_inv(rig_from_b, rig_from_a):
@@ -160,45 +182,147 @@ def compose_inv(rig_from_b, rig_from_a):
     return Rb.T @ Ra, Rb.T @ (ta - tb)
 
 
-# Liu's Fig. 6 is two built-in sweeps (bench/harness/sweeps/); the paper runs them with its one noise seed.
-LIU_FIG6_SWEEPS = {"corner_px": ("liu-fig6-corner", "noise.corner_px"), "intensity_gray": ("liu-fig6-image", "noise.image_gray")}
-LIU_FIG6_SEEDS = (0,)
+# Liu's Fig. 6 as its text describes it: Gaussian noise of σ = 0 to 1 added to the corner data (px), the
+# calibration repeated, the held-out re-projection error drawn; here over several noise seeds.
+LIU_FIG6_SIGMAS = (0.0, 0.25, 0.5, 0.75, 1.0)
+LIU_FIG6_SEEDS = (0, 1, 2, 3, 4)
+LIU_FIG6_OPTIONS = {"held_out": "last:4"}
+LIU_PAPER_HELD_OUT_PX = 0.078  # Liu's Table 1, 'optimized' mean re-projection (simulation)
 
 
-def liu_fig6(ctx: Context, liu: dict, seeds=LIU_FIG6_SEEDS) -> pd.DataFrame:
-    """Held-out re-projection vs corner noise and vs image noise on liu2022-sim, through the sweep machinery."""
-    from uwbench.bench.harness import sweep
+def _fig6_inputs(ctx: Context, spec, sigmas, seeds) -> dict:
+    """{(sigma, seed): observations path}: the exact corners plus noise (sigma 0: one input, seed 0)."""
+    from uwbench.scenes.synthetic import synthetic_capture
 
+    out = {}
+    for sigma in sigmas:
+        for seed in (seeds if sigma > 0 else seeds[:1]):
+            _, obs = synthetic_capture(spec, sigma, seed=seed)
+            out[(sigma, seed)] = write_observations(obs, ctx.root / "synthetic" / f"{spec.name}_corner{sigma:g}_seed{seed}.json")
+    return out
+
+
+def liu_fig6(ctx: Context, liu: dict, seeds=LIU_FIG6_SEEDS, sigmas=LIU_FIG6_SIGMAS) -> pd.DataFrame:
+    """Held-out re-projection vs corner noise on liu2022-sim's exact corners, every stereo reading, several noise seeds.
+
+    Each calibration is scored twice on its held-out views (poses re-estimated from the noisy corners
+    with the camera fixed): against the noisy corners it saw and against the noise-free ones (the
+    exact projections): the first grows with the noise itself, the second is the calibration's own error.
+    The corners are synthetic (no images), so the figure is the same under every imaging condition: it
+    runs once.
+    """
+    from uwbench.scenes.synthetic import synthetic_capture
+
+    spec = liu["spec"]
+    truth, exact = synthetic_capture(spec, 0.0, seed=0)
+    exact_path = write_observations(exact, ctx.root / "synthetic" / f"{spec.name}_exact.json")
+    inputs = _fig6_inputs(ctx, spec, sigmas, seeds)
+    jobs = {(r.label, sigma, seed): (r.method, path, r.options | LIU_FIG6_OPTIONS)
+            for (sigma, seed), path in inputs.items() for r in STEREO_READINGS}
+    runs = ctx.calibrate(jobs, "liu fig 6 corner noise")
     rows = []
-    for kind, (name, axis) in LIU_FIG6_SWEEPS.items():
-        sw = sweep.load_sweep(name)
-        base = liu["spec"].name.removesuffix(f"-{ctx.condition}") if ctx.condition != "clean" else liu["spec"].name
-        if sw.scene != base or sw.scale != 1.0:
-            raise ValueError(f"built-in sweep {name} runs on {sw.scene}@{sw.scale:g}, the paper's Liu scene is {base}")
-        if ctx.condition != "clean":  # the same sweep on the scene's images under this condition
-            sw.scene_data = with_condition(sw.scene_data, ctx.condition)
-            sw.scene, sw.name = sw.scene_data["name"], f"{name}-{ctx.condition}"
-        sw.seeds = list(seeds)
-        # The papers' calibrators (and the truth); a peer that cannot model this scene (aquacal) stays out.
-        sw.methods = [m for m in sw.methods if m in MONO_METHODS + ["truth"]]
-        # Results are a cache here: tasks of another code version are deleted, not kept aside.
-        # No sweep figures: this sweep lives in the captures cache, and the paper draws its own Fig. 6.
-        # Its rendered tasks calibrate through the paper's cache: at zero noise, four of them are
-        # liu_table4's calibrations (zhang, liu_4d, refractive_ba, sun_ga on the left camera).
-        r = sweep.run_sweep(sw, ctx.root / "sweeps" / sw.name, captures=ctx.root, workers=ctx.workers, scheduler=ctx.scheduler,
-                            progress=ctx.progress, stale="delete", pool=ctx.pool, figures=False, calibrations=ctx.cache)
-        df = sweep.read_results(r.out)
-        for _task, g in df.groupby("task", sort=False):
-            held = g[(g["metric"] == "reprojection_px") & (g["set"] == "water") & (g["split"] == "held_out")]["value"]
-            rows.append({"noise": kind, "sigma": float(g[axis].iloc[0]), "method": g["method"].iloc[0], "seed": int(g["seed"].iloc[0]),
-                         "converged": bool(g["converged"].iloc[0]),
-                         "held_out_reprojection_px": float(held.iloc[0]) if len(held) and g["converged"].iloc[0] else None})
-    order = {m: i for i, m in enumerate(STEREO_METHODS + ["sun_ga", "truth"])}
-    df = pd.DataFrame(rows).sort_values(["noise", "sigma", "method", "seed"], key=lambda c: c.map(order) if c.name == "method" else c)
+    for (label, sigma, seed), c in runs.items():
+        path = jobs[(label, sigma, seed)][1]
+        rows.append({"sigma_px": sigma, "method": label, "seed": seed, "converged": c.converged,
+                     "reason": "" if c.converged else c.reason,
+                     "held_out_px_vs_noisy": _held_out_px(c, path, truth, label) if c.converged else None,
+                     "held_out_px_vs_noise_free": _held_out_px(c, exact_path, truth, label) if c.converged else None})
+    # The truth oracle: the true cameras, held-out poses re-estimated from the same noisy corners.
+    for (sigma, seed), path in inputs.items():
+        tc = _truth_refit_held_out(truth, path, runs[(STEREO_READINGS[0].label, sigma, seed)].held_out.get("water", []))
+        rows.append({"sigma_px": sigma, "method": "truth", "seed": seed, "converged": True, "reason": "",
+                     "held_out_px_vs_noisy": _held_out_px(tc, path, truth, "truth"),
+                     "held_out_px_vs_noise_free": _held_out_px(tc, exact_path, truth, "truth")})
+    order = {lab: i for i, lab in enumerate([r.label for r in STEREO_READINGS] + ["truth"])}
+    df = pd.DataFrame(rows).sort_values(["method", "sigma_px", "seed"], key=lambda c: c.map(order) if c.name == "method" else c)
     df = df.reset_index(drop=True)
     report.write_text(ctx.out / "liu_fig6.csv", df.to_csv(index=False))
-    report.plot_noise_curves(df, ctx.out / "liu_fig6.png")
+    report.plot_noise_curves(df, ctx.out / "liu_fig6.png", LIU_PAPER_HELD_OUT_PX, len(seeds))
+    report.write_text(ctx.out / "liu_fig6.md", fig6_text(liu, df, seeds))
     return df
+
+
+def _truth_refit_held_out(truth: dict, obs_path, held: list[int]):
+    """The truth oracle with its held-out views' poses re-estimated from ``obs_path``'s (noisy) corners, as
+    every method's are: the floor a perfect calibration reaches under the same protocol."""
+    from uwbench.methods.observations import load_observations
+    from uwbench.methods.residuals import estimate_rig_pose
+
+    obs = load_observations(obs_path)
+    tc = truth_calibration(truth)
+    for k in held:
+        tc.views["water"][k] = estimate_rig_pose(tc.cameras, obs.views("water")[k], obs.board.points(), "water")
+    tc.held_out = {"water": list(held)}
+    return tc
+
+
+def _held_out_px(c, obs_path, truth, label) -> float | None:
+    """Mean ‖e‖ over the held-out views' corners of ``obs_path`` with the calibration's (stored) held-out poses."""
+    f = score(c, obs_path, truth, scene="liu_fig6", method=label)
+    v = summary(f, "reprojection_px", "water", "held_out")
+    return float(v.iloc[0]) if len(v) and np.isfinite(v.iloc[0]) else None
+
+
+def band(values) -> tuple[float, float, float] | None:
+    """(10 %, median, 90 %) of the finite values, or None."""
+    v = np.asarray([x for x in values if x is not None and np.isfinite(x)], float)
+    return (float(np.percentile(v, 10)), float(np.median(v)), float(np.percentile(v, 90))) if len(v) else None
+
+
+def sigma_for(df: pd.DataFrame, method: str, col: str, target: float) -> str:
+    """The corner noise σ at which ``method``'s median held-out error (``col``) crosses ``target``, by
+    linear interpolation between the measured levels ('below the first level' / 'above the last' otherwise)."""
+    pts = []
+    for sigma, g in df[df["method"] == method].groupby("sigma_px"):
+        b = band(g[col])
+        if b is not None:
+            pts.append((float(sigma), b[1]))
+    pts.sort()
+    for (s0, v0), (s1, v1) in zip(pts, pts[1:]):
+        if (v0 - target) * (v1 - target) <= 0 and v1 != v0:
+            return f"σ ≈ {s0 + (target - v0) * (s1 - s0) / (v1 - v0):.2f} px"
+    if pts and target < pts[0][1]:
+        return f"below the first level (σ {pts[0][0]:g} px gives {pts[0][1]:.3g} px)"
+    return f"beyond σ {pts[-1][0]:g} px" if pts else "—"
+
+
+def fig6_text(liu: dict, df: pd.DataFrame, seeds) -> str:
+    tab = []
+    for m, g in df.groupby("method", sort=False):
+        row = {"method": m}
+        for col, tag in (("held_out_px_vs_noisy", "vs noisy"), ("held_out_px_vs_noise_free", "vs noise-free")):
+            for sigma, gs in g.groupby("sigma_px"):
+                b = band(gs[col])
+                fails = int((~gs["converged"].astype(bool)).sum())
+                cell = "—" if b is None else (f"{b[1]:.3g}" if len(gs) == 1 else f"{b[1]:.3g} [{b[0]:.3g}–{b[2]:.3g}]")
+                if fails:
+                    cell += f" ({fails}/{len(gs)} failed)"
+                row[f"σ {sigma:g} {tag}"] = cell
+        tab.append(row)
+    failed = df[~df["converged"].astype(bool)]
+    fail_lines = [f"- {r.method}, σ {r.sigma_px:g} px, seed {r.seed}: {r.reason}" for r in failed.itertuples()]
+    px = LIU_PAPER_HELD_OUT_PX
+    implied = "; ".join(f"**{r.label}**: scored against the noisy corners (all a real photo allows) at "
+                        f"{sigma_for(df, r.label, 'held_out_px_vs_noisy', px)}, against the noise-free corners (simulation "
+                        f"only) at {sigma_for(df, r.label, 'held_out_px_vs_noise_free', px)}" for r in (LIU_4D, LIU_4D_SCREENED))
+    head = report.header(
+        "Liu et al. 2022, Fig. 6 — held-out re-projection error vs corner noise, every reading",
+        [
+            f"Scene `{liu['spec'].name}`'s rig and views, synthetic corners: the exact projections plus i.i.d. Gaussian noise "
+            "of σ px per coordinate on every corner (train, held-out and in-air), as Liu's text describes its Fig. 6 ('noise "
+            "of σ from 0 to 1 added to the extracted corner data, the calibration repeated'). No images: the figure is the "
+            "same under every imaging condition, so it runs once. Noise seeds " + ", ".join(map(str, seeds)) + " (σ = 0: one "
+            "input). 12 train / 4 held-out views (held_out=last:4).",
+            "Each cell: median [10 %–90 %] over the seeds of the mean ‖e‖ (px) over the 4 held-out views' corners, their poses "
+            "re-estimated from the noisy corners with the calibrated cameras fixed; 'vs noisy' = e against the noisy corners "
+            "the method saw, 'vs noise-free' = e against the exact projections. A failed calibration is counted, never "
+            "dropped silently: '(n/N failed)' and the list below; the figure marks it with an x.",
+            "truth = the true cameras, their held-out poses re-estimated the same way: the floor a perfect calibration "
+            "reaches under this protocol. Liu's figure shows Liu's method alone; the other rows are ours, for comparison.",
+            f"Liu's {px} px (Table 1, its simulation 'with σ = 1 background light', one noise draw): " + implied + ".",
+        ],
+    )
+    return (head + report.markdown_table(pd.DataFrame(tab)) + "\n## Failures\n\n" + ("\n".join(fail_lines) or "none") + "\n")
 
 
 def _fig8_spec():
@@ -213,20 +337,13 @@ def _fig8_spec():
     return dataclasses.replace(spec, name="liu2022-fig8", cameras=(left, right), views=views)
 
 
-def liu_fig8(ctx: Context, sigma_px: float = 1.0, seed: int = 0) -> pd.DataFrame:
-    from uwbench.scenes import optics
-    from uwbench.scenes.synthetic import synthetic_capture
+# Liu's Fig. 8 as printed (its simulation, the spatial points' errors): the largest |error| and its SD (mm).
+LIU_FIG8 = {"max_abs_mm": 1.395, "sd_mm": 0.437}
 
-    spec = _fig8_spec()
-    truth, obs = synthetic_capture(spec, 0.0, seed=0)
-    p = write_observations(obs, ctx.root / "synthetic" / f"{spec.name}.json")
-    jobs = {m: (m, p, {"held_out": "last:4"} | ({"set": "water"} if m == "zhang" else {})) for m in STEREO_METHODS}
-    runs = ctx.calibrate(jobs, "liu fig 8 calibrations")
-    runs["truth"] = truth_calibration(truth)
-    # 11 x 11 points on a 2 m x 2 m plane 3 m away, centred between the cameras.
-    g = np.linspace(-1000.0, 1000.0, 11)
-    X = np.stack(np.meshgrid(g + 600.0, g), -1).reshape(-1, 2)
-    X = np.concatenate([X, np.full((len(X), 1), 3000.0)], axis=1)
+
+def _fig8_errors(runs: dict, spec, X: np.ndarray, sigma_px: float, seed: int) -> pd.DataFrame:
+    from uwbench.scenes import optics
+
     rng = np.random.default_rng(seed)
     uv = {}
     for cam in spec.cameras:
@@ -236,15 +353,75 @@ def liu_fig8(ctx: Context, sigma_px: float = 1.0, seed: int = 0) -> pd.DataFrame
     rows = []
     for m, c in runs.items():
         if not c.converged:
+            rows.append({"method": m, "sigma_px": sigma_px, "axis": "-", "converged": False, "reason": c.reason})
             continue
         E = c.triangulate(uv) - X
         for axis, i in (("X", 0), ("Y", 1), ("Z", 2)):
-            rows.append({"method": m, "axis": axis, "max_abs_mm": float(np.abs(E[:, i]).max()), "sd_mm": float(E[:, i].std()),
-                         "mean_mm": float(E[:, i].mean())})
-    df = pd.DataFrame(rows)
+            rows.append({"method": m, "sigma_px": sigma_px, "axis": axis, "converged": True, "reason": "",
+                         "max_abs_mm": float(np.abs(E[:, i]).max()), "sd_mm": float(E[:, i].std()), "mean_mm": float(E[:, i].mean())})
+    return pd.DataFrame(rows)
+
+
+def liu_fig8(ctx: Context, sigma_px: float = 1.0, seed: int = 0) -> pd.DataFrame:
+    spec = _fig8_spec()
+    truth, obs = synthetic_capture_fig8(spec)
+    p = write_observations(obs, ctx.root / "synthetic" / f"{spec.name}.json")
+    jobs = {r.label: (r.method, p, r.options | {"held_out": "last:4"}) for r in STEREO_READINGS}
+    runs = ctx.calibrate(jobs, "liu fig 8 calibrations")
+    runs["truth"] = truth_calibration(truth)
+    # 11 x 11 points on a 2 m x 2 m plane 3 m away, centred between the cameras.
+    g = np.linspace(-1000.0, 1000.0, 11)
+    X = np.stack(np.meshgrid(g + 600.0, g), -1).reshape(-1, 2)
+    X = np.concatenate([X, np.full((len(X), 1), 3000.0)], axis=1)
+    df = _fig8_errors(runs, spec, X, sigma_px, seed)
+    # The σ at which Liu's own method (the paper's reading) would print Liu's Z numbers: triangulation
+    # error is linear in the pixel noise, so scale, then check by triangulating at that σ.
+    z = df[(df["method"] == LIU_4D.label) & (df["axis"] == "Z")]
+    reconcile = {}
+    if len(z):
+        for col in ("max_abs_mm", "sd_mm"):
+            reconcile[col] = sigma_px * LIU_FIG8[col] / float(z[col].iloc[0])
+        s_rec = float(np.mean(list(reconcile.values())))
+        df = pd.concat([df, _fig8_errors(runs, spec, X, s_rec, seed)], ignore_index=True)
     df.to_csv(ctx.out / "liu_fig8.csv", index=False)
-    report.plot_fig8(df, ctx.out / "liu_fig8.png", sigma_px)
+    report.plot_fig8(df[df["sigma_px"] == sigma_px], ctx.out / "liu_fig8.png", sigma_px)
+    report.write_text(ctx.out / "liu_fig8.md", fig8_text(df, sigma_px, reconcile, seed))
     return df
+
+
+def synthetic_capture_fig8(spec):
+    from uwbench.scenes.synthetic import synthetic_capture
+
+    return synthetic_capture(spec, 0.0, seed=0)
+
+
+def fig8_text(df: pd.DataFrame, sigma_px: float, reconcile: dict, seed: int) -> str:
+    tab = []
+    for (m, s), g in df[df["axis"] != "-"].groupby(["method", "sigma_px"], sort=False):
+        row = {"method": m, "σ px": s}
+        for axis in "XYZ":
+            a = g[g["axis"] == axis]
+            row[f"{axis} max |err| mm"] = float(a["max_abs_mm"].iloc[0])
+            row[f"{axis} SD mm"] = float(a["sd_mm"].iloc[0])
+        tab.append(row)
+    tab.append({"method": "Liu Fig. 8 (printed)", "σ px": "'σ = 1'", "Z max |err| mm": LIU_FIG8["max_abs_mm"], "Z SD mm": LIU_FIG8["sd_mm"]})
+    failed = df[df["axis"] == "-"]
+    rec = ", ".join(f"{k.replace('_mm', '').replace('_', ' ')}: σ ≈ {v:.3f} px" for k, v in reconcile.items())
+    head = report.header(
+        "Liu et al. 2022, Fig. 8 — 3D point errors of a triangulated plane, every reading",
+        [
+            "Rig: the liu2022-sim cameras and port, parallel, baseline 1200 mm, calibrated on the exact corners (12 train / 4 "
+            "held-out synthetic views at 2.2–3.2 m). Points: 11 × 11 on a 2 m × 2 m plane 3 m away, projected exactly through "
+            f"the true ports, Gaussian noise of σ px per image coordinate added (seed {seed}), triangulated with each method's "
+            "own model. Error = triangulated − true (mm), X/Y/Z in the left camera's frame: the largest |error| and the SD "
+            "(population SD over the 121 points).",
+            f"Liu's Fig. 8 prints max {LIU_FIG8['max_abs_mm']} mm and SD {LIU_FIG8['sd_mm']} mm at its 'σ = 1'. The triangulation "
+            f"error is linear in the pixel noise: liu_4d's Z numbers at σ = {sigma_px:g} px would equal Liu's at " + (rec or "—")
+            + "; the rows at that σ (their mean) triangulate there to check.",
+            *([f"Not converged: {', '.join(failed['method'])}"] if len(failed) else []),
+        ],
+    )
+    return head + report.markdown_table(pd.DataFrame(tab), floatfmt=".3f")
 
 
 def spherebar_calibrations(ctx: Context, sc: dict, held_out: str, desc: str, methods: list[str] | None = None) -> dict:

@@ -57,8 +57,8 @@ def paper_condition(ctx: Context) -> dict:
     t7 = sun_table7(ctx, sun, ask(*PAPER_SCENES[1]))
     liu = ask(*PAPER_SCENES[2])
     t1 = liu_table1(ctx, liu)
-    f6 = liu_fig6(ctx, liu)
-    # Fig. 8 triangulates synthetic points (no images): the same under every condition, so run once.
+    # Figs. 6 and 8 use synthetic corners and points (no images): the same under every condition, so run once.
+    f6 = liu_fig6(ctx, liu) if cond == "clean" else None
     f8 = liu_fig8(ctx) if cond == "clean" else None
     t4 = liu_table4(ctx, liu)
     return {"table7": t7, "table1": t1, "fig6": f6, "fig8": f8, "table4": t4}

@@ -106,22 +106,43 @@ def plot_corner_errors(runs: dict, obs, path: Path, scene: str) -> None:
     save_figure(fig, path)
 
 
-def plot_noise_curves(df: pd.DataFrame, path: Path) -> None:
+def plot_noise_curves(df: pd.DataFrame, path: Path, paper_px: float, n_seeds: int) -> None:
+    """Liu Fig. 6: per scoring (panels), each method's median over the noise seeds with its 10–90 % band;
+    a level where some seeds failed is marked with an x and the count."""
     plt = _plt()
-    fig, axes = plt.subplots(1, 2, figsize=(12, 4.2))
-    for ax, (kind, xlabel) in zip(axes, (("corner_px", "corner noise σ (px, per coordinate)"),
-                                         ("intensity_gray", "image noise σ (8-bit grey levels)"))):
-        d = df[df["noise"] == kind]
-        for m, g in d.groupby("method", sort=False):
-            g = g.sort_values("sigma")
-            ax.plot(g["sigma"], g["held_out_reprojection_px"], marker="o", label=m)
-        ax.axhline(0.078, color="k", ls=":", lw=1, label="Liu Table 1: 0.078 px")
-        ax.set_xlabel(xlabel)
-        ax.set_ylabel("mean re-projection, 4 held-out views (px)")
+    fig, axes = plt.subplots(1, 2, figsize=(13, 4.8), sharex=True)
+    scorings = (("held_out_px_vs_noisy", "vs the noisy corners"), ("held_out_px_vs_noise_free", "vs the noise-free corners"))
+    for ax, (col, what) in zip(axes, scorings):
+        fails_here = []
+        for n, (m, g) in enumerate(df.groupby("method", sort=False)):
+            xs, lo, med, hi = [], [], [], []
+            for sigma, gs in g.groupby("sigma_px"):
+                v = gs[col].dropna().to_numpy(float)
+                v = v[np.isfinite(v) & (v > 0)]
+                if len(v):
+                    xs.append(sigma)
+                    lo.append(np.percentile(v, 10))
+                    med.append(np.median(v))
+                    hi.append(np.percentile(v, 90))
+                k = int((~gs["converged"].astype(bool)).sum())
+                if k:
+                    fails_here.append((n, m, sigma, k, len(gs)))
+            colour = f"C{n % 10}"
+            ax.plot(xs, med, marker="o", ms=3, color=colour, label=m, ls="-" if n < 10 else "--")
+            ax.fill_between(xs, lo, hi, color=colour, alpha=0.15, lw=0)
+        ax.axhline(paper_px, color="k", ls=":", lw=1, label=f"Liu Table 1: {paper_px} px")
         ax.set_yscale("log")
+        top = ax.get_ylim()[1]
+        for i, (n, m, sigma, k, total) in enumerate(fails_here):
+            ax.plot([sigma], [top], marker="x", ms=9, mew=2, color=f"C{n % 10}", clip_on=False)
+            ax.annotate(f"{m}: {k}/{total} failed", (sigma, top), textcoords="offset points", xytext=(4, -10 - 9 * i),
+                        fontsize=7, color=f"C{n % 10}")
+        ax.set_ylabel(f"held-out mean ‖e‖ (px), {what}")
+        ax.set_xlabel("corner noise σ (px, per coordinate)")
         ax.grid(alpha=0.3)
-    axes[0].legend(fontsize=8)
-    fig.suptitle("liu2022-sim: held-out re-projection vs noise (Liu Fig. 6); noise seed 0, 12 train / 4 held-out views")
+    axes[0].legend(fontsize=7, ncol=2)
+    fig.suptitle(f"liu2022-sim: held-out re-projection vs corner noise (Liu Fig. 6); median and 10–90 % band over {n_seeds} "
+                 "noise seeds; x = calibrations failed (liu_fig6.md lists why)", fontsize=10)
     save_figure(fig, path)
 
 
