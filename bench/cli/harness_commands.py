@@ -31,6 +31,24 @@ def cmd_run(args) -> int:
     return 0
 
 
+def cmd_reproduce(args) -> int:
+    from uwbench.bench.harness.report_compare import compare_folders
+
+    committed, now = Path(args.committed), Path(args.now)
+    for p in (committed, now):
+        if not p.is_dir():
+            raise UsageError(f"{p}: not a folder; give two report folders (the committed one and your run's --out)")
+    diffs = compare_folders(committed, now)
+    n_files = len([p for p in committed.rglob("*.md") if p.name != "README.md"])
+    if not diffs:
+        print(f"{now}: every number of {n_files} report files reproduces {committed} at its printed precision")
+        return 0
+    for d in diffs:
+        print(d.line())
+    print(f"{len(diffs)} number(s) of {committed} not reproduced in {now}")
+    return 1
+
+
 def cmd_regress(args) -> int:
     from uwbench.bench.harness import regress
     from uwbench.bench.harness.experiments import EXPERIMENTS, gate_values, run

@@ -128,15 +128,22 @@ def build_parser() -> argparse.ArgumentParser:
         s.add_argument("--scheduler", help="a Dask scheduler address (tcp://host:8786) instead of a local cluster")
         s.add_argument("--quiet", action="store_true", help="no progress bars")
 
-    s = sub.add_parser("run", help="run an experiment: paper (the seed papers' tables and figures), ci (the gate's) "
+    s = sub.add_parser("run", help="run an experiment: paper (the seed papers' tables and figures), paper-quick (the same "
+                       "tables on small images with short GA runs: what CI checks reproduce), ci (the gate's) "
                        "realism (each imaging effect's corner bias and spread, both detectors) or peers (AquaCal vs "
                        "refractive_ba vs zhang on the shared-plane rigs)")
-    s.add_argument("experiment", choices=["paper", "ci", "realism", "peers"])
+    s.add_argument("experiment", choices=["paper", "paper-quick", "ci", "realism", "peers"])
     s.add_argument("--condition", choices=["clean", "tank", "both"],
                    help="paper: the imaging condition(s) to regenerate the tables under (default both: clean renders, and "
                         "the same scenes under the tank presets' sensor, lens, water and lamps, in OUT/tank/)")
     _runner_args(s)
     s.set_defaults(func=harness_commands.cmd_run)
+
+    s = sub.add_parser("reproduce", help="check a report folder against the committed one: every number of every table "
+                       "at the precision it is printed with (a GA row: its median within the committed range); exit 1 if not")
+    s.add_argument("committed", help="the committed report folder, e.g. reports/paper")
+    s.add_argument("now", help="the report folder of your run (uwbench run paper --out DIR)")
+    s.set_defaults(func=harness_commands.cmd_reproduce)
 
     s = sub.add_parser("regress", help="run ci and compare with the committed baseline; exit 1 on any regression")
     s.add_argument("--baseline", help="baseline file (default reports/baseline/ci.json)")

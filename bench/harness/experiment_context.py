@@ -21,8 +21,28 @@ from uwbench.bench.harness.pipeline import (
 from uwbench.bench.runtime.executor import map_jobs
 from uwbench.methods.calibration import Calibration
 
-MONO_METHODS = ["zhang", "li_efl", "bashar_linear", "sun_ga", "liu_4d", "refractive_ba"]
-STEREO_METHODS = ["zhang", "li_efl", "bashar_linear", "liu_4d", "refractive_ba"]  # sun_ga is monocular
+MONO_METHODS = ["zhang", "lavest", "li_efl", "bashar_linear", "sun_ga", "liu_4d", "refractive_ba"]
+STEREO_METHODS = ["zhang", "lavest", "li_efl", "bashar_linear", "liu_4d", "refractive_ba"]  # sun_ga is monocular
+
+
+@dataclass(frozen=True)
+class PaperSettings:
+    """How much of the paper experiment runs: the papers' own sizes by default; ``QUICK`` is the same
+    tables on small images with short GA runs (CI regenerates it under a second configuration and
+    checks every printed number, bench.harness.report_compare)."""
+
+    scale: float = 1.0  # image size factor of every scene (spec_scaling)
+    ga_seeds: tuple[int, ...] = (0, 1, 2, 3, 4)  # sun_ga strategies 1 and 2 (Tables 3, 4)
+    ga_seeds_s3: tuple[int, ...] = tuple(range(10))  # strategy 3 (Tables 6, 7): the rows readers compare most
+    generations: int = 0  # GA generations (0: the paper's 2000 / 500)
+    fig6_sigmas: tuple[float, ...] = (0.0, 0.25, 0.5, 0.75, 1.0)
+    fig6_seeds: tuple[int, ...] = (0, 1, 2, 3, 4)
+    sphere_postures: int = 0  # 0: the scene's own (10)
+    name: str = "paper"
+
+
+QUICK = PaperSettings(scale=0.25, ga_seeds=(0, 1, 2), ga_seeds_s3=(0, 1, 2, 3, 4), generations=60,
+                      fig6_sigmas=(0.0, 0.5, 1.0), fig6_seeds=(0, 1), sphere_postures=3, name="paper-quick")
 
 
 @dataclass
@@ -41,6 +61,7 @@ class Context:
     setups: dict = field(default_factory=dict)
     provenance: dict | None = None  # computed once, when the run ends (bench.harness.provenance)
     warnings: dict = field(default_factory=dict)  # {(scene, method): its calibrations' warnings} (ci; regress shows them)
+    settings: PaperSettings = field(default_factory=PaperSettings)  # the paper experiment's sizes
 
     @property
     def cache(self) -> Path:

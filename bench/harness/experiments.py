@@ -66,6 +66,7 @@ from uwbench.bench.harness.paper_run import (
     paper,
     paper_captures,
     paper_condition,
+    paper_quick,
 )
 from uwbench.bench.harness.paper_sun import (
     SUN_GA_OPTIONS,
@@ -118,7 +119,8 @@ def _peers_index(ctx: Context, result: dict, prov: dict) -> None:
     write_peers_index(ctx, result, prov)
 
 # name -> (run, default output folder, index writer called with the run's result and provenance, or None)
-EXPERIMENTS = {"paper": (paper, Path("reports/paper"), write_paper_index), "ci": (ci, Path("reports/ci"), None),
+EXPERIMENTS = {"paper": (paper, Path("reports/paper"), write_paper_index),
+               "paper-quick": (paper_quick, Path("reports/paper-quick"), None), "ci": (ci, Path("reports/ci"), None),
                "realism": (_realism, Path("reports/realism"), None), "peers": (_peers, Path("reports/peers"), _peers_index)}
 
 
@@ -130,7 +132,7 @@ def run(experiment: str, out: str | Path | None = None, captures: str | Path = "
     from uwbench.bench.harness.conditions import check_conditions
 
     ctx = Context(Path(out) if out else default_out, Path(captures), workers, scheduler, progress)
-    if conditions is not None and experiment != "paper":
+    if conditions is not None and experiment != "paper":  # paper-quick: the clean condition alone
         raise DataError(f"--condition: only the paper experiment has conditions (got {experiment})")
     ctx.conditions = check_conditions(conditions if conditions is not None else CONDITIONS)
     ctx.out.mkdir(parents=True, exist_ok=True)

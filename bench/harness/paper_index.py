@@ -12,8 +12,6 @@ from uwbench.bench.harness import report
 from uwbench.bench.harness.conditions import CONDITIONS
 from uwbench.bench.harness.experiment_context import Context
 from uwbench.bench.harness.metrics import METRICS, SPLITS
-from uwbench.bench.harness.paper_liu import LIU_FIG6_SEEDS
-from uwbench.bench.harness.paper_sun import SUN_GA_SEEDS
 
 PAPER_FILES = [  # (files, what, conditions it exists under)
     (["sun_tables_3_4_6.md"], "per-image re-projection of sun_ga strategies 1, 2, 3 on sun2024 (Sun Tables 3, 4, 6)", CONDITIONS),
@@ -88,7 +86,7 @@ def _seeds(seeds) -> str:
 
 
 def _ratio_cell(value, paper: float) -> float | None:
-    """A table cell (a number, or 'median [min–max]') over the paper's value."""
+    """A table cell (a number, or 'median [90 % interval of the median]') over the paper's value."""
     if value is None:
         return None
     try:
@@ -136,12 +134,12 @@ def write_paper_index(ctx: Context, result: dict, prov: dict) -> None:
     ]
     for key, label in (("sun2024", "sun2024"), ("sun2024-tilted", "sun2024-tilted (port tilted 3°)")):
         lines += [f"## Sun Table 7 on {label}, every condition (px, deg, mm; train = the 10 calibration images, "
-                  f"held-out = 5 more; sun_ga: median [min–max] over GA seeds {_seeds(SUN_GA_SEEDS)})", "",
-                  report.markdown_table(_table7_side_by_side(result, key), floatfmt=".4f"), ""]
+                  f"held-out = 5 more; sun_ga: median [90 % interval of the median] over the GA seeds of its table)", "",
+                  report.markdown_table(_table7_side_by_side(result, key)), ""]
     bar = _spherebar_side_by_side(result)
     if bar is not None:
         lines += ["## Liu Table 4, the ball bar, every condition (mm; measured − true over the 10 postures)", "",
-                  report.markdown_table(bar, floatfmt=".3f"), ""]
+                  report.markdown_table(bar), ""]
     lines += [
         "## Metric definitions (e = observed − predicted pixel)",
         "",
@@ -158,11 +156,13 @@ def write_paper_index(ctx: Context, result: dict, prov: dict) -> None:
                      f"{s['views']['distance_mm'][0]:g}–{s['views']['distance_mm'][1]:g} | {b['cols']}×{b['rows']} × {b['square_mm']:g} mm |")
     lines += [
         "", "Synthetic inputs (liu_fig6 corner noise, liu_fig8) are the exact corner projections of the same specs plus "
-        f"seeded Gaussian noise (Fig. 6: noise seeds {_seeds(LIU_FIG6_SEEDS)}; Fig. 8: seed 0). The image-noise axis "
+        f"seeded Gaussian noise (Fig. 6: noise seeds {_seeds(ctx.settings.fig6_seeds)}; Fig. 8: seed 0). The image-noise axis "
         "(noise added to the rendered images before detection) is the built-in sweep `liu-fig6-image`, not part of this "
         "run: Liu's Fig. 6 adds its noise to the corner data. sun_ga in "
-        f"Sun's tables: median [min–max] over GA seeds {_seeds(SUN_GA_SEEDS)} (the convergence figure: seed "
-        f"{SUN_GA_SEEDS[0]}); GA seed 0 elsewhere.",
+        f"Sun's tables: median [90 % interval of the median] over GA seeds (S1, S2: "
+        f"{_seeds(ctx.settings.ga_seeds)}; S3: {_seeds(ctx.settings.ga_seeds_s3)}; the convergence figure: seed "
+        f"{ctx.settings.ga_seeds[0]}); GA seed 0 elsewhere. The interval is distribution-free (order statistics, binomial "
+        "coverage ≥ 90 %); the median is printed to the decade of the interval's half-width.",
         "", "## Provenance", "", "```json",
         json.dumps({k: prov[k] for k in ("git_sha", "git_dirty", "versions", "machine", "wall_s")}, indent=1), "```", "",
     ]

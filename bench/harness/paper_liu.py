@@ -80,8 +80,11 @@ def liu_table1(ctx: Context, liu: dict) -> dict:
         v = summary(frame, metric, set_name, split)
         return float(v.iloc[0]) if len(v) else None
 
+    # Unit vectors and rotation vectors at 1e-4 (absolute), translations at 0.01 mm, scalars at 3 significant
+    # digits (report.fmt_value): each as fine as it reproduces across CPUs.
     fmt = lambda v: "(" + ", ".join(f"{x:.4f}" for x in v) + ")"  # noqa: E731
-    f3 = lambda v: "—" if v is None else f"{v:.4f}"  # noqa: E731
+    fmt_mm = lambda v: "(" + ", ".join(f"{x:.2f}" for x in v) + ")"  # noqa: E731
+    f3 = lambda v: "—" if v is None else report.fmt_value(v)  # noqa: E731
 
     def cells(fn):
         """{column: text} of every liu_4d reading's initial and optimized columns; fn(calibration, stage) -> text."""
@@ -102,10 +105,10 @@ def liu_table1(ctx: Context, liu: dict) -> dict:
                      PAPER_COL: " / ".join(fmt(LIU_TABLE1["normal"][k]) for k in ("truth", "initial", "optimized")) + f"; {fmt(paper3['normal'])}"})
         coef = runs[LIU_4D.label].extra.get("glass_equivalent", {}).get(cam, {}).get("coefficient", 0.0)
         d0_equiv = tc["port"]["d0_mm"] + coef * tc["port"]["t_mm"]
-        rows.append({"camera": cam, "quantity": "d0 (mm)", "truth": f"{tc['port']['d0_mm']:.3f} (glass t {tc['port']['t_mm']:g} mm: "
-                     f"equivalent air layer {d0_equiv:.3f})",
-                     **cells(lambda c, st, cam=cam: f"{(c.extra['initial'][cam]['d0_mm'] if st == 'initial' else c.camera(cam).port.d0_mm):.3f}"),
-                     "refractive_ba": f"{rb.camera(cam).port.d0_mm:.3f}",
+        rows.append({"camera": cam, "quantity": "d0 (mm)", "truth": f"{tc['port']['d0_mm']:g} (glass t {tc['port']['t_mm']:g} mm: "
+                     f"equivalent air layer {report.fmt_value(d0_equiv)})",
+                     **cells(lambda c, st, cam=cam: f3(c.extra['initial'][cam]['d0_mm'] if st == 'initial' else c.camera(cam).port.d0_mm)),
+                     "refractive_ba": f3(rb.camera(cam).port.d0_mm),
                      PAPER_COL: " / ".join(str(LIU_TABLE1["d0_mm"][k]) for k in ("truth", "initial", "optimized")) + f"; {paper3['d0_mm']}"})
         rows.append({"camera": cam, "quantity": "initial values from", "truth": "",
                      **cells(lambda c, st, cam=cam: (f"train view {c.extra['initial'][cam]['from_view']} "
@@ -118,20 +121,20 @@ def liu_table1(ctx: Context, liu: dict) -> dict:
                  **cells(lambda c, st: f"in air (R_a): {fmt(c.extra['stereo_air']['rvec'])}" if st == "initial"
                          else f"under water (R_w): {fmt(c.extra['stereo_water']['rvec'])}"),
                  "refractive_ba": fmt(rv_rb), PAPER_COL: f"R_a {fmt(LIU_TABLE2_RIG['R_a'])}; R_w {fmt(LIU_TABLE3['R_w'])}"})
-    rows.append({"camera": "right from left", "quantity": "T (mm)", "truth": fmt(t_true),
-                 **cells(lambda c, st: f"in air (T_a): {fmt(c.extra['stereo_air']['T_mm'])}" if st == "initial"
-                         else f"under water (T_w): {fmt(c.extra['stereo_water']['T_mm'])}"),
-                 "refractive_ba": fmt(t_rb), PAPER_COL: f"T_a {fmt(LIU_TABLE2_RIG['T_a'])}; T_w {fmt(LIU_TABLE3['T_w'])}"})
+    rows.append({"camera": "right from left", "quantity": "T (mm)", "truth": fmt_mm(t_true),
+                 **cells(lambda c, st: f"in air (T_a): {fmt_mm(c.extra['stereo_air']['T_mm'])}" if st == "initial"
+                         else f"under water (T_w): {fmt_mm(c.extra['stereo_water']['T_mm'])}"),
+                 "refractive_ba": fmt_mm(t_rb), PAPER_COL: f"T_a {fmt(LIU_TABLE2_RIG['T_a'])}; T_w {fmt(LIU_TABLE3['T_w'])}"})
     b_true = float(np.linalg.norm(t_true))
-    rows.append({"camera": "both", "quantity": "baseline error (mm)", "truth": f"{b_true:.3f} (true baseline)",
-                 **cells(lambda c, st: f"{np.linalg.norm(c.extra['stereo_air']['T_mm']) - b_true:+.4f}" if st == "initial"
-                         else f"{g(dfs[c_label(c)], 'baseline_error_mm', '-', '-'):+.4f}"),
-                 "refractive_ba": f"{g(dfs['refractive_ba'], 'baseline_error_mm', '-', '-'):+.4f}", PAPER_COL: ""})
+    rows.append({"camera": "both", "quantity": "baseline error (mm)", "truth": f"{b_true:.2f} (true baseline)",
+                 **cells(lambda c, st: f"{np.linalg.norm(c.extra['stereo_air']['T_mm']) - b_true:+.2f}" if st == "initial"
+                         else f"{g(dfs[c_label(c)], 'baseline_error_mm', '-', '-'):+.2f}"),
+                 "refractive_ba": f"{g(dfs['refractive_ba'], 'baseline_error_mm', '-', '-'):+.2f}", PAPER_COL: ""})
     for split, label in (("train", "mean reprojection, train, own poses (px)"),
                          ("train_refit", "mean reprojection, train, poses re-fit (px)"),
                          ("held_out", "mean reprojection, held out (px)")):
         rows.append({"camera": "both", "quantity": label, "truth": f3(g(df_truth, "reprojection_px", split)),
-                     **cells(lambda c, st, split=split: (f"{np.mean([c.extra['initial'][k]['mean_reprojection_px'] for k in ('left', 'right')]):.4f}"
+                     **cells(lambda c, st, split=split: (f3(np.mean([c.extra['initial'][k]['mean_reprojection_px'] for k in ('left', 'right')]))
                                                          if split == "train" else "") if st == "initial"
                              else f3(g(dfs[c_label(c)], "reprojection_px", split))),
                      "refractive_ba": f3(g(dfs["refractive_ba"], "reprojection_px", split)),
@@ -258,9 +261,16 @@ def _truth_refit_held_out(truth: dict, obs_path, held: list[int]):
 
 def _held_out_px(c, obs_path, truth, label) -> float | None:
     """Mean ‖e‖ over the held-out views' corners of ``obs_path`` with the calibration's (stored) held-out poses."""
-    f = score(c, obs_path, truth, scene="liu_fig6", method=label)
-    v = summary(f, "reprojection_px", "water", "held_out")
-    return float(v.iloc[0]) if len(v) and np.isfinite(v.iloc[0]) else None
+    from uwbench.methods.observations import load_observations
+    from uwbench.methods.residuals import view_errors
+
+    obs = load_observations(obs_path)
+    errs = [e for k in c.held_out.get("water", []) for e in view_errors(c, obs, "water", k).values()]
+    if not errs:
+        return None
+    e = np.concatenate(errs)
+    v = float(np.linalg.norm(e, axis=1).mean())
+    return v if np.isfinite(v) else None
 
 
 def band(values) -> tuple[float, float, float] | None:
@@ -421,7 +431,7 @@ def fig8_text(df: pd.DataFrame, sigma_px: float, reconcile: dict, seed: int) -> 
             *([f"Not converged: {', '.join(failed['method'])}"] if len(failed) else []),
         ],
     )
-    return head + report.markdown_table(pd.DataFrame(tab), floatfmt=".3f")
+    return head + report.markdown_table(pd.DataFrame(tab))
 
 
 def spherebar_calibrations(ctx: Context, sc: dict, held_out: str, desc: str, methods: list[str] | None = None) -> dict:

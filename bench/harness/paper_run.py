@@ -11,7 +11,7 @@ import logging
 import sys
 from pathlib import Path
 
-from uwbench.bench.harness.experiment_context import Context
+from uwbench.bench.harness.experiment_context import QUICK, Context, PaperSettings
 from uwbench.bench.harness.paper_liu import liu_fig6, liu_fig8, liu_table1, liu_table4
 from uwbench.bench.harness.paper_sun import sun_table7, sun_tables
 from uwbench.bench.harness.pipeline import (
@@ -26,11 +26,20 @@ from uwbench.bench.harness.pipeline import preset_spec as _spec
 PAPER_SCENES = (("sun2024", True), ("sun2024-tilted", True), ("liu2022-sim", False))
 
 
-def paper_captures(root: Path, condition: str, scenes=PAPER_SCENES) -> None:
+def paper_spec(name: str, condition: str, settings: PaperSettings):
+    """A paper scene at the settings' size (its sphere bar reduced to settings.sphere_postures when set)."""
+    spec = _spec(name, scale=settings.scale, condition=condition)
+    if settings.sphere_postures and spec.sphere_bar is not None:
+        spec = dataclasses.replace(spec, name=f"{spec.name}-postures{settings.sphere_postures}",
+                                   sphere_bar=dataclasses.replace(spec.sphere_bar, postures=settings.sphere_postures))
+    return spec
+
+
+def paper_captures(root: Path, condition: str, scenes=PAPER_SCENES, settings: PaperSettings | None = None) -> None:
     """Render and detect ``scenes`` of the paper under ``condition`` (what paper_condition's scene
     calls then find in the cache), without progress bars: the background work of :func:`paper`."""
     for name, heldout in scenes:
-        spec = _spec(name, condition=condition)
+        spec = paper_spec(name, condition, settings or PaperSettings())
         prepare(spec, root, progress=False)
         if heldout:
             prepare(_heldout_spec(spec), root, progress=False)
@@ -48,7 +57,7 @@ def paper_condition(ctx: Context) -> dict:
     def ask(name, heldout):
         if ctx.before_scenes is not None:
             ctx.before_scenes()
-        return scene(ctx, _spec(name, condition=cond), heldout=heldout)
+        return scene(ctx, paper_spec(name, cond, ctx.settings), heldout=heldout)
 
     sun = ask(*PAPER_SCENES[0])
     if ctx.on_scenes_ready is not None:
@@ -58,7 +67,7 @@ def paper_condition(ctx: Context) -> dict:
     liu = ask(*PAPER_SCENES[2])
     t1 = liu_table1(ctx, liu)
     # Figs. 6 and 8 use synthetic corners and points (no images): the same under every condition, so run once.
-    f6 = liu_fig6(ctx, liu) if cond == "clean" else None
+    f6 = liu_fig6(ctx, liu, seeds=ctx.settings.fig6_seeds, sigmas=ctx.settings.fig6_sigmas) if cond == "clean" else None
     f8 = liu_fig8(ctx) if cond == "clean" else None
     t4 = liu_table4(ctx, liu)
     return {"table7": t7, "table1": t1, "fig6": f6, "fig8": f8, "table4": t4}
@@ -90,7 +99,7 @@ def paper(ctx: Context) -> dict:
     def render_ahead():
         try:
             for cond, scenes in work:
-                paper_captures(ctx.root, cond, scenes)
+                paper_captures(ctx.root, cond, scenes, ctx.settings)
         except BaseException as exc:  # noqa: BLE001 - raised in the main thread when it next asks for captures
             background["error"] = exc
 
@@ -119,3 +128,10 @@ def paper(ctx: Context) -> dict:
             logging.getLogger("uwbench.paper").warning(
                 "the background render failed (%s: %s); the main thread rendered what it needed itself", type(exc).__name__, exc)
     return results
+
+
+def paper_quick(ctx: Context) -> dict:
+    """The paper's tables on small images with short GA runs (experiment_context.QUICK), clean condition
+    only: what CI regenerates under a second configuration to check that every printed number holds."""
+    ctx = dataclasses.replace(ctx, settings=QUICK, conditions=("clean",))
+    return paper(ctx)

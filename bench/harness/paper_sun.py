@@ -32,7 +32,7 @@ TABLE7_OPTIONS = {"liu_4d": {"held_out": ""}}
 # What a datasheet-level prior costs: the priors a user would take from a datasheet instead of the
 # truth: the glass 0.5 mm thicker than it is, and sea water's index in a fresh-water tank.
 DATASHEET_PRIORS = {"t_mm": 0.5, "n_water": 1.340}  # t: added to the scene's prior; n_water: the prior itself
-# sun_ga is a random algorithm: its rows are the median [min–max] over these GA seeds, each run with
+# sun_ga is a random algorithm: its rows are the median [90 % interval of the median] over these GA seeds, each run with
 # the paper's protocol and operators (sun_ga's defaults, stated here so the tables say what ran).
 SUN_GA_SEEDS = (0, 1, 2, 3, 4)
 SUN_GA_OPTIONS = {"operators": "paper", "final_extrinsics": "none"}
@@ -46,14 +46,15 @@ SUN_PROTOCOLS = {
 }
 
 
+def _seed_list(seeds) -> str:
+    seeds = list(seeds)
+    return f"{seeds[0]}–{seeds[-1]}" if len(seeds) > 2 and seeds == list(range(seeds[0], seeds[-1] + 1)) else ", ".join(map(str, seeds))
+
+
 def _spread(values) -> str:
-    """'median [min–max]' of a GA row's values over the seeds (— when none); '(n/N seeds)' when some are missing."""
-    values = list(values)
-    v = np.asarray([x for x in values if x is not None and np.isfinite(x)], float)
-    if not len(v):
-        return "—"
-    n = "" if len(v) == len(values) else f" ({len(v)}/{len(values)} seeds)"
-    return f"{np.median(v):.4f} [{v.min():.4f}–{v.max():.4f}]{n}"
+    """A GA row's values over the seeds: 'median [low–high]', [low, high] the median's 90 % interval
+    (report.fmt_spread); '(n/N seeds)' when some runs did not converge."""
+    return report.fmt_spread(values)
 
 
 def _per_image(c: Calibration, key: str = "per_image_reprojection_px") -> dict[int, float]:
@@ -62,14 +63,16 @@ def _per_image(c: Calibration, key: str = "per_image_reprojection_px") -> dict[i
     return {int(k): float(v) for k, v in c.extra.get(key, {}).items() if v is not None} if c.converged else {}
 
 
-def sun_per_image_table(runs: dict, truth: dict | None = None, seeds=SUN_GA_SEEDS, refit: dict | None = None) -> pd.DataFrame:
-    """Tables 3, 4, 6 from ``runs[(strategy, seed)]``: per image the median [min–max] over the GA seeds of
+def sun_per_image_table(runs: dict, truth: dict | None = None, seeds=SUN_GA_SEEDS, refit: dict | None = None,
+                        seeds_s3=None) -> pd.DataFrame:
+    """Tables 3, 4, 6 from ``runs[(strategy, seed)]``: per image the median [90 % interval of the median] over the GA seeds of
     sun_ga's own per-image error (extra) under each protocol reading (strategy 1 fits every image at
     once: one reading), the GA's t_z, beside the paper's; ``refit[seed]``: strategy 3's per-image errors
     with the poses re-fitted (sun_ga.refit_per_image), a column of ours."""
     n = max(len(_per_image(c)) for c in runs.values())
     true_tz = [v["camera_from_board"]["cam0"]["t"][2] for v in truth["sets"]["water"]] if truth else [None] * n
     readings = {1: ("carried",), 2: tuple(SUN_PROTOCOLS), 3: tuple(SUN_PROTOCOLS)}
+    by_strategy = {1: seeds, 2: seeds, 3: seeds if seeds_s3 is None else seeds_s3}
 
     def col(k, protocol):
         return f"S{k} ours" if k == 1 else f"S{k} ours ({protocol})"
@@ -80,24 +83,24 @@ def sun_per_image_table(runs: dict, truth: dict | None = None, seeds=SUN_GA_SEED
         for k, paper in ((1, SUN_TABLE3), (2, SUN_TABLE4), (3, SUN_TABLE6)):
             for protocol in readings[k]:
                 key = SUN_PROTOCOLS[protocol][0]
-                row[col(k, protocol)] = _spread(_per_image(runs[(k, s)], key).get(i) for s in seeds)
+                row[col(k, protocol)] = _spread(_per_image(runs[(k, s)], key).get(i) for s in by_strategy[k])
             if k != 3:
-                row[f"S{k} GA t_z (mm)"] = _spread(_per_image(runs[(k, s)], "per_image_tz_mm").get(i) for s in seeds)
+                row[f"S{k} GA t_z (mm)"] = _spread(_per_image(runs[(k, s)], "per_image_tz_mm").get(i) for s in by_strategy[k])
             row[f"S{k} paper"] = paper[i] if i < len(paper) else None
         if refit is not None:
-            row["S3 re-fit (ours)"] = _spread(refit[s].get(i) for s in seeds)
+            row["S3 re-fit (ours)"] = _spread(refit[s].get(i) for s in by_strategy[3])
         rows.append(row)
     avg = {"image": "Average", "t_z true (mm)": None}
     for k, paper in ((1, SUN_TABLE3), (2, SUN_TABLE4), (3, SUN_TABLE6)):
         for protocol in readings[k]:
             key = SUN_PROTOCOLS[protocol][0]
             avg[col(k, protocol)] = _spread(np.mean(list(_per_image(runs[(k, s)], key).values())) if _per_image(runs[(k, s)], key)
-                                            else None for s in seeds)
+                                            else None for s in by_strategy[k])
         if k != 3:
             avg[f"S{k} GA t_z (mm)"] = None
         avg[f"S{k} paper"] = float(np.mean(paper))
     if refit is not None:
-        avg["S3 re-fit (ours)"] = _spread(np.mean(list(refit[s].values())) if refit[s] else None for s in seeds)
+        avg["S3 re-fit (ours)"] = _spread(np.mean(list(refit[s].values())) if refit[s] else None for s in by_strategy[3])
     return pd.DataFrame(rows + [avg])
 
 
@@ -129,9 +132,16 @@ def shape_line(runs: dict, seeds=SUN_GA_SEEDS) -> str:
     return "Shape, first image → last: " + "; ".join(parts) + "."
 
 
-def sun_ga_jobs(obs, strategies=(1, 2, 3), seeds=SUN_GA_SEEDS) -> dict:
-    """The sun_ga runs of Tables 3/4/6/7: SUN_GA_OPTIONS per strategy and seed."""
-    return {(k, s): ("sun_ga", obs, {"strategy": k, "seed": s, **SUN_GA_OPTIONS}) for k in strategies for s in seeds}
+def sun_ga_jobs(obs, strategies=(1, 2, 3), seeds=SUN_GA_SEEDS, generations: int = 0, seeds_s3=None) -> dict:
+    """The sun_ga runs of Tables 3/4/6/7: SUN_GA_OPTIONS per strategy and seed (``seeds_s3``: strategy 3's, if other)."""
+    gens = {"generations": generations} if generations else {}
+    return {(k, s): ("sun_ga", obs, {"strategy": k, "seed": s, **SUN_GA_OPTIONS, **gens}) for k in strategies
+            for s in (seeds_s3 if k == 3 and seeds_s3 is not None else seeds)}
+
+
+def _ga_jobs(ctx: Context, obs, strategies=(1, 2, 3)) -> dict:
+    st = ctx.settings
+    return sun_ga_jobs(obs, strategies, st.ga_seeds, st.generations, st.ga_seeds_s3)
 
 
 def _sun_ga_settings_note(c: Calibration) -> str:
@@ -143,15 +153,17 @@ def _sun_ga_settings_note(c: Calibration) -> str:
 def sun_tables(ctx: Context, sun: dict) -> dict:
     from uwbench.methods.sun_ga import refit_per_image
 
-    runs = ctx.calibrate(sun_ga_jobs(sun["obs"]), "sun_ga strategies x GA seeds")
+    st = ctx.settings
+    runs = ctx.calibrate(_ga_jobs(ctx, sun["obs"]), "sun_ga strategies x GA seeds")
     # Our re-fit column: the same strategy-3 runs with final_extrinsics=lsq's poses, computed here
     # (least squares on the GA's result) rather than by running each GA again.
     obs = load_observations(sun["obs"])
-    refit = {s: refit_per_image(runs[(3, s)], obs) for s in SUN_GA_SEEDS}
-    df = sun_per_image_table(runs, sun["truth"], refit=refit)
-    times = {k: float(np.median([runs[(k, s)].runtime_s for s in SUN_GA_SEEDS])) for k in (1, 2, 3)}
+    refit = {s: refit_per_image(runs[(3, s)], obs) for s in st.ga_seeds_s3}
+    df = sun_per_image_table(runs, sun["truth"], seeds=st.ga_seeds, refit=refit, seeds_s3=st.ga_seeds_s3)
+    seeds_of = {1: st.ga_seeds, 2: st.ga_seeds, 3: st.ga_seeds_s3}
+    times = {k: float(np.median([runs[(k, s)].runtime_s for s in seeds_of[k]])) for k in (1, 2, 3)}
     rejected = [(f"S{k} seed {s}", c.reason) for (k, s), c in runs.items() if not c.converged]
-    bounds = runs[(1, SUN_GA_SEEDS[0])].extra.get("translation_bounds_mm", {})
+    bounds = runs[(1, st.ga_seeds[0])].extra.get("translation_bounds_mm", {})
     text = report.header(
         "Sun et al. 2024, Tables 3, 4 and 6 — per-image re-projection error of the GA strategies" + condition_title(ctx),
         [
@@ -166,9 +178,9 @@ def sun_tables(ctx: Context, sun: dict) -> dict:
             + SUN_PROTOCOLS["carried"][1] + " (sun_ga's `extra.per_image_reprojection_px`); **own-fit** = "
             + SUN_PROTOCOLS["own-fit"][1] + " (`extra.per_image_reprojection_px_own_fit`). Strategy 1 fits one set of "
             "refraction parameters for all images: one reading.",
-            shape_line(runs),
-            f"Each cell: median [min–max] over GA seeds {', '.join(map(str, SUN_GA_SEEDS))}; Average: the same over the "
-            "seeds' ten-image means. GA: " + _sun_ga_settings_note(runs[(3, SUN_GA_SEEDS[0])]) + ".",
+            shape_line(runs, st.ga_seeds_s3),
+            f"Each cell: median [90 % interval of the median] over GA seeds (S1, S2: {_seed_list(st.ga_seeds)}; S3: {_seed_list(st.ga_seeds_s3)}); "
+            "Average: the same over the seeds' per-image means. GA: " + _sun_ga_settings_note(runs[(3, st.ga_seeds_s3[0])]) + ".",
             "S1: all images at once, 2000 generations; S2: one image at a time, 500 generations; S3: as S2 from "
             "zhang's underwater extrinsics ×(1 ± 0.5). S1, S2 translation bounds ±"
             f"{bounds.get('limit') or 0:.0f} mm ({bounds.get('source', '?')}; the paper's ±500 mm cannot hold the "
@@ -179,12 +191,12 @@ def sun_tables(ctx: Context, sun: dict) -> dict:
             + (" (the runs calibrated in lockstep: each its own time plus its share, by individuals × corners, of the "
                "batched fitness calls; strategy 1 scores ten images per individual)"
                if any("lockstep" in c.extra for c in runs.values()) else "") + ".",
-            f"Runs that did not converge, left out of the spreads ('n/{len(SUN_GA_SEEDS)} seeds'): "
+            "Runs that did not converge, left out of the spreads ('n/N seeds'): "
             + ("; ".join(f"{label}: {reason}" for label, reason in rejected) or "none") + ".",
         ],
     )
-    report.write_text(ctx.out / "sun_tables_3_4_6.md", text + report.markdown_table(df, floatfmt=".4f"))
-    report.plot_ga_convergence({f"s{k}": runs[(k, SUN_GA_SEEDS[0])] for k in (1, 2, 3)}, ctx.out / "sun_ga_convergence.png")
+    report.write_text(ctx.out / "sun_tables_3_4_6.md", text + report.markdown_table(df))
+    report.plot_ga_convergence({f"s{k}": runs[(k, seeds_of[k][0])] for k in (1, 2, 3)}, ctx.out / "sun_ga_convergence.png")
     return runs
 
 
@@ -248,15 +260,16 @@ SUN_GA_ROWS = {"carried": "sun_ga S3 (carried)", "own-fit": "sun_ga S3 (own-fit)
 def _table7(ctx: Context, sc: dict, label: str, paper: bool) -> tuple[pd.DataFrame, dict]:
     obs = sc["obs"]
     jobs = reading_jobs(obs)
-    jobs |= {("sun_ga", s): j for (k, s), j in sun_ga_jobs(obs, strategies=(3,)).items()}
+    jobs |= {("sun_ga", s): j for (k, s), j in _ga_jobs(ctx, obs, strategies=(3,)).items()}
+    seeds = ctx.settings.ga_seeds_s3
     runs = ctx.calibrate(jobs, f"table 7 {label}")
     truth = truth_calibration(sc["truth"], obs)
     frames = {r.label: score(runs[r.label], obs, sc["truth"], scene=label, method=r.label, heldout=sc["heldout"])
               for r in MONO_READINGS}
     frames["truth"] = score(truth, obs, sc["truth"], scene=label, method="truth", heldout=sc["heldout"])
     carried = [score(runs[("sun_ga", s)], obs, sc["truth"], scene=label, method=SUN_GA_ROWS["carried"], heldout=sc["heldout"])
-               for s in SUN_GA_SEEDS]
-    own = [own_fit_frame(f, runs[("sun_ga", s)], obs, SUN_GA_ROWS["own-fit"], label) for f, s in zip(carried, SUN_GA_SEEDS)]
+               for s in seeds]
+    own = [own_fit_frame(f, runs[("sun_ga", s)], obs, SUN_GA_ROWS["own-fit"], label) for f, s in zip(carried, seeds)]
     tab = []
     for r in MONO_READINGS:
         tab.append(_table7_row(r.label, [frames[r.label]], SUN_TABLE7.get(SUN_TABLE7_ROW.get(r.label, "")), paper))
@@ -266,7 +279,7 @@ def _table7(ctx: Context, sc: dict, label: str, paper: bool) -> tuple[pd.DataFra
     tab.append(_table7_row("truth", [frames["truth"]], None, paper))
     df = pd.concat(list(frames.values()) + carried + own, ignore_index=True)
     named = {r.label: runs[r.label] for r in MONO_READINGS}
-    named["sun_ga"] = runs[("sun_ga", SUN_GA_SEEDS[0])]
+    named["sun_ga"] = runs[("sun_ga", seeds[0])]
     named["truth"] = truth
     return df, {"table": pd.DataFrame(tab), "runs": named}
 
@@ -351,13 +364,13 @@ def sun_table7(ctx: Context, sun: dict, tilted: dict) -> dict:
                    "'truth' train (true poses, flat board) shows the bow's own error; with the poses re-fit, and held out, the "
                    "truth is the floor again."] if sc["spec"].render.bow_mm else []),
                 _readings_note() + " liu_4d on all 10 (no 12/4 split here).",
-                f"sun_ga: strategy 3, median [min–max] over GA seeds {', '.join(map(str, SUN_GA_SEEDS))}; "
+                f"sun_ga: strategy 3, median [90 % interval of the median] over GA seeds {_seed_list(ctx.settings.ga_seeds_s3)}; "
                 + _sun_ga_settings_note(res["runs"]["sun_ga"]) + ".",
             ] + (["Paper column: Sun's Table 7 (real photos, 10 images, train), on the rows of the method it names (its Li "
                   "beside lavest and li_efl, its Bashar beside both bashar_linear rows, its GA beside both sun_ga rows)."]
                  if paper else []),
         )
-        body = text + report.markdown_table(res["table"], floatfmt=".4f")
+        body = text + report.markdown_table(res["table"])
         if paper:
             ptab, pdf, priors = _table7_priors(ctx, sc, label, res["table"])
             df = pd.concat([df, pdf], ignore_index=True)
@@ -367,7 +380,7 @@ def sun_table7(ctx: Context, sun: dict, tilted: dict) -> dict:
                      f"{port.t_mm:g}: the glass 0.5 mm thinner than its datasheet), n_water {priors['n_water']:g} (sea water's "
                      f"index; the tank is fresh, {port.n_water:g}), n_glass {priors['n_glass']:g} (true {port.n_glass:g}). "
                      "zhang takes no priors, sun_ga none but n_air (its GA searches the refraction within bounds).\n\n"
-                     + report.markdown_table(ptab, floatfmt=".4f"))
+                     + report.markdown_table(ptab))
         report.write_text(ctx.out / name, body)
         df.to_csv(ctx.out / name.replace(".md", "_metrics.csv"), index=False)
         if paper:

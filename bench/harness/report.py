@@ -37,17 +37,85 @@ def header(title: str, notes: list[str]) -> str:
     return f"# {title}\n\n" + "".join(f"- {n}\n" for n in notes) + "\n"
 
 
+# Printed precision. A deterministic number is printed with SIGNIFICANT_DIGITS significant digits
+# (integer digits all kept): another CPU, or the renderer's other kernel widths, move the pixels'
+# last bits and with them the detected corners by ~1e-6 px, which moves a method's results by
+# ~1e-5 relative (the measurements in docs/testing.md), well inside the third digit. Below
+# FLOOR the number is float noise (a noise-free fit's 1e-13 px) and is printed as "<1e-06".
+SIGNIFICANT_DIGITS = 3
+FLOOR = 1e-6
+
+
+def fmt_value(v: float, digits: int = SIGNIFICANT_DIGITS) -> str:
+    """v with ``digits`` significant digits, fixed point ('0.0281', '50.1', '1176'); '<1e-06' below FLOOR; '0' for 0."""
+    v = float(v)
+    if not math.isfinite(v):
+        return str(v)
+    if v == 0:
+        return "0"
+    if abs(v) < FLOOR:
+        return f"{'-' if v < 0 else ''}<{FLOOR:.0e}"
+    decimals = max(0, digits - 1 - math.floor(math.log10(abs(v))))
+    text = f"{v:.{decimals}f}"
+    # Rounding can add a digit (0.09996 -> '0.1000'): one decimal fewer then keeps the count.
+    if decimals and len(text.lstrip("-").replace(".", "").lstrip("0")) > digits:
+        text = f"{v:.{decimals - 1}f}"
+    return text
+
+
 def _fmt(v, floatfmt: str) -> str:
     if v is None or (isinstance(v, float) and math.isnan(v)):
         return "—"
     if isinstance(v, (bool, np.bool_)):
         return "yes" if v else "no"
     if isinstance(v, (float, np.floating)):
-        return format(float(v), floatfmt)
+        return fmt_value(v) if floatfmt == "sig" else format(float(v), floatfmt)
     return str(v)
 
 
-def markdown_table(df: pd.DataFrame, floatfmt: str = ".4f") -> str:
+def median_interval(values, confidence: float = 0.90) -> tuple[float, float, float, float] | None:
+    """(median, low, high, coverage) of the finite ``values``: [low, high] the distribution-free interval
+    of the median from order statistics, the narrowest symmetric pair (x_(j), x_(n+1-j)) whose binomial
+    coverage is at least ``confidence`` (n = 5: the min and max, 94 %); None without values."""
+    from scipy.stats import binom
+
+    v = np.sort(np.asarray([x for x in values if x is not None and np.isfinite(x)], float))
+    n = len(v)
+    if not n:
+        return None
+    best = (0, 1.0)  # (j, coverage) with j 0-based: the interval v[j], v[n-1-j]
+    for j in range(n // 2 + 1):
+        # P(x_(j+1) <= median <= x_(n-j)) = P(j+1 <= B <= n-j-1) for B ~ Binomial(n, 1/2)
+        cover = float(binom.cdf(n - j - 1, n, 0.5) - binom.cdf(j, n, 0.5))
+        if cover >= confidence:
+            best = (j, cover)
+        else:
+            break
+    j, cover = best
+    return float(np.median(v)), float(v[j]), float(v[n - 1 - j]), cover
+
+
+def fmt_spread(values, confidence: float = 0.90) -> str:
+    """'median [low–high]' of a random method's values over its seeds, [low, high] the median's interval
+    (median_interval); the median printed to the decade of the interval's half-width, since its next
+    digit is not reproducible (another seed set, or another CPU, moves it within the interval)."""
+    values = list(values)
+    m = median_interval(values, confidence)
+    if m is None:
+        return "—"
+    med, lo, hi, _ = m
+    half = (hi - lo) / 2
+    if half > 0 and abs(med) >= FLOOR:
+        decimals = max(0, -math.floor(math.log10(half)))
+        med_text = f"{med:.{decimals}f}"
+    else:
+        med_text = fmt_value(med)
+    n_ok = sum(1 for x in values if x is not None and np.isfinite(x))
+    missing = "" if n_ok == len(values) else f" ({n_ok}/{len(values)} seeds)"
+    return f"{med_text} [{fmt_value(lo, 2)}–{fmt_value(hi, 2)}]{missing}"
+
+
+def markdown_table(df: pd.DataFrame, floatfmt: str = "sig") -> str:
     cols = list(df.columns)
     lines = ["| " + " | ".join(cols) + " |", "|" + "|".join(" --- " for _ in cols) + "|"]
     for _, row in df.iterrows():
