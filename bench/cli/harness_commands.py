@@ -1,4 +1,4 @@
-"""The ``uwbench`` commands of the harness: run (an experiment), regress (the CI gate), sweep, bench.
+"""The ``uwbench`` commands of the harness: run (an experiment), regress (the CI gate), sweep, bench, docs.
 
 Each takes the parsed arguments and returns the exit code; an expected error is raised
 (uwbench.core.errors) and reported by bench.cli.main in one line.
@@ -114,3 +114,23 @@ def cmd_bench(args) -> int:
         return benchmarks.run(args.what, args)
     except ValueError as exc:  # the benchmarks parse their list flags (--views 10,30,60): a usage error
         raise UsageError(str(exc)) from None
+
+
+def cmd_docs(args) -> int:
+    from uwbench.bench.harness import doc_numbers
+
+    root = Path(args.root)
+    if not (root / "reports").is_dir():
+        raise UsageError(f"--root {root}: has no reports/ folder; run it in the repository root or give --root")
+    with_blocks, stale = doc_numbers.update_docs(root, check=args.check)
+    if args.check:
+        for s in stale:
+            print(s)
+        n = sum(len(doc_numbers.BLOCK.findall(p.read_text(encoding="utf-8"))) for p in with_blocks)
+        print(f"{n} generated blocks in {len(with_blocks)} docs: " + (f"{len(stale)} differ from the reports" if stale
+                                                                       else "all match the reports"))
+        return 1 if stale else 0
+    for s in stale:
+        print(f"{s.path}: rewrote {s.block}")
+    print(f"{len(stale)} generated blocks rewritten" if stale else "every generated block already matches the reports")
+    return 0

@@ -1,7 +1,7 @@
 """The ``uwbench`` command line: the parser and :func:`main` (exit codes, the one-line error contract).
 
 The commands' implementations live by room: bench.cli.rig_commands (presets, render, detect, import, show,
-compare, calibrate, measure, methods) and bench.cli.harness_commands (run, regress, sweep, bench).
+compare, calibrate, measure, methods) and bench.cli.harness_commands (run, regress, sweep, bench, docs).
 """
 
 from __future__ import annotations
@@ -176,6 +176,11 @@ def build_parser() -> argparse.ArgumentParser:
                    "each (as a user runs them: every run pays its imports), instead of sweeps in this process")
     s.add_argument("--json", help="also write the table as JSON here")
     s.set_defaults(func=harness_commands.cmd_bench)
+
+    s = sub.add_parser("docs", help="rewrite the generated blocks of README.md and docs/*.md from the committed reports")
+    s.add_argument("--check", action="store_true", help="only compare: list the blocks that differ and exit 1 if any does")
+    s.add_argument("--root", default=".", help="the repository root holding README.md, docs/ and reports/ [.]")
+    s.set_defaults(func=harness_commands.cmd_docs)
     return p
 
 
