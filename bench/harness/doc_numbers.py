@@ -20,9 +20,11 @@ from uwbench.core.errors import DataError
 from uwbench.core.files import atomic_write_bytes
 
 COMMAND = "uwbench docs"
-BLOCK = re.compile(r"<!-- generated: ([A-Za-z0-9_]+) -->(.*?)<!-- /generated -->", re.S)
-OPENING = re.compile(r"<!-- generated: ([A-Za-z0-9_]+) -->")
+# A marker quoted in code (`<!-- generated: NAME -->`, as the docs that describe them write it) is text.
+BLOCK = re.compile(r"(?<!`)<!-- generated: ([A-Za-z0-9_]+) -->(.*?)(?<!`)<!-- /generated -->", re.S)
+OPENING = re.compile(r"(?<!`)<!-- generated: ([A-Za-z0-9_]+) -->")
 CLOSING = "<!-- /generated -->"
+CLOSINGS = re.compile(r"(?<!`)<!-- /generated -->")
 
 
 class ReportError(DataError):
@@ -157,12 +159,35 @@ def _csv_value(rows: list[dict[str, str]], name: str, value: str, **key: str) ->
 SUN7, SUN7_TILTED, SUN346 = "paper/sun_table7.md", "paper/sun_table7_tilted.md", "paper/sun_tables_3_4_6.md"
 SUN7_METRICS, LIU1, LIU_FIG6, LIU_FIG8 = "paper/sun_table7_metrics.csv", "paper/liu_table1.md", "paper/liu_fig6.csv", "paper/liu_fig8.csv"
 PEERS, PAPER_PROVENANCE = "peers/peers.md", "paper/provenance.json"
-SUN_GA_ROW = "sun_ga (strategy 3)"
+SUN_GA = "sun_ga"
 REFRACTIVE_METHODS = ("liu_4d", "refractive_ba")
 
 
 def _sun7(r: Reports, name: str = SUN7) -> Table:
     return r.table(name, first_column="method")
+
+
+# A method's default reading where a table shows it beside others (bench.harness.paper_readings labels
+# them): liu_4d's default init is every_view.
+DEFAULT_ROW = {"liu_4d": ("liu_4d (every_view)", "liu_4d")}
+
+
+def _default_row(t: Table, method: str) -> str:
+    for label in DEFAULT_ROW.get(method, (method,)):
+        if label in t.labels():
+            return label
+    return method  # Table.row names the missing row and the rows there are
+
+
+def _sun_ga_row(t: Table) -> tuple[str, ...]:
+    """sun_ga's row under the paper's protocol: the one sun_ga row, or of several the one whose label says 'paper'."""
+    rows = [label for label in t.labels() if label.split(" ")[0] == SUN_GA]
+    if len(rows) > 1:
+        rows = [label for label in rows if "paper" in label]
+    if len(rows) != 1:
+        raise ReportError(f"{t.path}: table {t.section!r} has no single sun_ga row under the paper's protocol (rows: "
+                          f"{', '.join(t.labels())}); update _sun_ga_row in bench/harness/doc_numbers.py")
+    return (rows[0],)
 
 
 def zhang_sun2024(r: Reports) -> str:
@@ -194,7 +219,7 @@ def li_efl_sun2024(r: Reports) -> str:
     values = [v for _, v in per_view]
     where = ("the neglected ray offset matters most near the port" if near > far
              else "the nearest board is not the worst here")
-    return (f"`centre`: average {avg:.4f}, RMSE {rmse:.4f}, reprojection {rep:.4f} px (RMSE / mean {rmse / rep:.2f}); "
+    return (f"li_efl: average {avg:.4f}, RMSE {rmse:.4f}, reprojection {rep:.4f} px (RMSE / mean {rmse / rep:.2f}); "
             f"per view {min(values):.2f}–{max(values):.2f} px, {near:.2f} px on the nearest board (t_z = {near_z:.0f} mm) "
             f"and {far:.2f} px on the farthest ({far_z:.0f} mm): {where}")
 
@@ -217,7 +242,7 @@ def _true_tilt_deg(r: Reports, name: str) -> float:
 
 
 def sun_ga_d0_sun2024(r: Reports) -> str:
-    return f"d0 error {spread(_sun7(r).cell(SUN_GA_ROW, 'd0 err mm'))} mm"
+    return f"d0 error {spread(_sun7(r).cell(_sun_ga_row(_sun7(r)), 'd0 err mm'))} mm"
 
 
 def sun_ga_paper_protocol(r: Reports) -> str:
@@ -230,7 +255,8 @@ def sun_ga_paper_protocol(r: Reports) -> str:
     s1 = t.cell("Average", "S1 ours")
     seeds = re.search(r"\((\d+)/(\d+) seeds\)", s1)
     s1_seeds = f" over the {seeds.group(1)} of {seeds.group(2)} seeds that converged" if seeds else ""
-    tilted = spread(_sun7(r, SUN7_TILTED).cell(SUN_GA_ROW, "Re-projection train"))
+    t7_tilted = _sun7(r, SUN7_TILTED)
+    tilted = spread(t7_tilted.cell(_sun_ga_row(t7_tilted), "Re-projection train"))
     return (f"strategy 3 {spread(t.cell('Average', 'S3 ours'))} px per image (paper {t.cell('Average', 'S3 paper')}), "
             f"with the last image at {number(t.cell(last, 'S3 ours')):.3f} px (its own refraction) and the others at "
             f"{min(others_s3):.2f}–{max(others_s3):.2f} px (medians); our re-fit (`lsq`) "
@@ -242,13 +268,14 @@ def sun_ga_paper_protocol(r: Reports) -> str:
 
 def liu_4d_sun2024_glass(r: Reports) -> str:
     t = _sun7(r)
-    d0 = number(t.cell("liu_4d", "d0 err mm"))
+    liu = _default_row(t, "liu_4d")
+    d0 = number(t.cell(liu, "d0 err mm"))
     glass = re.search(r"true port: tilt [\d.]+°, d0 [\d.]+ mm, t ([\d.]+) mm", r.text(SUN7))
     if not glass:
         raise ReportError(f"{r.root / SUN7}: its header gives no 'true port: … t N mm'")
     t_mm = float(glass.group(1))
     return (f"{d0 / t_mm:+.2f} × t on `sun2024` ({t_mm:g} mm: d0 off by {d0:.2f} mm, normal by "
-            f"{number(t.cell('liu_4d', 'normal err deg')):.3f}°)")
+            f"{number(t.cell(liu, 'normal err deg')):.3f}°)")
 
 
 def _vector(cell: str, where: str) -> list[float]:
@@ -357,7 +384,7 @@ def render(text: str, reports: Reports, path: str | Path = "the doc", blocks: di
     """``text`` with every generated block's content written anew. A block on lines of its own keeps
     its markers on their own lines; an inline one stays inline."""
     blocks = BLOCKS if blocks is None else blocks
-    if text.count(CLOSING) != len(OPENING.findall(text)) or len(BLOCK.findall(text)) != len(OPENING.findall(text)):
+    if len(CLOSINGS.findall(text)) != len(OPENING.findall(text)) or len(BLOCK.findall(text)) != len(OPENING.findall(text)):
         raise ReportError(f"{path}: every '<!-- generated: NAME -->' needs its own '{CLOSING}' after it")
 
     def fill(m: re.Match) -> str:
