@@ -6,20 +6,29 @@ Fitness, Eq. 23: mean over the corners of (du^2 + dv^2), px^2 (lower is better).
 
 GA (Table 2, elitist reservation): a population of N; each generation records the best and mean
 fitness, selects N - 1 parents, crosses them over, mutates them, and re-inserts the current best
-at the first position. The operators (the paper leaves them open; options):
-- selection: tournament of ``tournament_k`` (default 8: with 2, the noise-free sun2024 fit stalls at ~1 px);
-- crossover: BLX-alpha on consecutive parent pairs with probability ``crossover_prob``;
-- mutation: each gene with probability ``mutation_prob`` gets Gaussian noise of standard deviation
-  ``mutation_scale`` x (bound width), the scale decaying geometrically to ``mutation_scale_end`` by
-  the last generation (the GA can then converge finely instead of wandering at a fixed step);
-- everything is clipped to the bounds; the whole population is evaluated at once (individuals x
-  corners), and one seeded numpy Generator drives it, so a run repeats exactly.
+at the first position. The paper leaves the operators open; ``operators`` picks a preset
+(OPERATOR_PRESETS), and ``tournament_k``, ``crossover_prob``, ``mutation_prob`` override its values:
+- ``paper`` (the default): the operators of geatpy's soea_EGA_templet, of which Table 2 is the
+  algorithm description, for real-valued genes: tournament selection of 2; two-point crossover
+  (Xovdp) of row i with row i + (N - 1)/2 with probability 0.7; breeder-GA mutation (Mutbga) of
+  each gene with probability 1/genes, a step of +-0.5 MutShrink (bound width) sum_i alpha_i 2^-i
+  (BGA_SHRINK, BGA_GRADIENT); the prior knowledge (strategy 3's zhang extrinsics, the previous
+  image's refraction genes) seeded as one individual of the first population;
+- ``tuned`` (ours): tournament of 8; BLX-alpha (``blx_alpha``) on consecutive parent pairs with
+  probability 0.9; each gene mutated with probability 0.2 by Gaussian noise of standard deviation
+  ``mutation_scale`` x (bound width), decaying geometrically to ``mutation_scale_end`` by the last
+  generation; the carried refraction genes also spread over the whole first population
+  (REFRACTION_CARRY_SPREAD of their bound widths).
+Under both, everything is clipped to the bounds, the whole population is evaluated at once
+(individuals x corners), and one seeded numpy Generator drives it, so a run repeats exactly.
 
 Strategies (``strategy``, default 3), with the paper's settings as defaults:
-1. all images at once, 6 m + 4 genes, angles in [-pi, pi], translations in [-500, 500] mm,
-   ``generations`` (default 2000 for strategy 1, 500 otherwise);
-2. one image at a time (6 + 4 genes), the refraction genes of each image's population started
-   around the previous image's best (spread REFRACTION_CARRY_SPREAD of their bound widths);
+1. all images at once, 6 m + 4 genes, angles in [-pi, pi], translations in [-L, L] mm
+   (translation_limit: the paper's 500 mm, widened to 1.25 x the largest in-air zhang translation
+   component when the boards are farther, unless ``translation_limit_mm`` sets it), ``generations``
+   (default 2000 for strategy 1, 500 otherwise);
+2. one image at a time (6 + 4 genes), translations in [-L, L] as in 1, each image's population
+   started from the previous image's best refraction genes (as the operators preset seeds them);
 3. as 2, but each image's extrinsics are initialised from zhang on the underwater images and
    bounded by x(1 +- ``bound_fraction``): [v - f|v|, v + f|v|], with a minimum half-width of
    ``min_half_width_rad`` / ``min_half_width_mm`` so that a value near 0 still has room.

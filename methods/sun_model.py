@@ -7,7 +7,8 @@ The model (paper Section 2), for a port perpendicular to the optical axis:
   cos(theta) cos(phi), matches the paper's).
 - refraction, Eq. 4-9 with n_a = 1: r_w = r_a + t r_a / sqrt(n_g^2 h^2 + (n_g^2 - 1) r_a^2)
   + (z - t - h) r_a / sqrt(n_w^2 h^2 + (n_w^2 - 1) r_a^2), solved for r_a by Newton (Eq. 10-11)
-  started at r_a = r_w h / z. g'(r_a) = 1 + t n_g^2 h^2 / (.)^1.5 + (z - t - h) n_w^2 h^2 / (.)^1.5
+  started at the paraxial root r_a = r_w / (1 + t / (n_g h) + (z - t - h) / (n_w h)) (the square
+  roots at their r_a = 0 values; solve_r_a). g'(r_a) = 1 + t n_g^2 h^2 / (.)^1.5 + (z - t - h) n_w^2 h^2 / (.)^1.5
   (Eq. 12 as printed has typos; this is its correct form). A1 = (x_w, y_w) r_a / r_w at depth h.
 - pinhole Eq. 13 (x = x_a / h), distortion Eq. 14 (OpenCV's k1, k2, p1, p2, k3), pixels Eq. 15.
   Intrinsics and distortion come from in-air zhang and stay fixed (the paper's Section 4).
