@@ -201,16 +201,29 @@ def zhang_sun2024(r: Reports) -> str:
             f"{z['zhang']:.1f} mm where the refractive models' reach {max(z[m] for m in REFRACTIVE_METHODS):.1f} mm")
 
 
-def li_efl_sun2024(r: Reports) -> str:
+def _centre_rule_row(r: Reports, t: Table) -> str:
+    """The row of refraction at the optical centre with the in-air camera: ``lavest``, or in reports written
+    before lavest was its own method, the row the table's header says holds that model."""
+    if "lavest" in t.labels():
+        return "lavest"
+    m = re.search(r"(\w+) = in-air K and distortion with refraction at the optical centre", r.text(SUN7))
+    if not m or m.group(1) not in t.labels():
+        raise ReportError(f"{t.path}: no row 'lavest' (refraction at the optical centre) (rows: {', '.join(t.labels())}); "
+                          f"rerun `uwbench run paper`")
+    return m.group(1)
+
+
+def lavest_sun2024(r: Reports) -> str:
     t = _sun7(r)
-    avg, rmse, rep = (number(t.cell("li_efl", c)) for c in ("Average Error train", "RMSE train", "Re-projection train"))
+    row = _centre_rule_row(r, t)
+    avg, rmse, rep = (number(t.cell(row, c)) for c in ("Average Error train", "RMSE train", "Re-projection train"))
     rows = r.csv_rows(SUN7_METRICS)
     depths = r.table(SUN346, first_column="image")
     per_view = []
     for image in depths.labels():
         if not image.isdigit():
             continue
-        v = _csv_value(rows, SUN7_METRICS, "value", method="li_efl", set="water", split="train", view=str(int(image) - 1),
+        v = _csv_value(rows, SUN7_METRICS, "value", method=row, set="water", split="train", view=str(int(image) - 1),
                        camera="all", metric="reprojection_px")
         per_view.append((number(depths.cell(image, "t_z true (mm)")), v))
     if not per_view:
@@ -219,9 +232,10 @@ def li_efl_sun2024(r: Reports) -> str:
     values = [v for _, v in per_view]
     where = ("the neglected ray offset matters most near the port" if near > far
              else "the nearest board is not the worst here")
-    return (f"li_efl: average {avg:.4f}, RMSE {rmse:.4f}, reprojection {rep:.4f} px (RMSE / mean {rmse / rep:.2f}); "
+    label = "" if row == "lavest" else f" (the row {row!r} of reports written before lavest was its own method)"
+    return (f"average {avg:.4f}, RMSE {rmse:.4f}, reprojection {rep:.4f} px (RMSE / mean {rmse / rep:.2f}); "
             f"per view {min(values):.2f}–{max(values):.2f} px, {near:.2f} px on the nearest board (t_z = {near_z:.0f} mm) "
-            f"and {far:.2f} px on the farthest ({far_z:.0f} mm): {where}")
+            f"and {far:.2f} px on the farthest ({far_z:.0f} mm){label}: {where}")
 
 
 def bashar_linear_sun2024(r: Reports) -> str:
@@ -358,7 +372,7 @@ def paper_run_provenance(r: Reports) -> str:
 
 BLOCKS = {
     "zhang_sun2024": zhang_sun2024,
-    "li_efl_sun2024": li_efl_sun2024,
+    "lavest_sun2024": lavest_sun2024,
     "bashar_linear_sun2024": bashar_linear_sun2024,
     "sun_ga_d0_sun2024": sun_ga_d0_sun2024,
     "sun_ga_paper_protocol": sun_ga_paper_protocol,
