@@ -110,3 +110,24 @@ def test_cells_are_read_as_numbers():
     assert dn.number("+0.013") == 0.013
     with pytest.raises(dn.ReportError, match="'—' is not a number"):
         dn.number("—")
+
+
+def test_new_reading_rows_are_picked_by_label(repo):
+    """The lead's rows to come: a `lavest` row holds the centre rule, and of two sun_ga rows the paper protocol's counts."""
+    path = repo / "reports" / dn.SUN7
+    text = path.read_text()
+    li = next(line for line in text.splitlines() if line.startswith("| li_efl |"))
+    ga = next(line for line in text.splitlines() if line.startswith("| sun_ga (strategy 3) |"))
+    lavest = li.replace("| li_efl | yes | 0.1444 |", "| lavest | yes | 0.1500 |")
+    refit = ga.replace("| sun_ga (strategy 3) |", "| sun_ga (strategy 3, re-fit) |").replace("15.0893", "99.0000")
+    paper = ga.replace("| sun_ga (strategy 3) |", "| sun_ga (strategy 3, paper protocol) |")
+    path.write_text(text.replace(li, li + "\n" + lavest).replace(ga, refit + "\n" + paper))
+    metrics = repo / "reports" / dn.SUN7_METRICS
+    rows = metrics.read_text().splitlines()
+    metrics.write_text("\n".join(rows + [r.replace("li_efl,", "lavest,", 1) for r in rows if r.startswith("li_efl,")]) + "\n")
+    reports = dn.Reports(repo / "reports")
+    assert dn.lavest_sun2024(reports).startswith("average 0.1500,") and "written before lavest" not in dn.lavest_sun2024(reports)
+    assert dn.sun_ga_d0_sun2024(reports) == "d0 error 15.0893 [4.9542–32.6624] mm"
+    path.write_text(path.read_text().replace("| sun_ga (strategy 3, paper protocol) |", "| sun_ga (strategy 3, other) |"))
+    with pytest.raises(dn.ReportError, match="no single sun_ga row under the paper's protocol"):
+        dn.sun_ga_d0_sun2024(dn.Reports(repo / "reports"))

@@ -269,6 +269,11 @@ def sun_ga_paper_protocol(r: Reports) -> str:
     s1 = t.cell("Average", "S1 ours")
     seeds = re.search(r"\((\d+)/(\d+) seeds\)", s1)
     s1_seeds = f" over the {seeds.group(1)} of {seeds.group(2)} seeds that converged" if seeds else ""
+    paper_s3 = [number(t.cell(i, "S3 paper")) for i in images]
+    ours_s3 = others_s3 + [number(t.cell(last, "S3 ours"))]
+    alike = min(ours_s3) >= min(paper_s3) / 2 and max(ours_s3) <= 2 * max(paper_s3)
+    verdict = (f"The paper's {min(paper_s3):.2f}–{max(paper_s3):.2f} px per image of its Table 6 is "
+               + ("close to" if alike else "not") + " what its protocol produces on an exact perpendicular-port render")
     t7_tilted = _sun7(r, SUN7_TILTED)
     tilted = spread(t7_tilted.cell(_sun_ga_row(t7_tilted), "Re-projection train"))
     return (f"strategy 3 {spread(t.cell('Average', 'S3 ours'))} px per image (paper {t.cell('Average', 'S3 paper')}), "
@@ -277,7 +282,19 @@ def sun_ga_paper_protocol(r: Reports) -> str:
             f"{spread(t.cell('Average', 'S3 re-fit (ours)'))} px; strategy 2 {spread(t.cell('Average', 'S2 ours'))} px "
             f"(paper {t.cell('Average', 'S2 paper')}); strategy 1 {spread(s1)} px{s1_seeds} (paper {t.cell('Average', 'S1 paper')}). "
             f"On the tilted port the model is misspecified by design (normal error = the tilt; strategy 3 train "
-            f"reprojection {tilted} px under the paper's protocol)")
+            f"reprojection {tilted} px under the paper's protocol). {verdict}")
+
+
+def sun_ga_translation_bounds(r: Reports) -> str:
+    """sun2024's farthest board and the translation bound sun_ga derived for it (the Tables 3, 4, 6 header)."""
+    t = r.table(SUN346, first_column="image")
+    far = max(number(t.cell(i, "t_z true (mm)")) for i in t.labels() if i.isdigit())
+    m = re.search(r"translation bounds ±([\d.]+) mm", r.text(SUN346))
+    if not m:
+        raise ReportError(f"{r.root / SUN346}: its header gives no 'translation bounds ±N mm'")
+    fits = "cannot" if far > 500 else "can"
+    return (f"the paper's [−500, 500] mm {fits} hold sun2024's farthest boards (t_z up to {far:.0f} mm); "
+            f"on sun2024 the derived L is {float(m.group(1)):g} mm")
 
 
 def liu_4d_sun2024_glass(r: Reports) -> str:
@@ -376,6 +393,7 @@ BLOCKS = {
     "bashar_linear_sun2024": bashar_linear_sun2024,
     "sun_ga_d0_sun2024": sun_ga_d0_sun2024,
     "sun_ga_paper_protocol": sun_ga_paper_protocol,
+    "sun_ga_translation_bounds": sun_ga_translation_bounds,
     "liu_4d_sun2024_glass": liu_4d_sun2024_glass,
     "liu_4d_liu2022_sim": liu_4d_liu2022_sim,
     "liu_fig6_sigma": liu_fig6_sigma,

@@ -91,7 +91,7 @@ def write_paper_index(ctx: Context, result: dict, prov: dict) -> None:
         "folder); **tank** = the same scenes, rig, views and seeds imaged under the tank presets' physics (sensor noise, "
         "8-bit JPEG, defocus, forward-scatter PSF, vignetting, a 0.5–1.5 mm board bow, coastal water with lamp "
         "backscatter; files in `tank/`, every table header states the parameters). The papers' numbers are from real "
-        "photos; the tank condition is what brings ours to their magnitude.",
+        "photos; the tables below set ours under both conditions beside them.",
         "",
     ] + _files_table(conds) + [
         "",
