@@ -42,7 +42,7 @@ class PaperSettings:
 
 
 QUICK = PaperSettings(scale=0.25, ga_seeds=(0, 1, 2), ga_seeds_s3=(0, 1, 2, 3, 4), generations=60,
-                      fig6_sigmas=(0.0, 0.5, 1.0), fig6_seeds=(0, 1), sphere_postures=3, name="paper-quick")
+                      fig6_sigmas=(0.0, 1.0), fig6_seeds=(0, 1), sphere_postures=3, name="paper-quick")
 
 
 @dataclass

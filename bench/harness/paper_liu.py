@@ -304,7 +304,8 @@ def fig6_text(liu: dict, df: pd.DataFrame, seeds) -> str:
             for sigma, gs in g.groupby("sigma_px"):
                 b = band(gs[col])
                 fails = int((~gs["converged"].astype(bool)).sum())
-                cell = "—" if b is None else (f"{b[1]:.3g}" if len(gs) == 1 else f"{b[1]:.3g} [{b[0]:.3g}–{b[2]:.3g}]")
+                f = report.fmt_value
+                cell = "—" if b is None else (f(b[1]) if len(gs) == 1 else f"{f(b[1])} [{f(b[0])}–{f(b[2])}]")
                 if fails:
                     cell += f" ({fails}/{len(gs)} failed)"
                 row[f"σ {sigma:g} {tag}"] = cell

@@ -233,9 +233,9 @@ def _value(frame: pd.DataFrame, metric: str, split, set_name="water"):
 
 def _table7_row(label: str, frames: list[pd.DataFrame], paper: tuple | None, with_paper: bool) -> dict:
     """One Table 7 row from one frame (a deterministic method) or one per GA seed (a spread)."""
-    def g(metric, split, set_name="water"):
+    def g(metric, split, set_name="water", fmt=None):
         vals = [_value(f, metric, split, set_name) for f in frames]
-        return vals[0] if len(frames) == 1 else _spread(vals)
+        return vals[0] if len(frames) == 1 else report.fmt_spread(vals, fmt=fmt)
 
     conv = [float(f.loc[f["metric"] == "converged", "value"].iloc[0]) == 1.0 for f in frames]
     row = {"method": label, "converged": all(conv) if len(frames) == 1 else f"{sum(conv)}/{len(conv)} seeds"}
@@ -247,10 +247,11 @@ def _table7_row(label: str, frames: list[pd.DataFrame], paper: tuple | None, wit
             row["Re-projection train (poses re-fit)"] = g("reprojection_px", "train_refit")
     if with_paper:
         row["paper Avg/RMSE/Reproj"] = "/".join(f"{v:.4f}" for v in paper) if paper else ""
-    row["normal err deg"] = g("normal_angle_deg", None, "-")
-    row["d0 err mm"] = g("d0_error_mm", None, "-")
-    row["fx err px"] = g("fx_error_px", None, "-")
-    row["pose t err mm"] = g("translation_error_mm", "train", "water")
+    te = report.TRUTH_ERROR_FORMATS
+    row["normal err deg"] = g("normal_angle_deg", None, "-", te["normal err deg"])
+    row["d0 err mm"] = g("d0_error_mm", None, "-", te["d0 err mm"])
+    row["fx err px"] = g("fx_error_px", None, "-", te["fx err px"])
+    row["pose t err mm"] = g("translation_error_mm", "train", "water", te["pose t err mm"])
     return row
 
 
@@ -370,7 +371,7 @@ def sun_table7(ctx: Context, sun: dict, tilted: dict) -> dict:
                   "beside lavest and li_efl, its Bashar beside both bashar_linear rows, its GA beside both sun_ga rows)."]
                  if paper else []),
         )
-        body = text + report.markdown_table(res["table"])
+        body = text + report.markdown_table(res["table"], formats=report.TRUTH_ERROR_FORMATS)
         if paper:
             ptab, pdf, priors = _table7_priors(ctx, sc, label, res["table"])
             df = pd.concat([df, pdf], ignore_index=True)
@@ -380,7 +381,7 @@ def sun_table7(ctx: Context, sun: dict, tilted: dict) -> dict:
                      f"{port.t_mm:g}: the glass 0.5 mm thinner than its datasheet), n_water {priors['n_water']:g} (sea water's "
                      f"index; the tank is fresh, {port.n_water:g}), n_glass {priors['n_glass']:g} (true {port.n_glass:g}). "
                      "zhang takes no priors, sun_ga none but n_air (its GA searches the refraction within bounds).\n\n"
-                     + report.markdown_table(ptab))
+                     + report.markdown_table(ptab, formats=report.TRUTH_ERROR_FORMATS))
         report.write_text(ctx.out / name, body)
         df.to_csv(ctx.out / name.replace(".md", "_metrics.csv"), index=False)
         if paper:

@@ -95,7 +95,7 @@ def median_interval(values, confidence: float = 0.90) -> tuple[float, float, flo
     return float(np.median(v)), float(v[j]), float(v[n - 1 - j]), cover
 
 
-def fmt_spread(values, confidence: float = 0.90) -> str:
+def fmt_spread(values, confidence: float = 0.90, fmt: str | None = None) -> str:
     """'median [low–high]' of a random method's values over its seeds, [low, high] the median's interval
     (median_interval); the median printed to the decade of the interval's half-width, since its next
     digit is not reproducible (another seed set, or another CPU, moves it within the interval)."""
@@ -104,22 +104,38 @@ def fmt_spread(values, confidence: float = 0.90) -> str:
     if m is None:
         return "—"
     med, lo, hi, _ = m
+    n_ok = sum(1 for x in values if x is not None and np.isfinite(x))
+    missing = "" if n_ok == len(values) else f" ({n_ok}/{len(values)} seeds)"
+    if fmt is not None:  # a fixed precision (TRUTH_ERROR_FORMATS): all three at it
+        return f"{format(med, fmt)} [{format(lo, fmt)}–{format(hi, fmt)}]{missing}"
     half = (hi - lo) / 2
     if half > 0 and abs(med) >= FLOOR:
         decimals = max(0, -math.floor(math.log10(half)))
         med_text = f"{med:.{decimals}f}"
     else:
         med_text = fmt_value(med)
-    n_ok = sum(1 for x in values if x is not None and np.isfinite(x))
-    missing = "" if n_ok == len(values) else f" ({n_ok}/{len(values)} seeds)"
     return f"{med_text} [{fmt_value(lo, 2)}–{fmt_value(hi, 2)}]{missing}"
 
 
-def markdown_table(df: pd.DataFrame, floatfmt: str = "sig") -> str:
+# Truth-based errors are small differences of large estimates (fx ~ 1400 px, d0 ~ 20 mm): they
+# reproduce to the estimate's own precision, an absolute one, not to three significant digits of the
+# difference. Measured with `uwbench reproduce` between two configurations (docs/testing.md): a
+# second configuration moves fx by ~0.003 px, a normal by ~0.001 deg, d0 and poses by ~0.006 mm.
+TRUTH_ERROR_FORMATS = {"fx err px": ".1f", "normal err deg": ".2f", "d0 err mm": ".2f", "pose t err mm": ".2f"}
+
+
+def markdown_table(df: pd.DataFrame, floatfmt: str = "sig", formats: dict[str, str] | None = None) -> str:
+    """A pipe table; floats as ``floatfmt`` ('sig': fmt_value) except in the columns whose name contains a
+    key of ``formats`` (its format, e.g. '.2f'; the first key that matches)."""
     cols = list(df.columns)
+
+    def fmt_of(col: str) -> str:
+        return next((f for k, f in (formats or {}).items() if k in col), floatfmt)
+
+    col_fmt = {c: fmt_of(c) for c in cols}
     lines = ["| " + " | ".join(cols) + " |", "|" + "|".join(" --- " for _ in cols) + "|"]
     for _, row in df.iterrows():
-        lines.append("| " + " | ".join(_fmt(row[c], floatfmt) for c in cols) + " |")
+        lines.append("| " + " | ".join(_fmt(row[c], col_fmt[c]) for c in cols) + " |")
     return "\n".join(lines) + "\n"
 
 
