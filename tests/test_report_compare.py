@@ -61,3 +61,41 @@ def test_folders_are_compared_file_by_file(tmp_path):
     (b / "tank" / "u.md").write_text(TABLE)
     (b / "t.md").write_text(TABLE)
     assert compare_folders(a, b) == []
+
+
+def test_numbers_print_with_three_significant_digits_and_float_noise_as_a_floor():
+    from uwbench.bench.harness.report import fmt_value
+
+    assert [fmt_value(v) for v in (0.02812, 50.1448, 1176.185, 0.0, -20.0, 0.099996, 1.9e-13)] == \
+        ["0.0281", "50.1", "1176", "0", "-20.0", "0.100", "<1e-06"]
+
+
+def test_the_median_interval_is_the_order_statistics_with_binomial_coverage():
+    from scipy.stats import binom
+
+    from uwbench.bench.harness.report import fmt_spread, median_interval
+
+    med, lo, hi, cover = median_interval([5.0, 1.0, 4.0, 2.0, 3.0])
+    assert (med, lo, hi) == (3.0, 1.0, 5.0) and cover == pytest.approx(1 - 2 / 32)
+    med, lo, hi, cover = median_interval(range(10))  # x_(2), x_(9): P(2 <= B <= 8), B ~ Bin(10, 1/2)
+    assert (lo, hi) == (1.0, 8.0) and cover == pytest.approx(binom.cdf(8, 10, 0.5) - binom.cdf(1, 10, 0.5)) and cover >= 0.9
+    assert median_interval([None, float("nan")]) is None
+    # The median printed to the decade of the interval's half-width: 1.71 with [1.0, 6.9] is '2'.
+    assert fmt_spread([1.04, 1.5, 1.71, 3.0, 6.92]) == "2 [1.0–6.9]"
+    assert fmt_spread([0.1, None, 0.2]) == "0.15 [0.10–0.20] (2/3 seeds)"
+    assert fmt_spread([0.5, 0.6, 0.7], fmt=".2f") == "0.60 [0.50–0.70]"
+
+
+def test_the_seed_count_a_gap_needs_is_computed_from_the_interval():
+    import pandas as pd
+
+    from uwbench.bench.harness.paper_sun import seeds_needed_line
+
+    def frame(v):
+        return pd.DataFrame([{"method": "m", "scene": "s", "set": "water", "split": "train", "view": "all", "camera": "all",
+                              "metric": "reprojection_px", "value": v, "unit": "px"}])
+
+    wide = [frame(v) for v in (0.1, 0.5, 1.0, 1.5, 9.0)]  # interval 0.1–9.0 around 1.0: 8.9 px wide
+    line = seeds_needed_line(None, {"wide": wide, "tight": [frame(v) for v in (0.19, 0.2, 0.21, 0.2, 0.2)]}, 0.5)
+    assert "wide: the median's 94% interval over 5 seeds is 8.9 px wide, wider than the difference (0.5 px): about 1585 seeds" in line
+    assert "tight: the median's 94% interval over 5 seeds is 0.02 px wide, narrower than the difference (0.3 px), so 5 seeds suffice" in line

@@ -282,7 +282,33 @@ def _table7(ctx: Context, sc: dict, label: str, paper: bool) -> tuple[pd.DataFra
     named = {r.label: runs[r.label] for r in MONO_READINGS}
     named["sun_ga"] = runs[("sun_ga", seeds[0])]
     named["truth"] = truth
-    return df, {"table": pd.DataFrame(tab), "runs": named}
+    seeds_line = seeds_needed_line(pd.DataFrame(tab), {SUN_GA_ROWS["carried"]: carried, SUN_GA_ROWS["own-fit"]: own},
+                                   SUN_TABLE7["sun_ga"][2] if paper else None)
+    return df, {"table": pd.DataFrame(tab), "runs": named, "seeds_line": seeds_line}
+
+
+def seeds_needed_line(tab: pd.DataFrame, frames_by_row: dict, paper_value: float | None) -> str:
+    """One sentence per sun_ga row: its train re-projection median's 90 % interval against the difference a
+    reader compares (with Sun's value), and how many GA seeds would make the interval narrower than it
+    (the interval's width shrinks as 1/sqrt(seeds))."""
+    if paper_value is None:
+        return ""
+    parts = []
+    for label, frames in frames_by_row.items():
+        vals = [_value(f, "reprojection_px", "train") for f in frames]
+        m = report.median_interval(vals)
+        if m is None:
+            continue
+        med, lo, hi, cover = m
+        n = sum(1 for v in vals if v is not None and np.isfinite(v))
+        width, diff = hi - lo, abs(med - paper_value)
+        if diff <= 0:
+            continue
+        need = int(np.ceil(n * (width / diff) ** 2))
+        verdict = (f"narrower than the difference ({diff:.2g} px), so {n} seeds suffice" if width < diff else
+                   f"wider than the difference ({diff:.2g} px): about {need} seeds would make it narrower")
+        parts.append(f"{label}: the median's {cover:.0%} interval over {n} seeds is {width:.2g} px wide, {verdict}")
+    return ("Seeds against Sun's train re-projection (" + f"{paper_value:g} px): " + "; ".join(parts) + ".") if parts else ""
 
 
 def prior_report(spec) -> tuple[str, list[str]]:
@@ -367,6 +393,7 @@ def sun_table7(ctx: Context, sun: dict, tilted: dict) -> dict:
                 _readings_note() + " liu_4d on all 10 (no 12/4 split here).",
                 f"sun_ga: strategy 3, median [90 % interval of the median] over GA seeds {_seed_list(ctx.settings.ga_seeds_s3)}; "
                 + _sun_ga_settings_note(res["runs"]["sun_ga"]) + ".",
+                *([res["seeds_line"]] if res["seeds_line"] else []),
             ] + (["Paper column: Sun's Table 7 (real photos, 10 images, train), on the rows of the method it names (its Li "
                   "beside lavest and li_efl, its Bashar beside both bashar_linear rows, its GA beside both sun_ga rows)."]
                  if paper else []),
