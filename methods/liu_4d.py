@@ -40,7 +40,7 @@ from __future__ import annotations
 
 import cv2
 import numpy as np
-from scipy.optimize import least_squares
+from scipy.optimize import least_squares, lsq_linear
 from scipy.spatial.transform import Rotation
 
 from uwbench.methods import coplanarity, zhang
@@ -48,6 +48,7 @@ from uwbench.methods.base import COMMON_OPTIONS, Calibration, CameraModel, Metho
 from uwbench.methods.camera import invert
 from uwbench.methods.flatport import ModelError, Port, unit_normal_from_chart
 from uwbench.methods.numerics import grouped_jacobian
+from uwbench.methods.residuals import initial_pose
 
 NAME = "liu_4d"
 SUMMARY = "Liu 2022: 4D rays, linear coplanarity normal + linear d0, forward-error refinement; stereo triangulation"
@@ -135,9 +136,12 @@ def _complete_rotations(e1: np.ndarray, e2: np.ndarray, n: np.ndarray) -> list[t
     return out
 
 
+D0_MIN_MM = 0.1  # the thinnest air layer a linear start may have: refine() works on log d0, so zero is no start
+
+
 def linear_d0(R_ref_obj: np.ndarray, t_perp_ref: np.ndarray, L0: np.ndarray, board_pts: np.ndarray,
-              n_air: float, n_water: float) -> tuple[float, float, np.ndarray]:
-    """Eq. 17-19: (d0, t_axial, residual) from the rays L0 (4D, at the centre) and the board pose.
+              n_air: float, n_water: float) -> dict:
+    """Eq. 17-19: d0, t_axial and the residual from the rays L0 (4D, at the centre) and the board pose.
 
     A corner's ray reaches the board at (u, v) = d0 (s0, t0) + d_n (s1, t1), which must equal the
     corner's xy in the refraction frame (ref_R_obj P + t_perp). Written with a free d_n per corner,
@@ -145,16 +149,28 @@ def linear_d0(R_ref_obj: np.ndarray, t_perp_ref: np.ndarray, L0: np.ndarray, boa
     corner's two rows are parallel. d_n is the corner's depth beyond the interface,
     d_n = z_ref + t_axial - d0, which leaves two unknowns (d0, t_axial) and an overdetermined
     linear system; t_axial completes the translation along n.
+
+    Paraxially s0 - s1 is parallel to s1 (both scale with the air slope), so d0 and t_axial are told
+    apart only by the rays' higher-order terms: a thin air layer seen from afar leaves d0 so poorly
+    determined that 0.1 px of corner noise moves it by hundreds of mm, to below zero or past the
+    board. The system is therefore solved as the bounded least squares the model allows (ours, a
+    numerical guard; the equations are the paper's): d0 >= D0_MIN_MM and every corner beyond the
+    interface (d_n >= 0), exact in the unknowns (d0, w = t_axial - d0), where both are bounds.
+    Returns d0_mm, t_axial_mm, residual (mm, per row), unbounded_d0_mm (the plain least squares)
+    and bounded (whether a bound holds the solution).
     """
     L1 = refract4d(L0, n_air, n_water)
     Pr = board_pts @ R_ref_obj.T
     target = Pr[:, :2] + t_perp_ref[:2]
     s0, s1 = L0[:, 2:], L1[:, 2:]
-    # d0 (s0 - s1) + t_axial s1 = xy - z_ref s1
-    A = np.stack([(s0 - s1).ravel(), s1.ravel()], axis=1)
+    # d0 (s0 - s1) + t_axial s1 = xy - z_ref s1, i.e. d0 s0 + w s1 = xy - z_ref s1 with w = t_axial - d0
+    A = np.stack([s0.ravel(), s1.ravel()], axis=1)
     b = (target - Pr[:, 2:3] * s1).ravel()
-    sol, *_ = np.linalg.lstsq(A, b, rcond=None)
-    return float(sol[0]), float(sol[1]), A @ sol - b
+    free, *_ = np.linalg.lstsq(A, b, rcond=None)
+    lo = np.array([D0_MIN_MM, -float(Pr[:, 2].min())])  # d_n = z_ref + w >= 0 for every corner
+    sol = free if np.all(free >= lo) else lsq_linear(A, b, bounds=(lo, np.inf), method="bvls").x
+    return {"d0_mm": float(sol[0]), "t_axial_mm": float(sol[1] + sol[0]), "residual": A @ sol - b,
+            "unbounded_d0_mm": float(free[0]), "bounded": bool(np.any(free < lo))}
 
 
 def initial_values(dirs_cam: np.ndarray, board_pts: np.ndarray, n_air: float, n_water: float) -> dict:
@@ -175,19 +191,18 @@ def initial_values(dirs_cam: np.ndarray, board_pts: np.ndarray, n_air: float, n_
         R_ref = F.T @ R
         L0 = ray4d(dirs_cam @ F)
         try:
-            d0, t_axial, res = linear_d0(R_ref, F.T @ t_perp, L0, board_pts, n_air, n_water)
+            lin = linear_d0(R_ref, F.T @ t_perp, L0, board_pts, n_air, n_water)
         except MethodError:
             continue
-        if not d0 > 0:
-            continue
-        t = t_perp + t_axial * n
+        t = t_perp + lin["t_axial_mm"] * n
         if np.any((board_pts @ R.T + t)[:, 2] <= 0) or np.linalg.det(R) < 0:
             continue
-        err = float(np.sqrt(np.mean(res**2)))
+        err = float(np.sqrt(np.mean(lin["residual"] ** 2)))
         if best is None or err < best["point_to_ray_mm"]:
-            best = {"normal": n, "d0_mm": d0, "R": R, "t": t, "point_to_ray_mm": err}
+            best = {"normal": n, "d0_mm": lin["d0_mm"], "R": R, "t": t, "point_to_ray_mm": err,
+                    "unbounded_d0_mm": lin["unbounded_d0_mm"], "d0_bounded": lin["bounded"]}
     if best is None:
-        raise MethodError(f"{NAME}: no rotation from the coplanarity solution puts the board in front with d0 > 0")
+        raise MethodError(f"{NAME}: no rotation from the coplanarity solution is a proper rotation with the board in front of the camera")
     return best
 
 
@@ -231,6 +246,16 @@ def _least_squares(residual, x0, groups, rows_of, max_nfev=200):
                          method="lm", x_scale="jac", ftol=1e-12, xtol=1e-12, gtol=1e-12, max_nfev=max_nfev)
 
 
+D0_COLLAPSED_MM = 1e-9  # an air layer refined to zero is reported here: the model cannot tell it from 0, a Port needs > 0
+
+
+def air_layer(log_d0: float) -> float:
+    """d0 (mm) of the refinement's log d0: where the data want no (or a negative) air layer, log d0
+    runs off towards -inf and exp underflows to 0; such a layer is reported at D0_COLLAPSED_MM
+    (``calibrate`` warns of any below D0_MIN_MM)."""
+    return max(float(np.exp(log_d0)), D0_COLLAPSED_MM)
+
+
 def refine(views: list[tuple[np.ndarray, np.ndarray, np.ndarray]], board_pts: np.ndarray, n0: np.ndarray, d0: float,
            n_air: float, n_water: float, max_nfev: int = 200):
     """Least squares of Eq. 25 over images [(dirs_cam, R0, t0)]: (n, d0, poses, solver result).
@@ -255,7 +280,7 @@ def refine(views: list[tuple[np.ndarray, np.ndarray, np.ndarray]], board_pts: np
     sol = _least_squares(residual, x0, groups, rows_of, max_nfev)
     n = unit_normal_from_chart(n0, sol.x[:2])
     poses = [_pose_of(sol.x[3 + 6 * i : 9 + 6 * i]) for i in range(k)]
-    return n, float(np.exp(sol.x[2])), poses, sol
+    return n, air_layer(sol.x[2]), poses, sol
 
 
 def refine_rig(ports: list[tuple[np.ndarray, float]], cam_from_ref: list[tuple[np.ndarray, np.ndarray]],
@@ -298,7 +323,7 @@ def refine_rig(ports: list[tuple[np.ndarray, float]], cam_from_ref: list[tuple[n
     rows_of += [np.concatenate([block_rows[(c, i)] for c in range(nc) if c in views[i]]) for i in range(k) for _ in range(6)]
     groups = [[j] for j in range(n_glob)] + [[n_glob + 6 * i + j for i in range(k)] for j in range(6)]
     sol = _least_squares(residual, x0, groups, rows_of)
-    ports_out = [(unit_normal_from_chart(ports[c][0], sol.x[3 * c : 3 * c + 2]), float(np.exp(sol.x[3 * c + 2]))) for c in range(nc)]
+    ports_out = [(unit_normal_from_chart(ports[c][0], sol.x[3 * c : 3 * c + 2]), air_layer(sol.x[3 * c + 2])) for c in range(nc)]
     rig_out = [(np.eye(3), np.zeros(3))] + [_pose_of(sol.x[3 * nc + 6 * (c - 1) : 3 * nc + 6 * c]) for c in range(1, nc)]
     poses_out = [_pose_of(sol.x[n_glob + 6 * i : n_glob + 6 * i + 6]) for i in range(k)]
     return ports_out, rig_out, poses_out, sol
@@ -392,6 +417,41 @@ def _mean_reprojection(model: CameraModel, poses, corners: dict, idx: list[int],
     return float(np.mean(np.concatenate(e)))
 
 
+def _start_pose(model: CameraModel, uv: np.ndarray, pts: np.ndarray):
+    """camera_from_board of one view for the refinement's start: pose-only under ``model``, or the
+    pinhole PnP of the air rays where ``model`` cannot image the board (its air layer reaches a
+    corner): Eq. 25 is defined for any pose, so a rough one only costs iterations."""
+    try:
+        return estimate_rig_pose([model], {model.name: uv}, pts, "water", tol=1e-8)[model.name]
+    except ModelError:
+        return initial_pose(model, uv, pts, "air")
+
+
+def _initial_reprojection(model: CameraModel, corners: dict, idx: list[int], pts: np.ndarray) -> float | None:
+    """Mean ||e|| (px) over the views idx of the initial model, poses re-estimated (Table 1's initial
+    column); None where that model cannot image the board (its air layer reaches a corner)."""
+    try:
+        e = [np.linalg.norm(model.project(pts @ R.T + t) - corners[k], axis=1) for k in idx for R, t in
+             [estimate_rig_pose([model], {model.name: corners[k]}, pts, "water", tol=1e-6)[model.name]]]
+    except ModelError:
+        return None
+    return float(np.concatenate(e).mean())
+
+
+def _check_feasible(cam_name: str, n: np.ndarray, d0: float, poses: dict, pts: np.ndarray, from_view: int,
+                    init_views: list[int]) -> None:
+    """A refined model must hold every train corner beyond its air layer (n.X > d0), or it cannot image them."""
+    depth = {k: float((pts @ R.T + t).dot(n).min()) for k, (R, t) in poses.items()}
+    k_min = min(depth, key=depth.get)
+    if depth[k_min] > d0:
+        return
+    hint = ("init=every_view (every train view a candidate)" if len(init_views) == 1 else
+            "fewer far views or more views near the housing, tilted")
+    raise MethodError(f"{NAME}: camera {cam_name}: the refinement from view {from_view}'s initial values ended with an air "
+                      f"layer d0 = {d0:.1f} mm that reaches the board of view {k_min} ({depth[k_min]:.1f} mm along the normal): "
+                      f"the linear d0 of a thin air layer is poorly determined at this range; try {hint}")
+
+
 def _calibrate_camera(obs: Observations, cam: CameraModel, idx: list[int], init_views: list[int]) -> dict:
     """Steps (1)-(3) for one camera: every candidate view's linear initial values, refined; the best kept.
 
@@ -418,7 +478,7 @@ def _calibrate_camera(obs: Observations, cam: CameraModel, idx: list[int], init_
     # own linear pose fits its own (n, d0), and mixing them leaves the refinement in a wrong minimum.
     n_med = np.median([v["normal"] for v in inits.values()], axis=0)
     start_model = _model(cam, n_med / np.linalg.norm(n_med), float(np.median([v["d0_mm"] for v in inits.values()])), pr)
-    start = {k: estimate_rig_pose([start_model], {cam.name: corners[k]}, pts, "water", tol=1e-8)[cam.name] for k in idx}
+    start = {k: _start_pose(start_model, corners[k], pts) for k in idx}
     # Screening: every candidate is refined on the same few views spread over the training set (a
     # full refinement per candidate would cost as much as the rest of the method together); the
     # winner is then refined on every training view.
@@ -429,6 +489,7 @@ def _calibrate_camera(obs: Observations, cam: CameraModel, idx: list[int], init_
                                    pr["n_water"], max_nfev=SCREEN_NFEV)
         px = _mean_reprojection(_model(cam, n, d0, pr), poses, corners, screen, pts)
         candidates.append({"view": k, "normal": init["normal"], "d0_mm": init["d0_mm"], "point_to_ray_mm": init["point_to_ray_mm"],
+                           "unbounded_d0_mm": init["unbounded_d0_mm"], "d0_bounded": init["d0_bounded"],
                            "screened_normal": n, "screened_d0_mm": d0, "screen_reprojection_px": px})
         if np.isfinite(px) and (best is None or px < best["px"]):
             best = {"view": k, "init": init, "px": px, "normal": n, "d0_mm": d0}
@@ -439,15 +500,15 @@ def _calibrate_camera(obs: Observations, cam: CameraModel, idx: list[int], init_
         raise MethodError(f"{NAME}: camera {cam.name}: the refinement did not converge ({sol.message})")
     best.update(normal=n, d0_mm=d0, poses=dict(zip(idx, poses)), sol=sol,
                 forward_rms_mm=float(np.sqrt(np.mean(np.sum(sol.fun.reshape(-1, 3) ** 2, 1)))))
+    _check_feasible(cam.name, n, d0, best["poses"], pts, best["view"], init_views)
     init = best["init"]
-    init_model = _model(cam, init["normal"], init["d0_mm"], pr)
-    init_err = [np.linalg.norm(init_model.project(pts @ R.T + t) - corners[k], axis=1) for k in idx for R, t in
-                [estimate_rig_pose([init_model], {cam.name: corners[k]}, pts, "water", tol=1e-6)[cam.name]]]
+    init_px = _initial_reprojection(_model(cam, init["normal"], init["d0_mm"], pr), corners, idx, pts)
     sin_air = np.sqrt(np.maximum(1 - np.concatenate([dirs[k] @ best["normal"] for k in idx]) ** 2, 0.0))
     return {
         "best": best, "dirs": dirs,
         "initial": {"normal": init["normal"], "d0_mm": init["d0_mm"], "from_view": best["view"],
-                    "point_to_ray_mm": init["point_to_ray_mm"], "mean_reprojection_px": float(np.concatenate(init_err).mean()),
+                    "point_to_ray_mm": init["point_to_ray_mm"], "mean_reprojection_px": init_px,
+                    "unbounded_d0_mm": init["unbounded_d0_mm"], "d0_bounded": init["d0_bounded"],
                     "candidates_tried": len(init_views), "candidates_admissible": len(inits)},
         "candidates": candidates, "rejected": {str(k): v for k, v in rejected.items()},
         "glass_coefficient": glass_coefficient(sin_air, pr["n_air"], pr["n_glass"], pr["n_water"]),
@@ -487,6 +548,9 @@ def calibrate(obs: Observations, *, init: str = "every_view", init_view: int = 0
         ports, rig_w, ref_poses, sol = refine_rig(ports, cam_from_ref, views, ref_poses, pts, pr["n_air"], pr["n_water"])
         if sol.status <= 0:
             raise MethodError(f"{NAME}: the underwater stereo refinement did not converge ({sol.message})")
+        for c, cam in enumerate(air_cams):
+            _check_feasible(cam.name, *ports[c], {k: compose(rig_w[c], p) for k, p in zip(ks, ref_poses) if k in idx_of[cam.name]},
+                            pts, per_cam[cam.name]["best"]["view"], [init_view] if init == "one_view" else idx_of[cam.name])
         rigs = [compose(ref.rig_from_camera, invert(cr)) for cr in rig_w]
         for k, p in zip(ks, ref_poses):
             for c, cam in enumerate(air_cams):
@@ -515,6 +579,11 @@ def calibrate(obs: Observations, *, init: str = "every_view", init_view: int = 0
              "rejected_views": {c: per_cam[c]["rejected"] for c in per_cam}, "solver": solver, **extra_rig,
              "glass": "neglected (t_mm = 0): air layer d0, then water", "glass_equivalent": glass,
              "protocol_default": "held_out=last:4", "init": init, "rig": rig if len(air_cams) > 1 else "single camera"}
+    thin = [f"{c.name} {c.port.d0_mm:.2g} mm" for c in out_cams if c.port.d0_mm < D0_MIN_MM]
+    if thin:
+        extra["warnings"] = [f"the air layer collapsed to zero ({', '.join(thin)}): with the glass neglected these views fit "
+                             "best with no air layer, so d0 and the normal are not identified here (a thin air layer behind "
+                             "thick glass; check the in-air intrinsics); refractive_ba models the glass"]
     if len(out_cams) > 1:
         R0, t0 = out_cams[0].camera_from_rig
         baseline = R0 @ out_cams[1].rig_from_camera[1] + t0  # the right centre in the left camera's frame
