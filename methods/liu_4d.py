@@ -15,12 +15,15 @@ Following the paper (Liu et al. 2022, Acta Photonica Sinica 51(12), 1211002; doc
       a sign); n is E's left null vector.
   (2) d0 from the linear system of Eq. 17-19: every corner's ray reaches the board after d0 in air
       and its own d_n in water; with R and t_perp (from s) known the unknowns are d0 and every d_n.
-      The candidate (R, sign) with det R = +1, d0 > 0, the board in front and the smallest
-      residual of this system (the point-to-ray error) is kept.
-      The paper takes one image; that is fragile on noisy data (0.1 px, ports tilted 2°: some views
-      have no admissible candidate, some refine into a wrong minimum), so by default (init=every_view)
-      every training view gives initial values, each is refined briefly on 4 views, and the one
-      with the smallest mean reprojection error is refined on all (init=one_view: the paper's).
+      Solved (ours, a numerical guard) as least squares bounded to the model's feasible set:
+      d0 > 0 and every corner beyond the interface (a thin air layer seen from afar leaves d0 so
+      poorly determined that noise puts the plain solution below zero or past the board).
+      The candidate (R, sign) with det R = +1, the board in front and the smallest residual of
+      this system (the point-to-ray error) is kept.
+      By default (init=one_view) one image gives the initial values, as the paper. That is fragile
+      on noisy data (0.1 px, ports tilted 2°: some starts refine into a wrong minimum), so
+      init=every_view (ours) takes every training view's initial values, refines each briefly on
+      4 views, and refines the one with the smallest mean reprojection error on all.
   (3) nonlinear refinement of n, d0 (as log d0: a housing's air layer is positive) and every
       training image's pose on the forward (object-space) error of Eq. 24-25.
 - Stereo (rig=water, default): Liu's Table 3 reports underwater extrinsics R_w, T_w beside the
@@ -56,8 +59,9 @@ ASSUMPTIONS = "flat port (any tilt), glass neglected (air layer d0 then water), 
 OPTIONS = {
     # Liu's protocol: 12 views to calibrate, the last 4 held out.
     "held_out": Option("last:4", COMMON_OPTIONS["held_out"].help),
-    "init": Option("every_view", "linear initial values from every training view, the best refinement kept (every_view), "
-                   "or from init_view alone, as the paper (one_view)", choices=("every_view", "one_view")),
+    "init": Option("one_view", "linear initial values from init_view alone, as the paper (one_view), or, ours, from every "
+                   "training view, each screened by a short refinement and the best kept (every_view)",
+                   choices=("one_view", "every_view")),
     "init_view": Option(0, "init=one_view: the training view whose corners give the linear initial values", lo=0),
     "rig": Option("water", "stereo extrinsics: re-estimated under water with both ports from the in-air ones (water, the "
                   "paper's R_w, T_w) or kept from cv2.stereoCalibrate in air (air)", choices=("water", "air")),
@@ -516,7 +520,7 @@ def _calibrate_camera(obs: Observations, cam: CameraModel, idx: list[int], init_
 
 
 @method_entry(NAME, OPTIONS)
-def calibrate(obs: Observations, *, init: str = "every_view", init_view: int = 0, rig: str = "water",
+def calibrate(obs: Observations, *, init: str = "one_view", init_view: int = 0, rig: str = "water",
               dist_terms: int = 5) -> Calibration:
     pr = obs.priors
     obs.require_full_views(NAME)  # Liu's linear 4D-ray solve and the stereo prior stack every view's full grid
@@ -582,8 +586,9 @@ def calibrate(obs: Observations, *, init: str = "every_view", init_view: int = 0
     thin = [f"{c.name} {c.port.d0_mm:.2g} mm" for c in out_cams if c.port.d0_mm < D0_MIN_MM]
     if thin:
         extra["warnings"] = [f"the air layer collapsed to zero ({', '.join(thin)}): with the glass neglected these views fit "
-                             "best with no air layer, so d0 and the normal are not identified here (a thin air layer behind "
-                             "thick glass; check the in-air intrinsics); refractive_ba models the glass"]
+                             "best with no air layer: d0 is not identified here and the normal may be off by a degree (a thin air "
+                             "layer behind glass; the glass and the in-air intrinsics' bias move d0 by mm); refractive_ba "
+                             "models the glass"]
     if len(out_cams) > 1:
         R0, t0 = out_cams[0].camera_from_rig
         baseline = R0 @ out_cams[1].rig_from_camera[1] + t0  # the right centre in the left camera's frame

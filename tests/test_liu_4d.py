@@ -148,18 +148,27 @@ def noisy0():
 def test_noisy_tilted_stereo_converges(noisy0):
     truth, obs, c = noisy0
     check_noisy(truth, c)
+    assert c.extra["init"] == "one_view" and c.extra["initial"]["left"]["from_view"] == 0  # the paper's, by default
     assert c.extra["rig"] == "water" and c.extra["rig_solver"]["status"] > 0
     held = c.residuals["held_out"]["reprojection_px"]
     assert held < 0.14  # sigma 0.1 px: the held-out floor is 0.125 px (mean norm of the noise)
 
 
-def test_one_image_initialisation_fails_where_every_view_succeeds(noisy0):
+def test_one_image_with_an_infeasible_linear_d0_starts_from_the_bound(noisy0):
+    # Views whose plain Eq. 17-19 solution has d0 <= 0 (the old code rejected them: "no rotation ...
+    # with d0 > 0") are bounded to D0_MIN_MM, and the paper's one-image start from such a view
+    # refines to the screened variant's result.
     truth, obs, c = noisy0
-    rejected = c.extra["rejected_views"]["left"]
-    assert rejected, "this case must contain views without admissible linear initial values"
-    bad = int(next(iter(rejected)))
-    one = liu_4d.calibrate(obs, init="one_view", init_view=bad)
-    assert not one.converged and "no training view gives linear initial values" in one.reason
+    screened = liu_4d.calibrate(obs, init="every_view")
+    check_noisy(truth, screened)
+    bounded = [cd for cd in screened.extra["candidates"]["left"] if cd["d0_bounded"]]
+    assert bounded, "this case must contain views whose plain linear d0 is infeasible"
+    assert all(cd["unbounded_d0_mm"] <= 0 and cd["d0_mm"] == liu_4d.D0_MIN_MM for cd in bounded)
+    one = liu_4d.calibrate(obs, init="one_view", init_view=bounded[0]["view"])
+    check_noisy(truth, one)
+    assert one.extra["initial"]["left"]["d0_bounded"] and one.residuals["held_out"]["reprojection_px"] < 0.14
+    for a, b in zip(one.cameras, screened.cameras):
+        assert angle_deg(a.port.normal, b.port.normal) < 1e-3 and abs(a.port.d0_mm - b.port.d0_mm) < 1e-2
 
 
 @pytest.mark.slow

@@ -21,7 +21,8 @@ CONDITIONS = ("clean", "tank")
 IMAGING_TABLES = ("render", "water", "lights", "finish", "background")
 # Each paper scene's tank parameters: the tank preset of the same paper and rig family (each preset
 # documents where its numbers come from).
-TANK_PRESET = {"sun2024": "sun2024-tank", "sun2024-tilted": "sun2024-tank", "liu2022-sim": "liu2022-tank"}
+TANK_PRESET = {"sun2024": "sun2024-tank", "sun2024-tilted": "sun2024-tank", "liu2022-sim": "liu2022-tank",
+               "housing-stereo-640": "housing-stereo-640-tank"}
 
 
 class ConditionError(DataError):
@@ -56,7 +57,7 @@ def with_condition(data: dict, condition: str) -> dict:
     out = {k: copy.deepcopy(v) for k, v in data.items() if k not in IMAGING_TABLES}
     out |= {k: copy.deepcopy(tank[k]) for k in IMAGING_TABLES if k in tank}
     out["name"] = f"{name}-{condition}"
-    # sun2024 under tank is the sun2024-tank preset itself: the same description too, so the two
+    # sun2024 (housing-stereo-640) under tank is the sun2024-tank (housing-stereo-640-tank) preset itself: the same description too, so the two
     # resolve to one spec and share one capture instead of re-rendering each other's.
     out["description"] = (tank.get("description", "") if out["name"] == tank.get("name") else
                           f"{data.get('description', name)}; imaged under {TANK_PRESET[name]}'s tank conditions")
