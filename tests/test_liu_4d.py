@@ -197,3 +197,88 @@ def test_too_few_views_for_the_protocol_is_a_clear_error():
         liu_4d.calibrate(obs)
     c = liu_4d.calibrate(obs, held_out="3")
     assert c.converged and c.held_out == {"water": [3]}
+
+
+# --------------------------------------------------------------------------- a compact stereo housing
+
+# housing-stereo-640: two 640x480 cameras 72 mm apart behind one window 5 mm (left) / 3.91 mm
+# (right) in front of the lenses, 6 mm of glass, boards at 0.3-1 m. With sigma = 0.1 px of corner
+# noise (seed 640) the plain linear d0 of view 0 is -1.0 mm (left) / -2.3 mm (right), and of other
+# views down to -620 mm or up to +928 mm; liu_4d used to stop with "a point is not beyond the port's
+# outer face" when a start that far off reached the boards.
+
+
+def housing_case(noise_px: float, seed: int):
+    from uwbench.scenes.spec import load_spec
+    spec = dataclasses.replace(load_spec("housing-stereo-640"), seed=640 + seed)
+    return observations(spec, noise_px=noise_px, seed=seed)
+
+
+def test_thin_air_layer_housing_converges():
+    truth, obs = housing_case(0.1, 0)
+    c = liu_4d.calibrate(obs)  # the paper's one-image start
+    assert c.converged, c.reason
+    init = c.extra["initial"]
+    assert all(init[cam]["unbounded_d0_mm"] < 0 and init[cam]["d0_mm"] == liu_4d.D0_MIN_MM for cam in ("left", "right"))
+    # Measured (seeded): normal off by 1.26 / 0.66 deg, d0 5.22 / 0 mm (true 5 / 3.91, equivalent air
+    # layers ~4.1 / 3.0 with the glass), held-out 0.235 px; refractive_ba: 0.06 / 0.05 deg, 0.118 px.
+    for cam, tc in zip(c.cameras, truth["cameras"]):
+        assert angle_deg(cam.port.normal, tc["port"]["normal"]) < 1.5, cam.name
+    assert abs(c.cameras[0].port.d0_mm - 5.0) < 1.0
+    assert c.cameras[1].port.d0_mm < liu_4d.D0_MIN_MM  # the right layer collapses: said, not hidden
+    assert any("collapsed to zero (right" in w for w in c.extra["warnings"])
+    assert c.residuals["held_out"]["reprojection_px"] < 0.25
+    baseline_true = np.linalg.norm(np.array(truth["cameras"][1]["rig_from_camera"]["t"]))
+    assert abs(c.extra["baseline_mm"] - baseline_true) < 1.0  # measured +0.40 mm
+    screened = liu_4d.calibrate(obs, init="every_view")  # every start ends in the same minimum
+    assert screened.converged, screened.reason
+    for a, b in zip(c.cameras, screened.cameras):
+        assert angle_deg(a.port.normal, b.port.normal) < 1e-3 and abs(a.port.d0_mm - b.port.d0_mm) < 1e-2
+
+
+def test_a_start_that_reaches_the_board_is_handled():
+    # An initial air layer deeper than the board: the start pose falls back to the pinhole PnP, the
+    # initial reprojection is "cannot image" (None), and a refined layer there is an actionable error.
+    truth, obs = housing_case(0.0, 0)
+    tc = truth["cameras"][0]
+    pts = base.Board(9, 6, 20.0).points()
+    model = base.CameraModel("left", tuple(tc["image_size"]), np.array(tc["K"]), np.array(tc["dist"]),
+                             flatport.Port(tuple(tc["port"]["normal"]), 2000.0, 0.0, 1.0, 1.5, 1.333))
+    uv = np.array(truth["sets"]["water"][0]["corners"]["left"])
+    R, t = liu_4d._start_pose(model, uv, pts)
+    R_true, t_true = (np.array(truth["sets"]["water"][0]["camera_from_board"]["left"][k]) for k in ("R", "t"))
+    # the air rays' pinhole PnP: measured 0.11 deg and 0.4 % of the distance off the truth
+    assert angle_deg(R[:, 2], R_true[:, 2]) < 0.5 and np.linalg.norm(t - t_true) < 0.02 * np.linalg.norm(t_true)
+    assert liu_4d._initial_reprojection(model, {0: uv}, [0], pts) is None
+    with pytest.raises(base.MethodError, match=r"d0 = 2000.0 mm that reaches the board of view 0 .* try init=every_view"):
+        liu_4d._check_feasible("left", model.port.normal_array, 2000.0, {0: (R_true, t_true)}, pts, 0, [0])
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("condition", ["clean", "tank"])
+def test_rendered_housing_stereo_640(condition, tmp_path):
+    # The rendered rig, detected: measured (one_view and every_view alike) clean: normal 0.104 /
+    # 0.062 deg, d0 6.78 / 5.29 mm (true 5 / 3.91: the glass and the in-air intrinsics' bias,
+    # docs/methods.md#liu_4d), baseline +0.01 mm, held-out 0.019 px; tank: 0.034 / 0.077 deg,
+    # 7.68 / 8.49 mm, +0.07 mm, 0.096 px. refractive_ba: 0.002 / 0.004 deg, 0.015 px clean; 0.099 /
+    # 0.059 deg, 0.090 px tank.
+    from uwbench.bench.harness.conditions import condition_spec
+    from uwbench.bench.rig.detect import detect_capture
+    from uwbench.methods.observations import load_observations
+    from uwbench.scenes.capture import render_capture
+
+    if slow_reduced() and condition == "tank":
+        pytest.skip("reduced: the clean rig only")
+    spec = condition_spec("housing-stereo-640", condition)
+    render_capture(spec, tmp_path, progress=False)
+    detect_capture(tmp_path, progress=False)
+    truth = __import__("json").loads((tmp_path / "truth.json").read_text())
+    c = liu_4d.calibrate(load_observations(tmp_path / "observations.json"))
+    assert c.converged, c.reason
+    normal_max, d0_max, held_max = {"clean": (0.2, 2.5, 0.03), "tank": (0.2, 6.0, 0.12)}[condition]
+    for cam, tc in zip(c.cameras, truth["cameras"]):
+        assert angle_deg(cam.port.normal, tc["port"]["normal"]) < normal_max, cam.name
+        assert 0 < cam.port.d0_mm - tc["port"]["d0_mm"] < d0_max, cam.name
+    baseline_true = np.linalg.norm(np.array(truth["cameras"][1]["rig_from_camera"]["t"]))
+    assert abs(c.extra["baseline_mm"] - baseline_true) < 0.2
+    assert c.residuals["held_out"]["reprojection_px"] < held_max
