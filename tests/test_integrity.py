@@ -18,6 +18,7 @@ from uwbench.scenes.spec import load_spec, preset_names, scaled
 from .conftest import REDUCED_SCALE, slow_reduced
 
 MEAN_PX, MAX_PX = 0.02, 0.1
+MIN_WIDTH_PX = 640  # the default run's reduced renders are at least this wide (aquacal-2cam's half resolution)
 
 
 def optics_only(spec):
@@ -54,12 +55,15 @@ DEFAULT_RUN_PRESETS = [p for p in preset_names() if p != "liu2022-tank"]
 
 @pytest.mark.parametrize("preset", DEFAULT_RUN_PRESETS)
 def test_every_preset_matches_the_optics(preset, tmp_path, variant):
-    """Half resolution, two views per set: every preset (liu2022-tank: see above) against the optics, in every run.
+    """Half resolution (at least MIN_WIDTH_PX wide), two views per set: every preset (liu2022-tank: see above) against the optics, in every run.
 
     The full-resolution check of more views is the slow test below (CI runs it with one view per
     set and camera of every preset).
     """
-    spec = optics_only(scaled(load_spec(preset), REDUCED_SCALE))
+    spec = load_spec(preset)
+    # Halving saves time on the large presets; a small one is rendered no smaller than MIN_WIDTH_PX
+    # (housing-stereo-640 at 320x240 would put a 20 mm square at ~7 px, below what the check is for).
+    spec = optics_only(scaled(spec, max(REDUCED_SCALE, min(1.0, MIN_WIDTH_PX / min(c.image_size[0] for c in spec.cameras)))))
     spec = dataclasses.replace(spec, views=dataclasses.replace(spec.views, water=2, air=min(2, spec.views.air)))
     render_capture(spec, tmp_path, progress=False)
     detect_capture(tmp_path, progress=False)
