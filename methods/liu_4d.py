@@ -460,8 +460,8 @@ def _calibrate_camera(obs: Observations, cam: CameraModel, idx: list[int], init_
     """Steps (1)-(3) for one camera: every candidate view's linear initial values, refined; the best kept.
 
     The one-image linear solution is fragile (with 0.1 px of corner noise and a port tilted 2°,
-    some views give no rotation with the board in front and d0 > 0, others a start that refines
-    into a wrong minimum), so every view in ``init_views`` is a candidate and the candidate whose
+    some views give a d0 far outside the feasible range, others a start that refines into a wrong
+    minimum), so with init=every_view every view in ``init_views`` is a candidate and the one whose
     refinement ends with the smallest mean reprojection error over the training views is kept. Not
     the smallest forward error: Eq. 25 is in mm at the board, and a far too thick air layer (d0
     ~ 600 mm) can end with a smaller one than the right minimum while missing by pixels.
