@@ -253,7 +253,7 @@ def test_bowed_board_truth_is_on_the_real_surface(variant):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("preset", ["sun2024-tank", "liu2022-tank"])
+@pytest.mark.parametrize("preset", ["sun2024-tank", "liu2022-tank", "housing-stereo-640-tank"])
 def test_tank_presets_spread_but_do_not_bias_corners(preset, variant):
     """Every tank effect on (sensor, JPEG, water, lamp backscatter, defocus, bow, background): the mean
     offset vector stays <= 0.02 px against the exact (bowed) truth, with both detectors.
@@ -266,7 +266,8 @@ def test_tank_presets_spread_but_do_not_bias_corners(preset, variant):
     from tests.conftest import slow_reduced
     from uwbench.bench.harness.realism import measure_condition
 
-    spec = scaled(load_spec(preset), 0.5)
+    spec = load_spec(preset)
+    spec = scaled(spec, 0.5) if spec.cameras[0].image_size[0] > 640 else spec  # a VGA preset at its own size
     n_views = 1 if slow_reduced() else 3
     even = dataclasses.replace(spec, finish=None)
     for row in measure_condition(even, n_views):
