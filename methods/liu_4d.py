@@ -450,7 +450,7 @@ def _check_feasible(cam_name: str, n: np.ndarray, d0: float, poses: dict, pts: n
     if depth[k_min] > d0:
         return
     hint = ("init=every_view (every train view a candidate)" if len(init_views) == 1 else
-            "fewer far views or more views near the housing, tilted")
+            "views nearer the housing, or refractive_ba, which models the glass")
     raise MethodError(f"{NAME}: camera {cam_name}: the refinement from view {from_view}'s initial values ended with an air "
                       f"layer d0 = {d0:.1f} mm that reaches the board of view {k_min} ({depth[k_min]:.1f} mm along the normal): "
                       f"the linear d0 of a thin air layer is poorly determined at this range; try {hint}")

@@ -112,7 +112,9 @@ def liu_table1(ctx: Context, liu: dict) -> dict:
     rows.append({"camera": "both", "quantity": "baseline error (mm)", "truth": f"{b_true:.3f} (true baseline)",
                  "initial": f"{np.linalg.norm(air['T_mm']) - b_true:+.4f}", "optimized": f"{g(df, 'baseline_error_mm', '-', '-'):+.4f}",
                  "refractive_ba": f"{g(df_rb, 'baseline_error_mm', '-', '-'):+.4f}", "paper (Table 1 truth / initial / optimized; Table 3)": ""})
-    init_px = np.mean([c.extra["initial"][k]["mean_reprojection_px"] for k in ("left", "right")])
+    # None: that camera's initial model cannot image the board (its air layer reaches a corner).
+    init_px = [c.extra["initial"][k]["mean_reprojection_px"] for k in ("left", "right")]
+    init_px = float(np.mean([v for v in init_px if v is not None])) if any(v is not None for v in init_px) else float("nan")
     for split, label in (("train", "mean reprojection, train, own poses (px)"),
                          ("train_refit", "mean reprojection, train, poses re-fit (px)"),
                          ("held_out", "mean reprojection, held out (px)")):
