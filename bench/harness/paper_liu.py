@@ -134,7 +134,7 @@ def liu_table1(ctx: Context, liu: dict) -> dict:
                          ("train_refit", "mean reprojection, train, poses re-fit (px)"),
                          ("held_out", "mean reprojection, held out (px)")):
         rows.append({"camera": "both", "quantity": label, "truth": f3(g(df_truth, "reprojection_px", split)),
-                     **cells(lambda c, st, split=split: (f3(np.mean([c.extra['initial'][k]['mean_reprojection_px'] for k in ('left', 'right')]))
+                     **cells(lambda c, st, split=split: (f3(_initial_px(c))
                                                          if split == "train" else "") if st == "initial"
                              else f3(g(dfs[c_label(c)], "reprojection_px", split))),
                      "refractive_ba": f3(g(dfs["refractive_ba"], "reprojection_px", split)),
@@ -171,6 +171,14 @@ def liu_table1(ctx: Context, liu: dict) -> dict:
     report.write_text(ctx.out / "liu_table1.md", text + report.markdown_table(pd.DataFrame(rows)))
     pd.concat(list(dfs.values()), ignore_index=True).to_csv(ctx.out / "liu_table1_metrics.csv", index=False)
     return runs
+
+
+def _initial_px(c) -> float | None:
+    """The mean of both cameras' initial-model reprojection; None where neither initial model images the board
+    (its air layer reaches a corner: liu_4d reports None for that camera)."""
+    v = [c.extra["initial"][k]["mean_reprojection_px"] for k in ("left", "right")]
+    v = [x for x in v if x is not None]
+    return float(np.mean(v)) if v else None
 
 
 def c_label(c) -> str:
