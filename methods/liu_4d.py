@@ -23,7 +23,8 @@ Following the paper (Liu et al. 2022, Acta Photonica Sinica 51(12), 1211002; doc
       By default (init=one_view) one image gives the initial values, as the paper. That is fragile
       on noisy data (0.1 px, ports tilted 2°: some starts refine into a wrong minimum), so
       init=every_view (ours) takes every training view's initial values, refines each briefly on
-      4 views, and refines the one with the smallest mean reprojection error on all.
+      4 views, and refines the one with the smallest mean reprojection error on all (candidates within
+      SCREEN_TIE of the smallest are ties: the earliest view wins).
   (3) nonlinear refinement of n, d0 (as log d0: a housing's air layer is positive) and every
       training image's pose on the forward (object-space) error of Eq. 24-25.
 - Stereo (rig=water, default): Liu's Table 3 reports underwater extrinsics R_w, T_w beside the
@@ -410,6 +411,10 @@ def _model(cam: CameraModel, n: np.ndarray, d0: float, pr: dict, rig=None) -> Ca
 
 SCREEN_VIEWS = 4  # views each candidate is refined on before the winner is refined on all
 SCREEN_NFEV = 60
+# Screen candidates within this fraction of the best screened error are ties, and the earliest view
+# among them wins: candidates that head for the same minimum end the short screen a hair apart, and
+# which is a hair lower depends on the corners' last bits (another CPU picked another view).
+SCREEN_TIE = 0.01
 
 
 def _mean_reprojection(model: CameraModel, poses, corners: dict, idx: list[int], pts: np.ndarray) -> float:
@@ -487,7 +492,7 @@ def _calibrate_camera(obs: Observations, cam: CameraModel, idx: list[int], init_
     # full refinement per candidate would cost as much as the rest of the method together); the
     # winner is then refined on every training view.
     screen = [idx[i] for i in np.unique(np.linspace(0, len(idx) - 1, min(SCREEN_VIEWS, len(idx))).round().astype(int))]
-    candidates, best = [], None
+    candidates, screened, best = [], [], None
     for k, init in inits.items():
         n, d0, poses, sol = refine([(dirs[j], *start[j]) for j in screen], pts, init["normal"], init["d0_mm"], pr["n_air"],
                                    pr["n_water"], max_nfev=SCREEN_NFEV)
@@ -495,8 +500,11 @@ def _calibrate_camera(obs: Observations, cam: CameraModel, idx: list[int], init_
         candidates.append({"view": k, "normal": init["normal"], "d0_mm": init["d0_mm"], "point_to_ray_mm": init["point_to_ray_mm"],
                            "unbounded_d0_mm": init["unbounded_d0_mm"], "d0_bounded": init["d0_bounded"],
                            "screened_normal": n, "screened_d0_mm": d0, "screen_reprojection_px": px})
-        if np.isfinite(px) and (best is None or px < best["px"]):
-            best = {"view": k, "init": init, "px": px, "normal": n, "d0_mm": d0}
+        if np.isfinite(px):
+            screened.append({"view": k, "init": init, "px": px, "normal": n, "d0_mm": d0})
+    if screened:
+        lowest = min(c["px"] for c in screened)
+        best = next(c for c in screened if c["px"] <= lowest * (1 + SCREEN_TIE))  # inits are in view order
     if best is None:
         raise MethodError(f"{NAME}: camera {cam.name}: the refinement failed from every one of {len(inits)} initial values")
     n, d0, poses, sol = refine([(dirs[j], *start[j]) for j in idx], pts, best["normal"], best["d0_mm"], pr["n_air"], pr["n_water"])

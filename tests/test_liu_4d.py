@@ -171,6 +171,19 @@ def test_one_image_with_an_infeasible_linear_d0_starts_from_the_bound(noisy0):
         assert angle_deg(a.port.normal, b.port.normal) < 1e-3 and abs(a.port.d0_mm - b.port.d0_mm) < 1e-2
 
 
+def test_the_screen_keeps_the_earliest_of_candidates_that_tie(noisy0):
+    """Screen errors within SCREEN_TIE of the smallest are ties, so the choice does not hang on a last bit."""
+    _, obs, _ = noisy0
+    screened = liu_4d.calibrate(obs, init="every_view")
+    for cam in ("left", "right"):
+        cands = [cd for cd in screened.extra["candidates"][cam] if np.isfinite(cd["screen_reprojection_px"])]
+        lowest = min(cd["screen_reprojection_px"] for cd in cands)
+        ties = [cd["view"] for cd in cands if cd["screen_reprojection_px"] <= lowest * (1 + liu_4d.SCREEN_TIE)]
+        argmin = min(cands, key=lambda cd: cd["screen_reprojection_px"])["view"]
+        assert len(ties) > 1 and argmin != min(ties)  # this case has ties, and a bare argmin would pick another view
+        assert screened.extra["initial"][cam]["from_view"] == min(ties)
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("seed", NOISY_SEEDS)
 def test_noisy_tilted_stereo_converges_for_every_training_split(seed):
