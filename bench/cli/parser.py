@@ -1,7 +1,7 @@
 """The ``uwbench`` command line: the parser and :func:`main` (exit codes, the one-line error contract).
 
 The commands' implementations live by room: bench.cli.rig_commands (presets, render, detect, import, show,
-compare, calibrate, measure, methods) and bench.cli.harness_commands (run, regress, sweep, bench).
+compare, calibrate, measure, methods) and bench.cli.harness_commands (run, regress, sweep, bench, docs).
 """
 
 from __future__ import annotations
@@ -131,15 +131,22 @@ def build_parser() -> argparse.ArgumentParser:
         s.add_argument("--scheduler", help="a Dask scheduler address (tcp://host:8786) instead of a local cluster")
         s.add_argument("--quiet", action="store_true", help="no progress bars")
 
-    s = sub.add_parser("run", help="run an experiment: paper (the seed papers' tables and figures), ci (the gate's) "
+    s = sub.add_parser("run", help="run an experiment: paper (the seed papers' tables and figures), paper-quick (the same "
+                       "tables on small images with short GA runs: what CI checks reproduce), ci (the gate's) "
                        "realism (each imaging effect's corner bias and spread, both detectors) or peers (AquaCal vs "
                        "refractive_ba vs zhang on the shared-plane rigs)")
-    s.add_argument("experiment", choices=["paper", "ci", "realism", "peers"])
+    s.add_argument("experiment", choices=["paper", "paper-quick", "ci", "realism", "peers"])
     s.add_argument("--condition", choices=["clean", "tank", "both"],
                    help="paper: the imaging condition(s) to regenerate the tables under (default both: clean renders, and "
                         "the same scenes under the tank presets' sensor, lens, water and lamps, in OUT/tank/)")
     _runner_args(s)
     s.set_defaults(func=harness_commands.cmd_run)
+
+    s = sub.add_parser("reproduce", help="check a report folder against the committed one: every number of every table "
+                       "at the precision it is printed with (a GA row: its median within the committed range); exit 1 if not")
+    s.add_argument("committed", help="the committed report folder, e.g. reports/paper")
+    s.add_argument("now", help="the report folder of your run (uwbench run paper --out DIR)")
+    s.set_defaults(func=harness_commands.cmd_reproduce)
 
     s = sub.add_parser("regress", help="run ci and compare with the committed baseline; exit 1 on any regression")
     s.add_argument("--baseline", help="baseline file (default reports/baseline/ci.json)")
@@ -179,6 +186,11 @@ def build_parser() -> argparse.ArgumentParser:
                    "each (as a user runs them: every run pays its imports), instead of sweeps in this process")
     s.add_argument("--json", help="also write the table as JSON here")
     s.set_defaults(func=harness_commands.cmd_bench)
+
+    s = sub.add_parser("docs", help="rewrite the generated blocks of README.md and docs/*.md from the committed reports")
+    s.add_argument("--check", action="store_true", help="only compare: list the blocks that differ and exit 1 if any does")
+    s.add_argument("--root", default=".", help="the repository root holding README.md, docs/ and reports/ [.]")
+    s.set_defaults(func=harness_commands.cmd_docs)
     return p
 
 

@@ -45,7 +45,7 @@ from uwbench.bench.harness.paper_index import (
 )
 from uwbench.bench.harness.paper_liu import (
     LIU_FIG6_SEEDS,
-    LIU_FIG6_SWEEPS,
+    LIU_FIG6_SIGMAS,
     LIU_TABLE1,
     LIU_TABLE2_RIG,
     LIU_TABLE3,
@@ -67,6 +67,7 @@ from uwbench.bench.harness.paper_run import (
     paper,
     paper_captures,
     paper_condition,
+    paper_quick,
 )
 from uwbench.bench.harness.paper_sun import (
     SUN_GA_OPTIONS,
@@ -91,7 +92,7 @@ from uwbench.core.files import atomic_write_json
 
 __all__ = [
     "CI_GA_SEEDS", "CI_METRICS", "CI_PEER_METHODS", "CI_SPHEREBAR_METHODS", "CI_SPHEREBAR_POSTURES", "Context",
-    "EXPERIMENTS", "LIU_FIG6_SEEDS", "LIU_FIG6_SWEEPS", "LIU_TABLE1", "LIU_TABLE2_RIG", "LIU_TABLE3", "LIU_TABLE4",
+    "EXPERIMENTS", "LIU_FIG6_SEEDS", "LIU_FIG6_SIGMAS", "LIU_TABLE1", "LIU_TABLE2_RIG", "LIU_TABLE3", "LIU_TABLE4",
     "MONO_METHODS", "NOT_GATED", "PAPER_FILES", "PAPER_SCENES", "SPHERE_SIDE_BY_SIDE",
     "STEREO_METHODS", "TABLE4_READINGS", "SUN_GA_OPTIONS", "SUN_GA_SEEDS", "SUN_TABLE3", "SUN_TABLE4",
     "SUN_TABLE6", "SUN_TABLE7", "T7_SIDE_BY_SIDE", "TABLE7_OPTIONS", "_heldout_spec", "_table7_side_by_side", "ci",
@@ -119,7 +120,8 @@ def _peers_index(ctx: Context, result: dict, prov: dict) -> None:
     write_peers_index(ctx, result, prov)
 
 # name -> (run, default output folder, index writer called with the run's result and provenance, or None)
-EXPERIMENTS = {"paper": (paper, Path("reports/paper"), write_paper_index), "ci": (ci, Path("reports/ci"), None),
+EXPERIMENTS = {"paper": (paper, Path("reports/paper"), write_paper_index),
+               "paper-quick": (paper_quick, Path("reports/paper-quick"), None), "ci": (ci, Path("reports/ci"), None),
                "realism": (_realism, Path("reports/realism"), None), "peers": (_peers, Path("reports/peers"), _peers_index)}
 
 
@@ -131,7 +133,7 @@ def run(experiment: str, out: str | Path | None = None, captures: str | Path = "
     from uwbench.bench.harness.conditions import check_conditions
 
     ctx = Context(Path(out) if out else default_out, Path(captures), workers, scheduler, progress)
-    if conditions is not None and experiment != "paper":
+    if conditions is not None and experiment != "paper":  # paper-quick: the clean condition alone
         raise DataError(f"--condition: only the paper experiment has conditions (got {experiment})")
     ctx.conditions = check_conditions(conditions if conditions is not None else CONDITIONS)
     ctx.out.mkdir(parents=True, exist_ok=True)

@@ -47,7 +47,8 @@ def spherebar_calibrations(ctx: Context, sc: dict, held_out: str, desc: str,
                            readings: tuple[Reading, ...] = TABLE4_READINGS) -> dict:
     """{reading label: a rig Calibration} for the sphere bar: stereo methods as calibrated, mono methods composed.
 
-    Every calibration runs with the reading's options and ``held_out``. Mono methods run on each
+    Every calibration runs with the reading's options and ``held_out`` (sun_ga with ctx.settings' GA
+    generations, when they are set). Mono methods run on each
     camera's views alone (camera_subset) and are placed in the rig by zhang's in-air stereo
     calibration (bench.rig.spherebar.compose_rig).
     """
@@ -56,8 +57,9 @@ def spherebar_calibrations(ctx: Context, sc: dict, held_out: str, desc: str,
     obs = sc["obs"]
     cams = [c.name for c in sc["spec"].cameras]
     jobs = {}
+    generations = ctx.settings.generations  # paper-quick: short GA runs, as its other tables
     for r in readings:
-        opts = dict(r.options) | {"held_out": held_out}
+        opts = dict(r.options) | {"held_out": held_out} | ({"generations": generations} if r.method == "sun_ga" and generations else {})
         if composed(r):
             for cam in cams:
                 p = write_observations(camera_subset(json.loads(Path(obs).read_text()), cam),

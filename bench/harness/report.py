@@ -37,21 +37,105 @@ def header(title: str, notes: list[str]) -> str:
     return f"# {title}\n\n" + "".join(f"- {n}\n" for n in notes) + "\n"
 
 
+# Printed precision. A deterministic number is printed with SIGNIFICANT_DIGITS significant digits
+# (integer digits all kept): another CPU, or the renderer's other kernel widths, move the pixels'
+# last bits and with them the detected corners by ~1e-6 px, which moves a method's results by
+# ~1e-5 relative (the measurements in docs/testing.md), well inside the third digit. Below
+# FLOOR the number is float noise (a noise-free fit's 1e-13 px) and is printed as "<1e-06".
+SIGNIFICANT_DIGITS = 3
+FLOOR = 1e-6
+
+
+def fmt_value(v: float, digits: int = SIGNIFICANT_DIGITS) -> str:
+    """v with ``digits`` significant digits, fixed point ('0.0281', '50.1', '1176'); '<1e-06' below FLOOR; '0' for 0."""
+    v = float(v)
+    if not math.isfinite(v):
+        return str(v)
+    if v == 0:
+        return "0"
+    if abs(v) < FLOOR:
+        return f"{'-' if v < 0 else ''}<{FLOOR:.0e}"
+    decimals = max(0, digits - 1 - math.floor(math.log10(abs(v))))
+    text = f"{v:.{decimals}f}"
+    # Rounding can add a digit (0.09996 -> '0.1000'): one decimal fewer then keeps the count.
+    if decimals and len(text.lstrip("-").replace(".", "").lstrip("0")) > digits:
+        text = f"{v:.{decimals - 1}f}"
+    return text
+
+
 def _fmt(v, floatfmt: str) -> str:
     if v is None or (isinstance(v, float) and math.isnan(v)):
         return "—"
     if isinstance(v, (bool, np.bool_)):
         return "yes" if v else "no"
     if isinstance(v, (float, np.floating)):
-        return format(float(v), floatfmt)
+        return fmt_value(v) if floatfmt == "sig" else format(float(v), floatfmt)
     return str(v)
 
 
-def markdown_table(df: pd.DataFrame, floatfmt: str = ".4f") -> str:
+def median_interval(values, confidence: float = 0.90) -> tuple[float, float, float, float] | None:
+    """(median, low, high, coverage) of the finite ``values``: [low, high] the distribution-free interval
+    of the median from order statistics, the narrowest symmetric pair (x_(j), x_(n+1-j)) whose binomial
+    coverage is at least ``confidence`` (n = 5: the min and max, 94 %); None without values."""
+    from scipy.stats import binom
+
+    v = np.sort(np.asarray([x for x in values if x is not None and np.isfinite(x)], float))
+    n = len(v)
+    if not n:
+        return None
+    best = (0, 1.0)  # (j, coverage) with j 0-based: the interval v[j], v[n-1-j]
+    for j in range(n // 2 + 1):
+        # P(x_(j+1) <= median <= x_(n-j)) = P(j+1 <= B <= n-j-1) for B ~ Binomial(n, 1/2)
+        cover = float(binom.cdf(n - j - 1, n, 0.5) - binom.cdf(j, n, 0.5))
+        if cover >= confidence:
+            best = (j, cover)
+        else:
+            break
+    j, cover = best
+    return float(np.median(v)), float(v[j]), float(v[n - 1 - j]), cover
+
+
+def fmt_spread(values, confidence: float = 0.90, fmt: str | None = None) -> str:
+    """'median [low–high]' of a random method's values over its seeds, [low, high] the median's interval
+    (median_interval); the median printed to the decade of the interval's half-width, since its next
+    digit is not reproducible (another seed set, or another CPU, moves it within the interval)."""
+    values = list(values)
+    m = median_interval(values, confidence)
+    if m is None:
+        return "—"
+    med, lo, hi, _ = m
+    n_ok = sum(1 for x in values if x is not None and np.isfinite(x))
+    missing = "" if n_ok == len(values) else f" ({n_ok}/{len(values)} seeds)"
+    if fmt is not None:  # a fixed precision (TRUTH_ERROR_FORMATS): all three at it
+        return f"{format(med, fmt)} [{format(lo, fmt)}–{format(hi, fmt)}]{missing}"
+    half = (hi - lo) / 2
+    if half > 0 and abs(med) >= FLOOR:
+        decimals = max(0, -math.floor(math.log10(half)))
+        med_text = f"{med:.{decimals}f}"
+    else:
+        med_text = fmt_value(med)
+    return f"{med_text} [{fmt_value(lo, 2)}–{fmt_value(hi, 2)}]{missing}"
+
+
+# Truth-based errors are small differences of large estimates (fx ~ 1400 px, d0 ~ 20 mm): they
+# reproduce to the estimate's own precision, an absolute one, not to three significant digits of the
+# difference. Measured with `uwbench reproduce` between two configurations (docs/testing.md): a
+# second configuration moves fx by ~0.003 px, a normal by ~0.001 deg, d0 and poses by ~0.006 mm.
+TRUTH_ERROR_FORMATS = {"fx err px": ".1f", "normal err deg": ".2f", "d0 err mm": ".2f", "pose t err mm": ".2f"}
+
+
+def markdown_table(df: pd.DataFrame, floatfmt: str = "sig", formats: dict[str, str] | None = None) -> str:
+    """A pipe table; floats as ``floatfmt`` ('sig': fmt_value) except in the columns whose name contains a
+    key of ``formats`` (its format, e.g. '.2f'; the first key that matches)."""
     cols = list(df.columns)
+
+    def fmt_of(col: str) -> str:
+        return next((f for k, f in (formats or {}).items() if k in col), floatfmt)
+
+    col_fmt = {c: fmt_of(c) for c in cols}
     lines = ["| " + " | ".join(cols) + " |", "|" + "|".join(" --- " for _ in cols) + "|"]
     for _, row in df.iterrows():
-        lines.append("| " + " | ".join(_fmt(row[c], floatfmt) for c in cols) + " |")
+        lines.append("| " + " | ".join(_fmt(row[c], col_fmt[c]) for c in cols) + " |")
     return "\n".join(lines) + "\n"
 
 
@@ -106,22 +190,43 @@ def plot_corner_errors(runs: dict, obs, path: Path, scene: str) -> None:
     save_figure(fig, path)
 
 
-def plot_noise_curves(df: pd.DataFrame, path: Path) -> None:
+def plot_noise_curves(df: pd.DataFrame, path: Path, paper_px: float, n_seeds: int) -> None:
+    """Liu Fig. 6: per scoring (panels), each method's median over the noise seeds with its 10–90 % band;
+    a level where some seeds failed is marked with an x and the count."""
     plt = _plt()
-    fig, axes = plt.subplots(1, 2, figsize=(12, 4.2))
-    for ax, (kind, xlabel) in zip(axes, (("corner_px", "corner noise σ (px, per coordinate)"),
-                                         ("intensity_gray", "image noise σ (8-bit grey levels)"))):
-        d = df[df["noise"] == kind]
-        for m, g in d.groupby("method", sort=False):
-            g = g.sort_values("sigma")
-            ax.plot(g["sigma"], g["held_out_reprojection_px"], marker="o", label=m)
-        ax.axhline(0.078, color="k", ls=":", lw=1, label="Liu Table 1: 0.078 px")
-        ax.set_xlabel(xlabel)
-        ax.set_ylabel("mean re-projection, 4 held-out views (px)")
+    fig, axes = plt.subplots(1, 2, figsize=(13, 4.8), sharex=True)
+    scorings = (("held_out_px_vs_noisy", "vs the noisy corners"), ("held_out_px_vs_noise_free", "vs the noise-free corners"))
+    for ax, (col, what) in zip(axes, scorings):
+        fails_here = []
+        for n, (m, g) in enumerate(df.groupby("method", sort=False)):
+            xs, lo, med, hi = [], [], [], []
+            for sigma, gs in g.groupby("sigma_px"):
+                v = gs[col].dropna().to_numpy(float)
+                v = v[np.isfinite(v) & (v > 0)]
+                if len(v):
+                    xs.append(sigma)
+                    lo.append(np.percentile(v, 10))
+                    med.append(np.median(v))
+                    hi.append(np.percentile(v, 90))
+                k = int((~gs["converged"].astype(bool)).sum())
+                if k:
+                    fails_here.append((n, m, sigma, k, len(gs)))
+            colour = f"C{n % 10}"
+            ax.plot(xs, med, marker="o", ms=3, color=colour, label=m, ls="-" if n < 10 else "--")
+            ax.fill_between(xs, lo, hi, color=colour, alpha=0.15, lw=0)
+        ax.axhline(paper_px, color="k", ls=":", lw=1, label=f"Liu Table 1: {paper_px} px")
         ax.set_yscale("log")
+        top = ax.get_ylim()[1]
+        for i, (n, m, sigma, k, total) in enumerate(fails_here):
+            ax.plot([sigma], [top], marker="x", ms=9, mew=2, color=f"C{n % 10}", clip_on=False)
+            ax.annotate(f"{m}: {k}/{total} failed", (sigma, top), textcoords="offset points", xytext=(4, -10 - 9 * i),
+                        fontsize=7, color=f"C{n % 10}")
+        ax.set_ylabel(f"held-out mean ‖e‖ (px), {what}")
+        ax.set_xlabel("corner noise σ (px, per coordinate)")
         ax.grid(alpha=0.3)
-    axes[0].legend(fontsize=8)
-    fig.suptitle("liu2022-sim: held-out re-projection vs noise (Liu Fig. 6); noise seed 0, 12 train / 4 held-out views")
+    axes[0].legend(fontsize=7, ncol=2)
+    fig.suptitle(f"liu2022-sim: held-out re-projection vs corner noise (Liu Fig. 6); median and 10–90 % band over {n_seeds} "
+                 "noise seeds; x = calibrations failed (liu_fig6.md lists why)", fontsize=10)
     save_figure(fig, path)
 
 
