@@ -36,6 +36,10 @@ SUN_GA_TABLE4 = Reading("sun_ga (strategy 3, GA seed 0)", "sun_ga", {"strategy":
                         "Sun 2024's GA, strategy 3 (the paper's protocol), GA seed 0, each camera alone")
 TABLE4_READINGS = (*STEREO_READINGS, SUN_GA_TABLE4)
 MODES = {"silhouette": "outline fit", "point_cloud": "stereo point cloud"}
+# Printed precision per mode: what reproduces on another machine (uwbench reproduce). The point
+# cloud's matches move with the renderer's last bits: between LLVM widths 4 and 8 a diameter moved
+# by 0.07 mm and a spacing by 0.01 mm (liu2022-sim, truth, 3 postures); the outline fit by 0.001 mm.
+MODE_DIGITS = {"silhouette": 3, "point_cloud": 1}
 
 
 def composed(reading: Reading) -> bool:
@@ -143,11 +147,11 @@ def _posture_rows(result: dict) -> list[dict]:
     return rows
 
 
-def _vdi_line(g: pd.Series) -> str:
+def _vdi_line(g: pd.Series, digits: int = 3) -> str:
     v = lambda k: g.get(k, float("nan"))  # noqa: E731
-    return (f"VDI/VDE 2634-2: P_F (largest) {v('probing_form_mm'):.3f} mm, P_S (largest in magnitude) "
-            f"{v('probing_size_mm'):+.3f} mm, SD (sphere-spacing error: largest in magnitude over the postures) "
-            f"{v('sphere_spacing_error_mm'):+.3f} mm.")
+    return (f"VDI/VDE 2634-2: P_F (largest) {v('probing_form_mm'):.{digits}f} mm, P_S (largest in magnitude) "
+            f"{v('probing_size_mm'):+.{digits}f} mm, SD (sphere-spacing error: largest in magnitude over the postures) "
+            f"{v('sphere_spacing_error_mm'):+.{digits}f} mm.")
 
 
 def _how(label: str, readings: dict) -> str:
@@ -182,9 +186,10 @@ def liu_table4(ctx: Context, liu: dict, readings: tuple[Reading, ...] = TABLE4_R
                 blocks.append(f"## {m}\n\nnot measured: the calibration did not converge ({calibs[m].reason})\n")
                 continue
             g = df[(df["method"] == m) & (df["view"] == "all") & (df["set"] == sphere_set(mode))].set_index("metric")["value"]
+            digits = MODE_DIGITS[mode]
             blocks.append(f"## {m} ({_how(m, by_label)})\n\n"
-                          + report.markdown_table(pd.DataFrame(_posture_rows(results[mode][m])), floatfmt=".3f")
-                          + "\n" + _vdi_line(g) + "\n")
+                          + report.markdown_table(pd.DataFrame(_posture_rows(results[mode][m])), floatfmt=f".{digits}f")
+                          + "\n" + _vdi_line(g, digits) + "\n")
         sections.append("\n".join(blocks))
     from uwbench.bench.rig import spherebar_points as sp
 
@@ -208,7 +213,8 @@ def liu_table4(ctx: Context, liu: dict, readings: tuple[Reading, ...] = TABLE4_R
             f"matches inside each sphere (mutual, ratio test {sp.RATIO:g}; refraction leaves no epipolar line to search), "
             f"dense Lucas-Kanade matches ({sp.TRACK_WINDOW_PX} px window) guided by them, each triangulated with the "
             f"method's own `triangulate`, the sphere by RANSAC ({sp.RANSAC_INLIER_MM:g} mm) and a soft-L1 fit of |X − C| − R. "
-            f"P_F: range of the inlier points' distances from the fitted sphere.",
+            f"P_F: range of the inlier points' distances from the fitted sphere. Printed to 0.1 mm: its matches move "
+            "with the renderer's last bits (a diameter by up to 0.07 mm between LLVM kernel widths).",
             "Error = measured − true (mm). SD (RMS, Liu's): Liu's 'SD' is the RMS of his printed errors (0.85 / 0.65 / 1.23 "
             "→ 0.8 / 0.6 / 1.2), so the RMS is the comparable row; the sample SD (n − 1) is given beside it. VDI/VDE 2634-2's "
             "SD is not a standard deviation: it is the sphere-spacing error (measured − calibrated distance) of each posture "
