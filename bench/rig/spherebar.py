@@ -4,12 +4,14 @@ Method-agnostic: whatever the calibration's camera model, the spheres are measur
 calibration's own ``backproject`` (refractive, non-central rays included; no rectification, no
 pinhole shortcut).
 
-1. Outlines (image space, the same for every calibration): each image is thresholded halfway
-   between background and sphere; the two largest blobs are the spheres; an ellipse fitted to each
-   blob's contour starts the sub-pixel edge search. Along the ellipse's normal, at one point per
-   pixel of perimeter, the edge is the maximum of the intensity derivative of the image blurred
-   with a Gaussian of EDGE_BLUR_SIGMA_PX (cubic interpolation, parabolic peak), done twice (the
-   second time along the normals of the ellipse refitted to the first edges).
+1. Outlines (image space, the same for every calibration): each image, smoothed with a Gaussian
+   of _MASK_BLUR_SIGMA_PX, is thresholded halfway between background and sphere; the two largest
+   blobs are the spheres; an ellipse fitted to each blob's contour starts the sub-pixel edge search.
+   Along the ellipse's normal, at one point per pixel of perimeter, the edge is the maximum of the
+   intensity derivative of the image blurred with a Gaussian of EDGE_BLUR_SIGMA_PX (cubic
+   interpolation, parabolic peak), done twice (the second time along the normals of the ellipse
+   refitted to the first edges). Edges that move the ellipse further than those two searches can
+   followed another edge: that outline is refused (Outline.failure) and its posture not measured.
 2. Curvature correction: a blurred curved edge's derivative maximum lies inside the true edge, by
    about s^2 / (2 rho) (s^2 = blur variance + 1/12, the box-filtered pixel's own; rho: the local
    radius of curvature, from the refitted ellipse): each edge point is moved out by that much.
