@@ -42,7 +42,7 @@ from __future__ import annotations
 import numpy as np
 
 from uwbench.methods import sun_ga_kernel, zhang
-from uwbench.methods.base import Calibration, CameraModel, MethodError, Observations, Option, OptionError, estimate_rig_pose, method_entry
+from uwbench.methods.base import Calibration, CameraModel, MethodError, ModelError, Observations, Option, OptionError, estimate_rig_pose, method_entry
 from uwbench.methods.flatport import Port
 from uwbench.methods.observations import load_observations
 from uwbench.methods.sun_model import (
@@ -362,6 +362,14 @@ def _image_error(ext6, refraction, pts, uv, K, dist) -> float:
     return float(np.linalg.norm(_image_residuals(ext6, refraction, pts, uv, K, dist), axis=1).mean())
 
 
+def _image_error_or_none(ext6, refraction, pts, uv, K, dist) -> float | None:
+    """_image_error, or None where that image's own refraction cannot map one of its corners (a short run)."""
+    try:
+        return _image_error(ext6, refraction, pts, uv, K, dist)
+    except ModelError:
+        return None
+
+
 def own_fit_residuals(c: Calibration, obs) -> dict[int, np.ndarray]:
     """{image: e (N, 2, px)} under the own-fit reading of Sun's protocol: each image with the extrinsics
     AND the refraction parameters its own GA run ended with (strategies 2, 3; strategy 1 fits one set
@@ -379,7 +387,10 @@ def own_fit_residuals(c: Calibration, obs) -> dict[int, np.ndarray]:
         if camera.name in v and obs.views("water")[k].get(camera.name) is not None:
             R, t = v[camera.name]
             ext6 = np.concatenate([matrix_to_euler_zyx(np.asarray(R, float)), np.asarray(t, float)])
-            out[k] = _image_residuals(ext6, own.get(k, final), pts, obs.views("water")[k][camera.name], camera.K, camera.dist)
+            try:
+                out[k] = _image_residuals(ext6, own.get(k, final), pts, obs.views("water")[k][camera.name], camera.K, camera.dist)
+            except ModelError:  # its own refraction cannot map a corner: scored as unmappable, like the harness does
+                out[k] = np.full((len(pts), 2), np.nan)
     return out
 
 
@@ -573,8 +584,8 @@ def _calibrate(obs: Observations, o: dict):
         "per_image_rms_at_own_fit_px": per_image_at_fit,
         # The own-fit reading of Sun's per-image tables: each image at the end of its own GA run.
         "per_image_refraction_at_own_fit": refraction_at_fit,
-        "per_image_reprojection_px_own_fit": {int(k): _image_error(ext_at_fit[k], refraction_at_fit.get(int(k), refraction), pts,
-                                                                   uv[k], K, dist) for k in idx},
+        "per_image_reprojection_px_own_fit": {int(k): _image_error_or_none(ext_at_fit[k], refraction_at_fit.get(int(k), refraction),
+                                                                           pts, uv[k], K, dist) for k in idx},
         "fitness_history": history,
         "fitness": "Eq. 23: mean over corners of du^2 + dv^2 (px^2)",
         "fitness_backend": sun_ga_kernel.backend(),  # drjit or numpy: the same numbers bit for bit

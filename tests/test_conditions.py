@@ -93,7 +93,7 @@ def _paper_with(monkeypatch, tmp_path, fail_background=False):
         events.append(("later scenes", ctx.condition))
         return ctx.condition
 
-    def fake_captures(root, condition, scenes):
+    def fake_captures(root, condition, scenes, settings=None):
         assert threading.current_thread() is not threading.main_thread()
         _time.sleep(0.01)
         if fail_background:

@@ -112,22 +112,13 @@ def test_cells_are_read_as_numbers():
         dn.number("—")
 
 
-def test_new_reading_rows_are_picked_by_label(repo):
-    """The lead's rows to come: a `lavest` row holds the centre rule, and of two sun_ga rows the paper protocol's counts."""
+def test_reading_rows_are_picked_by_label(repo):
+    """Of sun_ga's two rows, each protocol reading's is picked by its label; a table without it is a clear error."""
     path = repo / "reports" / dn.SUN7
     text = path.read_text()
-    li = next(line for line in text.splitlines() if line.startswith("| li_efl |"))
-    ga = next(line for line in text.splitlines() if line.startswith("| sun_ga (strategy 3) |"))
-    lavest = li.replace("| li_efl | yes | 0.1444 |", "| lavest | yes | 0.1500 |")
-    refit = ga.replace("| sun_ga (strategy 3) |", "| sun_ga (strategy 3, re-fit) |").replace("15.0893", "99.0000")
-    paper = ga.replace("| sun_ga (strategy 3) |", "| sun_ga (strategy 3, paper protocol) |")
-    path.write_text(text.replace(li, li + "\n" + lavest).replace(ga, refit + "\n" + paper))
-    metrics = repo / "reports" / dn.SUN7_METRICS
-    rows = metrics.read_text().splitlines()
-    metrics.write_text("\n".join(rows + [r.replace("li_efl,", "lavest,", 1) for r in rows if r.startswith("li_efl,")]) + "\n")
-    reports = dn.Reports(repo / "reports")
-    assert dn.lavest_sun2024(reports).startswith("average 0.1500,") and "written before lavest" not in dn.lavest_sun2024(reports)
-    assert dn.sun_ga_d0_sun2024(reports) == "d0 error 15.0893 [4.9542–32.6624] mm"
-    path.write_text(path.read_text().replace("| sun_ga (strategy 3, paper protocol) |", "| sun_ga (strategy 3, other) |"))
-    with pytest.raises(dn.ReportError, match="no single sun_ga row under the paper's protocol"):
+    t = dn._sun7(dn.Reports(repo / "reports"))
+    assert dn._sun_ga_row(t, "carried") == ("sun_ga S3 (carried)",) and dn._sun_ga_row(t, "own-fit") == ("sun_ga S3 (own-fit)",)
+    assert "lavest" in t.labels() and dn._default_row(t, "liu_4d") == "liu_4d"
+    path.write_text(text.replace("| sun_ga S3 (carried) |", "| sun_ga S3 (other) |"))
+    with pytest.raises(dn.ReportError, match="no single sun_ga row under the carried reading"):
         dn.sun_ga_d0_sun2024(dn.Reports(repo / "reports"))

@@ -231,9 +231,11 @@ def test_the_tables_show_the_per_image_errors_of_extra():
     runs = {key: sun_ga.calibrate(o, **{**opts, "generations": 10, "population": 12}) for key, (_, o, opts) in jobs.items()}
     refit = {s: sun_ga.refit_per_image(runs[(3, s)], obs) for s in seeds}
     df = sun_per_image_table(runs, truth, seeds=seeds, refit=refit)
+    from uwbench.bench.harness.report import fmt_spread
+
     ok = [s for s in seeds if refit[s]]
     vals = [refit[s][0] for s in ok]
-    assert df.loc[0, "S3 re-fit (ours)"].startswith(f"{np.median(vals):.4f} [{min(vals):.4f}–{max(vals):.4f}]")
+    assert df.loc[0, "S3 re-fit (ours)"].startswith(fmt_spread(vals))
     columns = {(1, "per_image_reprojection_px"): "S1 ours"}
     for k in (2, 3):
         columns[(k, "per_image_reprojection_px")] = f"S{k} ours (carried)"
@@ -243,13 +245,13 @@ def test_the_tables_show_the_per_image_errors_of_extra():
         ok = [s for s in seeds if runs[(k, s)].converged]
         assert ok
         for i in range(3):
-            vals = [runs[(k, s)].extra[key][i] for s in ok]
-            assert df.loc[i, col].startswith(f"{np.median(vals):.4f} [{min(vals):.4f}–{max(vals):.4f}]")
+            vals = [runs[(k, s)].extra[key][i] for s in seeds]
+            assert df.loc[i, col] == fmt_spread([v if runs[(k, s)].converged else None for v, s in zip(vals, seeds)])
             assert df.loc[i, col].endswith("]" if len(ok) == len(seeds) else f"({len(ok)}/{len(seeds)} seeds)")
         means = [np.mean(list(runs[(k, s)].extra[key].values())) for s in ok]
-        assert df.loc[3, col].startswith(f"{np.median(means):.4f} [")
+        assert df.loc[3, col].startswith(fmt_spread(means).split(" ")[0] + " [")
     tz = [runs[(1, s)].extra["per_image_tz_mm"][0] for s in seeds if runs[(1, s)].converged]
-    assert df.loc[0, "S1 GA t_z (mm)"].startswith(f"{np.median(tz):.4f} [{min(tz):.4f}–{max(tz):.4f}]")
+    assert df.loc[0, "S1 GA t_z (mm)"].startswith(fmt_spread(tz).split(" (")[0])
     assert df.loc[0, "t_z true (mm)"] == truth["sets"]["water"][0]["camera_from_board"]["cam0"]["t"][2]
 
 

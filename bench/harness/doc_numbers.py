@@ -158,6 +158,7 @@ def _csv_value(rows: list[dict[str, str]], name: str, value: str, **key: str) ->
 
 SUN7, SUN7_TILTED, SUN346 = "paper/sun_table7.md", "paper/sun_table7_tilted.md", "paper/sun_tables_3_4_6.md"
 SUN7_METRICS, LIU1, LIU_FIG6, LIU_FIG8 = "paper/sun_table7_metrics.csv", "paper/liu_table1.md", "paper/liu_fig6.csv", "paper/liu_fig8.csv"
+LIU_FIG6_MD = "paper/liu_fig6.md"
 PEERS, PAPER_PROVENANCE = "peers/peers.md", "paper/provenance.json"
 SUN_GA = "sun_ga"
 REFRACTIVE_METHODS = ("liu_4d", "refractive_ba")
@@ -168,8 +169,8 @@ def _sun7(r: Reports, name: str = SUN7) -> Table:
 
 
 # A method's default reading where a table shows it beside others (bench.harness.paper_readings labels
-# them): liu_4d's default init is every_view.
-DEFAULT_ROW = {"liu_4d": ("liu_4d (every_view)", "liu_4d")}
+# them): liu_4d's default is the paper's one-image start, the row labelled plainly "liu_4d".
+DEFAULT_ROW = {"liu_4d": ("liu_4d",)}
 
 
 def _default_row(t: Table, method: str) -> str:
@@ -179,13 +180,14 @@ def _default_row(t: Table, method: str) -> str:
     return method  # Table.row names the missing row and the rows there are
 
 
-def _sun_ga_row(t: Table) -> tuple[str, ...]:
-    """sun_ga's row under the paper's protocol: the one sun_ga row, or of several the one whose label says 'paper'."""
+def _sun_ga_row(t: Table, reading: str = "carried") -> tuple[str, ...]:
+    """sun_ga's row under a reading of the paper's protocol ('carried' or 'own-fit'): the one sun_ga row, or of
+    several the one whose label names the reading."""
     rows = [label for label in t.labels() if label.split(" ")[0] == SUN_GA]
     if len(rows) > 1:
-        rows = [label for label in rows if "paper" in label]
+        rows = [label for label in rows if f"({reading})" in label]
     if len(rows) != 1:
-        raise ReportError(f"{t.path}: table {t.section!r} has no single sun_ga row under the paper's protocol (rows: "
+        raise ReportError(f"{t.path}: table {t.section!r} has no single sun_ga row under the {reading} reading (rows: "
                           f"{', '.join(t.labels())}); update _sun_ga_row in bench/harness/doc_numbers.py")
     return (rows[0],)
 
@@ -264,25 +266,26 @@ def sun_ga_paper_protocol(r: Reports) -> str:
     images = [label for label in t.labels() if label.isdigit()]
     if not images:
         raise ReportError(f"{r.root / SUN346}: no per-image rows (1, 2, …)")
-    last, others = images[-1], images[:-1]
-    others_s3 = [number(t.cell(i, "S3 ours")) for i in others]
     s1 = t.cell("Average", "S1 ours")
     seeds = re.search(r"\((\d+)/(\d+) seeds\)", s1)
     s1_seeds = f" over the {seeds.group(1)} of {seeds.group(2)} seeds that converged" if seeds else ""
     paper_s3 = [number(t.cell(i, "S3 paper")) for i in images]
-    ours_s3 = others_s3 + [number(t.cell(last, "S3 ours"))]
-    alike = min(ours_s3) >= min(paper_s3) / 2 and max(ours_s3) <= 2 * max(paper_s3)
-    verdict = (f"The paper's {min(paper_s3):.2f}–{max(paper_s3):.2f} px per image of its Table 6 is "
-               + ("close to" if alike else "not") + " what its protocol produces on an exact perpendicular-port render")
+    parts = []
+    for reading in ("carried", "own-fit"):
+        col = f"S3 ours ({reading})"
+        ours = [number(t.cell(i, col)) for i in images]
+        alike = min(ours) >= min(paper_s3) / 2 and max(ours) <= 2 * max(paper_s3)
+        parts.append(f"{reading}: {spread(t.cell('Average', col))} px per image, the images' medians "
+                     f"{min(ours):.3g}–{max(ours):.3g} px ({'within' if alike else 'not within'} a factor 2 of the paper's "
+                     f"{min(paper_s3):.2f}–{max(paper_s3):.2f} px)")
     t7_tilted = _sun7(r, SUN7_TILTED)
     tilted = spread(t7_tilted.cell(_sun_ga_row(t7_tilted), "Re-projection train"))
-    return (f"strategy 3 {spread(t.cell('Average', 'S3 ours'))} px per image (paper {t.cell('Average', 'S3 paper')}), "
-            f"with the last image at {number(t.cell(last, 'S3 ours')):.3f} px (its own refraction) and the others at "
-            f"{min(others_s3):.2f}–{max(others_s3):.2f} px (medians); our re-fit (`lsq`) "
-            f"{spread(t.cell('Average', 'S3 re-fit (ours)'))} px; strategy 2 {spread(t.cell('Average', 'S2 ours'))} px "
-            f"(paper {t.cell('Average', 'S2 paper')}); strategy 1 {spread(s1)} px{s1_seeds} (paper {t.cell('Average', 'S1 paper')}). "
-            f"On the tilted port the model is misspecified by design (normal error = the tilt; strategy 3 train "
-            f"reprojection {tilted} px under the paper's protocol). {verdict}")
+    return (f"strategy 3 (paper {t.cell('Average', 'S3 paper')} px per image) under the carried reading, "
+            + "; under the ".join(parts) + f"; our re-fit (`lsq`) {spread(t.cell('Average', 'S3 re-fit (ours)'))} px; "
+            f"strategy 2 {spread(t.cell('Average', 'S2 ours (carried)'))} px carried, "
+            f"{spread(t.cell('Average', 'S2 ours (own-fit)'))} px own-fit (paper {t.cell('Average', 'S2 paper')}); strategy 1 "
+            f"{spread(s1)} px{s1_seeds} (paper {t.cell('Average', 'S1 paper')}). On the tilted port the model is "
+            f"misspecified by design (normal error = the tilt; strategy 3 train reprojection {tilted} px, carried)")
 
 
 def sun_ga_translation_bounds(r: Reports) -> str:
@@ -326,31 +329,15 @@ def liu_4d_liu2022_sim(r: Reports) -> str:
     return f"it recovers d0 to {d0_err:.2f} mm and every normal component to {n_err:.4f}"
 
 
-def _fig6(r: Reports, noise: str, sigma: float, method: str) -> float:
-    rows = [row for row in r.csv_rows(LIU_FIG6) if row["noise"] == noise and row["method"] == method
-            and row["converged"] == "True" and float(row["sigma"]) == sigma]
-    if not rows:
-        raise ReportError(f"{r.root / LIU_FIG6}: no converged row of {method} with noise={noise}, sigma={sigma:g}")
-    return float(rows[0]["held_out_reprojection_px"])
-
-
-def liu_fig6_sigma(r: Reports, paper_px: float = 0.078) -> str:
-    """What Liu's unitless "σ = 1" can have been: his method's held-out error at one pixel of corner noise and at one
-    grey level of image noise, and the corner noise at which it equals his printed value."""
-    curve = sorted((float(row["sigma"]), float(row["held_out_reprojection_px"])) for row in r.csv_rows(LIU_FIG6)
-                   if row["noise"] == "corner_px" and row["method"] == "liu_4d" and row["converged"] == "True")
-    sigma = None
-    for (s0, v0), (s1, v1) in zip(curve, curve[1:]):
-        if v0 <= paper_px <= v1 and v1 > v0:
-            sigma = s0 + (paper_px - v0) * (s1 - s0) / (v1 - v0)
-            break
-    if sigma is None:
-        raise ReportError(f"{r.root / LIU_FIG6}: liu_4d's corner-noise curve does not bracket the paper's {paper_px} px")
-    return (f"One pixel of corner noise gives {_fig6(r, 'corner_px', 1.0, 'liu_4d'):.2f} px of held-out reprojection "
-            f"with liu_4d here (the true model: {_fig6(r, 'corner_px', 1.0, 'truth'):.2f} px), and one grey level of image "
-            f"noise {_fig6(r, 'intensity_gray', 1.0, 'liu_4d'):.4f} px ({_fig6(r, 'intensity_gray', 1.0, 'truth'):.4f} px); "
-            f"the paper's {paper_px} px corresponds to σ ≈ {sigma:.3f} px of corner noise (liu_4d's curve, interpolated "
-            f"linearly)")
+def liu_fig6_sigma(r: Reports) -> str:
+    """What Liu's unitless "σ = 1" can have been: the sentence liu_fig6.md's header computes (the corner noise at
+    which each liu_4d reading's held-out error reaches Liu's 0.078 px, scored against the noisy and the noise-free
+    corners)."""
+    text = r.text(LIU_FIG6_MD)
+    m = re.search(r"Liu's 0\.078 px \(Table 1[^:]*\): (.*?)\.\n", text)
+    if not m:
+        raise ReportError(f"{r.root / LIU_FIG6_MD}: its header has no line \"Liu's 0.078 px (Table 1 …): …\"")
+    return m.group(1).replace("**", "")
 
 
 def refractive_ba_sun2024(r: Reports) -> str:
