@@ -21,7 +21,8 @@ PAPER_FILES = [  # (files, what, conditions it exists under)
     (["liu_table1.md"], "liu_4d on liu2022-sim: normal and d0, truth / initial / optimized, held-out re-projection (Liu Table 1)",
      CONDITIONS),
     (["liu_fig6.md", "liu_fig6.png", "liu_fig6.csv"], "held-out re-projection vs corner noise (px), against the noisy and "
-     "the noise-free corners, median and 10–90 % band over the noise seeds, every stereo reading, the σ Liu's 0.078 px "
+     "the noise-free corners, median and 10–90 % band over the noise seeds, liu_4d's two readings beside zhang and "
+     "refractive_ba, the σ Liu's 0.078 px "
      "implies (Liu Fig. 6; synthetic corners, no images: one condition-free run)", ("clean",)),
     (["liu_fig8.md", "liu_fig8.png", "liu_fig8.csv"], "3D point X/Y/Z errors, max and SD, σ = 1 px, every stereo reading, "
      "beside Liu's printed numbers and the σ that reconciles them (Liu Fig. 8; synthetic points, no images: one "

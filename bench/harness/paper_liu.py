@@ -15,7 +15,7 @@ from uwbench.bench.harness.conditions import condition_note
 from uwbench.bench.harness.experiment_context import Context, condition_title
 from uwbench.bench.harness.metrics import score, summary
 from uwbench.bench.harness.oracle import truth_calibration
-from uwbench.bench.harness.paper_readings import LIU_4D, LIU_4D_SCREENED, STEREO_READINGS
+from uwbench.bench.harness.paper_readings import LIU_4D, LIU_4D_SCREENED, REFRACTIVE_BA, STEREO_READINGS, ZHANG
 from uwbench.bench.harness.pipeline import (
     write_observations,
 )
@@ -183,6 +183,10 @@ LIU_FIG6_SIGMAS = (0.0, 0.25, 0.5, 0.75, 1.0)
 LIU_FIG6_SEEDS = (0, 1, 2, 3, 4)
 LIU_FIG6_OPTIONS = {"held_out": "last:4"}
 LIU_PAPER_HELD_OUT_PX = 0.078  # Liu's Table 1, 'optimized' mean re-projection (simulation)
+# Liu's figure shows Liu's method alone: both its readings, beside the naive pinhole and our bundle
+# adjustment for scale. The other readings' noise curves sit at their model bias (Sun's Table 7 and Liu's
+# Table 4 show them), and 21 noisy inputs each would cost a minute of the run.
+FIG6_READINGS = (ZHANG, LIU_4D, LIU_4D_SCREENED, REFRACTIVE_BA)
 
 
 def _fig6_inputs(ctx: Context, spec, sigmas, seeds) -> dict:
@@ -213,7 +217,7 @@ def liu_fig6(ctx: Context, liu: dict, seeds=LIU_FIG6_SEEDS, sigmas=LIU_FIG6_SIGM
     exact_path = write_observations(exact, ctx.root / "synthetic" / f"{spec.name}_exact.json")
     inputs = _fig6_inputs(ctx, spec, sigmas, seeds)
     jobs = {(r.label, sigma, seed): (r.method, path, r.options | LIU_FIG6_OPTIONS)
-            for (sigma, seed), path in inputs.items() for r in STEREO_READINGS}
+            for (sigma, seed), path in inputs.items() for r in FIG6_READINGS}
     runs = ctx.calibrate(jobs, "liu fig 6 corner noise")
     rows = []
     for (label, sigma, seed), c in runs.items():
@@ -224,11 +228,11 @@ def liu_fig6(ctx: Context, liu: dict, seeds=LIU_FIG6_SEEDS, sigmas=LIU_FIG6_SIGM
                      "held_out_px_vs_noise_free": _held_out_px(c, exact_path, truth, label) if c.converged else None})
     # The truth oracle: the true cameras, held-out poses re-estimated from the same noisy corners.
     for (sigma, seed), path in inputs.items():
-        tc = _truth_refit_held_out(truth, path, runs[(STEREO_READINGS[0].label, sigma, seed)].held_out.get("water", []))
+        tc = _truth_refit_held_out(truth, path, runs[(FIG6_READINGS[0].label, sigma, seed)].held_out.get("water", []))
         rows.append({"sigma_px": sigma, "method": "truth", "seed": seed, "converged": True, "reason": "",
                      "held_out_px_vs_noisy": _held_out_px(tc, path, truth, "truth"),
                      "held_out_px_vs_noise_free": _held_out_px(tc, exact_path, truth, "truth")})
-    order = {lab: i for i, lab in enumerate([r.label for r in STEREO_READINGS] + ["truth"])}
+    order = {lab: i for i, lab in enumerate([r.label for r in FIG6_READINGS] + ["truth"])}
     df = pd.DataFrame(rows).sort_values(["method", "sigma_px", "seed"], key=lambda c: c.map(order) if c.name == "method" else c)
     df = df.reset_index(drop=True)
     report.write_text(ctx.out / "liu_fig6.csv", df.to_csv(index=False))
@@ -321,7 +325,9 @@ def fig6_text(liu: dict, df: pd.DataFrame, seeds) -> str:
             "the method saw, 'vs noise-free' = e against the exact projections. A failed calibration is counted, never "
             "dropped silently: '(n/N failed)' and the list below; the figure marks it with an x.",
             "truth = the true cameras, their held-out poses re-estimated the same way: the floor a perfect calibration "
-            "reaches under this protocol. Liu's figure shows Liu's method alone; the other rows are ours, for comparison.",
+            "reaches under this protocol. Liu's figure shows Liu's method alone; zhang (the naive pinhole) and refractive_ba "
+            "(our bundle adjustment) are ours, for scale; the other readings' errors are set by their model bias, not the noise "
+            "(Sun's Table 7, Liu's Table 4).",
             f"Liu's {px} px (Table 1, its simulation 'with σ = 1 background light', one noise draw): " + implied + ".",
         ],
     )

@@ -18,7 +18,6 @@ from uwbench.bench.harness.experiment_context import Context, condition_title
 from uwbench.bench.harness.metrics import _row, sphere_rows, sphere_set
 from uwbench.bench.harness.oracle import truth_calibration
 from uwbench.bench.harness.paper_readings import STEREO_CALIBRATED, STEREO_READINGS, Reading
-from uwbench.bench.harness.paper_sun import SUN_GA_OPTIONS
 from uwbench.bench.harness.pipeline import camera_subset, write_observations
 
 # Liu Table 4 (section 3.3): the ball bar under water, 10 postures (mm).
@@ -32,9 +31,10 @@ LIU_TABLE4 = {
     "sd": {"d1": 0.8, "d2": 0.6, "d_is": 1.2},
 }
 HELD_OUT = "last:4"  # every Table 4 calibration: 12 train / 4 held-out views
-SUN_GA_TABLE4 = Reading("sun_ga (strategy 3, GA seed 0)", "sun_ga", {"strategy": 3, "seed": 0, **SUN_GA_OPTIONS},
-                        "Sun 2024's GA, strategy 3 (the paper's protocol), GA seed 0, each camera alone")
-TABLE4_READINGS = (*STEREO_READINGS, SUN_GA_TABLE4)
+# sun_ga is not a row: one GA run per camera is a random draw whose millimetres do not reproduce on
+# another CPU, and enough GA seeds for a stable median (two cameras, two conditions) would cost minutes
+# of the run; Sun's tables show sun_ga over its seeds.
+TABLE4_READINGS = STEREO_READINGS
 MODES = {"silhouette": "outline fit", "point_cloud": "stereo point cloud"}
 # Printed precision per mode: what reproduces on another machine (uwbench reproduce). The point
 # cloud's matches move with the renderer's last bits: between LLVM widths 4 and 8 a diameter moved
@@ -219,8 +219,10 @@ def liu_table4(ctx: Context, liu: dict, readings: tuple[Reading, ...] = TABLE4_R
             "→ 0.8 / 0.6 / 1.2), so the RMS is the comparable row; the sample SD (n − 1) is given beside it. VDI/VDE 2634-2's "
             "SD is not a standard deviation: it is the sphere-spacing error (measured − calibrated distance) of each posture "
             "(column error d_is), and its acceptance value the largest in magnitude (the VDI line). P_S: fitted − true diameter.",
-            f"Rows: the readings of bench.harness.paper_readings (STEREO_READINGS) plus {SUN_GA_TABLE4.label} and the truth "
-            f"oracle; every calibration with held_out = {HELD_OUT} (12 train / 4 held-out views). Stereo methods "
+            "Rows: the readings of bench.harness.paper_readings (STEREO_READINGS) and the truth oracle; sun_ga is not "
+            "measured here: one GA run per camera is a random draw whose millimetres do not reproduce, and enough GA seeds "
+            "for a stable median would cost minutes (Sun's tables show it over its seeds). Every calibration runs"
+            f" with held_out = {HELD_OUT} (12 train / 4 held-out views). Stereo methods "
             f"({', '.join(STEREO_CALIBRATED)}; zhang on the underwater views) measure as calibrated; the mono methods are "
             "composed into a rig: each camera's mono calibration plus zhang's in-air stereo extrinsics, as a user of a mono "
             "method would use it on a stereo rig.",

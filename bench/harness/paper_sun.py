@@ -261,8 +261,11 @@ SUN_GA_ROWS = {"carried": "sun_ga S3 (carried)", "own-fit": "sun_ga S3 (own-fit)
 def _table7(ctx: Context, sc: dict, label: str, paper: bool) -> tuple[pd.DataFrame, dict]:
     obs = sc["obs"]
     jobs = reading_jobs(obs)
-    jobs |= {("sun_ga", s): j for (k, s), j in _ga_jobs(ctx, obs, strategies=(3,)).items()}
-    seeds = ctx.settings.ga_seeds_s3
+    # The paper's scene takes strategy 3's full seed set (its rows are compared with Sun's); the tilted
+    # scene, which has no paper column, the strategies' common one.
+    st = ctx.settings
+    seeds = st.ga_seeds_s3 if paper else st.ga_seeds
+    jobs |= {("sun_ga", s): j for (k, s), j in sun_ga_jobs(obs, (3,), seeds, st.generations).items()}
     runs = ctx.calibrate(jobs, f"table 7 {label}")
     truth = truth_calibration(sc["truth"], obs)
     frames = {r.label: score(runs[r.label], obs, sc["truth"], scene=label, method=r.label, heldout=sc["heldout"])
@@ -284,7 +287,7 @@ def _table7(ctx: Context, sc: dict, label: str, paper: bool) -> tuple[pd.DataFra
     named["truth"] = truth
     seeds_line = seeds_needed_line(pd.DataFrame(tab), {SUN_GA_ROWS["carried"]: carried, SUN_GA_ROWS["own-fit"]: own},
                                    SUN_TABLE7["sun_ga"][2] if paper else None)
-    return df, {"table": pd.DataFrame(tab), "runs": named, "seeds_line": seeds_line}
+    return df, {"table": pd.DataFrame(tab), "runs": named, "seeds_line": seeds_line, "seeds": seeds}
 
 
 def seeds_needed_line(tab: pd.DataFrame, frames_by_row: dict, paper_value: float | None) -> str:
@@ -391,7 +394,7 @@ def sun_table7(ctx: Context, sun: dict, tilted: dict) -> dict:
                    "'truth' train (true poses, flat board) shows the bow's own error; with the poses re-fit, and held out, the "
                    "truth is the floor again."] if sc["spec"].render.bow_mm else []),
                 _readings_note() + " liu_4d on all 10 (no 12/4 split here).",
-                f"sun_ga: strategy 3, median [90 % interval of the median] over GA seeds {_seed_list(ctx.settings.ga_seeds_s3)}; "
+                f"sun_ga: strategy 3, median [90 % interval of the median] over GA seeds {_seed_list(res['seeds'])}; "
                 + _sun_ga_settings_note(res["runs"]["sun_ga"]) + ".",
                 *([res["seeds_line"]] if res["seeds_line"] else []),
             ] + (["Paper column: Sun's Table 7 (real photos, 10 images, train), on the rows of the method it names (its Li "
