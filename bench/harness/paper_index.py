@@ -95,7 +95,7 @@ def _seeds(seeds) -> str:
 
 
 def _ratio_cell(value, paper: float) -> float | None:
-    """A table cell (a number, or 'median [90 % interval of the median]') over the paper's value."""
+    """A table cell (a number, or 'median [interval of the median, coverage ≥ 90 %]') over the paper's value."""
     if value is None:
         return None
     try:
@@ -143,7 +143,7 @@ def write_paper_index(ctx: Context, result: dict, prov: dict) -> None:
     ]
     for key, label in (("sun2024", "sun2024"), ("sun2024-tilted", "sun2024-tilted (port tilted 3°)")):
         lines += [f"## Sun Table 7 on {label}, every condition (px, deg, mm; train = the 10 calibration images, "
-                  f"held-out = 5 more; sun_ga: median [90 % interval of the median] over the GA seeds of its table)", "",
+                  f"held-out = 5 more; sun_ga: median [interval of the median, coverage ≥ 90 %] over the GA seeds of its table)", "",
                   report.markdown_table(_table7_side_by_side(result, key), formats=report.TRUTH_ERROR_FORMATS), ""]
     bar = _spherebar_side_by_side(result)
     if bar is not None:
@@ -169,7 +169,7 @@ def write_paper_index(ctx: Context, result: dict, prov: dict) -> None:
         f"seeded Gaussian noise (Fig. 6: noise seeds {_seeds(ctx.settings.fig6_seeds)}; Fig. 8: seed 0). The image-noise axis "
         "(noise added to the rendered images before detection) is the built-in sweep `liu-fig6-image`, not part of this "
         "run: Liu's Fig. 6 adds its noise to the corner data. sun_ga in "
-        f"Sun's tables: median [90 % interval of the median] over GA seeds (S1, S2: "
+        f"Sun's tables: median [interval of the median, coverage ≥ 90 %] over GA seeds (S1, S2: "
         f"{_seeds(ctx.settings.ga_seeds)}; S3: {_seeds(ctx.settings.ga_seeds_s3)}; the convergence figure: seed "
         f"{ctx.settings.ga_seeds[0]}); GA seed 0 elsewhere. The interval is distribution-free (order statistics, binomial "
         "coverage ≥ 90 %); the median is printed to the decade of the interval's half-width.",

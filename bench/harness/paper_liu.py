@@ -313,7 +313,7 @@ def fig6_text(liu: dict, df: pd.DataFrame, seeds) -> str:
                         f"{sigma_for(df, r.label, 'held_out_px_vs_noisy', px)}, against the noise-free corners (simulation "
                         f"only) at {sigma_for(df, r.label, 'held_out_px_vs_noise_free', px)}" for r in (LIU_4D, LIU_4D_SCREENED))
     head = report.header(
-        "Liu et al. 2022, Fig. 6 — held-out re-projection error vs corner noise, every reading",
+        "Liu et al. 2022, Fig. 6 — held-out re-projection error vs corner noise: liu_4d's readings beside zhang and refractive_ba",
         [
             f"Scene `{liu['spec'].name}`'s rig and views, synthetic corners: the exact projections plus i.i.d. Gaussian noise "
             "of σ px per coordinate on every corner (train, held-out and in-air), as Liu's text describes its Fig. 6 ('noise "
@@ -413,7 +413,9 @@ def fig8_text(df: pd.DataFrame, sigma_px: float, reconcile: dict, seed: int) -> 
             row[f"{axis} max |err| mm"] = float(a["max_abs_mm"].iloc[0])
             row[f"{axis} SD mm"] = float(a["sd_mm"].iloc[0])
         tab.append(row)
-    tab.append({"method": "Liu Fig. 8 (printed)", "σ px": "'σ = 1'", "Z max |err| mm": LIU_FIG8["max_abs_mm"], "Z SD mm": LIU_FIG8["sd_mm"]})
+    # Liu's own numbers as printed (strings: not reformatted to our precision).
+    tab.append({"method": "Liu Fig. 8 (printed)", "σ px": "'σ = 1'", "Z max |err| mm": str(LIU_FIG8["max_abs_mm"]),
+                "Z SD mm": str(LIU_FIG8["sd_mm"])})
     failed = df[df["axis"] == "-"]
     rec = ", ".join(f"{k.replace('_mm', '').replace('_', ' ')}: σ ≈ {v:.3f} px" for k, v in reconcile.items())
     head = report.header(

@@ -32,7 +32,7 @@ TABLE7_OPTIONS = {"liu_4d": {"held_out": ""}}
 # What a datasheet-level prior costs: the priors a user would take from a datasheet instead of the
 # truth: the glass 0.5 mm thicker than it is, and sea water's index in a fresh-water tank.
 DATASHEET_PRIORS = {"t_mm": 0.5, "n_water": 1.340}  # t: added to the scene's prior; n_water: the prior itself
-# sun_ga is a random algorithm: its rows are the median [90 % interval of the median] over these GA seeds, each run with
+# sun_ga is a random algorithm: its rows are the median [interval of the median, coverage ≥ 90 %] over these GA seeds, each run with
 # the paper's protocol and operators (sun_ga's defaults, stated here so the tables say what ran).
 SUN_GA_SEEDS = (0, 1, 2, 3, 4)
 SUN_GA_OPTIONS = {"operators": "paper", "final_extrinsics": "none"}
@@ -52,7 +52,7 @@ def _seed_list(seeds) -> str:
 
 
 def _spread(values) -> str:
-    """A GA row's values over the seeds: 'median [low–high]', [low, high] the median's 90 % interval
+    """A GA row's values over the seeds: 'median [low–high]', [low, high] the median's interval (coverage ≥ 90 %)
     (report.fmt_spread); '(n/N seeds)' when some runs did not converge."""
     return report.fmt_spread(values)
 
@@ -65,7 +65,7 @@ def _per_image(c: Calibration, key: str = "per_image_reprojection_px") -> dict[i
 
 def sun_per_image_table(runs: dict, truth: dict | None = None, seeds=SUN_GA_SEEDS, refit: dict | None = None,
                         seeds_s3=None) -> pd.DataFrame:
-    """Tables 3, 4, 6 from ``runs[(strategy, seed)]``: per image the median [90 % interval of the median] over the GA seeds of
+    """Tables 3, 4, 6 from ``runs[(strategy, seed)]``: per image the median [interval of the median, coverage ≥ 90 %] over the GA seeds of
     sun_ga's own per-image error (extra) under each protocol reading (strategy 1 fits every image at
     once: one reading), the GA's t_z, beside the paper's; ``refit[seed]``: strategy 3's per-image errors
     with the poses re-fitted (sun_ga.refit_per_image), a column of ours."""
@@ -179,7 +179,7 @@ def sun_tables(ctx: Context, sun: dict) -> dict:
             + SUN_PROTOCOLS["own-fit"][1] + " (`extra.per_image_reprojection_px_own_fit`). Strategy 1 fits one set of "
             "refraction parameters for all images: one reading.",
             shape_line(runs, st.ga_seeds_s3),
-            f"Each cell: median [90 % interval of the median] over GA seeds (S1, S2: {_seed_list(st.ga_seeds)}; S3: {_seed_list(st.ga_seeds_s3)}); "
+            f"Each cell: median [interval of the median, coverage ≥ 90 %] over GA seeds (S1, S2: {_seed_list(st.ga_seeds)}; S3: {_seed_list(st.ga_seeds_s3)}); "
             "Average: the same over the seeds' per-image means. GA: " + _sun_ga_settings_note(runs[(3, st.ga_seeds_s3[0])]) + ".",
             "S1: all images at once, 2000 generations; S2: one image at a time, 500 generations; S3: as S2 from "
             "zhang's underwater extrinsics ×(1 ± 0.5). S1, S2 translation bounds ±"
@@ -195,7 +195,7 @@ def sun_tables(ctx: Context, sun: dict) -> dict:
             + ("; ".join(f"{label}: {reason}" for label, reason in rejected) or "none") + ".",
         ],
     )
-    report.write_text(ctx.out / "sun_tables_3_4_6.md", text + report.markdown_table(df))
+    report.write_text(ctx.out / "sun_tables_3_4_6.md", text + report.markdown_table(df, formats={"paper": ".4f"}))
     report.plot_ga_convergence({f"s{k}": runs[(k, seeds_of[k][0])] for k in (1, 2, 3)}, ctx.out / "sun_ga_convergence.png")
     return runs
 
@@ -291,7 +291,7 @@ def _table7(ctx: Context, sc: dict, label: str, paper: bool) -> tuple[pd.DataFra
 
 
 def seeds_needed_line(tab: pd.DataFrame, frames_by_row: dict, paper_value: float | None) -> str:
-    """One sentence per sun_ga row: its train re-projection median's 90 % interval against the difference a
+    """One sentence per sun_ga row: its train re-projection median's interval (coverage ≥ 90 %) against the difference a
     reader compares (with Sun's value), and how many GA seeds would make the interval narrower than it
     (the interval's width shrinks as 1/sqrt(seeds))."""
     if paper_value is None:
@@ -394,7 +394,7 @@ def sun_table7(ctx: Context, sun: dict, tilted: dict) -> dict:
                    "'truth' train (true poses, flat board) shows the bow's own error; with the poses re-fit, and held out, the "
                    "truth is the floor again."] if sc["spec"].render.bow_mm else []),
                 _readings_note() + " liu_4d on all 10 (no 12/4 split here).",
-                f"sun_ga: strategy 3, median [90 % interval of the median] over GA seeds {_seed_list(res['seeds'])}; "
+                f"sun_ga: strategy 3, median [interval of the median, coverage ≥ 90 %] over GA seeds {_seed_list(res['seeds'])}; "
                 + _sun_ga_settings_note(res["runs"]["sun_ga"]) + ".",
                 *([res["seeds_line"]] if res["seeds_line"] else []),
             ] + (["Paper column: Sun's Table 7 (real photos, 10 images, train), on the rows of the method it names (its Li "

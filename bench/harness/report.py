@@ -69,7 +69,8 @@ def _fmt(v, floatfmt: str) -> str:
     if isinstance(v, (bool, np.bool_)):
         return "yes" if v else "no"
     if isinstance(v, (float, np.floating)):
-        return fmt_value(v) if floatfmt == "sig" else format(float(v), floatfmt)
+        text = fmt_value(v) if floatfmt == "sig" else format(float(v), floatfmt)
+        return text[1:] if text.startswith("-") and not any(c in "123456789" for c in text) else text  # no "-0.0"
     return str(v)
 
 
@@ -107,7 +108,8 @@ def fmt_spread(values, confidence: float = 0.90, fmt: str | None = None) -> str:
     n_ok = sum(1 for x in values if x is not None and np.isfinite(x))
     missing = "" if n_ok == len(values) else f" ({n_ok}/{len(values)} seeds)"
     if fmt is not None:  # a fixed precision (TRUTH_ERROR_FORMATS): all three at it
-        return f"{format(med, fmt)} [{format(lo, fmt)}–{format(hi, fmt)}]{missing}"
+        med_t, lo_t, hi_t = (_fmt(float(x), fmt) for x in (med, lo, hi))
+        return f"{med_t} [{lo_t}–{hi_t}]{missing}"
     half = (hi - lo) / 2
     if half > 0 and abs(med) >= FLOOR:
         decimals = max(0, -math.floor(math.log10(half)))
