@@ -38,8 +38,9 @@ def test_tables_are_read_cell_by_cell_and_notes_are_not():
     ("(0.0001, 0.0001, 1.0000)", "(0.0004, 0.0001, 1.0000)", False),
     ("train view 4 (12 of 12 views admissible)", "train view 8 (12 of 12 views admissible)", False),
     ("yes", "no", False),
-    ("0.90 [0.55–5.44]", "1.71 [1.04–6.92]", True),    # a GA median: within the committed range
-    ("0.90 [0.55–5.44]", "5.60 [1.04–6.92]", False),
+    ("0.90 [0.55–5.44]", "1.71 [1.04–6.92]", True),    # a GA row: the intervals overlap
+    ("0.9 [0.55–1.2]", "5.6 [4.0–6.9]", False),         # a GA row whose interval moved away
+    ("0.9 [0.55–1.2]", "1.5 [1.21–2.0]", True),          # touching within one unit of the last digit
     ("0.90 [0.55–5.44]", "0.90", False),
 ])
 def test_each_cell_keeps_its_claim_or_says_why_not(committed, now, ok):
@@ -80,6 +81,7 @@ def test_the_median_interval_is_the_order_statistics_with_binomial_coverage():
     med, lo, hi, cover = median_interval(range(10))  # x_(2), x_(9): P(2 <= B <= 8), B ~ Bin(10, 1/2)
     assert (lo, hi) == (1.0, 8.0) and cover == pytest.approx(binom.cdf(8, 10, 0.5) - binom.cdf(1, 10, 0.5)) and cover >= 0.9
     assert median_interval([None, float("nan")]) is None
+    assert median_interval([3.0, 1.0, 2.0])[3] == pytest.approx(0.75)  # three seeds: even the min and max fall short
     # The median printed to the decade of the interval's half-width: 1.71 with [1.0, 6.9] is '2'.
     assert fmt_spread([1.04, 1.5, 1.71, 3.0, 6.92]) == "2 [1.0–6.9]"
     assert fmt_spread([0.1, None, 0.2]) == "0.15 [0.10–0.20] (2/3 seeds)"

@@ -143,7 +143,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.set_defaults(func=harness_commands.cmd_run)
 
     s = sub.add_parser("reproduce", help="check a report folder against the committed one: every number of every table "
-                       "at the precision it is printed with (a GA row: its median within the committed range); exit 1 if not")
+                       "at the precision it is printed with (a GA row: its interval overlapping the committed one); exit 1 if not")
     s.add_argument("committed", help="the committed report folder, e.g. reports/paper")
     s.add_argument("now", help="the report folder of your run (uwbench run paper --out DIR)")
     s.set_defaults(func=harness_commands.cmd_reproduce)

@@ -41,7 +41,7 @@ class PaperSettings:
     name: str = "paper"
 
 
-QUICK = PaperSettings(scale=0.25, ga_seeds=(0, 1, 2), ga_seeds_s3=(0, 1, 2, 3, 4), generations=60,
+QUICK = PaperSettings(scale=0.25, ga_seeds=(0, 1, 2, 3, 4), ga_seeds_s3=(0, 1, 2, 3, 4), generations=60,
                       fig6_sigmas=(0.0, 1.0), fig6_seeds=(0, 1), sphere_postures=3, name="paper-quick")
 
 

@@ -40,6 +40,8 @@ MODES = {"silhouette": "outline fit", "point_cloud": "stereo point cloud"}
 # cloud's matches move with the renderer's last bits: between LLVM widths 4 and 8 a diameter moved
 # by 0.07 mm and a spacing by 0.01 mm (liu2022-sim, truth, 3 postures); the outline fit by 0.001 mm.
 MODE_DIGITS = {"silhouette": 3, "point_cloud": 1}
+# P_F, the range of the fit's ray (or point) distances, is its extremes: one digit fewer (under CI's second
+# configuration the silhouette's moved by 0.002 mm, its errors and diameters held at 0.001 mm).
 
 
 def composed(reading: Reading) -> bool:
@@ -149,7 +151,7 @@ def _posture_rows(result: dict) -> list[dict]:
 
 def _vdi_line(g: pd.Series, digits: int = 3) -> str:
     v = lambda k: g.get(k, float("nan"))  # noqa: E731
-    return (f"VDI/VDE 2634-2: P_F (largest) {v('probing_form_mm'):.{digits}f} mm, P_S (largest in magnitude) "
+    return (f"VDI/VDE 2634-2: P_F (largest) {v('probing_form_mm'):.{max(digits - 1, 1)}f} mm, P_S (largest in magnitude) "
             f"{v('probing_size_mm'):+.{digits}f} mm, SD (sphere-spacing error: largest in magnitude over the postures) "
             f"{v('sphere_spacing_error_mm'):+.{digits}f} mm.")
 
@@ -188,7 +190,8 @@ def liu_table4(ctx: Context, liu: dict, readings: tuple[Reading, ...] = TABLE4_R
             g = df[(df["method"] == m) & (df["view"] == "all") & (df["set"] == sphere_set(mode))].set_index("metric")["value"]
             digits = MODE_DIGITS[mode]
             blocks.append(f"## {m} ({_how(m, by_label)})\n\n"
-                          + report.markdown_table(pd.DataFrame(_posture_rows(results[mode][m])), floatfmt=f".{digits}f")
+                          + report.markdown_table(pd.DataFrame(_posture_rows(results[mode][m])), floatfmt=f".{digits}f",
+                                                  formats={"P_F": f".{max(digits - 1, 1)}f"})
                           + "\n" + _vdi_line(g, digits) + "\n")
         sections.append("\n".join(blocks))
     from uwbench.bench.rig import spherebar_points as sp

@@ -77,14 +77,16 @@ def _fmt(v, floatfmt: str) -> str:
 def median_interval(values, confidence: float = 0.90) -> tuple[float, float, float, float] | None:
     """(median, low, high, coverage) of the finite ``values``: [low, high] the distribution-free interval
     of the median from order statistics, the narrowest symmetric pair (x_(j), x_(n+1-j)) whose binomial
-    coverage is at least ``confidence`` (n = 5: the min and max, 94 %); None without values."""
+    coverage is at least ``confidence`` (n = 5: the min and max, 94 %; below 5 values even the min and max
+    fall short, and coverage says by how much); None without values."""
     from scipy.stats import binom
 
     v = np.sort(np.asarray([x for x in values if x is not None and np.isfinite(x)], float))
     n = len(v)
     if not n:
         return None
-    best = (0, 1.0)  # (j, coverage) with j 0-based: the interval v[j], v[n-1-j]
+    # (j, coverage) with j 0-based: the interval v[j], v[n-1-j]; the min and max when even they fall short
+    best = (0, float(binom.cdf(n - 1, n, 0.5) - binom.cdf(0, n, 0.5)) if n > 1 else 0.0)
     for j in range(n // 2 + 1):
         # P(x_(j+1) <= median <= x_(n-j)) = P(j+1 <= B <= n-j-1) for B ~ Binomial(n, 1/2)
         cover = float(binom.cdf(n - j - 1, n, 0.5) - binom.cdf(j, n, 0.5))

@@ -3,8 +3,9 @@
 A printed number claims its digits: a value printed as 0.0281 says the next run — on another
 CPU, with other SIMD paths, a renderer whose last bits differ — prints 0.0281 too, or at most one
 unit of its last digit away (a value that sits on a rounding boundary). A random method's row is
-printed as ``median [low–high]`` over its seeds: it claims less — that another run's median falls
-within the committed [low, high]. :func:`compare_folders` reads every markdown table of two report
+printed as ``median [low–high]`` over its seeds, [low, high] the median's interval: it claims
+less — that another run's interval overlaps the committed one (two runs of the same random method
+agree within their intervals; a changed method moves its interval away). :func:`compare_folders` reads every markdown table of two report
 folders and lists each cell that breaks its claim.
 """
 
@@ -77,9 +78,11 @@ def compare_cells(committed: str, now: str) -> str | None:
         if not m:
             return "no longer a median [low–high]"
         lo, hi = _num(spread.group(2)), _num(spread.group(3))
-        value = _num(m.group(1))
-        slack = unit_of(spread.group(2))
-        return None if lo - slack <= value <= hi + slack else f"median {m.group(1)} outside the committed range [{lo:g}, {hi:g}]"
+        lo2, hi2 = _num(m.group(2)), _num(m.group(3))
+        slack = max(unit_of(spread.group(2)), unit_of(m.group(2)))
+        if lo2 <= hi + slack and lo - slack <= hi2:
+            return None
+        return f"interval [{lo2:g}, {hi2:g}] does not overlap the committed [{lo:g}, {hi:g}]"
     a, b = NUMBER.findall(committed), NUMBER.findall(now)
     if len(a) != len(b) or NUMBER.sub("#", committed) != NUMBER.sub("#", now):
         return "the cell's text changed"
