@@ -11,8 +11,8 @@ from uwbench.bench.cli import main
 from uwbench.bench.harness import doc_numbers as dn
 
 ROOT = Path(__file__).resolve().parents[1]
-REPORT_FILES = [dn.SUN7, dn.SUN7_TILTED, dn.SUN346, dn.SUN7_METRICS, dn.LIU1, dn.LIU_FIG6, dn.LIU_FIG8, dn.PEERS,
-                dn.PAPER_PROVENANCE]
+REPORT_FILES = [dn.SUN7, dn.SUN7_TILTED, dn.SUN346, dn.SUN7_METRICS, dn.LIU1, dn.LIU_FIG6, dn.LIU_FIG6_MD, dn.LIU_FIG8,
+                dn.PEERS, dn.PAPER_PROVENANCE]
 
 
 def test_committed_docs_match_the_committed_reports():
@@ -49,25 +49,34 @@ def test_blocks_keep_their_form_and_carry_the_reports_numbers(repo):
     text = (repo / "docs" / "x.md").read_text()
     assert "Results: <!-- generated: refractive_ba_sun2024 -->`sun2024`: normal error " in text  # inline stays inline
     assert "<!-- generated: aquacal_rendered -->\n| scene | method |" in text and "|\n<!-- /generated -->\n" in text
-    t7 = dn.Reports(repo / "reports").table(dn.SUN7, first_column="method")
+    t7 = dn._sun7(dn.Reports(repo / "reports"))
     assert f"held-out reprojection {t7.cell('refractive_ba', 'Re-projection held-out')} px" in text
     assert dn.update_docs(repo, check=True)[1] == []
 
 
 def test_a_block_that_differs_is_caught_and_rewritten(repo, capsys):
     doc = repo / "docs" / "x.md"
-    _edit(doc, "normal error 0.0064°", "normal error 0.0063°")  # a hand edit of a generated number
+    normal0 = dn._sun7(dn.Reports(repo / "reports")).cell("refractive_ba", "normal err deg")
+    _edit(doc, f"normal error {normal0}°", "normal error 9.99°")  # a hand edit of a generated number
     assert main(["docs", "--check", "--root", str(repo)]) == 1
     out = capsys.readouterr().out
     assert f"{doc}: generated block 'refractive_ba_sun2024' differs from the committed reports (run `uwbench docs`)" in out
     assert "aquacal_rendered" not in out
     assert main(["docs", "--root", str(repo)]) == 0
-    assert "normal error 0.0064°" in doc.read_text() and dn.update_docs(repo, check=True)[1] == []
+    normal = dn._sun7(dn.Reports(repo / "reports")).cell("refractive_ba", "normal err deg")
+    assert f"normal error {normal}°" in doc.read_text() and dn.update_docs(repo, check=True)[1] == []
+
+
+def _row_line(path: Path, label: str) -> str:
+    return next(line for line in path.read_text(encoding="utf-8").splitlines() if line.startswith(f"| {label} |"))
 
 
 def test_a_changed_report_makes_the_committed_block_stale(repo):
-    _edit(repo / "reports" / dn.SUN7, "| refractive_ba | yes | 0.0047 | 0.0088 | 0.0075 | 0.0075 | 0.0045 | 0.0081 | 0.0071 |  | 0.0064 |",
-          "| refractive_ba | yes | 0.0047 | 0.0088 | 0.0075 | 0.0075 | 0.0045 | 0.0081 | 0.0071 |  | 0.0100 |")
+    path = repo / "reports" / dn.SUN7
+    line = _row_line(path, "refractive_ba")
+    cells = line.split("|")
+    cells[-5] = " 9.99 "  # its normal err deg (the fourth cell from the end)
+    _edit(path, line, "|".join(cells))
     _, stale = dn.update_docs(repo, check=True)
     assert [s.block for s in stale] == ["refractive_ba_sun2024"]
 
@@ -81,7 +90,7 @@ def test_rows_that_appear_elsewhere_in_a_table_change_nothing(repo):
 def test_a_missing_row_is_a_clear_error(repo):
     path = repo / "reports" / dn.SUN7
     path.write_text("\n".join(line for line in path.read_text().splitlines() if not line.startswith("| refractive_ba |")))
-    with pytest.raises(dn.ReportError, match=r"sun_table7.md: table .* has no row 'refractive_ba' \(rows: zhang, li_efl"):
+    with pytest.raises(dn.ReportError, match=r"sun_table7.md: table .* has no row 'refractive_ba' \(rows: zhang, lavest"):
         dn.update_docs(repo, check=True)
 
 

@@ -109,11 +109,13 @@ class Reports:
             self._text[name] = path.read_text(encoding="utf-8")
         return self._text[name]
 
-    def table(self, name: str, section: str | None = None, first_column: str | None = None) -> Table:
-        """The one table of report ``name`` under heading ``section`` (or anywhere) whose first column is
-        ``first_column`` (or any)."""
+    def table(self, name: str, section: str | None = None, first_column: str | None = None,
+              section_prefix: str | None = None) -> Table:
+        """The one table of report ``name`` under heading ``section`` (or one starting with ``section_prefix``, or
+        anywhere) whose first column is ``first_column`` (or any)."""
         found = [t for t in parse_tables(self.text(name), self.root / name)
-                 if (section is None or t.section == section) and (first_column is None or t.header[:1] == (first_column,))]
+                 if (section is None or t.section == section) and (first_column is None or t.header[:1] == (first_column,))
+                 and (section_prefix is None or t.section.startswith(section_prefix))]
         if len(found) != 1:
             where = f" under heading {section!r}" if section is not None else ""
             raise ReportError(f"{self.root / name}: {'no' if not found else len(found)} table{where} with first column "
@@ -165,7 +167,8 @@ REFRACTIVE_METHODS = ("liu_4d", "refractive_ba")
 
 
 def _sun7(r: Reports, name: str = SUN7) -> Table:
-    return r.table(name, first_column="method")
+    """Sun's Table 7 itself (under the report's title), not the datasheet-prior table below it."""
+    return r.table(name, first_column="method", section_prefix="Sun et al. 2024, Table 7")
 
 
 # A method's default reading where a table shows it beside others (bench.harness.paper_readings labels
@@ -195,11 +198,11 @@ def _sun_ga_row(t: Table, reading: str = "carried") -> tuple[str, ...]:
 def zhang_sun2024(r: Reports) -> str:
     t = _sun7(r)
     fig8 = r.csv_rows(LIU_FIG8)
-    z = {m: _csv_value(fig8, LIU_FIG8, "max_abs_mm", method=m, axis="Z") for m in ("zhang", *REFRACTIVE_METHODS)}
+    z = {m: _csv_value(fig8, LIU_FIG8, "max_abs_mm", method=m, axis="Z", sigma_px="1.0") for m in ("zhang", *REFRACTIVE_METHODS)}
     fx = number(t.cell("zhang", "fx err px"))
     bigger = "large" if fx > 0 else "small"
-    return (f"on `sun2024` its fx is {abs(fx):.2f} px too {bigger}, its mean pose translation error "
-            f"{number(t.cell('zhang', 'pose t err mm')):.2f} mm, and in Liu's Fig. 8 rig its Z errors reach "
+    return (f"on `sun2024` its fx is {t.cell('zhang', 'fx err px').lstrip('+-')} px too {bigger}, its mean pose translation error "
+            f"{t.cell('zhang', 'pose t err mm')} mm, and in Liu's Fig. 8 rig its Z errors reach "
             f"{z['zhang']:.1f} mm where the refractive models' reach {max(z[m] for m in REFRACTIVE_METHODS):.1f} mm")
 
 
@@ -218,7 +221,8 @@ def _centre_rule_row(r: Reports, t: Table) -> str:
 def lavest_sun2024(r: Reports) -> str:
     t = _sun7(r)
     row = _centre_rule_row(r, t)
-    avg, rmse, rep = (number(t.cell(row, c)) for c in ("Average Error train", "RMSE train", "Re-projection train"))
+    cells = [t.cell(row, c) for c in ("Average Error train", "RMSE train", "Re-projection train")]
+    avg, rmse, rep = (number(c) for c in cells)
     rows = r.csv_rows(SUN7_METRICS)
     depths = r.table(SUN346, first_column="image")
     per_view = []
@@ -235,19 +239,21 @@ def lavest_sun2024(r: Reports) -> str:
     where = ("the neglected ray offset matters most near the port" if near > far
              else "the nearest board is not the worst here")
     label = "" if row == "lavest" else f" (the row {row!r} of reports written before lavest was its own method)"
-    return (f"average {avg:.4f}, RMSE {rmse:.4f}, reprojection {rep:.4f} px (RMSE / mean {rmse / rep:.2f}); "
+    return (f"average {cells[0]}, RMSE {cells[1]}, reprojection {cells[2]} px (RMSE / mean {rmse / rep:.2f}); "
             f"per view {min(values):.2f}–{max(values):.2f} px, {near:.2f} px on the nearest board (t_z = {near_z:.0f} mm) "
             f"and {far:.2f} px on the farthest ({far_z:.0f} mm){label}: {where}")
 
 
 def bashar_linear_sun2024(r: Reports) -> str:
+    """Both readings of stage 2 on sun2024 (exact tangents, the default; the third-order series) and the tilted port."""
     t, tilted = _sun7(r), _sun7(r, SUN7_TILTED)
-    d0 = number(t.cell("bashar_linear", "d0 err mm"))
-    normal = number(tilted.cell("bashar_linear", "normal err deg"))
+    normal = tilted.cell("bashar_linear", "normal err deg")
     tilt = _true_tilt_deg(r, SUN7_TILTED)
-    whole = "the whole tilt, by construction" if abs(normal - tilt) < 1e-3 else f"against a true tilt of {tilt:g}°"
-    return (f"On `sun2024` the estimated d0 is {abs(d0):.2f} mm off (train RMSE {number(t.cell('bashar_linear', 'RMSE train')):.4f} px); "
-            f"on `sun2024-tilted` the normal error is {normal:.4f}°, {whole}")
+    whole = "the whole tilt, by construction" if abs(number(normal) - tilt) < 0.01 else f"against a true tilt of {tilt:g}°"
+    exact, series = "bashar_linear", "bashar_linear (series)"
+    return (f"On `sun2024` the exact tangents' d0 is {t.cell(exact, 'd0 err mm')} mm off (train RMSE "
+            f"{t.cell(exact, 'RMSE train')} px), the series' {t.cell(series, 'd0 err mm')} mm (train RMSE "
+            f"{t.cell(series, 'RMSE train')} px); on `sun2024-tilted` the normal error is {normal}°, {whole}")
 
 
 def _true_tilt_deg(r: Reports, name: str) -> float:
@@ -280,8 +286,8 @@ def sun_ga_paper_protocol(r: Reports) -> str:
                      f"{min(paper_s3):.2f}–{max(paper_s3):.2f} px)")
     t7_tilted = _sun7(r, SUN7_TILTED)
     tilted = spread(t7_tilted.cell(_sun_ga_row(t7_tilted), "Re-projection train"))
-    return (f"strategy 3 (paper {t.cell('Average', 'S3 paper')} px per image) under the carried reading, "
-            + "; under the ".join(parts) + f"; our re-fit (`lsq`) {spread(t.cell('Average', 'S3 re-fit (ours)'))} px; "
+    return (f"strategy 3 (paper {t.cell('Average', 'S3 paper')} px per image), by reading of its protocol: "
+            + "; ".join(parts) + f"; our re-fit (`lsq`) {spread(t.cell('Average', 'S3 re-fit (ours)'))} px; "
             f"strategy 2 {spread(t.cell('Average', 'S2 ours (carried)'))} px carried, "
             f"{spread(t.cell('Average', 'S2 ours (own-fit)'))} px own-fit (paper {t.cell('Average', 'S2 paper')}); strategy 1 "
             f"{spread(s1)} px{s1_seeds} (paper {t.cell('Average', 'S1 paper')}). On the tilted port the model is "
@@ -308,8 +314,8 @@ def liu_4d_sun2024_glass(r: Reports) -> str:
     if not glass:
         raise ReportError(f"{r.root / SUN7}: its header gives no 'true port: … t N mm'")
     t_mm = float(glass.group(1))
-    return (f"{d0 / t_mm:+.2f} × t on `sun2024` ({t_mm:g} mm: d0 off by {d0:.2f} mm, normal by "
-            f"{number(t.cell(liu, 'normal err deg')):.3f}°)")
+    return (f"{d0 / t_mm:+.2f} × t on `sun2024` ({t_mm:g} mm: d0 off by {t.cell(liu, 'd0 err mm')} mm, normal by "
+            f"{t.cell(liu, 'normal err deg')}°)")
 
 
 def _vector(cell: str, where: str) -> list[float]:
@@ -322,10 +328,10 @@ def _vector(cell: str, where: str) -> list[float]:
 def liu_4d_liu2022_sim(r: Reports) -> str:
     t = r.table(LIU1, first_column="camera")
     where = str(r.root / LIU1)
-    d0_err = max(abs(number(t.cell((c, "d0 (mm)"), "optimized"), where) - number(t.cell((c, "d0 (mm)"), "truth"), where))
+    d0_err = max(abs(number(t.cell((c, "d0 (mm)"), "liu_4d optimized"), where) - number(t.cell((c, "d0 (mm)"), "truth"), where))
                  for c in ("left", "right"))
     n_err = max(abs(a - b) for c in ("left", "right")
-                for a, b in zip(_vector(t.cell((c, "normal n"), "optimized"), where), _vector(t.cell((c, "normal n"), "truth"), where)))
+                for a, b in zip(_vector(t.cell((c, "normal n"), "liu_4d optimized"), where), _vector(t.cell((c, "normal n"), "truth"), where)))
     return f"it recovers d0 to {d0_err:.2f} mm and every normal component to {n_err:.4f}"
 
 
@@ -344,11 +350,10 @@ def refractive_ba_sun2024(r: Reports) -> str:
     t, tilted = _sun7(r), _sun7(r, SUN7_TILTED)
     own, truth = (t.cell(m, "Re-projection held-out") for m in ("refractive_ba", "truth"))
     same = "equal to" if own == truth else f"against {truth} px for"
-    return (f"`sun2024`: normal error {number(t.cell('refractive_ba', 'normal err deg')):.4f}°, d0 error "
-            f"{number(t.cell('refractive_ba', 'd0 err mm')):+.2f} mm, held-out reprojection {own} px, {same} the true "
-            f"model's on the same detected corners; `sun2024-tilted`: normal error "
-            f"{number(tilted.cell('refractive_ba', 'normal err deg')):.4f}°, d0 error "
-            f"{number(tilted.cell('refractive_ba', 'd0 err mm')):+.2f} mm")
+    return (f"`sun2024`: normal error {t.cell('refractive_ba', 'normal err deg')}°, d0 error "
+            f"{t.cell('refractive_ba', 'd0 err mm')} mm, held-out reprojection {own} px, {same} the true "
+            f"model on the same detected corners; `sun2024-tilted`: normal error "
+            f"{tilted.cell('refractive_ba', 'normal err deg')}°, d0 error {tilted.cell('refractive_ba', 'd0 err mm')} mm")
 
 
 def aquacal_rendered(r: Reports) -> str:
