@@ -41,6 +41,7 @@ def test_tables_are_read_cell_by_cell_and_notes_are_not():
     ("0.90 [0.55–5.44]", "1.71 [1.04–6.92]", True),    # a GA row: the intervals overlap
     ("0.9 [0.55–1.2]", "5.6 [4.0–6.9]", False),         # a GA row whose interval moved away
     ("0.9 [0.55–1.2]", "1.5 [1.21–2.0]", True),          # touching within one unit of the last digit
+    ("93 [28–159] (2/5 seeds)", "22 [22–23] (2/5 seeds)", True),  # two converged runs claim no interval
     ("0.90 [0.55–5.44]", "0.90", False),
 ])
 def test_each_cell_keeps_its_claim_or_says_why_not(committed, now, ok):
@@ -64,11 +65,13 @@ def test_folders_are_compared_file_by_file(tmp_path):
     assert compare_folders(a, b) == []
 
 
-def test_numbers_print_with_three_significant_digits_and_float_noise_as_a_floor():
-    from uwbench.bench.harness.report import fmt_value
+def test_numbers_print_with_their_significant_digits_and_float_noise_as_a_floor():
+    from uwbench.bench.harness.report import SIGNIFICANT_DIGITS, fmt_value
 
+    assert SIGNIFICANT_DIGITS == 2
     assert [fmt_value(v) for v in (0.02812, 50.1448, 1176.185, 0.0, -20.0, 0.099996, 1.9e-13)] == \
-        ["0.0281", "50.1", "1176", "0", "-20.0", "0.100", "<1e-06"]
+        ["0.028", "50", "1176", "0", "-20", "0.10", "<1e-06"]
+    assert [fmt_value(v, 3) for v in (0.02812, 50.1448, 0.099996)] == ["0.0281", "50.1", "0.100"]
 
 
 def test_the_median_interval_is_the_order_statistics_with_binomial_coverage():

@@ -144,7 +144,8 @@ def write_paper_index(ctx: Context, result: dict, prov: dict) -> None:
     for key, label in (("sun2024", "sun2024"), ("sun2024-tilted", "sun2024-tilted (port tilted 3°)")):
         lines += [f"## Sun Table 7 on {label}, every condition (px, deg, mm; train = the 10 calibration images, "
                   f"held-out = 5 more; sun_ga: median [interval of the median, coverage ≥ 90 %] over the GA seeds of its table)", "",
-                  report.markdown_table(_table7_side_by_side(result, key), formats=report.TRUTH_ERROR_FORMATS), ""]
+                  report.markdown_table(_table7_side_by_side(result, key), formats={
+                      f"{col} ({c})": f for c in CONDITIONS for col, f in report.truth_error_formats(c).items()}), ""]
     bar = _spherebar_side_by_side(result)
     if bar is not None:
         lines += ["## Liu Table 4, the ball bar, every condition and measurement (mm; measured − true over the 10 postures; "

@@ -64,10 +64,12 @@ def liu_table1(ctx: Context, liu: dict) -> dict:
         v = summary(frame, metric, set_name, split)
         return float(v.iloc[0]) if len(v) else None
 
-    # Unit vectors and rotation vectors at 1e-4 (absolute), translations at 0.01 mm, scalars at 3 significant
-    # digits (report.fmt_value): each as fine as it reproduces across CPUs.
-    fmt = lambda v: "(" + ", ".join(f"{x:.4f}" for x in v) + ")"  # noqa: E731
-    fmt_mm = lambda v: "(" + ", ".join(f"{x:.2f}" for x in v) + ")"  # noqa: E731
+    # Unit vectors and rotation vectors at 1e-4 (absolute), translations at 0.01 mm, scalars at
+    # report.SIGNIFICANT_DIGITS (report.fmt_value): each as fine as it reproduces across CPUs.
+    # Under the tank condition each a digit coarser: its 8-bit images turn a last bit into a grey level.
+    tank = ctx.condition != "clean"
+    fmt = lambda v: "(" + ", ".join(f"{x:.{3 if tank else 4}f}" for x in v) + ")"  # noqa: E731
+    fmt_mm = lambda v: "(" + ", ".join(f"{x:.{1 if tank else 2}f}" for x in v) + ")"  # noqa: E731
     f3 = lambda v: "—" if v is None else report.fmt_value(v)  # noqa: E731
 
     def cells(fn):
@@ -110,10 +112,11 @@ def liu_table1(ctx: Context, liu: dict) -> dict:
                          else f"under water (T_w): {fmt_mm(c.extra['stereo_water']['T_mm'])}"),
                  "refractive_ba": fmt_mm(t_rb), PAPER_COL: f"T_a {fmt(LIU_TABLE2_RIG['T_a'])}; T_w {fmt(LIU_TABLE3['T_w'])}"})
     b_true = float(np.linalg.norm(t_true))
-    rows.append({"camera": "both", "quantity": "baseline error (mm)", "truth": f"{b_true:.2f} (true baseline)",
-                 **cells(lambda c, st: f"{np.linalg.norm(c.extra['stereo_air']['T_mm']) - b_true:+.2f}" if st == "initial"
-                         else f"{g(dfs[c_label(c)], 'baseline_error_mm', '-', '-'):+.2f}"),
-                 "refractive_ba": f"{g(dfs['refractive_ba'], 'baseline_error_mm', '-', '-'):+.2f}", PAPER_COL: ""})
+    bd = 1 if tank else 2
+    rows.append({"camera": "both", "quantity": "baseline error (mm)", "truth": f"{b_true:.{bd}f} (true baseline)",
+                 **cells(lambda c, st: f"{np.linalg.norm(c.extra['stereo_air']['T_mm']) - b_true:+.{bd}f}" if st == "initial"
+                         else f"{g(dfs[c_label(c)], 'baseline_error_mm', '-', '-'):+.{bd}f}"),
+                 "refractive_ba": f"{g(dfs['refractive_ba'], 'baseline_error_mm', '-', '-'):+.{bd}f}", PAPER_COL: ""})
     for split, label in (("train", "mean reprojection, train, own poses (px)"),
                          ("train_refit", "mean reprojection, train, poses re-fit (px)"),
                          ("held_out", "mean reprojection, held out (px)")):

@@ -39,9 +39,12 @@ MODES = {"silhouette": "outline fit", "point_cloud": "stereo point cloud"}
 # Printed precision per mode: what reproduces on another machine (uwbench reproduce). The point
 # cloud's matches move with the renderer's last bits: between LLVM widths 4 and 8 a diameter moved
 # by 0.07 mm and a spacing by 0.01 mm (liu2022-sim, truth, 3 postures); the outline fit by 0.001 mm.
-MODE_DIGITS = {"silhouette": 3, "point_cloud": 1}
-# P_F, the range of the fit's ray (or point) distances, is its extremes: one digit fewer (under CI's second
-# configuration the silhouette's moved by 0.002 mm, its errors and diameters held at 0.001 mm).
+# Decimals (mm) each measurement reproduces to on another CPU, by condition (measured under CI's second
+# configuration: clean outline fits moved by up to 0.008 mm, point clouds by 0.3 mm; under the tank
+# condition the outline fit of the lamp-lit spheres fails or holds by the last bit, and moves by mm).
+MODE_DIGITS_BY_CONDITION = {"clean": {"silhouette": 2, "point_cloud": 0}, "tank": {"silhouette": 0, "point_cloud": 0}}
+MODE_DIGITS = MODE_DIGITS_BY_CONDITION["clean"]
+# P_F, the range of the fit's ray (or point) distances, is its extremes: one digit fewer.
 
 
 def composed(reading: Reading) -> bool:
@@ -140,18 +143,22 @@ def _posture_rows(result: dict) -> list[dict]:
                       "paper d_is/error": f"{LIU_TABLE4['d_is'][i]:.2f} / {LIU_TABLE4['d_is_error'][i]:+.1f}"})
         rows.append(r)
     ok = [p for p in result["postures"] if p.get("ok")]
+    columns = ["posture", "d1", "error d1", "d2", "error d2", "d_is", "error d_is", "P_F max", "paper d1/error", "paper d2/error",
+               "paper d_is/error"]
     for label, fn in (("SD (RMS, Liu's)", _rms), ("sample SD (n − 1)", lambda e: float(np.std(e, ddof=1)) if len(e) > 1 else None)):
         rows.append({"posture": label, "error d1": fn([p["d1_error_mm"] for p in ok]) if ok else None,
                      "error d2": fn([p["d2_error_mm"] for p in ok]) if ok else None,
                      "error d_is": fn([p["spacing_error_mm"] for p in ok]) if ok else None,
                      **({"paper d1/error": f"SD {LIU_TABLE4['sd']['d1']}", "paper d2/error": f"SD {LIU_TABLE4['sd']['d2']}",
                          "paper d_is/error": f"SD {LIU_TABLE4['sd']['d_is']}"} if label.startswith("SD (RMS") else {})})
-    return rows
+    # The same columns in the same order whichever postures were measured (a first posture not measured
+    # would otherwise put the paper's columns first).
+    return [{c: r.get(c) for c in columns} for r in rows]
 
 
 def _vdi_line(g: pd.Series, digits: int = 3) -> str:
     v = lambda k: g.get(k, float("nan"))  # noqa: E731
-    return (f"VDI/VDE 2634-2: P_F (largest) {v('probing_form_mm'):.{max(digits - 1, 1)}f} mm, P_S (largest in magnitude) "
+    return (f"VDI/VDE 2634-2: P_F (largest) {v('probing_form_mm'):.{max(digits - 1, 0)}f} mm, P_S (largest in magnitude) "
             f"{v('probing_size_mm'):+.{digits}f} mm, SD (sphere-spacing error: largest in magnitude over the postures) "
             f"{v('sphere_spacing_error_mm'):+.{digits}f} mm.")
 
@@ -188,10 +195,10 @@ def liu_table4(ctx: Context, liu: dict, readings: tuple[Reading, ...] = TABLE4_R
                 blocks.append(f"## {m}\n\nnot measured: the calibration did not converge ({calibs[m].reason})\n")
                 continue
             g = df[(df["method"] == m) & (df["view"] == "all") & (df["set"] == sphere_set(mode))].set_index("metric")["value"]
-            digits = MODE_DIGITS[mode]
+            digits = MODE_DIGITS_BY_CONDITION.get(ctx.condition, MODE_DIGITS_BY_CONDITION["tank"])[mode]
             blocks.append(f"## {m} ({_how(m, by_label)})\n\n"
                           + report.markdown_table(pd.DataFrame(_posture_rows(results[mode][m])), floatfmt=f".{digits}f",
-                                                  formats={"P_F": f".{max(digits - 1, 1)}f"})
+                                                  formats={"P_F": f".{max(digits - 1, 0)}f"})
                           + "\n" + _vdi_line(g, digits) + "\n")
         sections.append("\n".join(blocks))
     from uwbench.bench.rig import spherebar_points as sp
@@ -216,8 +223,13 @@ def liu_table4(ctx: Context, liu: dict, readings: tuple[Reading, ...] = TABLE4_R
             f"matches inside each sphere (mutual, ratio test {sp.RATIO:g}; refraction leaves no epipolar line to search), "
             f"dense Lucas-Kanade matches ({sp.TRACK_WINDOW_PX} px window) guided by them, each triangulated with the "
             f"method's own `triangulate`, the sphere by RANSAC ({sp.RANSAC_INLIER_MM:g} mm) and a soft-L1 fit of |X − C| − R. "
-            f"P_F: range of the inlier points' distances from the fitted sphere. Printed to 0.1 mm: its matches move "
-            "with the renderer's last bits (a diameter by up to 0.07 mm between LLVM kernel widths).",
+            "P_F: range of the inlier points' distances from the fitted sphere.",
+            "Printed precision (mm): silhouette to "
+            f"{10.0 ** -MODE_DIGITS_BY_CONDITION.get(ctx.condition, MODE_DIGITS_BY_CONDITION['tank'])['silhouette']:g}, point cloud to "
+            f"{10.0 ** -MODE_DIGITS_BY_CONDITION.get(ctx.condition, MODE_DIGITS_BY_CONDITION['tank'])['point_cloud']:g}: what "
+            "reproduces on another CPU (the matches and the outline edges move with the images' last bits; under the tank "
+            "condition the outline fit of the lamp-lit spheres fails on some postures and not others, and a posture "
+            "measured on one machine may be 'not measured' on another).",
             "Error = measured − true (mm). SD (RMS, Liu's): Liu's 'SD' is the RMS of his printed errors (0.85 / 0.65 / 1.23 "
             "→ 0.8 / 0.6 / 1.2), so the RMS is the comparable row; the sample SD (n − 1) is given beside it. VDI/VDE 2634-2's "
             "SD is not a standard deviation: it is the sphere-spacing error (measured − calibrated distance) of each posture "

@@ -231,7 +231,7 @@ def _value(frame: pd.DataFrame, metric: str, split, set_name="water"):
     return float(v.iloc[0]) if len(v) else None
 
 
-def _table7_row(label: str, frames: list[pd.DataFrame], paper: tuple | None, with_paper: bool) -> dict:
+def _table7_row(label: str, frames: list[pd.DataFrame], paper: tuple | None, with_paper: bool, condition: str = "clean") -> dict:
     """One Table 7 row from one frame (a deterministic method) or one per GA seed (a spread)."""
     def g(metric, split, set_name="water", fmt=None):
         vals = [_value(f, metric, split, set_name) for f in frames]
@@ -247,7 +247,7 @@ def _table7_row(label: str, frames: list[pd.DataFrame], paper: tuple | None, wit
             row["Re-projection train (poses re-fit)"] = g("reprojection_px", "train_refit")
     if with_paper:
         row["paper Avg/RMSE/Reproj"] = "/".join(f"{v:.4f}" for v in paper) if paper else ""
-    te = report.TRUTH_ERROR_FORMATS
+    te = report.truth_error_formats(condition)
     row["normal err deg"] = g("normal_angle_deg", None, "-", te["normal err deg"])
     row["d0 err mm"] = g("d0_error_mm", None, "-", te["d0 err mm"])
     row["fx err px"] = g("fx_error_px", None, "-", te["fx err px"])
@@ -276,11 +276,11 @@ def _table7(ctx: Context, sc: dict, label: str, paper: bool) -> tuple[pd.DataFra
     own = [own_fit_frame(f, runs[("sun_ga", s)], obs, SUN_GA_ROWS["own-fit"], label) for f, s in zip(carried, seeds)]
     tab = []
     for r in MONO_READINGS:
-        tab.append(_table7_row(r.label, [frames[r.label]], SUN_TABLE7.get(SUN_TABLE7_ROW.get(r.label, "")), paper))
+        tab.append(_table7_row(r.label, [frames[r.label]], SUN_TABLE7.get(SUN_TABLE7_ROW.get(r.label, "")), paper, ctx.condition))
         if r.label == "bashar_linear (series)":  # sun_ga's rows after the pinhole-and-linear methods, as in the paper
-            tab.append(_table7_row(SUN_GA_ROWS["carried"], carried, SUN_TABLE7["sun_ga"], paper))
-            tab.append(_table7_row(SUN_GA_ROWS["own-fit"], own, SUN_TABLE7["sun_ga"], paper))
-    tab.append(_table7_row("truth", [frames["truth"]], None, paper))
+            tab.append(_table7_row(SUN_GA_ROWS["carried"], carried, SUN_TABLE7["sun_ga"], paper, ctx.condition))
+            tab.append(_table7_row(SUN_GA_ROWS["own-fit"], own, SUN_TABLE7["sun_ga"], paper, ctx.condition))
+    tab.append(_table7_row("truth", [frames["truth"]], None, paper, ctx.condition))
     df = pd.concat(list(frames.values()) + carried + own, ignore_index=True)
     named = {r.label: runs[r.label] for r in MONO_READINGS}
     named["sun_ga"] = runs[("sun_ga", seeds[0])]
@@ -348,7 +348,7 @@ def _table7_priors(ctx: Context, sc: dict, label: str, base: pd.DataFrame) -> tu
         lab = f"{r.label}, datasheet priors"
         f = score(runs[r.label], path, sc["truth"], scene=label, method=lab, heldout=sc["heldout"])
         frames.append(f)
-        row = _table7_row(r.label, [f], None, False)
+        row = _table7_row(r.label, [f], None, False, ctx.condition)
         out = {"method": r.label, "converged": row["converged"]}
         for c in cols:
             true_prior = base.loc[r.label, c] if r.label in base.index else None
@@ -401,7 +401,7 @@ def sun_table7(ctx: Context, sun: dict, tilted: dict) -> dict:
                   "beside lavest and li_efl, its Bashar beside both bashar_linear rows, its GA beside both sun_ga rows)."]
                  if paper else []),
         )
-        body = text + report.markdown_table(res["table"], formats=report.TRUTH_ERROR_FORMATS)
+        body = text + report.markdown_table(res["table"], formats=report.truth_error_formats(ctx.condition))
         if paper:
             ptab, pdf, priors = _table7_priors(ctx, sc, label, res["table"])
             df = pd.concat([df, pdf], ignore_index=True)
@@ -411,7 +411,7 @@ def sun_table7(ctx: Context, sun: dict, tilted: dict) -> dict:
                      f"{port.t_mm:g}: the glass 0.5 mm thinner than its datasheet), n_water {priors['n_water']:g} (sea water's "
                      f"index; the tank is fresh, {port.n_water:g}), n_glass {priors['n_glass']:g} (true {port.n_glass:g}). "
                      "zhang takes no priors, sun_ga none but n_air (its GA searches the refraction within bounds).\n\n"
-                     + report.markdown_table(ptab, formats=report.TRUTH_ERROR_FORMATS))
+                     + report.markdown_table(ptab, formats=report.truth_error_formats(ctx.condition)))
         report.write_text(ctx.out / name, body)
         df.to_csv(ctx.out / name.replace(".md", "_metrics.csv"), index=False)
         if paper:

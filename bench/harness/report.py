@@ -38,11 +38,13 @@ def header(title: str, notes: list[str]) -> str:
 
 
 # Printed precision. A deterministic number is printed with SIGNIFICANT_DIGITS significant digits
-# (integer digits all kept): another CPU, or the renderer's other kernel widths, move the pixels'
-# last bits and with them the detected corners by ~1e-6 px, which moves a method's results by
-# ~1e-5 relative (the measurements in docs/testing.md), well inside the third digit. Below
-# FLOOR the number is float noise (a noise-free fit's 1e-13 px) and is printed as "<1e-06".
-SIGNIFICANT_DIGITS = 3
+# (integer digits all kept): another CPU, or the renderer's other kernel widths, move the pixels' last
+# bits, the detected corners with them, and a method's results by up to ~0.5 % (more under the tank
+# condition, whose 8-bit quantisation turns a last bit into a grey level): `uwbench run paper` under
+# CI's second configuration moved them that much (docs/measurements.md#printed-precision), so the
+# third digit is not reproducible. Below FLOOR the number is float noise (a noise-free fit's 1e-13
+# px) and is printed as "<1e-06".
+SIGNIFICANT_DIGITS = 2
 FLOOR = 1e-6
 
 
@@ -122,10 +124,19 @@ def fmt_spread(values, confidence: float = 0.90, fmt: str | None = None) -> str:
 
 
 # Truth-based errors are small differences of large estimates (fx ~ 1400 px, d0 ~ 20 mm): they
-# reproduce to the estimate's own precision, an absolute one, not to three significant digits of the
-# difference. Measured with `uwbench reproduce` between two configurations (docs/testing.md): a
-# second configuration moves fx by ~0.003 px, a normal by ~0.001 deg, d0 and poses by ~0.006 mm.
-TRUTH_ERROR_FORMATS = {"fx err px": ".1f", "normal err deg": ".2f", "d0 err mm": ".2f", "pose t err mm": ".2f"}
+# reproduce to the estimate's own precision, an absolute one, not to significant digits of the
+# difference; under the tank condition to a coarser one. Measured with `uwbench reproduce` between two
+# configurations (docs/measurements.md#printed-precision): clean, fx moved by ~0.003 px, a normal by
+# ~0.001 deg, d0 by up to 0.02 mm; tank, fx by 0.3 px, a normal by 0.02 deg, d0 and poses by 0.1 mm.
+TRUTH_ERROR_FORMATS_BY_CONDITION = {
+    "clean": {"fx err px": ".1f", "normal err deg": ".2f", "d0 err mm": ".1f", "pose t err mm": ".1f"},
+    "tank": {"fx err px": ".0f", "normal err deg": ".1f", "d0 err mm": ".1f", "pose t err mm": ".1f"},
+}
+TRUTH_ERROR_FORMATS = TRUTH_ERROR_FORMATS_BY_CONDITION["clean"]
+
+
+def truth_error_formats(condition: str) -> dict[str, str]:
+    return TRUTH_ERROR_FORMATS_BY_CONDITION.get(condition, TRUTH_ERROR_FORMATS_BY_CONDITION["tank"])
 
 
 def markdown_table(df: pd.DataFrame, floatfmt: str = "sig", formats: dict[str, str] | None = None) -> str:

@@ -18,6 +18,7 @@ from pathlib import Path
 from uwbench.core.errors import DataError
 
 NUMBER = re.compile(r"[-+−]?\d+(?:\.\d+)?(?:[eE][-+]?\d+)?")
+MIN_SEEDS = 5  # fewer converged GA runs than this: the min and max cover the median less than 90 % of the time
 SPREAD = re.compile(r"^\s*(" + NUMBER.pattern + r")\s*\[(" + NUMBER.pattern + r")\s*[–-]\s*(" + NUMBER.pattern + r")\]")
 
 
@@ -73,6 +74,9 @@ def compare_cells(committed: str, now: str) -> str | None:
     if committed == now:
         return None
     spread = SPREAD.match(committed)
+    few = re.search(r"\((\d+)/\d+ seeds\)", committed)
+    if spread and few and int(few.group(1)) < MIN_SEEDS:
+        return None  # an interval over fewer than MIN_SEEDS converged runs covers its median too rarely to claim it
     if spread:
         m = SPREAD.match(now)
         if not m:

@@ -372,7 +372,8 @@ def detect_capture_outlines(capture_dir: str | Path) -> dict:
             if img.shape[::-1] != sizes[cam]:
                 raise MeasureError(f"{capture_dir / rel}: {img.shape[1]} x {img.shape[0]} px, capture.json says {sizes[cam]}")
             try:
-                per_cam[cam] = find_outlines(img, 2, str(capture_dir / rel))
+                # Named by the capture's folder and the image in it: the reason goes into reports read on other machines.
+                per_cam[cam] = find_outlines(img, 2, f"{Path(capture_dir).name}/{rel}")
             except MeasureError as exc:  # this posture is not measured; the others may be
                 per_cam[cam] = str(exc)
         postures.append(per_cam)
