@@ -21,16 +21,14 @@ from scipy.sparse import lil_matrix
 from scipy.spatial.transform import Rotation
 
 from uwbench.methods import lavest
-from uwbench.methods.base import Calibration, CameraModel, MethodError, ModelError, Observations, Option, method_entry
+from uwbench.methods.base import Calibration, CameraModel, MethodError, ModelError, Observations, method_entry
 from uwbench.methods.residuals import rig_from_board_to_cameras
 
 NAME = "li_efl"
 SUMMARY = "equivalent focal length (Li 2018 as Sun 2024 describes it): one fitted focal scale and k1, k2 under water"
 ASSUMPTIONS = ("a pinhole under water: the in-air principal point and tangential terms hold, the focal length "
                "and radial terms absorb the refraction (port distance and glass ignored, perpendicular port)")
-OPTIONS = {
-    "dist_terms": Option(5, "distortion terms of the in-air zhang prior: 0, 1, 2, 4 or 5", choices=(0, 1, 2, 4, 5)),
-}
+OPTIONS = lavest.OPTIONS  # the in-air prior's distortion terms, as lavest's
 
 def _fit_scaled(cams: list[CameraModel], obs: Observations, views: list[dict], n_ratio: float):
     """Joint least squares of (s, k1_w, k2_w) per camera and one rig pose per view; rig from air fixed."""

@@ -9,7 +9,7 @@ import pytest
 
 from tests.conftest import slow_reduced
 from tests.synth import observations, spec_with
-from uwbench.methods import base, flatport, liu_4d
+from uwbench.methods import base, flatport, liu_4d, liu_4d_linear
 
 
 def angle_deg(a, b) -> float:
@@ -20,14 +20,14 @@ def angle_deg(a, b) -> float:
 def test_4d_operators_equal_vector_snell():
     n = np.array([0.03, -0.02, 1.0])
     n /= np.linalg.norm(n)
-    F = liu_4d.refraction_frame(n)
+    F = liu_4d_linear.refraction_frame(n)
     assert np.allclose(F.T @ F, np.eye(3)) and np.isclose(np.linalg.det(F), 1) and np.allclose(F[:, 2], n)
     rng = np.random.default_rng(0)
     d = rng.normal([0, 0, 1], [0.4, 0.3, 0], (200, 3))
     d /= np.linalg.norm(d, axis=1, keepdims=True)
     port = flatport.Port(tuple(n), 30.0, 0.0, 1.0, 1.5, 1.333)
     origin, water = flatport.rays_outside(d, port)
-    L = liu_4d.refract4d(liu_4d.propagate(liu_4d.ray4d(d @ F), 30.0), 1.0, 1.333)
+    L = liu_4d_linear.refract4d(liu_4d_linear.propagate(liu_4d_linear.ray4d(d @ F), 30.0), 1.0, 1.333)
     o_ref, w_ref = origin @ F, water @ F
     np.testing.assert_allclose(L[:, :2], o_ref[:, :2], atol=1e-9)  # position on the interface (z_ref = d0)
     np.testing.assert_allclose(L[:, 2:], w_ref[:, :2] / w_ref[:, 2:3], atol=1e-12)  # direction per unit along n

@@ -376,7 +376,9 @@ def _fig8_errors(runs: dict, spec, X: np.ndarray, sigma_px: float, seed: int) ->
 
 def liu_fig8(ctx: Context, sigma_px: float = 1.0, seed: int = 0) -> pd.DataFrame:
     spec = _fig8_spec()
-    truth, obs = synthetic_capture_fig8(spec)
+    from uwbench.scenes.synthetic import synthetic_capture
+
+    truth, obs = synthetic_capture(spec, 0.0, seed=0)
     p = write_observations(obs, ctx.root / "synthetic" / f"{spec.name}.json")
     jobs = {r.label: (r.method, p, r.options | {"held_out": "last:4"}) for r in STEREO_READINGS}
     runs = ctx.calibrate(jobs, "liu fig 8 calibrations")
@@ -399,12 +401,6 @@ def liu_fig8(ctx: Context, sigma_px: float = 1.0, seed: int = 0) -> pd.DataFrame
     report.plot_fig8(df[df["sigma_px"] == sigma_px], ctx.out / "liu_fig8.png", sigma_px)
     report.write_text(ctx.out / "liu_fig8.md", fig8_text(df, sigma_px, reconcile, seed))
     return df
-
-
-def synthetic_capture_fig8(spec):
-    from uwbench.scenes.synthetic import synthetic_capture
-
-    return synthetic_capture(spec, 0.0, seed=0)
 
 
 def fig8_text(df: pd.DataFrame, sigma_px: float, reconcile: dict, seed: int) -> str:

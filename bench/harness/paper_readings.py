@@ -39,16 +39,10 @@ LIU_4D_SCREENED = Reading("liu_4d (every_view)", "liu_4d", {"init": "every_view"
 REFRACTIVE_BA = Reading("refractive_ba", "refractive_ba", {}, "this suite's joint refractive bundle adjustment (a "
                         "reference, no paper)", as_published=False)
 
-# sun_ga is random: its rows are runs over GA seeds (paper_sun), one per protocol reading.
-SUN_GA = "sun_ga"
+# sun_ga is random: its rows are runs over GA seeds, one per protocol reading (paper_sun).
 
-# The rows of each table, in order. Mono tables (Sun's) take every reading; the stereo ones (Liu's)
-# compose the mono methods into a rig (paper_liu).
+# The rows of each table, in order. Sun's mono tables and Liu's stereo ones show the same readings;
+# the stereo tables compose the mono methods into a rig (paper_liu_table4).
 MONO_READINGS = (ZHANG, LAVEST, LI_EFL, BASHAR, BASHAR_SERIES, LIU_4D, LIU_4D_SCREENED, REFRACTIVE_BA)
-STEREO_READINGS = (ZHANG, LAVEST, LI_EFL, BASHAR, BASHAR_SERIES, LIU_4D, LIU_4D_SCREENED, REFRACTIVE_BA)
+STEREO_READINGS = MONO_READINGS
 STEREO_CALIBRATED = ("zhang", "liu_4d", "refractive_ba")  # methods that calibrate a rig themselves
-BY_LABEL = {r.label: r for r in MONO_READINGS}
-
-
-def reading(label: str) -> Reading:
-    return BY_LABEL[label]
