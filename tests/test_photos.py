@@ -135,7 +135,8 @@ def corner_errors(obs: dict, truth: dict) -> np.ndarray:
 def test_board_and_prior_flags():
     assert parse_board("9x6:25") == {"cols": 9, "rows": 6, "square_mm": 25.0}
     assert parse_board(" 7 X 4 : 30.5 ") == {"cols": 7, "rows": 4, "square_mm": 30.5}
-    for bad, words in [("9x6", "COLSxROWS:SQUARE_MM"), ("8x6:25", r"cols \+ rows must be odd"), ("9x6:0", "positive"),
+    assert parse_board("8x6:25") == {"cols": 8, "rows": 6, "square_mm": 25.0}  # symmetric: tests/test_symmetric_boards.py
+    for bad, words in [("9x6", "COLSxROWS:SQUARE_MM"), ("9x6:0", "positive"),
                        ("1x6:25", ">= 2"), ("9x6:abc", "COLSxROWS")]:
         with pytest.raises(ValueError, match=words):
             parse_board(bad)
@@ -257,8 +258,8 @@ def test_import_shared_interface_prior_reaches_the_observations(tmp_path, capsys
 
 def test_import_flag_errors_are_usage_errors(tmp_path, capsys):
     _write_images(tmp_path / "water", ["a.png"])
-    assert main(["import", str(tmp_path), "--board", "8x6:25"]) == 2
-    assert "cols + rows must be odd" in capsys.readouterr().err
+    assert main(["import", str(tmp_path), "--board", "8x:25"]) == 2
+    assert "COLSxROWS" in capsys.readouterr().err
     assert main(["import", str(tmp_path), "--board", "9x6:25", "--prior", "glass=3"]) == 2
     assert main(["import", str(tmp_path / "nope"), "--board", "9x6:25"]) == 2
     assert main(["detect", str(tmp_path), "--detector", "fast"]) == 2

@@ -10,6 +10,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from uwbench.bench.rig.board_symmetry import is_symmetric, resolve_rig_readings
 from uwbench.bench.rig.capture_files import read_checked, verify_capture
 from uwbench.bench.rig.capture_meta import load_capture_meta
 from uwbench.bench.rig.charuco import charuco_board_of, detect_charuco
@@ -125,6 +126,9 @@ def _write_observations(capture_dir: Path, meta: dict, key: str | None, results:
         "sets": {},
         "failures": [],
     }
+    symmetric = charuco is None and is_symmetric(cols, rows)
+    if symmetric and len(meta["cameras"]) > 1:
+        results = _resolve_symmetric_rig(meta, results, cols, rows, float(board["square_mm"]))
     for set_name, views in meta["sets"].items():
         for i, v in enumerate(views):
             for cam, rel in v["images"].items():
@@ -132,7 +136,11 @@ def _write_observations(capture_dir: Path, meta: dict, key: str | None, results:
                 if det.corners is None:
                     log.warning("%s: %s", rel, det.reason)
                     obs["failures"].append({"set": set_name, "view": i, "camera": cam, "image": rel, "reason": det.reason})
-    if charuco is None:
+    if symmetric:  # the colours order nothing: record the colour seen in most images
+        seen = [d.square00 for d in results.values() if d.corners is not None]
+        obs["board"]["first_square"] = "white" if 2 * seen.count("white") > len(seen) else "black"
+        obs["board"]["symmetric"] = True
+    elif charuco is None:
         first_square = _resolve_first_square(board.get("first_square", DEFAULT_FIRST_SQUARE), results)
         if first_square == "white":
             results = {k: Detection(turn_board(d.corners, cols, rows), d.reason, d.found_by) if d.corners is not None else d
@@ -153,3 +161,22 @@ def _write_observations(capture_dir: Path, meta: dict, key: str | None, results:
     obs["source"] = observation_source(capture_dir, key, detector, intensity_noise_gray, noise_seed)
     atomic_write_json(capture_dir / out_name, obs)
     return obs
+
+
+def _resolve_symmetric_rig(meta: dict, results: dict, cols: int, rows: int, square_mm: float) -> dict:
+    """A symmetric board's detections with every camera of a view naming the same corner 0 (board_symmetry);
+    the views it cannot resolve become that camera's failures, with the reason."""
+    names = [c["name"] for c in meta["cameras"]]
+    sizes = {c["name"]: tuple(c["image_size"]) for c in meta["cameras"]}
+    out = dict(results)
+    for set_name, views in meta["sets"].items():
+        corners = [{cam: results[(set_name, i, cam)].corners for cam in v["images"]} for i, v in enumerate(views)]
+        reread, unresolved = resolve_rig_readings(corners, names, sizes, cols, rows, square_mm)
+        for i, v in enumerate(reread):
+            for cam, uv in v.items():
+                d = results[(set_name, i, cam)]
+                if uv is not None:
+                    out[(set_name, i, cam)] = Detection(uv, d.reason, d.found_by, d.square00)
+        for i, cam, why in unresolved:
+            out[(set_name, i, cam)] = Detection(None, why)
+    return out

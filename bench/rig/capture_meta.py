@@ -45,10 +45,6 @@ def load_capture_meta(capture_dir: str | Path) -> dict:
             parse_board_table({k: board[k] for k in ("cols", "rows", "square_mm", "type", "dictionary", "marker_ratio") if k in board})
         except SpecError as exc:
             raise _fail(path, "board", f"{exc}") from None
-    elif (board["cols"] + board["rows"]) % 2 == 0:
-        raise _fail(path, "board", f"cols + rows must be odd (got {board['cols']} + {board['rows']}): such a board looks the same "
-                    "turned by 180 degrees, so its corners cannot be ordered alike in every view; count the inner corners "
-                    "again, or print a board such as 9 x 6")
     if board.get("first_square", DEFAULT_FIRST_SQUARE) not in FIRST_SQUARES:
         raise _fail(path, "board.first_square", f"must be one of {list(FIRST_SQUARES)} (the colour of the square diagonally "
                     f"outside corner 0), got {board.get('first_square')!r}")

@@ -10,6 +10,7 @@ noise and JPEG blocks; the blur turns both into a smooth saddle, see DETECT_BLUR
 OpenCV's row-major order may start at either end of the board; the checker colours decide:
 capture.json's ``board.first_square`` is the colour of square (0, 0), the one diagonally outside
 corner 0 (the renderer's is black: scenes.render.board_texture), which the 180-degree turn swaps.
+A symmetric board (cols + rows even), whose colours the turn keeps, is read as bench.rig.board_symmetry says.
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
+from uwbench.bench.rig.board_symmetry import canonical_reading, is_symmetric
 from uwbench.bench.rig.detection import (
     DEFAULT_FIRST_SQUARE,
     DETECTORS,
@@ -43,27 +45,33 @@ def _square_contrast(grid: np.ndarray, blurred: np.ndarray, cols: int, rows: int
     return float(vals[(a + b) % 2 == 1].mean() - vals[(a + b) % 2 == 0].mean())
 
 
-def _grid_order(grid: np.ndarray, img: np.ndarray, cols: int, rows: int) -> tuple[np.ndarray | None, str]:
+def _grid_order(grid: np.ndarray, img: np.ndarray, cols: int, rows: int) -> tuple[np.ndarray | None, str, str]:
     """Board order with square (0, 0) black from OpenCV's grid (rows, cols, 2): handedness, then colours.
 
     Of the four readings of the grid two are right-handed (board x, y and z, away from the camera,
     appear right-handed in the image: x right, y down); they differ by the 180-degree turn, which
     with cols + rows odd swaps the square colours. The one whose even squares are dark is returned;
-    a board printed the other way round is the same order turned (turn_board).
+    a board printed the other way round is the same order turned (turn_board). A symmetric board
+    (cols + rows even) has both readings' colours alike: the reading with corner 0 nearest the
+    image's top-left is returned (board_symmetry.canonical_reading), with the colour of its square
+    (0, 0) as seen. Returns (corners, why none, colour seen).
     """
     blurred = cv2.GaussianBlur(img, (0, 0), 1.0)
-    best, best_contrast = None, 0.0
+    symmetric = is_symmetric(cols, rows)
+    best, best_contrast, sign = None, 0.0, 0.0
     for g in (grid, grid[::-1, ::-1], grid[:, ::-1], grid[::-1, :]):
         ex = g[0, 1] - g[0, 0]
         ey = g[1, 0] - g[0, 0]
         if ex[0] * ey[1] - ex[1] * ey[0] <= 0:
             continue
         contrast = _square_contrast(g, blurred, cols, rows)
-        if contrast > best_contrast:
-            best, best_contrast = g, contrast
+        if (abs(contrast) if symmetric else contrast) > best_contrast:
+            best, best_contrast, sign = g, abs(contrast) if symmetric else contrast, contrast
     if best is None:
-        return None, "no orientation of the detected grid has the board's colour pattern"
-    return best.reshape(-1, 2), ""
+        return None, "no orientation of the detected grid has the board's colour pattern", ""
+    if symmetric:
+        return canonical_reading(best.reshape(-1, 2), cols, rows), "", "black" if sign > 0 else "white"
+    return best.reshape(-1, 2), "", ""
 
 
 def turn_board(corners: np.ndarray, cols: int, rows: int) -> np.ndarray:
@@ -243,10 +251,12 @@ def detect_corners(img: np.ndarray, cols: int, rows: int, blur_sigma_px: float =
             grid = _find_sb(img, cols, rows, None if detector == "sb" else _FIND_MAX_WIDTH)
         if grid is None:
             continue
-        ordered, why = _grid_order(grid, img, cols, rows)
+        ordered, why, seen = _grid_order(grid, img, cols, rows)
         if ordered is not None:
             corners, why = (ordered, "") if detector == "sb" else _refine(ordered, img, cols, rows, blur_sigma_px)
             if corners is not None:
+                if seen:  # a symmetric board: its colours order nothing, and its reading is already chosen
+                    return Detection(corners, "", finder, seen)
                 return Detection(corners if first_square == "black" else turn_board(corners, cols, rows), "", finder)
         if f"{finder}: {why}" not in failures:  # the full search often refinds the fast check's grid
             failures.append(f"{finder}: {why}")

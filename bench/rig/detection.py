@@ -30,3 +30,4 @@ class Detection:
     corners: np.ndarray | None  # (cols*rows, 2) in board order (NaN rows: unseen corners of a ChArUco board), or None
     reason: str = ""
     found_by: str = ""  # the finder that found the grid: "classic", "sb" or "charuco"
+    square00: str = ""  # a symmetric chessboard's colour of square (0, 0) as seen ("black" or "white"); the colours do not order it

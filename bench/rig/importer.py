@@ -90,10 +90,6 @@ def parse_board(text: str) -> dict:
         raise DataError(f"--board {text!r}: {m.group(3)!r} is not a number of mm, e.g. 9x6:25") from None
     board = {"cols": cols, "rows": rows, "square_mm": square}
     _check_board_bounds(text, board)
-    if (cols + rows) % 2 == 0:
-        raise DataError(f"--board {text!r}: cols + rows must be odd: a {cols} x {rows} board looks the same turned by 180 "
-                         f"degrees, so its corners cannot be ordered alike in every view; count the inner corners again "
-                         f"(a board of 10 x 7 squares has 9 x 6) or print a board such as 9x6")
     return board
 
 
