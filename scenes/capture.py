@@ -27,6 +27,7 @@ import numpy as np
 
 from uwbench.core import cache, files
 from uwbench.core.errors import DataError
+from uwbench.core.locks import entry_lock
 from uwbench.scenes import dispersion
 from uwbench.scenes.poses import camera_from_board, sample_poses, true_corners, true_corners_by_band
 from uwbench.scenes.spec_model import SceneSpec
@@ -202,7 +203,8 @@ def render_capture(spec: SceneSpec, out: str | Path, *, force: bool = False, pro
     # a thread that waited here re-checks the cache, which the other may just have filled.
     if progress and _RENDER_LOCK.locked():
         print(f"render {spec.name}: waiting for the render running in the background", file=sys.stderr, flush=True)
-    with _RENDER_LOCK:
+    # Another process rendering the same capture (two runs sharing --captures): wait, then re-check.
+    with _RENDER_LOCK, entry_lock(out, f"render {spec.name}"):
         ok, reason = _verify(out, key)
         if ok and not force:
             return {"cached": True, "reason": "cache hit", "images": None, "wall_s": time.perf_counter() - t_start,

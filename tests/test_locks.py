@@ -235,3 +235,69 @@ def test_run_and_regress_into_a_folder_another_writes_are_refused_before_any_wor
     with held(tmp_path / "r"):
         assert main([*argv, "--out", str(tmp_path / "r"), "--captures", str(tmp_path / "c"), "--quiet"]) == 2
         _refusal(capsys.readouterr().err, argv[0], f"--out {tmp_path / 'r'}")
+
+
+# --------------------------------------------------------------------------- shared cache entries: wait, then reuse
+
+ENTRY_HOLDER = """
+import sys, time
+from pathlib import Path
+from uwbench.core.locks import entry_lock
+from uwbench.scenes.spec import load_spec
+from uwbench.scenes.capture import render_capture
+from uwbench.bench.rig.detect import detect_capture
+spec, out, work = sys.argv[1], Path(sys.argv[2]), sys.argv[3]
+with entry_lock(out, "the holder's " + work):
+    print("held", flush=True)
+    if work == "render":
+        render_capture(load_spec(spec), out, progress=False)
+    else:
+        detect_capture(out, progress=False)
+    time.sleep(1.0)
+"""
+
+
+def test_a_render_another_run_is_making_is_waited_for_then_found_cached(capture, tmp_path, caplog):
+    spec, _ = capture
+    out = tmp_path / "captures" / "tiny"
+    proc = _start(ENTRY_HOLDER, str(spec), str(out), "render")
+    from uwbench.scenes.capture import render_capture
+    from uwbench.scenes.spec import load_spec
+
+    with caplog.at_level("WARNING", logger="uwbench.locks"):
+        summary = render_capture(load_spec(str(spec)), out, progress=False)
+    assert proc.wait(timeout=60) == 0  # it finished its render before this one went on
+    assert summary["cached"] is True, summary
+    assert any("waiting for another uwbench" in r.getMessage() and "the holder's render" in r.getMessage() for r in caplog.records)
+
+
+def test_calibrate_waits_for_a_detection_in_progress_and_uses_its_corners(capture, tmp_path, capsys):
+    spec, cap = capture
+    work = tmp_path / "cap"
+    import shutil
+
+    shutil.copytree(cap, work)
+    (work / "observations.json").unlink(missing_ok=True)
+    proc = _start(ENTRY_HOLDER, str(spec), str(work), "detect")
+    assert main(["calibrate", str(work), "--method", "zhang", "--set", "water", "--out", str(tmp_path / "z.json"), "--quiet"]) in (0, 1)
+    assert proc.wait(timeout=60) == 0
+    err = capsys.readouterr().err
+    assert "detecting corners" not in err, err  # the holder's detection was fresh when calibrate's turn came
+    assert (tmp_path / "z.json").is_file()
+
+
+def test_entry_lock_is_reentrant_in_its_thread_and_runs_on_a_read_only_folder(tmp_path, monkeypatch):
+    with output_lock(tmp_path, "uwbench render x --out y"), locks.entry_lock(tmp_path, "render x"):
+        pass  # the command's own output_lock does not block its render
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    real_open = os.open
+
+    def read_only(path, *args, **kwargs):
+        if Path(path).parent == ro:
+            raise OSError(30, "Read-only file system", str(path))
+        return real_open(path, *args, **kwargs)
+
+    monkeypatch.setattr(locks.os, "open", read_only)
+    with locks.entry_lock(ro, "detect ro") as path:  # a read-only capture is still read
+        assert not path.exists()

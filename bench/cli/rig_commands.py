@@ -13,7 +13,7 @@ import time
 from pathlib import Path
 
 from uwbench.core.errors import DataError, UsageError
-from uwbench.core.locks import command_line, output_lock
+from uwbench.core.locks import command_line, entry_lock, output_lock
 
 # Files that belong to a capture (or are its inputs): a calibration written over one loses data.
 _PROTECTED_NAMES = ("truth.json", "capture.json", ".uwbench-cache.json", "observations*.json")
@@ -184,12 +184,14 @@ def _observations_for(src: Path, quiet: bool) -> Path:
             if obs_path.is_file():
                 return obs_path
             raise UsageError(f"{src}: neither observations.json nor capture.json here; give a capture folder or an observations.json")
-        if not obs_path.is_file():
-            print(f"{src}: no observations.json yet; detecting corners first", file=sys.stderr)
-            detect_capture(src, progress=not quiet)
-        elif why := stale_reason(src, obs_path):
-            print(f"{why}; detecting corners again", file=sys.stderr)
-            detect_capture(src, progress=not quiet)
+        # Another uwbench detecting or importing here: wait for it, then judge its files.
+        with entry_lock(src, f"calibrate: detect {src}"):
+            if not obs_path.is_file():
+                print(f"{src}: no observations.json yet; detecting corners first", file=sys.stderr)
+                detect_capture(src, progress=not quiet)
+            elif why := stale_reason(src, obs_path):
+                print(f"{why}; detecting corners again", file=sys.stderr)
+                detect_capture(src, progress=not quiet)
         return obs_path
     if not src.is_file():
         raise UsageError(f"{src}: no such file or folder; give a capture folder or an observations.json")

@@ -14,6 +14,7 @@ from uwbench.bench.rig.capture_detection import detect_capture_variants
 from uwbench.bench.rig.capture_files import manifest_key
 from uwbench.bench.rig.source_record import detector_revision, observation_source, photo_digests
 from uwbench.core.files import read_json, sha256_file
+from uwbench.core.locks import entry_lock
 
 
 def stale_reason(capture_dir: str | Path, obs_path: str | Path) -> str:
@@ -83,7 +84,8 @@ def ensure_observations_many(capture_dir: str | Path, levels: list[tuple[float, 
     lock = _detect_lock(capture_dir)
     if progress and lock.locked():
         print(f"detect {capture_dir.name}: waiting for the detection running in the background", file=sys.stderr, flush=True)
-    with lock:
+    # Another process detecting the same capture (two runs sharing --captures): wait, then find its files fresh.
+    with lock, entry_lock(capture_dir, f"detect {capture_dir.name}"):
         return _ensure_observations_many(capture_dir, levels, progress, detector)
 
 

@@ -10,6 +10,12 @@ ends (SIGKILL included), so a dead run never leaves a stale lock behind. The loc
 never deleted: deleting it would let a later process lock a new file (a new inode) while an older one
 still holds the old, and both would write. Where ``fcntl`` does not exist (Windows) the lock does
 nothing. Readers take no lock.
+
+A cache entry shared by concurrent runs (a capture folder under ``--captures``, rendered or detected
+by whichever run needs it first) takes :func:`entry_lock` instead: the same lock file, but a second
+process waits for the first, then finds its work done (the caller re-checks the cache). It is
+re-entrant within a thread, so a command that holds its folder's ``output_lock`` (``uwbench render
+--out X``) still renders into X.
 """
 
 from __future__ import annotations
@@ -21,6 +27,7 @@ import logging
 import os
 import shlex
 import sys
+import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -38,6 +45,8 @@ log = logging.getLogger("uwbench.locks")
 # The descriptors this process holds locks through. A forked child (a worker, a fork server) closes
 # its copies, so that a child outliving a killed parent does not keep the folder locked.
 _HELD: set[int] = set()
+# (lock file, thread) -> how many locks of that thread hold it: entry_lock's re-entrance.
+_HELD_BY_THREAD: dict[tuple[str, int], int] = {}
 
 
 def _close_held_in_child() -> None:
@@ -45,6 +54,19 @@ def _close_held_in_child() -> None:
         with contextlib.suppress(OSError):
             os.close(fd)
     _HELD.clear()
+    _HELD_BY_THREAD.clear()
+
+
+@contextlib.contextmanager
+def _mark_held(path: Path) -> Iterator[None]:
+    key = (str(path.resolve()), threading.get_ident())
+    _HELD_BY_THREAD[key] = _HELD_BY_THREAD.get(key, 0) + 1
+    try:
+        yield
+    finally:
+        _HELD_BY_THREAD[key] -= 1
+        if not _HELD_BY_THREAD[key]:
+            del _HELD_BY_THREAD[key]
 
 
 if hasattr(os, "register_at_fork"):
@@ -125,12 +147,56 @@ def output_lock(folder: str | Path, command: str, *, flag: str | None = "--out")
         _HELD.add(fd)
         try:
             _write_holder(fd, command)
-            yield path
+            with _mark_held(path):
+                yield path
         finally:
             with contextlib.suppress(OSError):
                 os.ftruncate(fd, 0)  # no holder now; the file stays, so every writer locks the same inode
             _HELD.discard(fd)
             with contextlib.suppress(OSError):  # closing the descriptor below releases it in any case
+                fcntl.flock(fd, fcntl.LOCK_UN)
+    finally:
+        os.close(fd)
+
+
+@contextlib.contextmanager
+def entry_lock(folder: str | Path, what: str) -> Iterator[Path]:
+    """Hold ``folder``'s write lock for the ``with`` block, waiting (not refusing) while another process holds it.
+
+    For a cache entry several runs may fill (a capture under --captures): the waiter logs who it
+    waits for (``what``: the work, e.g. "render sun2024"), and on its turn must re-check whether the
+    holder already did the work. Re-entrant in a thread that holds the folder's output_lock or
+    entry_lock already. Where flock is unavailable the block runs unlocked.
+    """
+    folder = Path(folder)
+    path = folder / LOCK_NAME
+    if fcntl is None or (folder.exists() and (str(path.resolve()), threading.get_ident()) in _HELD_BY_THREAD):
+        yield path
+        return
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o666)
+    except OSError as exc:  # a read-only folder (a shared or archived capture): nothing will be written there to guard
+        log.debug("%s: no lock (%s)", path, exc.strerror or exc)
+        yield path
+        return
+    try:
+        if not _try_lock(fd, path):
+            log.warning("%s: waiting for another uwbench using %s (%s)", what, folder, _holder_text(_read_all(fd)))
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX)
+            except OSError as exc:  # interrupted or unsupported: run unlocked rather than not at all
+                log.warning("%s: cannot wait for the lock (%s); writing without the one-writer check", path, exc.strerror or exc)
+        _HELD.add(fd)
+        try:
+            _write_holder(fd, f"{what}, for {shlex.join([Path(sys.argv[0]).name if sys.argv else 'python', *sys.argv[1:]])}")
+            with _mark_held(path):
+                yield path
+        finally:
+            with contextlib.suppress(OSError):
+                os.ftruncate(fd, 0)
+            _HELD.discard(fd)
+            with contextlib.suppress(OSError):
                 fcntl.flock(fd, fcntl.LOCK_UN)
     finally:
         os.close(fd)
