@@ -28,3 +28,27 @@ def pytest_collection_modifyitems(config, items):
     for item in items:
         if "peers" in item.keywords:
             item.add_marker(skip)
+
+
+def _exported(tmp_path_factory, spec, name):
+    from uwbench.bench.harness.bundle import export_bundle
+
+    root = tmp_path_factory.mktemp(name)
+    result = export_bundle(spec, root / name, captures=root / "captures")
+    return {**result, "captures": root / "captures", "spec": spec}
+
+
+@pytest.fixture(scope="session")
+def stereo_bundle(tmp_path_factory, variant):
+    """A task bundle of tests.bundle_scenes.stereo_spec (rendered once per session)."""
+    from tests.bundle_scenes import stereo_spec
+
+    return _exported(tmp_path_factory, stereo_spec(), "stereo-task")
+
+
+@pytest.fixture(scope="session")
+def mono_bundle(tmp_path_factory, variant):
+    """A task bundle of tests.bundle_scenes.mono_spec (rendered once per session)."""
+    from tests.bundle_scenes import mono_spec
+
+    return _exported(tmp_path_factory, mono_spec(), "mono-task")

@@ -1,4 +1,4 @@
-"""The ``uwbench`` commands of the harness: run (an experiment), regress (the CI gate), sweep, bench, docs.
+"""The ``uwbench`` commands of the harness: run (an experiment), regress (the CI gate), sweep, bench, docs, export, score.
 
 Each takes the parsed arguments and returns the exit code; an expected error is raised
 (uwbench.core.errors) and reported by bench.cli.main in one line.
@@ -151,4 +151,42 @@ def cmd_docs(args) -> int:
     for s in stale:
         print(f"{s.path}: rewrote {s.block}")
     print(f"{len(stale)} generated blocks rewritten" if stale else "every generated block already matches the reports")
+    return 0
+
+
+def cmd_export(args) -> int:
+    from uwbench.bench.harness.bundle import export_bundle, resolve_spec
+    from uwbench.methods.entry import held_out_indices
+    from uwbench.methods.errors import OptionError
+
+    spec = resolve_spec(args.spec, args.condition, args.scale)
+    held = None
+    if args.held_out:
+        try:
+            held = held_out_indices(args.held_out, spec.views.water)
+        except OptionError as exc:
+            raise UsageError(f"--held-out: {exc}") from None
+    r = export_bundle(spec, Path(args.out), captures=args.captures, held_out=held, task=args.task, condition=args.condition,
+                      progress=not args.quiet)
+    held = ", ".join(str(k) for k in r["held_out"]["water"])
+    print(f"{r['path']}: bundle {r['task']} written ({r['files']} files), checksum {r['checksum']}; held-out water views {held}")
+    print(f"  truth kept in {r['truth']} (score with: uwbench score {r['path']} CALIBRATION --captures {args.captures})")
+    return 0
+
+
+def cmd_score(args) -> int:
+    import pandas as pd
+
+    from uwbench.bench.harness import report
+    from uwbench.bench.harness.submission import score_submission
+
+    rows = score_submission(args.bundle, args.calibration, fmt=args.format, captures=args.captures, label=args.label)
+    df = pd.DataFrame(rows)
+    out = Path(args.out) if args.out else Path(args.calibration[0]).with_name(f"{Path(args.calibration[0]).stem}_score.csv")
+    report.write_text(out, df.to_csv(index=False))
+    head = df[df["view"] == "all"]
+    print(f"{args.bundle}: {head['method'].iloc[0]} on task {head['scene'].iloc[0]}")
+    for r in head.itertuples(index=False):
+        print(f"  {r.metric:22s} {r.set:5s} {r.split:11s} {r.camera:8s} {r.value:12.6g} {r.unit}")
+    print(f"{out}: {len(df)} metric rows written")
     return 0

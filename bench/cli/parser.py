@@ -1,7 +1,7 @@
 """The ``uwbench`` command line: the parser and :func:`main` (exit codes, the one-line error contract).
 
 The commands' implementations live by room: bench.cli.rig_commands (presets, render, detect, import, show,
-compare, calibrate, measure, methods) and bench.cli.harness_commands (run, regress, sweep, bench, docs).
+compare, calibrate, measure, methods) and bench.cli.harness_commands (run, regress, sweep, bench, docs, export, score).
 """
 
 from __future__ import annotations
@@ -166,6 +166,30 @@ def build_parser() -> argparse.ArgumentParser:
                    help="plan a sweep of up to N tasks (default 10000; a larger one is refused before it is planned)")
     s.add_argument("--quiet", action="store_true", help="no progress bars")
     s.set_defaults(func=harness_commands.cmd_sweep)
+
+    s = sub.add_parser("export", help="write a task bundle for other tools: a scene's images, capture.json, detected corners, "
+                       "README, manifest; no truth (kept in the captures cache for `uwbench score`)")
+    s.add_argument("spec", help="a preset name (see `uwbench presets`) or a scene spec .toml")
+    s.add_argument("--out", required=True, help="the bundle's folder (new, empty, or an earlier bundle to replace)")
+    s.add_argument("--condition", choices=["clean", "tank"], default="clean",
+                   help="clean: the scene as it is; tank: under its tank preset's imaging tables [clean]")
+    s.add_argument("--scale", type=_positive_float, default=1.0, help="resolution factor, e.g. 0.5")
+    s.add_argument("--held-out", metavar="last:N|I,J,...", help="water views held out for scoring [the last quarter]")
+    s.add_argument("--task", help="the task's name in the bundle [the folder's name]")
+    s.add_argument("--captures", default="captures", help="where renders and the bundles' truth live [captures]")
+    s.add_argument("--quiet", action="store_true", help="no progress bar")
+    s.set_defaults(func=harness_commands.cmd_export)
+
+    s = sub.add_parser("score", help="score a calibration made by any tool on a task bundle, with the built-ins' metrics")
+    s.add_argument("bundle", help="the bundle folder `uwbench export` wrote")
+    s.add_argument("calibration", nargs="+", metavar="CALIBRATION",
+                   help="the calibration file (Calibmar: one per camera; OpenCV stereo: one or two files)")
+    s.add_argument("--format", choices=["auto", "uwbench", "opencv", "colmap", "aquacal"], default="auto",
+                   help="the calibration's format [auto: by content]")
+    s.add_argument("--out", metavar="FILE.csv", help="the metric rows [CALIBRATION's folder, STEM_score.csv]")
+    s.add_argument("--label", help="the method column of the rows [the calibration's method, or FORMAT:STEM]")
+    s.add_argument("--captures", default="captures", help="the captures folder the bundle was exported with [captures]")
+    s.set_defaults(func=harness_commands.cmd_score)
 
     s = sub.add_parser("bench", help="performance benchmarks")
     s.add_argument("what", choices=["render", "methods", "sweep"], help="render: s/image and corner error of the renderers; "
