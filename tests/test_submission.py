@@ -204,6 +204,12 @@ def test_opencv_stereo_and_its_refusals(tmp_path):
     np.testing.assert_array_equal(right.rig_from_camera[0], R.T)
     np.testing.assert_allclose(right.rig_from_camera[1], -R.T @ T, rtol=1e-15)
     np.testing.assert_array_equal(right.dist, [0.1, 0, 0, 0, 0])  # 8 coefficients, the rational ones zero
+    # A YAML written by hand (no %YAML header, plain nested lists) reads the same.
+    (tmp_path / "hand.yaml").write_text("camera_matrix: [[500, 0, 160], [0, 500, 120], [0, 0, 1]]\n"
+                                        "distortion_coefficients: [0.1, 0, 0, 0, 0]\n")
+    hand = read_submission([tmp_path / "hand.yaml"], {**bundle, "cameras": STEREO[:1]}).cameras[0]
+    np.testing.assert_array_equal(hand.K, K1)
+    np.testing.assert_array_equal(hand.dist, [0.1, 0, 0, 0, 0])
     with pytest.raises(SubmissionError, match=r"keys found: camera, dist"):
         from_opencv({"camera": K1, "dist": np.zeros(5)}, STEREO[:1], "x.yaml")
     with pytest.raises(SubmissionError, match="rational or thin-prism"):

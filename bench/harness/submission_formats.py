@@ -203,6 +203,15 @@ def from_opencv(nodes: dict, cameras: list[dict], source: str) -> Calibration:
                           f"pair; keys found: {keys}")
 
 
+def _opencv_seq(node) -> list:
+    """A FileStorage sequence as nested lists of numbers (a list of rows is a matrix)."""
+    out = []
+    for i in range(node.size()):
+        item = node.at(i)
+        out.append(_opencv_seq(item) if item.isSeq() else float(item.real()) if item.isInt() or item.isReal() else math.nan)
+    return out
+
+
 def opencv_nodes(path) -> dict:
     """The top-level nodes of an OpenCV FileStorage file (YAML or JSON): matrices and sequences as arrays,
     numbers as floats, strings as strings."""
@@ -217,7 +226,7 @@ def opencv_nodes(path) -> dict:
         for key in root.keys():
             node = root.getNode(key)
             if node.isSeq():
-                out[key] = np.array([node.at(i).real() for i in range(node.size())], dtype=float)
+                out[key] = np.array(_opencv_seq(node), dtype=float)
             elif node.isMap():
                 m = node.mat()
                 if m is not None:
