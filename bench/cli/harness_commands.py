@@ -189,4 +189,41 @@ def cmd_score(args) -> int:
     for r in head.itertuples(index=False):
         print(f"  {r.metric:22s} {r.set:5s} {r.split:11s} {r.camera:8s} {r.value:12.6g} {r.unit}")
     print(f"{out}: {len(df)} metric rows written")
+    if args.results:
+        from uwbench.bench.harness.suite import file_submission_score
+
+        print(f"{file_submission_score(args.results, args.bundle, rows, head['method'].iloc[0])}: filed for `uwbench leaderboard {args.results}`")
+    return 0
+
+
+def cmd_suite(args) -> int:
+    from uwbench.bench.harness import suite
+
+    only = [t.strip() for t in args.tasks.split(",") if t.strip()] if args.tasks else None
+    if args.list:
+        for t in suite.suite_tasks(args.suite, only):
+            print(f"{t.name:20s} {t.kind:6s} {t.port}; {t.condition}, scale {t.scale:g}, seed {'preset' if t.seed is None else t.seed}")
+        return 0
+    names = [m.strip() for m in args.methods.split(",") if m.strip()] if args.methods else None
+    out = Path(args.out)
+    with output_lock(out, command_line("suite")):
+        started = time.perf_counter()
+        timings = suite.run_suite(out, version=args.suite, tasks=only, method_names=names, captures=args.captures,
+                                  progress=not args.quiet)
+    export_s = sum(timings["export_s"].values())
+    score_s = sum(timings["calibrate_and_score_s"].values())
+    print(f"{out}: {len(timings['export_s'])} tasks exported in {export_s:.1f} s, {len(timings['calibrate_and_score_s'])} "
+          f"calibrations made and scored in {score_s:.1f} s ({time.perf_counter() - started:.1f} s in all)")
+    print(f"  next: uwbench leaderboard {out}")
+    return 0
+
+
+def cmd_leaderboard(args) -> int:
+    from uwbench.bench.harness.leaderboard import write_leaderboard
+
+    out = Path(args.out)
+    with output_lock(out, command_line("leaderboard")):
+        md = write_leaderboard(args.results, out, args.suite)
+    print(md.read_text())
+    print(f"{md}, {md.with_suffix('.csv')}, {out / 'provenance.json'} written")
     return 0

@@ -189,7 +189,26 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", metavar="FILE.csv", help="the metric rows [CALIBRATION's folder, STEM_score.csv]")
     s.add_argument("--label", help="the method column of the rows [the calibration's method, or FORMAT:STEM]")
     s.add_argument("--captures", default="captures", help="the captures folder the bundle was exported with [captures]")
+    s.add_argument("--results", metavar="DIR", help="also file the score for `uwbench leaderboard DIR`: DIR/TASK/LABEL.score.json")
     s.set_defaults(func=harness_commands.cmd_score)
+
+    s = sub.add_parser("suite", help="export every task of a benchmark suite (uwbench-suite/1) and score the built-in methods on "
+                       "them, as `uwbench score` scores a submission")
+    s.add_argument("--out", required=True, metavar="RESULTS", help="the results folder: bundles/, TASK/METHOD.calibration.json "
+                                                                 "and TASK/METHOD.score.json")
+    s.add_argument("--suite", default="uwbench-suite/1", help="the suite version [uwbench-suite/1]")
+    s.add_argument("--tasks", help="comma-separated subset of the suite's tasks [all]")
+    s.add_argument("--methods", help="comma-separated subset of the built-in methods [all installed]")
+    s.add_argument("--captures", default="captures", help="where renders and the bundles' truth live [captures]")
+    s.add_argument("--list", action="store_true", help="list the suite's tasks and exit")
+    s.add_argument("--quiet", action="store_true", help="no progress bar")
+    s.set_defaults(func=harness_commands.cmd_suite)
+
+    s = sub.add_parser("leaderboard", help="one table of a suite's scores (built-in runs and scored submissions): markdown, CSV, provenance")
+    s.add_argument("results", metavar="RESULTS", help="the folder `uwbench suite --out` and `uwbench score --results` wrote")
+    s.add_argument("--out", default="reports/leaderboard", help="the table's folder [reports/leaderboard]")
+    s.add_argument("--suite", default="uwbench-suite/1", help="the suite version the scores are of [uwbench-suite/1]")
+    s.set_defaults(func=harness_commands.cmd_leaderboard)
 
     s = sub.add_parser("bench", help="performance benchmarks")
     s.add_argument("what", choices=["render", "methods", "sweep"], help="render: s/image and corner error of the renderers; "
