@@ -1,7 +1,10 @@
 """Calibrators: one module per method, plus the shared interface (base.py).
 
 Each module exposes NAME, SUMMARY, ASSUMPTIONS, OPTIONS and ``calibrate(obs, **options) ->
-base.Calibration``. ``get(name)`` imports one lazily; ``available()`` lists them in a stable order.
+base.Calibration``. ``get(name)`` imports one lazily; ``available()`` lists them in a stable order:
+the built-ins, then the plugins other installed packages register (entry-point group
+``uwbench.methods``, methods.plugins). ``get`` also takes a spec, ``package.module:callable`` or
+``package.module``, for a calibrator that is not registered at all.
 """
 
 from __future__ import annotations
@@ -11,6 +14,7 @@ if __name__ != "uwbench.methods":  # the folder imported by its own name (a chec
 
 import importlib
 import importlib.util
+import re
 from types import ModuleType
 
 from uwbench.core.errors import UsageError
@@ -31,13 +35,20 @@ REGISTRY = {
 REQUIRES = {"aquacal": "aquacal"}
 
 
-def available() -> list[str]:
-    """Names of the methods whose modules, and the optional packages they wrap, exist in this installation."""
+def builtin() -> list[str]:
+    """Names of the built-in methods whose modules, and the optional packages they wrap, exist in this installation."""
     out = []
     for name, mod in REGISTRY.items():
         if importlib.util.find_spec(mod) is not None and (name not in REQUIRES or importlib.util.find_spec(REQUIRES[name]) is not None):
             out.append(name)
     return out
+
+
+def available() -> list[str]:
+    """The built-in methods, then the installed plugins' (their entry points; none is imported)."""
+    from uwbench.methods.plugin_index import entry_points
+
+    return builtin() + list(entry_points(tuple(REGISTRY)))
 
 
 class UnknownMethodError(UsageError, KeyError):
@@ -48,6 +59,42 @@ class UnknownMethodError(UsageError, KeyError):
 
 
 def get(name: str) -> ModuleType:
-    if name not in REGISTRY or name not in available():
-        raise UnknownMethodError(f"unknown method {name!r}; methods: {', '.join(available())}")
-    return importlib.import_module(REGISTRY[name])
+    """The method ``name``: a built-in's module, an installed plugin's, or a spec's (methods.plugins), imported now."""
+    if name in REGISTRY:
+        if name not in builtin():
+            raise UnknownMethodError(f"unknown method {name!r}; methods: {', '.join(available())}")
+        return importlib.import_module(REGISTRY[name])
+    from uwbench.methods.plugin_index import entry_points, is_spec
+
+    installed = entry_points(tuple(REGISTRY))
+    if name in installed or is_spec(name):
+        from uwbench.methods.plugins import load  # the plugin's import, and the interface it is wrapped in
+
+        return load(name, installed[name].value, installed[name].origin) if name in installed else load(name, name, f"import path {name}")
+    raise UnknownMethodError(f"unknown method {name!r}; methods: {', '.join(available())}; or give a calibrator "
+                             "that is not registered as package.module:callable")
+
+
+def origin(name: str) -> str:
+    """Where the method ``name`` comes from: built-in, an installed distribution's entry point, or a spec."""
+    if name in REGISTRY:
+        return "built-in"
+    from uwbench.methods.plugin_index import entry_points
+
+    installed = entry_points(tuple(REGISTRY))
+    return installed[name].origin if name in installed else f"import path {name}"
+
+
+def plugin_fingerprint(name: str) -> str | None:
+    """The code of a plugin's sources (methods.plugins.fingerprint), or None for a built-in, whose
+    code the caches cover with the rest of uwbench.methods."""
+    if name in REGISTRY:
+        return None
+    from uwbench.methods.plugins import fingerprint
+
+    return fingerprint(get(name))
+
+
+def file_label(name: str) -> str:
+    """``name`` as a part of a file name: a spec's ':' (and anything else a file system may refuse) as '_'."""
+    return re.sub(r"[^A-Za-z0-9_.\-]", "_", name)

@@ -88,6 +88,7 @@ def test_no_import_cycles():
 # renderer; the rig toolchain works on photos without the harness; the runtime knows no stage.
 FORBIDDEN = {
     "uwbench.core": ("uwbench.scenes", "uwbench.methods", "uwbench.bench"),
+    "uwbench.api": ("uwbench.scenes", "uwbench.bench"),  # what a plugin imports: the methods' interface alone
     "uwbench.methods": ("uwbench.scenes", "uwbench.bench"),
     "uwbench.scenes": ("uwbench.methods", "uwbench.bench"),
     "uwbench.bench.runtime": ("uwbench.bench.rig", "uwbench.bench.harness", "uwbench.bench.cli"),
@@ -107,7 +108,7 @@ def test_rooms_import_only_downwards(room):
 
 
 def test_importing_every_method_loads_neither_scenes_nor_bench():
-    code = ("import sys\nfrom uwbench import methods\nfor n in methods.available(): methods.get(n)\n"
+    code = ("import sys\nimport uwbench.api\nfrom uwbench import methods\nfor n in methods.available(): methods.get(n)\n"
             "bad = [m for m in sys.modules if m.startswith(('uwbench.scenes', 'uwbench.bench'))]\nassert not bad, bad\n")
     subprocess.run([sys.executable, "-c", code], check=True, cwd=ROOT)
 
@@ -134,7 +135,8 @@ def test_the_architecture_doc_lists_every_module():
     for block in section.split("\n**`")[1:]:
         room = block.split("`", 1)[0]
         listed |= {f"{room}.{name}" for name in re.findall(r"^\| `(\w+)` \|", block, flags=re.M)}
-    have = {m for m in _modules() if m.count(".") >= 2 or m.startswith("uwbench.core.")}
+    rooms = {"uwbench.core", "uwbench.scenes", "uwbench.methods", "uwbench.bench"}
+    have = {m for m in _modules() if m.count(".") >= 2 or m.startswith("uwbench.core.") or (m.count(".") == 1 and m not in rooms)}
     # the rooms' own packages are the headings; the methods' registry (its __init__) is a module of its own
     have = (have - {"uwbench.bench.rig", "uwbench.bench.harness", "uwbench.bench.runtime", "uwbench.bench.cli"}) | {"uwbench.methods.__init__"}
     assert sorted(have - listed) == [], "modules missing from docs/architecture.md"

@@ -54,9 +54,17 @@ def cmd_regress(args) -> int:
     from uwbench.bench.harness.experiments import EXPERIMENTS, gate_values, run
     from uwbench.core.files import atomic_write_json
 
+    if getattr(args, "method", None):
+        return _regress_method(args)
+    for flag in ("spec", "opt"):
+        if getattr(args, flag, None):
+            raise UsageError(f"--{flag}: applies to one method's gate; give --method too (`uwbench regress --method SPEC ...`)")
     path = Path(args.baseline) if args.baseline else regress.DEFAULT_BASELINE
     # A missing or malformed baseline is reported before minutes of rendering, not after.
     baseline = None if args.update else regress.load_baseline(path)
+    if baseline is not None and "gate" in baseline:
+        raise regress.BaselineError(f"{path}: is the baseline of one method ({baseline['gate'].get('method')!r}); give "
+                                    f"`--method {baseline['gate'].get('method')}` to gate it, or the ci experiment's baseline")
     missing = regress.not_installed()
     if args.update and missing and path.exists():
         # Rewriting a baseline here would drop the missing methods' values, and the gate with them; a new
@@ -77,6 +85,42 @@ def cmd_regress(args) -> int:
     checked, skipped = regress.without_methods(baseline, missing)
     code, text = regress.report(*regress.compare(now, checked), checked, path, skipped,
                                 regress.gated_warnings(ctx.warnings, checked))
+    print(text)
+    return code
+
+
+def _regress_method(args) -> int:
+    """`uwbench regress --method SPEC --baseline FILE [--update]`: one method on the ci scenes, against its own baseline."""
+    from uwbench import methods
+    from uwbench.bench.cli.rig_commands import parse_opts
+    from uwbench.bench.harness import method_gate, regress
+    from uwbench.core.files import atomic_write_json
+
+    if not args.baseline:
+        raise UsageError(f"--method {args.method}: give its own baseline with --baseline FILE (e.g. ci/uwbench.json; "
+                         "create it with --update), not the ci experiment's")
+    path = Path(args.baseline)
+    try:
+        methods.get(args.method)  # a plugin that does not load is said before anything renders
+    except KeyError as exc:
+        raise UsageError(f"--method: {exc.args[0]}") from None
+    options = parse_opts(args.opt)
+    specs = method_gate.gate_specs(args.spec)
+    record = method_gate.gate_record(args.method, options, specs)
+    baseline = None
+    if not args.update:  # a missing, malformed or foreign baseline is reported before rendering
+        baseline = regress.load_baseline(path)
+        method_gate.check_baseline_gate(baseline, path, record)
+    out = Path(args.out) if args.out else Path("reports") / f"regress-{methods.file_label(args.method)}"
+    with output_lock(out, command_line("regress")):
+        ctx, now = method_gate.run_method_gate(args.method, options, specs, out, args.captures, args.workers, args.scheduler,
+                                               progress=not args.quiet)
+    if args.update:
+        atomic_write_json(path, method_gate.make_method_baseline(now, ctx.provenance, record))
+        print(f"{path}: baseline of {args.method} written with {len(now)} values on {', '.join(record['scenes'])} "
+              "(review the diff before committing)")
+        return 0
+    code, text = regress.report(*regress.compare(now, baseline), baseline, path, None, regress.gated_warnings(ctx.warnings, baseline))
     print(text)
     return code
 

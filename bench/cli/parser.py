@@ -103,7 +103,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     s = sub.add_parser("calibrate", help="run one calibrator on a capture or observations.json -> calibration.json")
     s.add_argument("input", help="a capture folder (detected if needed) or an observations.json")
-    s.add_argument("--method", required=True, help="a method name (see `uwbench methods`)")
+    s.add_argument("--method", required=True, help="a method name (see `uwbench methods`), or a calibrator that is not "
+                   "registered: package.module:callable or package.module (docs/plugins.md)")
     s.add_argument("--set", choices=["water", "air"], help="the set a single-set method (zhang) calibrates on")
     s.add_argument("--opt", action="append", metavar="KEY=VALUE", help="a method option; repeatable")
     s.add_argument("--camera", metavar="NAME", help="calibrate this camera of a rig alone (a monocular method on a stereo "
@@ -148,9 +149,15 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("now", help="the report folder of your run (uwbench run paper --out DIR)")
     s.set_defaults(func=harness_commands.cmd_reproduce)
 
-    s = sub.add_parser("regress", help="run ci and compare with the committed baseline; exit 1 on any regression")
-    s.add_argument("--baseline", help="baseline file (default reports/baseline/ci.json)")
+    s = sub.add_parser("regress", help="run ci and compare with the committed baseline; exit 1 on any regression "
+                       "(--method: gate one calibrator, yours, against its own baseline)")
+    s.add_argument("--baseline", help="baseline file (default reports/baseline/ci.json; with --method required: the method's own)")
     s.add_argument("--update", action="store_true", help="rewrite the baseline from this run (deliberately)")
+    s.add_argument("--method", metavar="SPEC", help="gate only this method: a name (`uwbench methods`), package.module:callable "
+                   "or package.module, on the ci experiment's scenes (docs/plugins.md)")
+    s.add_argument("--spec", action="append", metavar="SPEC_OR_PRESET",
+                   help="with --method: gate on this scene (a preset name or a spec .toml) instead of the ci experiment's; repeatable")
+    s.add_argument("--opt", action="append", metavar="KEY=VALUE", help="with --method: a method option; repeatable")
     _runner_args(s)
     s.set_defaults(func=harness_commands.cmd_regress)
 

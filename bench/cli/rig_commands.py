@@ -146,7 +146,7 @@ def cmd_compare(args) -> int:
     return 0
 
 
-def _parse_opts(pairs: list[str]) -> dict:
+def parse_opts(pairs: list[str]) -> dict:
     opts = {}
     for pair in pairs or []:
         if "=" not in pair:
@@ -245,15 +245,16 @@ def cmd_calibrate(args) -> int:
         mod = methods.get(args.method)
     except KeyError as exc:
         raise UsageError(f"--method: {exc.args[0]}") from None
-    opts = _parse_opts(args.opt)
+    opts = parse_opts(args.opt)
     if args.set is not None:
         if "set" not in mod.OPTIONS:
             raise UsageError(f"--set: {args.method} always uses both sets (the in-air views are its prior); --set applies to zhang")
         opts["set"] = args.set
     base = src if src.is_dir() else src.parent
     suffix = f"_{args.camera}" if args.camera else ""
-    out = Path(args.out) if args.out else base / f"calibration_{args.method}{suffix}.json"
-    _check_calibration_out(out, [src, src / "observations.json"] if src.is_dir() else [src], args.method)
+    label = methods.file_label(args.method)
+    out = Path(args.out) if args.out else base / f"calibration_{label}{suffix}.json"
+    _check_calibration_out(out, [src, src / "observations.json"] if src.is_dir() else [src], label)
     obs = load_observations(_observations_for(src, args.quiet))
     if args.camera:
         if args.camera not in obs.camera_names:
@@ -327,10 +328,16 @@ def cmd_measure(args) -> int:
 
 def cmd_methods(args) -> int:
     from uwbench import methods
+    from uwbench.core.errors import UwbenchError
 
     for name in methods.available():
-        mod = methods.get(name)
+        try:
+            mod = methods.get(name)
+        except UwbenchError as exc:  # a plugin that does not load: said, and the others still listed
+            print(f"uwbench methods: warning: {exc}", file=sys.stderr)
+            continue
         print(f"{name}: {mod.SUMMARY}")
+        print(f"    from: {getattr(mod, 'ORIGIN', methods.origin(name))}")
         print(f"    assumes: {mod.ASSUMPTIONS}")
         for key, opt in mod.calibrate.OPTIONS.items():
             print(f"    --opt {f'{key}={opt.default}':28s} {opt.help}")

@@ -64,13 +64,22 @@ def _ci_spherebar(spec):
                                                                     speckle=False))
 
 
+def ci_specs() -> list:
+    """The ci experiment's scenes: a tilted mono port at quarter size, Liu's stereo rig with its sphere
+    bar and the shared-plane rig AquaCal needs, both at half size; few views each."""
+    return [_spec("sun2024-tilted", scale=0.25, water=8, air=6),
+            _ci_spherebar(_spec("liu2022-sim", scale=0.5, water=8, air=6)),
+            _spec("aquacal-2cam", scale=0.5, water=6, air=4)]
+
+
 def ci(ctx: Context) -> pd.DataFrame:
     """Small images, few views, every method: the numbers `uwbench regress` compares (sun_ga: median of CI_GA_SEEDS)."""
+    mono, stereo, peer = ci_specs()
     scenes = [
-        (scene(ctx, _spec("sun2024-tilted", scale=0.25, water=8, air=6)), MONO_METHODS),
-        (scene(ctx, _ci_spherebar(_spec("liu2022-sim", scale=0.5, water=8, air=6))), STEREO_METHODS),
+        (scene(ctx, mono), MONO_METHODS),
+        (scene(ctx, stereo), STEREO_METHODS),
         # Without the optional package its gated values are reported as not checked (bench.harness.regress), not run.
-        (scene(ctx, _spec("aquacal-2cam", scale=0.5, water=6, air=4)), [m for m in CI_PEER_METHODS if m in available_methods()]),
+        (scene(ctx, peer), [m for m in CI_PEER_METHODS if m in available_methods()]),
     ]
     seeds = {"sun_ga": CI_GA_SEEDS}
     jobs = {}

@@ -6,10 +6,11 @@
   several, in lockstep where the method can), cached under ``root/.calibrations/METHOD-KEY.json``
   (a uwbench.core.cache.JsonRecordCache) by the content key (:func:`cache_key`) of the observations'
   content, the method, its resolved options, the code of every module of uwbench.methods and
-  uwbench.core, and the versions of the libraries the methods call: Python, numpy, scipy, OpenCV (a
-  new LAPACK or OpenCV can move an optimum). Content, not file bytes, and resolved options, not the
-  ones given: the same calibration asked for from a file or from memory (a sweep task,
-  :func:`calibrate_cached_obs`), with an option given or left at its default, is one entry. An entry
+  uwbench.core (and, for a plugin, of its own package: methods.plugins), and the versions of the
+  libraries the methods call: Python, numpy, scipy, OpenCV (a new LAPACK or OpenCV can move an
+  optimum). Content, not file bytes, and resolved options, not the ones given: the same calibration
+  asked for from a file or from memory (a sweep task, :func:`calibrate_cached_obs`), with an option
+  given or left at its default, is one entry. An entry
   is used only if its checksum, schema and key match and it passes the calibration schema check;
   an edited or damaged one is recomputed. Atomic writes, so a killed sweep resumes.
 """
@@ -61,13 +62,18 @@ def _resolved_options(method: str, options: dict) -> dict:
 
 def cache_key(obs: str | Path | dict, method: str, options: dict) -> str:
     """The calibration cache key of ``method`` on observations ``obs`` (a file or its parsed dict)."""
+    from uwbench import methods
     from uwbench.core.cache import content_key
     from uwbench.methods.versions import versions
 
     if not isinstance(obs, dict):
         obs = json.loads(Path(obs).read_text())
-    return content_key({"observations": obs, "method": method, "options": _resolved_options(method, options),
-                        "code": methods_code_hash(), "versions": versions()})
+    key = {"observations": obs, "method": method, "options": _resolved_options(method, options),
+           "code": methods_code_hash(), "versions": versions()}
+    plugin_code = methods.plugin_fingerprint(method)  # a plugin's own code (None for a built-in: in "code")
+    if plugin_code is not None:
+        key["plugin_code"] = plugin_code
+    return content_key(key)
 
 
 # The calibration cache's record schema (uwbench.core.cache.JsonRecordCache); its payload is a calibration.json.
@@ -75,7 +81,9 @@ CALIBRATION_CACHE_SCHEMA = "uwbench.calibration-cache/1"
 
 
 def _cache(method: str, cache_dir: str | Path) -> JsonRecordCache:
-    return JsonRecordCache(cache_dir, CALIBRATION_CACHE_SCHEMA, prefix=f"{method}-")
+    from uwbench.methods import file_label
+
+    return JsonRecordCache(cache_dir, CALIBRATION_CACHE_SCHEMA, prefix=f"{file_label(method)}-")
 
 
 def _read(obs_path: str | Path) -> dict:

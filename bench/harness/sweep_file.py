@@ -255,9 +255,11 @@ def load_sweep(path_or_name: str | Path) -> Sweep:
     meths = data.get("methods", everything)
     if not isinstance(meths, list) or not meths or not all(isinstance(m, str) for m in meths):
         raise SweepError(f"{where}: methods: must be a non-empty list of method names (got {meths!r:.80})")
-    bad = [m for m in meths if m not in everything]
+    from uwbench.methods.plugin_index import is_spec
+
+    bad = [m for m in meths if m not in everything and not is_spec(m)]  # a spec (package.module:callable) loads when planned
     if bad:
-        raise SweepError(f"{where}: methods: unknown {bad}; methods are {everything}")
+        raise SweepError(f"{where}: methods: unknown {bad}; methods are {everything}, or package.module:callable")
     if len(set(meths)) != len(meths):
         raise SweepError(f"{where}: methods: {meths} names a method twice; give each once")
     seeds = data.get("seeds", 1)

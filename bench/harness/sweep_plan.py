@@ -14,7 +14,7 @@ import itertools
 import json
 from dataclasses import dataclass
 
-from uwbench.bench.harness.sweep_file import Axis, Sweep, SweepError, check_option, method_options, set_path
+from uwbench.bench.harness.sweep_file import TRUTH, Axis, Sweep, SweepError, check_option, method_options, set_path
 
 # Bump when the rows a task writes change meaning or columns: old result files then no longer match.
 ROW_REVISION = 1
@@ -119,6 +119,10 @@ def plan(sweep: Sweep, max_tasks: int | None = None) -> list[Task]:
     tasks: dict[str, Task] = {}
     base = _key_base()
     unedited = _unedited(sweep)
+    from uwbench.methods import plugin_fingerprint
+
+    plugin_code = {m: None if m == TRUTH else plugin_fingerprint(m) for m in sweep.methods}  # a plugin's own code; None: built-in
+
     if sweep.source == "render":
         from uwbench.bench.rig.detect import detector_revision
         from uwbench.scenes.capture import cache_key as capture_key
@@ -154,6 +158,8 @@ def plan(sweep: Sweep, max_tasks: int | None = None) -> list[Task]:
                 _check_held_out(method, opts, spec, where)
                 payload = {"source": sweep.source, "spec": spec.to_dict(), "method": method, "options": opts, "seed": seed,
                            "corner_px": noise.get("corner_px", 0.0), "image_gray": noise.get("image_gray", 0.0)}
+                if plugin_code[method] is not None:
+                    payload["plugin_code"] = plugin_code[method]  # an edited plugin's tasks run again
                 if sweep.source == "render":
                     if render.name not in render_keys:
                         render_keys[render.name] = capture_key(render)
