@@ -225,6 +225,10 @@ class _Problem:
     def residuals(self, x: np.ndarray) -> np.ndarray:
         return np.concatenate([c.res.ravel() for c in self.chunks(x)])
 
+    def cameras(self, x: np.ndarray) -> list[CameraModel]:
+        """The camera models of parameter vector x."""
+        return _models(self.layout, x, self.template, self.normal_base)
+
     def dense_jacobian(self, x: np.ndarray) -> np.ndarray:
         """The same Jacobian as a dense matrix (tests and small problems only)."""
         chunks = self.chunks(x)
@@ -237,6 +241,32 @@ class _Problem:
                 J[row : row + q, self.n_global + 6 * ch.blocks[i] : self.n_global + 6 * ch.blocks[i] + 6] = ch.J_local[i]
                 row += q
         return J
+
+
+def problem_at(obs: Observations, cams: list[CameraModel], views: dict, *, free: str = "normal,d0", dist_terms: int = 5):
+    """This method's bundle adjustment of ``obs`` linearised at given cameras and poses: (problem, x).
+
+    ``cams``: one flat-port model per camera of ``obs``, in its order, the first at the rig origin;
+    ``views``: {(set, k): rig_from_board (R, t)} for every view with corners. Each normal's chart is
+    centred on the given normal (normal_a = normal_b = 0 in x). ``problem.chunks(x)`` are the
+    residuals and their exact derivatives, ``problem.layout.names`` the parameters and
+    ``problem.cameras(x)`` the models of any x: the parameterisation the Fisher information of the
+    model at the truth is computed in (bench.harness.crlb).
+    """
+    check_options({"free": free})
+    if [c.name for c in cams] != obs.camera_names:
+        raise ValueError(f"cameras {[c.name for c in cams]} are not the observations' {obs.camera_names}, in order")
+    if any(c.port is None for c in cams):
+        raise ValueError("every camera needs a flat port")
+    R0, t0 = cams[0].rig_from_camera
+    if np.abs(R0 - np.eye(3)).max() > 1e-12 or np.abs(t0).max() > 1e-9:
+        raise ValueError(f"the first camera ({cams[0].name}) must be at the rig origin: this method's rig frame is its frame")
+    layout = _Layout(obs, _free_set(free), dist_terms, [s for s in ("air", "water") if obs.views(s)])
+    missing = sorted(set(layout.view_cols) - set(views))
+    if missing:
+        raise ValueError(f"no pose given for view(s) {missing}")
+    problem = _Problem(obs, layout, cams, {c.name: c.port.normal_array for c in cams})
+    return problem, _pack(layout, cams, {k: views[k] for k in layout.view_cols})
 
 
 def _initial(obs: Observations, free: set[str], dist_terms: int, d0_init_mm: float):

@@ -1,4 +1,4 @@
-"""The ``uwbench`` commands of the harness: run (an experiment), regress (the CI gate), sweep, bench, docs.
+"""The ``uwbench`` commands of the harness: run (an experiment), regress (the CI gate), sweep, crlb, bench, docs.
 
 Each takes the parsed arguments and returns the exit code; an expected error is raised
 (uwbench.core.errors) and reported by bench.cli.main in one line.
@@ -122,6 +122,28 @@ def cmd_sweep(args) -> int:
           f"{r.wall_s:.1f} s; {failed} did not converge")
     for p in [r.out / "results", r.out / "summary.csv", *r.figures, r.out / "provenance.json"]:
         print(f"  {p}")
+    return 0
+
+
+def cmd_crlb(args) -> int:
+    from uwbench.bench.harness import crlb, crlb_views
+    from uwbench.core.files import atomic_write_json
+    from uwbench.scenes.spec import load_spec, preset_names
+
+    started = time.perf_counter()
+    free = crlb.parse_free(args.free)  # a bad name is refused before the spec is read
+    if not Path(args.spec).is_file() and args.spec not in preset_names():
+        raise UsageError(f"{args.spec!r} is neither a spec file nor a preset; presets: {', '.join(preset_names())}")
+    if args.out and Path(args.out).is_dir():
+        raise UsageError(f"--out {args.out}: is a folder; give a file name such as crlb.json")
+    spec = load_spec(args.spec)
+    bound = crlb.compute_bound(spec, args.noise_px, free, args.dist_terms, args.range_mm)
+    if args.candidates:
+        bound.suggestion = crlb_views.suggest_view(spec, bound, args.candidates)
+    print(crlb.table(bound))
+    if args.out:
+        atomic_write_json(args.out, crlb.record(bound, crlb.provenance_record(spec, started)))
+        print(f"{args.out}: written ({crlb.SCHEMA})")
     return 0
 
 

@@ -1,7 +1,7 @@
 """The ``uwbench`` command line: the parser and :func:`main` (exit codes, the one-line error contract).
 
 The commands' implementations live by room: bench.cli.rig_commands (presets, render, detect, import, show,
-compare, calibrate, measure, methods) and bench.cli.harness_commands (run, regress, sweep, bench, docs).
+compare, calibrate, measure, methods) and bench.cli.harness_commands (run, regress, sweep, crlb, bench, docs).
 """
 
 from __future__ import annotations
@@ -52,6 +52,16 @@ def _positive_int(text: str) -> int:
         raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
     if v < 1:
         raise argparse.ArgumentTypeError(f"must be an integer >= 1 (got {text})")
+    return v
+
+
+def _non_negative_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"must be an integer >= 0 (got {text})")
     return v
 
 
@@ -166,6 +176,20 @@ def build_parser() -> argparse.ArgumentParser:
                    help="plan a sweep of up to N tasks (default 10000; a larger one is refused before it is planned)")
     s.add_argument("--quiet", action="store_true", help="no progress bars")
     s.set_defaults(func=harness_commands.cmd_sweep)
+
+    s = sub.add_parser("crlb", help="the Cramer-Rao lower bound of a setup under corner noise: the smallest sigma any unbiased "
+                       "calibrator can reach for every parameter of the refractive model (docs/crlb.md)")
+    s.add_argument("spec", help="a preset name (see `uwbench presets`) or a scene spec .toml")
+    s.add_argument("--noise-px", type=_positive_float, default=0.2, help="corner noise sigma per coordinate, px [0.2]")
+    s.add_argument("--free", default="normal,d0", help="port parameters estimated, from normal, d0, t, n_water "
+                   "(refractive_ba's option free) [normal,d0]")
+    s.add_argument("--dist-terms", type=int, choices=[0, 1, 2, 4, 5], default=5, help="distortion terms estimated [5]")
+    s.add_argument("--range-mm", type=_positive_float, default=1000.0,
+                   help="distance along the first camera's axis of the point whose 3D error is bounded [1000]")
+    s.add_argument("--candidates", type=_non_negative_int, default=8,
+                   help="candidate views sampled for the 'which view would help' hint; 0: none [8]")
+    s.add_argument("--out", metavar="FILE.json", help="also write the bound as JSON (uwbench.crlb/1) here")
+    s.set_defaults(func=harness_commands.cmd_crlb)
 
     s = sub.add_parser("bench", help="performance benchmarks")
     s.add_argument("what", choices=["render", "methods", "sweep"], help="render: s/image and corner error of the renderers; "
