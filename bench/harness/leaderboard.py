@@ -91,7 +91,11 @@ def leaderboard_table(records: list[dict], version: str) -> tuple[list[str], lis
         raise DataError(f"scores of {', '.join(versions)} read; a leaderboard compares one suite version ({version}): "
                         "keep other versions' scores in another folder")
     columns = _columns(records, version)
-    labels = list(dict.fromkeys(entry_name(r) for r in records))
+    from uwbench.bench.harness.suite import SUITE_METHODS
+
+    # The built-ins in the suite's order, then the submissions by name.
+    labels = sorted(dict.fromkeys(entry_name(r) for r in records),
+                    key=lambda n: (SUITE_METHODS.index(n) if n in SUITE_METHODS else len(SUITE_METHODS), n))
     by_cell: dict[tuple[str, str], list[dict]] = {}
     for r in records:
         by_cell.setdefault((entry_name(r), r["task"]), []).append(r)

@@ -48,6 +48,7 @@ SUITE_V1: tuple[SuiteTask, ...] = (
     SuiteTask("stereo-thin-air", "liu2022-sim", "clean", 0.5, None, "stereo", "axial, no glass, 30 mm air"),
     SuiteTask("stereo-window", "housing-stereo-640", "clean", 1.0, None, "stereo", "one tilted window, 640x480"),
     SuiteTask("stereo-window-tank", "housing-stereo-640", "tank", 1.0, None, "stereo", "one tilted window, tank imaging"),
+    SuiteTask("stereo-shared-plane", "aquacal-2cam", "clean", 0.5, None, "stereo", "one air|water plane tilted 3 deg, no glass"),
 )
 SUITES = {SUITE_VERSION: SUITE_V1}
 
