@@ -1,5 +1,6 @@
 """Small scenes for the bundle and submission tests: port values and a baseline no other number of a
-bundle is likely to spell, rendered at half of 640 x 480 in seconds."""
+bundle is likely to spell, rendered at half of 640 x 480 in seconds; 3 in-air views each, what
+refractive_ba and sun_ga take their intrinsics from (tests/test_suite.py)."""
 
 from __future__ import annotations
 
@@ -22,7 +23,7 @@ def stereo_spec():
         "board": {"cols": 9, "rows": 6, "square_mm": 25.0},
         "cameras": [_camera("left", PORT_LEFT),
                     _camera("right", PORT_RIGHT, rig_from_camera={"rvec": [0.0, -0.05, 0.0], "t": [BASELINE_MM, 0.0, 0.0]})],
-        "views": {"water": 5, "air": 2, "distance_mm": [350.0, 650.0], "max_board_tilt_deg": 35.0},
+        "views": {"water": 5, "air": 3, "distance_mm": [350.0, 650.0], "max_board_tilt_deg": 35.0},
         "priors": {"n_air": 1.0, "n_glass": 1.5, "n_water": 1.333, "t_mm": 6.0},
     }), 0.5)
 
@@ -33,6 +34,6 @@ def mono_spec():
         "name": "bundle-mono", "seed": 11, "description": "bundle tests: one camera",
         "board": {"cols": 9, "rows": 6, "square_mm": 25.0},
         "cameras": [_camera("cam0", PORT_LEFT)],
-        "views": {"water": 6, "air": 1, "distance_mm": [350.0, 650.0], "max_board_tilt_deg": 35.0},
+        "views": {"water": 6, "air": 3, "distance_mm": [350.0, 650.0], "max_board_tilt_deg": 35.0},
         "priors": {"n_air": 1.0, "n_glass": 1.5, "n_water": 1.333, "t_mm": 6.0},
     }), 0.5)

@@ -34,8 +34,9 @@ def _exported(tmp_path_factory, spec, name):
     from uwbench.bench.harness.bundle import export_bundle
 
     root = tmp_path_factory.mktemp(name)
-    result = export_bundle(spec, root / name, captures=root / "captures")
-    return {**result, "captures": root / "captures", "spec": spec}
+    captures = tmp_path_factory.getbasetemp() / "bundle-captures"  # one cache: tests/test_suite.py exports the same scenes
+    result = export_bundle(spec, root / name, captures=captures)
+    return {**result, "captures": captures, "spec": spec}
 
 
 @pytest.fixture(scope="session")

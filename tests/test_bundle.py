@@ -70,7 +70,7 @@ def test_bundle_holds_no_truth(stereo_bundle):
     truth_only.discard("corners")  # observations.json's corners are the detections, not the exact projections
     secrets = [truth["scene"], "bundle-stereo", obs["source"]["capture_key"]]
     files = _bundle_files(bundle)
-    assert len(files) == 5 * 2 + 2 * 2 + 5
+    assert len(files) == 5 * 2 + 3 * 2 + 5
     for p in files:
         data = p.read_bytes()
         for pat in patterns:
@@ -112,7 +112,7 @@ def test_bundle_layout_manifest_and_split(stereo_bundle):
     cap = load_capture_meta(bundle)
     assert cap["sets"]["water"][4]["images"] == {"left": "water/left/004.png", "right": "water/right/004.png"}
     obs = json.loads((bundle / "observations.json").read_text())
-    assert "source" not in obs and len(obs["sets"]["water"]) == 5 and len(obs["sets"]["air"]) == 2
+    assert "source" not in obs and len(obs["sets"]["water"]) == 5 and len(obs["sets"]["air"]) == 3
     assert obs["sets"]["water"][4]["images"]["right"] == "water/right/004.png"
     assert all(v["corners"]["left"] is not None for v in obs["sets"]["water"])  # held-out views have corners too
     readme = (bundle / "README.md").read_text()

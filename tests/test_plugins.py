@@ -20,6 +20,7 @@ import pytest
 
 from uwbench import methods
 
+from .conftest import slow_reduced
 from .synth import observations, spec_with, write_tiny_spec
 
 DIST = "theirpkg"
@@ -352,6 +353,8 @@ def test_the_documented_plugin_package_installs_lists_and_calibrates(tmp_path):
 @pytest.mark.slow
 def test_the_gate_on_the_ci_experiments_scenes(site, tmp_path):
     """The documented recipe as it is: no --spec, the ci experiment's three scenes (about 20 s of renders)."""
+    if slow_reduced():  # CI's reduced pass: the default suite gates a plugin through the same code on a 160 x 90 spec
+        pytest.skip("reduced: the ci scenes' full gate takes ~90 s; test_the_gate_passes_then_fails_when_the_plugin_gets_worse covers the path")
     common = ["regress", "--method", "theirpkg.calib:plain", "--baseline", str(tmp_path / "uwbench.json"),
               "--captures", str(tmp_path / "captures"), "--out", str(tmp_path / "out"), "--quiet"]
     done = _uwbench(site, *common, "--update", timeout=900)

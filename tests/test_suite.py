@@ -3,7 +3,6 @@ are, a submission beside them in one table."""
 
 from __future__ import annotations
 
-import dataclasses
 import hashlib
 import json
 
@@ -49,29 +48,27 @@ def test_unknown_suite_tasks_and_methods_are_usage_errors(tmp_path):
 
 
 @pytest.fixture(scope="module")
-def results(tmp_path_factory):
-    """A two-task suite of the bundle tests' small scenes, scored for zhang and refractive_ba."""
+def results(tmp_path_factory, mono_bundle, stereo_bundle):
+    """A two-task suite of the bundle tests' small scenes (their renders cached), scored for zhang, sun_ga and refractive_ba."""
     root = tmp_path_factory.mktemp("suite")
-    def with_air(spec):  # the in-air views refractive_ba and sun_ga take their intrinsics from
-        return dataclasses.replace(spec, views=dataclasses.replace(spec.views, air=3))
-
-    tasks = [suite.SuiteTask("small-mono", with_air(mono_spec()), "clean", 1.0, None, "mono", "tilted port"),
-             suite.SuiteTask("small-stereo", with_air(stereo_spec()), "clean", 1.0, None, "stereo", "tilted ports")]
+    tasks = [suite.SuiteTask("small-mono", mono_spec(), "clean", 1.0, None, "mono", "tilted port"),
+             suite.SuiteTask("small-stereo", stereo_spec(), "clean", 1.0, None, "stereo", "tilted ports")]
+    captures = mono_bundle["captures"]
     timings = suite.run_suite(root / "results", tasks=tasks, method_names=["zhang", "sun_ga", "refractive_ba"],
-                              captures=root / "captures", progress=False,
+                              captures=captures, progress=False,
                               method_options={"sun_ga": {"generations": 5, "population": 8}})  # the GA short: seconds, not minutes
-    return root, timings
+    return root, timings, captures
 
 
 def test_builtin_runs_are_scored_as_submissions_are(results):
-    root, timings = results
+    root, timings, captures = results
     res = root / "results"
     assert set(timings["export_s"]) == {"small-mono", "small-stereo"}
     rec = json.loads((res / "small-stereo" / "refractive_ba.score.json").read_text())
     assert rec["schema"] == suite.SCORE_SCHEMA and rec["kind"] == "stereo" and rec["converged"] is True
     # The same file through `uwbench score`'s own path gives the same rows.
     again = score_submission(res / "bundles" / "small-stereo", res / "small-stereo" / "refractive_ba.calibration.json",
-                             fmt="uwbench", captures=root / "captures", label="refractive_ba")
+                             fmt="uwbench", captures=captures, label="refractive_ba")
     assert again == rec["rows"]
     # sun_ga (one camera only) declines the rig, with its reason, for each of its GA seeds.
     declined = [json.loads(p.read_text()) for p in (res / "small-stereo").glob("sun_ga-seed*.score.json")]
@@ -79,7 +76,7 @@ def test_builtin_runs_are_scored_as_submissions_are(results):
 
 
 def test_the_leaderboard_puts_a_submission_beside_the_builtins(results, tmp_path, capsys):
-    root, _ = results
+    root, _, captures = results
     res = root / "results"
     # A submission: zhang's calibration of the mono task, written by cv2.FileStorage as an OpenCV script would.
     cal = json.loads((res / "small-mono" / "zhang.calibration.json").read_text())
@@ -90,7 +87,7 @@ def test_the_leaderboard_puts_a_submission_beside_the_builtins(results, tmp_path
     fs.write("image_width", int(cal["cameras"][0]["image_size"][0]))
     fs.write("image_height", int(cal["cameras"][0]["image_size"][1]))
     fs.release()
-    assert main(["score", str(res / "bundles" / "small-mono"), str(yml), "--label", "my-opencv", "--captures", str(root / "captures"),
+    assert main(["score", str(res / "bundles" / "small-mono"), str(yml), "--label", "my-opencv", "--captures", str(captures),
                  "--out", str(tmp_path / "mine.csv"), "--results", str(res)]) == 0
     out = tmp_path / "board"
     assert main(["leaderboard", str(res), "--out", str(out)]) == 0
@@ -115,3 +112,16 @@ def test_a_foreign_score_file_is_an_error_naming_it(tmp_path):
     (tmp_path / "empty").mkdir()
     with pytest.raises(DataError, match=r"no \*.score.json here"):
         load_scores(tmp_path / "empty")
+
+
+def test_calibrating_a_bundle_uses_its_train_views_and_leaves_it_intact(results, tmp_path, capsys):
+    root, _, captures = results
+    bundle = root / "results" / "bundles" / "small-mono"
+    meta = json.loads((bundle / "bundle.json").read_text())
+    out = tmp_path / "z.json"
+    assert main(["calibrate", str(bundle), "--method", "zhang", "--set", "water", "--out", str(out), "--quiet"]) == 0
+    assert "a task bundle; calibrating on its train views" in capsys.readouterr().err
+    cal = json.loads(out.read_text())
+    assert len(cal["views"]["water"]) == len(meta["train"]["water"])  # the held-out views were not calibrated on
+    rows = score_submission(bundle, out, captures=captures)  # the bundle still verifies: nothing re-detected
+    assert any(r["split"] == "held_out" and r["metric"] == "reprojection_px" for r in rows)

@@ -270,6 +270,8 @@ def cmd_suite(args) -> int:
         for t in suite.suite_tasks(args.suite, only):
             print(f"{t.name:20s} {t.kind:6s} {t.port}; {t.condition}, scale {t.scale:g}, seed {'preset' if t.seed is None else t.seed}")
         return 0
+    if not args.out:
+        raise UsageError("--out RESULTS: required, the folder the suite's bundles and scores go to (e.g. --out results/suite1)")
     names = [m.strip() for m in args.methods.split(",") if m.strip()] if args.methods else None
     out = Path(args.out)
     with output_lock(out, command_line("suite")):

@@ -212,8 +212,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     s = sub.add_parser("suite", help="export every task of a benchmark suite (uwbench-suite/1) and score the built-in methods on "
                        "them, as `uwbench score` scores a submission")
-    s.add_argument("--out", required=True, metavar="RESULTS", help="the results folder: bundles/, TASK/METHOD.calibration.json "
-                                                                 "and TASK/METHOD.score.json")
+    s.add_argument("--out", metavar="RESULTS", help="the results folder (required but with --list): bundles/, "
+                                                  "TASK/METHOD.calibration.json and TASK/METHOD.score.json")
     s.add_argument("--suite", default="uwbench-suite/1", help="the suite version [uwbench-suite/1]")
     s.add_argument("--tasks", help="comma-separated subset of the suite's tasks [all]")
     s.add_argument("--methods", help="comma-separated subset of the built-in methods [all installed]")

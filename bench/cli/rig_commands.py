@@ -257,7 +257,18 @@ def cmd_calibrate(args) -> int:
     label = methods.file_label(args.method)
     out = Path(args.out) if args.out else base / f"calibration_{label}{suffix}.json"
     _check_calibration_out(out, [src, src / "observations.json"] if src.is_dir() else [src], label)
-    obs = load_observations(_observations_for(src, args.quiet))
+    if src.is_dir() and (src / "bundle.json").is_file():
+        # A task bundle (uwbench export): its corners as shipped (detecting again would change a file its manifest
+        # vouches for), and only its train views: the held-out ones are what it is scored on.
+        from uwbench.bench.harness.submission import verify_bundle
+        from uwbench.bench.harness.suite import train_observations
+
+        verify_bundle(src)
+        obs, meta = train_observations(src)
+        print(f"{src}: a task bundle; calibrating on its train views (held out: {meta['scored_set']} "
+              f"{', '.join(str(k) for k in meta['held_out'][meta['scored_set']])})", file=sys.stderr)
+    else:
+        obs = load_observations(_observations_for(src, args.quiet))
     if args.camera:
         if args.camera not in obs.camera_names:
             raise UsageError(f"--camera {args.camera}: not a camera of {obs.source} (cameras: {', '.join(obs.camera_names)})")

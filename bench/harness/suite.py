@@ -89,7 +89,7 @@ def export_task(task: SuiteTask, bundles: Path, captures: str | Path, progress: 
                          progress=progress)
 
 
-def _train_observations(bundle_dir: Path):
+def train_observations(bundle_dir: Path):
     """The bundle's observations with its held-out views removed: what a calibrator is meant to calibrate on."""
     from uwbench.methods.observations import load_observations
 
@@ -103,7 +103,7 @@ def calibrate_builtin(method: str, bundle_dir: Path, out: Path, options: dict | 
     """Calibrate a built-in method on a bundle's train views and write its calibration.json to ``out``."""
     from uwbench import methods
 
-    obs, _ = _train_observations(bundle_dir)
+    obs, _ = train_observations(bundle_dir)
     calib = methods.get(method).calibrate(obs, **(options or {}))
     calib.save(out)
     return out
