@@ -97,11 +97,13 @@ def test_dotted_paths_edit_the_spec_data():
 def test_builtin_sweeps_cover_the_issue_and_plan():
     names = sw.builtin_names()
     for want in ("corner-noise", "image-noise", "port-tilt", "d0", "glass-thickness", "n-water-prior", "views", "distance",
-                 "liu-fig6-corner", "liu-fig6-image"):
+                 "liu-fig6-corner", "liu-fig6-image", "efficiency-sun2024", "efficiency-sun2024-tilted", "efficiency-liu2022-sim"):
         assert want in names
+    deterministic = ["zhang", "lavest", "li_efl", "bashar_linear", "liu_4d", "refractive_ba"]
     for n in names:
         s = sw.load_sweep(n)
-        assert len(s.seeds) >= 5 and s.methods == sw._all_methods(), n
+        # the efficiency sweeps run the deterministic methods only (20 seeds of sun_ga's GA would take most of the time)
+        assert len(s.seeds) >= 5 and s.methods == (deterministic if n.startswith("efficiency-") else sw._all_methods()), n
         tasks = sw.plan(s)
         assert len({t.key for t in tasks}) == len(tasks) == len(s.methods) * len(s.seeds) * max(len(a.values) for a in s.axes)
 
@@ -508,6 +510,8 @@ def test_rendered_tasks_calibrate_through_a_shared_cache(tmp_path, monkeypatch):
     # the re-fit, which starts from those poses, may move in the last digits.
     refit = a["split"] == "train_refit"
     pd.testing.assert_frame_equal(a.loc[~refit, key + ["value", "converged"]], b.loc[~refit, key + ["value", "converged"]])
+    # rendered corners: no Cramér-Rao bound; zhang's own sigma of its intrinsics is still there
+    assert a["crlb"].isna().all() and (a.loc[(a["method"] == "zhang") & (a["metric"] == "fx_error_px"), "reported_std"] > 0).all()
     np.testing.assert_allclose(a.loc[refit, "value"], b.loc[refit, "value"], rtol=1e-6)
 
     zhang = methods_pkg.get("zhang")
@@ -529,6 +533,8 @@ def test_rendered_tasks_calibrate_through_a_shared_cache(tmp_path, monkeypatch):
 def test_sun_ga_tasks_run_in_lockstep_with_the_rows_of_one_by_one(tmp_path):
     """A lockstep method's tasks are dealt into one job per worker and calibrate together; every
     row is the row the task gets alone (its runtime aside)."""
+    from uwbench.bench.harness.sweep_crlb import attach_bounds
+
     path = _write(tmp_path, 'scene = "sun2024"\nsource = "synthetic"\nmethods = ["sun_ga", "zhang"]\nseeds = 3\n'
                             '[options]\nsun_ga = { generations = 12, strategy = 3 }\n[axes]\n"noise.corner_px" = [0.0, 0.4]\n'
                             '"views.water" = [4]\n"views.air" = [4]\n')
@@ -539,6 +545,7 @@ def test_sun_ga_tasks_run_in_lockstep_with_the_rows_of_one_by_one(tmp_path):
     assert all({t.method for t in u} == {"sun_ga"} for u in units if len(u) > 1)
     run = sw.run_sweep(path, tmp_path / "out", workers=1, progress=False, figures=False)
     dtypes = sw.axis_dtypes(sweep.axes)
+    attach_bounds(tasks)  # as the sweep's client does before it dispatches them
     alone = pd.DataFrame([r for t in tasks for r in sw.task_rows(t, dtypes)])
     key = ["task", "metric", "set", "split", "camera"]
 

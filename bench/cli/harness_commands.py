@@ -164,7 +164,7 @@ def cmd_sweep(args) -> int:
     failed = int((conv["value"] == 0).sum())
     print(f"{r.out}: sweep {r.sweep.name}: {len(r.tasks)} tasks ({r.ran} run, {r.skipped} already finished) in "
           f"{r.wall_s:.1f} s; {failed} did not converge")
-    for p in [r.out / "results", r.out / "summary.csv", *r.figures, r.out / "provenance.json"]:
+    for p in [r.out / "results", r.out / "summary.csv", r.out / "summary.md", *r.figures, r.out / "provenance.json"]:
         print(f"  {p}")
     return 0
 

@@ -180,14 +180,37 @@ def scene_notes(spec) -> list[str]:
     return notes
 
 
-def true_setup(spec) -> Setup:
-    """The truth of ``spec`` (scenes.synthetic_capture, no noise) in refractive_ba's terms."""
+def true_setup(spec, views_file: str | None = None) -> Setup:
+    """The truth of ``spec`` (scenes.synthetic_capture, no noise) in refractive_ba's terms; ``views_file``:
+    the file its exact views are cached in (a sweep's, scenes.synthetic.views_path), read instead of sampling them."""
     from uwbench.bench.harness.oracle import truth_cameras
     from uwbench.scenes.synthetic import synthetic_capture
 
-    truth, obs = synthetic_capture(spec, 0.0)
+    truth, obs = synthetic_capture(spec, 0.0, views_file=views_file)
     cams = _in_first_camera_frame(truth_cameras(truth))
     return Setup(load_observations(obs), cams, views_in_first_camera_frame(truth["sets"], cams), scene_notes(spec))
+
+
+def restrict_setup(setup: Setup, held_out: dict[str, list[int]] | None = None, camera: str | None = None) -> Setup:
+    """The setup a calibrator sees: without the views ``held_out`` leaves out ({set: indices}: a sweep's
+    held-out views, never calibrated on), and with ``camera`` the first camera alone (what a monocular
+    method gets on a rig). Views are renumbered per set, as Observations.subset renumbers them."""
+    obs, cams, views = setup.obs, setup.cameras, dict(setup.views)
+    for s, held in (held_out or {}).items():
+        if not held:
+            continue
+        n = len(obs.views(s))
+        bad = [k for k in held if not 0 <= k < n]
+        if bad:
+            raise DataError(f"held_out: {s} views {bad} do not exist (the setup has {n}); give indices 0..{n - 1}")
+        keep = [k for k in range(n) if k not in set(held)]
+        obs = obs.subset(s, keep)
+        views = {key: v for key, v in views.items() if key[0] != s} | {(s, i): setup.views[(s, k)] for i, k in enumerate(keep)}
+    if camera is not None:
+        if camera != cams[0].name:
+            raise DataError(f"camera: {camera!r} is not the rig's first camera ({cams[0].name}); the bound's rig frame is its frame")
+        obs, cams = obs.of_camera(camera), cams[:1]
+    return Setup(obs, cams, views, setup.notes)
 
 
 def marginal_information(chunks, n_global: int, n_views: int) -> np.ndarray:
@@ -392,9 +415,13 @@ def linearise(setup: Setup, free: tuple[str, ...], dist_terms: int):
     return problem, x, marginal_information(chunks, problem.n_global, len(problem.layout.view_cols)), res
 
 
-def compute_bound(spec, noise_px: float, free="normal,d0", dist_terms: int = 5, range_mm: float = DEFAULT_RANGE_MM) -> Bound:
+def compute_bound(spec, noise_px: float, free="normal,d0", dist_terms: int = 5, range_mm: float = DEFAULT_RANGE_MM, *,
+                  held_out: dict[str, list[int]] | None = None, camera: str | None = None,
+                  views_file: str | None = None) -> Bound:
     """The bound of ``spec`` under corner noise ``noise_px`` (px per coordinate), refractive_ba's model
-    with ``free`` port parameters and ``dist_terms`` distortion terms."""
+    with ``free`` port parameters and ``dist_terms`` distortion terms; of the views ``held_out`` does not
+    leave out ({set: view indices}) and, with ``camera``, of the first camera alone (restrict_setup).
+    ``views_file``: where the spec's exact views are cached (true_setup)."""
     if not (math.isfinite(noise_px) and noise_px > 0):
         raise UsageError(f"--noise-px: must be a positive number of pixels such as 0.2 (got {noise_px})")
     if dist_terms not in DIST_TERMS:
@@ -403,7 +430,7 @@ def compute_bound(spec, noise_px: float, free="normal,d0", dist_terms: int = 5, 
         raise UsageError(f"--range-mm: must be a positive distance in mm such as 1000 (got {range_mm})")
     free_t = parse_free(free)
     _check_spec(spec, free_t)
-    setup = true_setup(spec)
+    setup = restrict_setup(true_setup(spec, views_file), held_out, camera)
     problem, x, info_px, residual = linearise(setup, free_t, dist_terms)
     notes = list(setup.notes)
     if residual > 1e-6 and spec.render.bow_mm == 0:

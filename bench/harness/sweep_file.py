@@ -33,6 +33,9 @@ NOISE_KEYS = {
 
 
 TRUTH = "truth"
+# Calibrators of one camera: on a stereo scene they get the first camera's observations (as the
+# paper's Liu Fig. 6 ran sun_ga on the left camera), rather than failing every task.
+MONOCULAR = ("sun_ga",)
 # Spec keys that give the same quantity another way: setting one drops the others, so an axis
 # "cameras[0].port.tilt_deg" works on a preset that states its port normal.
 ALTERNATIVES = {

@@ -14,10 +14,11 @@ import itertools
 import json
 from dataclasses import dataclass
 
+from uwbench.bench.harness.sweep_crlb import BOUND_MODEL, bound_setup
 from uwbench.bench.harness.sweep_file import TRUTH, Axis, Sweep, SweepError, check_option, method_options, set_path
 
 # Bump when the rows a task writes change meaning or columns: old result files then no longer match.
-ROW_REVISION = 1
+ROW_REVISION = 2
 
 
 @dataclass
@@ -36,6 +37,9 @@ class Task:
     capture: str | None = None  # filled by prepare_inputs
     obs_path: str | None = None
     views_file: str | None = None  # synthetic: the cache file of the spec's exact views (prepare_inputs)
+    # synthetic: what the task's Cramér-Rao bound is of (sweep_crlb.bound_setup); None: no bound (render)
+    bound_setup: dict | None = None
+    crlb: dict | None = None  # {(metric, camera): the bound's sigma}, filled by prepare_inputs (sweep_crlb)
 
 
 def _variant(sweep: Sweep, edits: dict, unedited) -> tuple[object, object]:
@@ -136,18 +140,14 @@ def plan(sweep: Sweep, max_tasks: int | None = None) -> list[Task]:
         if vkey not in variants:
             variants[vkey] = _variant(sweep, spec_edits(combo), unedited)
     for combo in combos:
+        # The bound is of refractive_ba's model with refractive_ba's options at this combination.
+        # (its defaults when the sweep does not run it: then no option of the sweep is refractive_ba's).
+        ba_opts = None if sweep.source != "synthetic" else check_option(
+            BOUND_MODEL, _given(sweep, by_key, combo, BOUND_MODEL) if BOUND_MODEL in sweep.methods else {}, sweep.path)
         for method in sweep.methods:
             values = {k: (v if _applies(by_key[k], method) else None) for k, v in combo.items()}
             spec, render = variants[json.dumps(spec_edits(combo), sort_keys=True)]
-            given = {}
-            for m in ("all", method):
-                for opt, v in sweep.options.get(m, {}).items():
-                    if opt in method_options(method):
-                        given[opt] = v
-            for k, v in combo.items():
-                a = by_key[k]
-                if a.kind == "method" and _applies(a, method):
-                    given[a.option] = v
+            given = _given(sweep, by_key, combo, method)
             noise = {a.option: float(combo[k]) for k, a in by_key.items() if a.kind == "noise"}
             for seed in sweep.seeds:
                 g = dict(given)
@@ -170,8 +170,23 @@ def plan(sweep: Sweep, max_tasks: int | None = None) -> list[Task]:
                     continue  # an axis this method ignores (another method's option): one task, not one per value
                 tasks[key] = Task(key, method, opts, seed, values, spec.name, spec, sweep.source,
                                   noise.get("corner_px", 0.0), noise.get("image_gray", 0.0),
-                                  render if sweep.source == "render" else None)
+                                  render if sweep.source == "render" else None,
+                                  bound_setup=None if ba_opts is None else bound_setup(method, opts, ba_opts, spec))
     return list(tasks.values())
+
+
+def _given(sweep: Sweep, by_key: dict, combo: dict, method: str) -> dict:
+    """The options a method is given at one combination: [options] (``all``, then its own), then its axes."""
+    given = {}
+    for m in ("all", method):
+        for opt, v in sweep.options.get(m, {}).items():
+            if opt in method_options(method):
+                given[opt] = v
+    for k, v in combo.items():
+        a = by_key[k]
+        if a.kind == "method" and _applies(a, method):
+            given[a.option] = v
+    return given
 
 
 def _check_held_out(method: str, opts: dict, spec, where: str) -> None:

@@ -51,9 +51,9 @@ def _arrow_schema(dtypes: dict[str, str]):
     import pyarrow as pa
 
     fixed = [("task", pa.string()), ("scene", pa.string()), ("method", pa.string()), ("metric", pa.string()),
-             ("value", pa.float64()), ("unit", pa.string()), ("set", pa.string()), ("split", pa.string()),
-             ("camera", pa.string()), ("seed", pa.int64()), ("runtime_s", pa.float64()), ("converged", pa.bool_()),
-             ("reason", pa.string())]
+             ("value", pa.float64()), ("crlb", pa.float64()), ("reported_std", pa.float64()), ("unit", pa.string()),
+             ("set", pa.string()), ("split", pa.string()), ("camera", pa.string()), ("seed", pa.int64()),
+             ("runtime_s", pa.float64()), ("converged", pa.bool_()), ("reason", pa.string())]
     kinds = {"bool": pa.bool_(), "int64": pa.int64(), "float64": pa.float64(), "string": pa.string(), "json": pa.string()}
     return pa.schema(fixed + [(k, kinds[t]) for k, t in dtypes.items()])
 

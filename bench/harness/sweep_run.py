@@ -47,6 +47,7 @@ def prepare_inputs(tasks: list[Task], captures: Path, progress: bool, pool=None)
     workers read them (each would otherwise sample every variant it meets: 0.16 s for sun2024, 5.2 s
     for liu2022-tank). Several variants not cached yet are sampled on ``pool``'s workers, in parallel."""
     from uwbench.bench.harness.pipeline import prepare
+    from uwbench.bench.harness.sweep_crlb import attach_bounds
     from uwbench.bench.rig.detect import ensure_observations_many
     from uwbench.bench.runtime.executor import map_jobs
     from uwbench.scenes.synthetic import views_cached, views_path
@@ -67,6 +68,7 @@ def prepare_inputs(tasks: list[Task], captures: Path, progress: bool, pool=None)
     else:
         for spec, views_file in variants:
             sample_views(spec, views_file)
+    attach_bounds(tasks)  # once per variant, noise level and bound setup; before any task is dispatched
 
     rendered = [t for t in tasks if t.source == "render"]
     caps: dict[str, Path] = {}

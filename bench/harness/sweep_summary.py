@@ -8,6 +8,8 @@ import re
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from uwbench.bench.harness.sweep_crlb import UNSIGNED
+from uwbench.bench.harness.sweep_efficiency import efficiency_markdown, efficiency_table
 from uwbench.bench.harness.sweep_file import Sweep
 from uwbench.bench.harness.sweep_rows import axis_dtypes
 
@@ -47,7 +49,11 @@ def write_summary(rows: pd.DataFrame, sweep: Sweep, path: Path) -> pd.DataFrame:
     c = conv.agg(seeds="count", converged_seeds="sum").reset_index()
     c["converged_seeds"] = c["converged_seeds"].astype(int)
     s = c.merge(s, on=keys[: 1 + len(sweep.axes)], how="left")
+    # The metrics with a Cramér-Rao bound or a reported std get their efficiency and coverage beside them.
+    eff = efficiency_table(rows, sweep)
+    s = s.merge(eff.drop(columns="note"), on=keys, how="left")
     write_text(path, s.to_csv(index=False))
+    write_text(path.with_suffix(".md"), efficiency_markdown(eff, sweep))
     return s
 
 
@@ -90,7 +96,8 @@ def plot_sweep(rows: pd.DataFrame, sweep: Sweep, out: Path) -> list[Path]:
             sel = sel[(sel["set"] == set_name) & (sel["split"] == split)]
         if sel.empty:
             continue
-        per_task = sel.groupby(["task", "method"] + [a.key for a in varying], dropna=False, sort=False)["value"].mean().reset_index()
+        per_task = sel.groupby(["task", "method"] + [a.key for a in varying], dropna=False, sort=False)[["value", "crlb"]] \
+            .mean().reset_index()
         fig, axes = plt.subplots(1, len(panels), figsize=(6.2 * len(panels), 4.2), squeeze=False)
         for ax, panel in zip(axes[0], panels):
             d = per_task
@@ -110,6 +117,7 @@ def plot_sweep(rows: pd.DataFrame, sweep: Sweep, out: Path) -> list[Path]:
                 q = q.sort_values("x")
                 ax.plot(q["x"], q["med"], marker="o", color=color, label=m)
                 ax.fill_between(q["x"], q["lo"], q["hi"], color=color, alpha=0.15, lw=0)
+            _plot_bound(ax, d, x_axis.key, pos, metric not in UNSIGNED)
             if labels:
                 ax.set_xticks(list(pos.values()), labels, rotation=15)
             ax.set_xlabel(x_axis.key)
@@ -126,3 +134,17 @@ def plot_sweep(rows: pd.DataFrame, sweep: Sweep, out: Path) -> list[Path]:
         save_figure(fig, path)
         written.append(path)
     return written
+
+
+def _plot_bound(ax, d: pd.DataFrame, x_key: str, pos: dict, signed: bool) -> None:
+    """The Cramér-Rao bound's sigma against the x axis, a dashed black line (and its negative for a
+    signed error), where the rows have one (synthetic sweeps; cameras averaged as the values are)."""
+    b = d[d["crlb"].notna() & d[x_key].notna()]
+    if b.empty:
+        return
+    q = b.groupby(x_key, sort=False)["crlb"].median().reset_index()
+    q["x"] = q[x_key].map(pos)
+    q = q.sort_values("x")
+    ax.plot(q["x"], q["crlb"], color="k", ls="--", lw=1.2, label="CRLB σ")
+    if signed:
+        ax.plot(q["x"], -q["crlb"], color="k", ls="--", lw=1.2, label="_CRLB -σ")

@@ -11,13 +11,13 @@ import math
 import time
 from pathlib import Path
 
-from uwbench.bench.harness.sweep_file import TRUTH
+from uwbench.bench.harness.sweep_crlb import bound_columns
+from uwbench.bench.harness.sweep_file import MONOCULAR, TRUTH
 from uwbench.bench.harness.sweep_plan import Task
 from uwbench.bench.harness.sweep_rows import write_rows
 
-# Calibrators of one camera: on a stereo scene they get the first camera's observations (as the
-# paper's Liu Fig. 6 ran sun_ga on the left camera), rather than failing every task.
-MONOCULAR = ("sun_ga",)
+__all__ = ["MONOCULAR", "failure_rows", "job_units", "lockstep_rows", "run_task", "run_tasks", "task_rows"]
+
 
 
 def _task_inputs(task: Task) -> tuple[dict, dict, str]:
@@ -83,6 +83,7 @@ def _rows_of(task: Task, dtypes: dict[str, str], outcome, t0: float) -> list[dic
         return failure_rows(task, dtypes, f"{type(outcome).__name__}: {msg}", time.perf_counter() - t0)
     rows, calib = outcome
     rows = [{k: v for k, v in r.items() if k != "view"} for r in rows if r["view"] == "all"]
+    rows = bound_columns(rows, task.crlb, calib.std)
     return _with_task_columns(rows, task, dtypes, float(calib.runtime_s), bool(calib.converged), calib.reason or "")
 
 
@@ -154,7 +155,7 @@ def failure_rows(task: Task, dtypes: dict[str, str], reason: str, runtime: float
     from uwbench.bench.harness.metrics import METRICS
 
     row = {"method": task.method, "scene": task.scene, "set": "-", "split": "-", "camera": "all",
-           "metric": "converged", "value": 0.0, "unit": METRICS["converged"][0]}
+           "metric": "converged", "value": 0.0, "unit": METRICS["converged"][0], "crlb": math.nan, "reported_std": math.nan}
     return _with_task_columns([row], task, dtypes, runtime, False, reason)
 
 
