@@ -100,11 +100,15 @@ def _applies(axis: Axis, method: str) -> bool:
 
 
 def _key_base() -> dict:
-    """What every task's result depends on besides its own inputs: the methods' code, the libraries."""
+    """What every task's result depends on besides its own inputs: the methods' code, the bound's code (its
+    crlb column), the libraries."""
+    from uwbench.bench.harness import crlb, sweep_crlb
     from uwbench.bench.harness.pipeline import methods_code_hash
+    from uwbench.core.cache import code_fingerprint
     from uwbench.methods.versions import versions
 
-    return {"rows": ROW_REVISION, "code": methods_code_hash(), "versions": versions()}
+    bound_code = code_fingerprint([crlb.__file__, sweep_crlb.__file__])
+    return {"rows": ROW_REVISION, "code": methods_code_hash(), "bound_code": bound_code, "versions": versions()}
 
 
 def _task_key(base: dict, payload: dict) -> str:
