@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
+from uwbench.core import contracts
 from uwbench.core.files import atomic_write_json, jsonable
 from uwbench.methods.camera import CameraModel, Pose, pose_from_dict, pose_to_dict
 from uwbench.methods.errors import CalibrationFileError, MethodError
@@ -22,6 +23,41 @@ CALIB_SCHEMA = "uwbench.calibration/1"
 # one that is not unit is refused rather than silently normalised into another port.
 _UNIT_NORMAL_TOL = 1e-6
 _PORT_KEYS = "normal, d0_mm, t_mm, n_air, n_glass, n_water"
+# fx, fy over this many times the image's longer side is a field of view under 0.006 degrees: no lens.
+_FOCAL_MAX_PER_SIDE = 10_000.0
+# A camera's place in its rig or a board's pose: further than this (1 km) from the camera is a unit slip.
+_POSE_MAX_MM = 1e6
+
+
+def _first_non_finite(v, where: str) -> str | None:
+    """The path of the first NaN or infinite number in parsed JSON (uwbench writes them as null)."""
+    if isinstance(v, float) and not math.isfinite(v):
+        return where
+    if isinstance(v, dict):
+        items = v.items()
+    elif isinstance(v, list):
+        items = enumerate(v)
+    else:
+        return None
+    for k, x in items:
+        if (hit := _first_non_finite(x, f"{where}[{k}]" if isinstance(k, int) else f"{where}.{k}" if where else str(k))):
+            return hit
+    return None
+
+
+def _check_magnitudes(v, where: str, kind: str) -> None:
+    """Every number under ``v`` (objects and lists of them, null for unknown) finite and >= 0: residuals
+    and standard deviations are sizes."""
+    if v is None:
+        return
+    if isinstance(v, dict):
+        for k, x in v.items():
+            _check_magnitudes(x, f"{where}.{k}", kind)
+    elif isinstance(v, list):
+        for k, x in enumerate(v):
+            _check_magnitudes(x, f"{where}[{k}]", kind)
+    elif not _finite_number(v) or v < 0:
+        raise CalibrationFileError(f"{where}: must be {kind}, a finite number >= 0 (or null), got {v!r}")
 
 
 def _finite_number(v) -> bool:
@@ -46,11 +82,14 @@ def _check_port(port, where: str) -> None:
     if n is None or abs(float(np.linalg.norm(n)) - 1.0) > _UNIT_NORMAL_TOL or n[2] <= 0:
         raise CalibrationFileError(f"{where}.normal: must be 3 finite numbers, a unit vector with n_z > 0 (camera -> water), "
                                    f"got {port.get('normal')!r}")
-    rules = (("d0_mm", lambda v: v > 0, "a finite number > 0 (mm, centre to glass)"),
-             ("t_mm", lambda v: v >= 0, "a finite number >= 0 (mm, glass thickness)"),
-             ("n_air", lambda v: v >= 1, "a finite refractive index >= 1"),
-             ("n_glass", lambda v: v >= 1, "a finite refractive index >= 1"),
-             ("n_water", lambda v: v >= 1, "a finite refractive index >= 1"))
+    lo, hi = contracts.INDEX_RANGE
+    d0_max, t_max = contracts.LENGTH_MAX_MM["d0_mm"], contracts.LENGTH_MAX_MM["t_mm"]
+    index = f"a finite refractive index >= {lo:g} and <= {hi:g}"
+    rules = (("d0_mm", lambda v: 0 < v <= d0_max, f"a finite number > 0 and <= {d0_max:g} (mm, centre to glass)"),
+             ("t_mm", lambda v: 0 <= v <= t_max, f"a finite number >= 0 and <= {t_max:g} (mm, glass thickness)"),
+             ("n_air", lambda v: lo <= v <= hi, index),
+             ("n_glass", lambda v: lo <= v <= hi, index),
+             ("n_water", lambda v: lo <= v <= hi, index))
     for key, good, what in rules:
         if key == "n_air" and key not in port:
             continue  # optional: 1.0
@@ -66,18 +105,51 @@ def _check_camera(cam, where: str) -> None:
     if not isinstance(cam.get("name"), str) or not cam["name"]:
         raise CalibrationFileError(f"{where}.name: must be a non-empty string, got {cam.get('name')!r}")
     size = cam.get("image_size")
+    side_max = contracts.IMAGE_SIDE_MAX_PX
     if not (isinstance(size, list) and len(size) == 2
-            and all(isinstance(v, int) and not isinstance(v, bool) and v > 0 for v in size)):
-        raise CalibrationFileError(f"{where}.image_size: must be [width, height] in pixels, two integers > 0, got {size!r}")
+            and all(isinstance(v, int) and not isinstance(v, bool) and 0 < v <= side_max for v in size)):
+        raise CalibrationFileError(f"{where}.image_size: must be [width, height] in pixels, two integers > 0 and <= "
+                                   f"{side_max}, got {size!r}")
     K = _numbers(cam.get("K"), (3, 3))
-    if K is None or K[0, 0] <= 0 or K[1, 1] <= 0 or np.abs(K[2] - (0.0, 0.0, 1.0)).max() > 1e-9:
+    f_max = _FOCAL_MAX_PER_SIDE * max(size)
+    if (K is None or not (0 < K[0, 0] <= f_max and 0 < K[1, 1] <= f_max) or K[1, 0] != 0
+            or np.abs(K[2] - (0.0, 0.0, 1.0)).max() > 1e-9):
         raise CalibrationFileError(f"{where}.K: must be a 3x3 camera matrix [[fx, s, cx], [0, fy, cy], [0, 0, 1]] of finite "
-                                   f"numbers with fx, fy > 0, got {cam.get('K')!r:.80}")
+                                   f"numbers with fx, fy > 0 and <= {_FOCAL_MAX_PER_SIDE:g} x the image's longer side, "
+                                   f"got {cam.get('K')!r:.80}")
     dist = cam.get("dist", [0] * 5)
     if _numbers(dist, (5,)) is None and _numbers(dist, (4,)) is None:
         raise CalibrationFileError(f"{where}.dist: must be 4 or 5 finite numbers (k1, k2, p1, p2[, k3]), got {dist!r:.80}")
     if cam.get("port") is not None:
         _check_port(cam["port"], f"{where}.port")
+    _check_pose_range(cam.get("rig_from_camera"), f"{where}.rig_from_camera")
+
+
+def _check_pose_range(pose, where: str) -> None:
+    t = _numbers(pose.get("t"), (3,)) if isinstance(pose, dict) else None
+    if t is not None and float(np.abs(t).max()) > _POSE_MAX_MM:
+        raise CalibrationFileError(f"{where}.t: {float(np.abs(t).max()):.3g} mm from the camera is no pose (at most "
+                                   f"{_POSE_MAX_MM:g} mm); check its units (mm)")
+
+
+def _check_record_fields(d: dict, source: str, views: dict) -> None:
+    """The fields beside the cameras and poses: their types, and residuals and std as sizes."""
+    for key, kind in (("options", dict), ("residuals", dict), ("std", dict), ("extra", dict), ("held_out", dict),
+                      ("reason", str)):
+        if key in d and not isinstance(d[key], kind):
+            what = "an object" if kind is dict else "a string"
+            raise CalibrationFileError(f"{source}: {key}: must be {what}, got {type(d[key]).__name__} {d[key]!r:.60}")
+    _check_magnitudes(d.get("residuals"), f"{source}: residuals", "a residual in pixels (or a count)")
+    _check_magnitudes(d.get("std"), f"{source}: std", "a standard deviation")
+    warnings = d.get("extra", {}).get("warnings", [])
+    if not (isinstance(warnings, list) and all(isinstance(w, str) for w in warnings)):
+        raise CalibrationFileError(f"{source}: extra.warnings: must be a list of strings, got {warnings!r:.60}")
+    for s, ks in d.get("held_out", {}).items():
+        n = len(views[s]) if views.get(s) else None  # a failed run keeps the indices, not the poses
+        if not (isinstance(ks, list) and all(contracts.is_int(k) and 0 <= k < (n or math.inf) for k in ks)
+                and len(set(ks)) == len(ks)):
+            of = f" 0..{n - 1} of views.{s}" if n else ""
+            raise CalibrationFileError(f"{source}: held_out.{s}: must be a list of distinct view indices{of}, got {ks!r:.60}")
 
 
 @dataclass
@@ -189,8 +261,14 @@ class Calibration:
                 for cam in cfb:
                     if cam not in names:
                         raise CalibrationFileError(f"{source}: views.{s}[{k}].camera_from_board.{cam}: unknown camera")
+                    if cfb[cam] is not None:
+                        _check_pose_range(cfb[cam], f"{source}: views.{s}[{k}].camera_from_board.{cam}")
                 out.append({cam: pose_from_dict(p, f"{source}: views.{s}[{k}].camera_from_board.{cam}") for cam, p in cfb.items()})
             views[s] = out
+        _check_record_fields(d, source, views)
+        if (bad := _first_non_finite(d, "")):  # the fields not checked above (extra, options): uwbench writes null
+            raise CalibrationFileError(f"{source}: {bad}: NaN or infinite; a calibration holds finite numbers (null where "
+                                       "unknown): restore the file or calibrate again")
         return cls(
             d["method"], d.get("options", {}), cams, views, float(runtime), d["converged"],
             d.get("reason", ""), d.get("residuals", {}), d.get("std", {}), d.get("extra", {}),
@@ -204,9 +282,15 @@ class Calibration:
     def load(cls, path: str | Path) -> Calibration:
         p = Path(path)
         try:
-            data = json.loads(p.read_text())
+            data = json.loads(p.read_bytes().decode("utf-8"))
         except FileNotFoundError:
             raise CalibrationFileError(f"{p}: no such file") from None
+        except IsADirectoryError:
+            raise CalibrationFileError(f"{p}: is a folder; give a calibration.json written by `uwbench calibrate`") from None
+        except UnicodeDecodeError:
+            raise CalibrationFileError(f"{p}: not a UTF-8 text file (corrupt, or not a calibration.json)") from None
         except json.JSONDecodeError as exc:
             raise CalibrationFileError(f"{p}: not valid JSON ({exc})") from None
+        except RecursionError:
+            raise CalibrationFileError(f"{p}: nested too deeply to be a calibration.json") from None
         return cls.from_dict(data, str(p))

@@ -171,9 +171,11 @@ def load_observations(src: str | Path | dict | Observations) -> Observations:
             hint = " (run `uwbench detect` on the capture first)" if p.name == "observations.json" else ""
             raise ObservationsError(f"{name}: no such file{hint}")
         try:
-            data = json.loads(p.read_text())
+            data = json.loads(p.read_bytes().decode("utf-8"))
         except (json.JSONDecodeError, UnicodeDecodeError) as exc:
             raise ObservationsError(f"{name}: not valid JSON ({exc})") from None
+        except RecursionError:
+            raise ObservationsError(f"{name}: nested too deeply to be an observations.json") from None
     if not isinstance(data, dict):
         raise _obs_error(name, "top level", "must be a JSON object")
     schema = data.get("schema")
@@ -188,6 +190,8 @@ def load_observations(src: str | Path | dict | Observations) -> Observations:
         priors = contracts.check_priors(data.get("priors"))
     except contracts.ContractError as exc:
         raise _obs_error(name, exc.field, exc.what) from None
+    if not isinstance(data.get("failures", []), list):
+        raise _obs_error(name, "failures", f"must be a list of {{image, reason}} (got {type(data['failures']).__name__})")
     board = Board(int(b["cols"]), int(b["rows"]), float(b["square_mm"]))
     cameras = [{"name": c["name"], "image_size": (c["image_size"][0], c["image_size"][1])} for c in cams]
     names = [c["name"] for c in cameras]
@@ -223,6 +227,10 @@ def load_observations(src: str | Path | dict | Observations) -> Observations:
                         f"({arr[i, 0]:.6g}, {arr[i, 1]:.6g}) lies outside the {w}x{h} image; corners are pixel coordinates "
                         "with (0, 0) the centre of the top-left pixel (check image_size, or use null for a failed detection)",
                     )
+                if not isinstance(pts, dict) and np.linalg.matrix_rank(arr - arr.mean(axis=0), tol=1e-6) < 2:
+                    raise _obs_error(name, contracts.field_path(f"{where}.corners", cam),
+                                     f"all {len(arr)} corners lie on one point or line, which no view of a flat board gives; "
+                                     "use null for a failed detection")
                 if isinstance(pts, dict):
                     full = np.full((board.n_corners, 2), np.nan)
                     full[np.asarray(pts["ids"], int)] = arr

@@ -27,7 +27,7 @@ import numpy as np
 
 from uwbench.core import cache, files
 from uwbench.core.errors import DataError
-from uwbench.core.locks import entry_lock
+from uwbench.core.locks import LOCK_NAME, entry_lock
 from uwbench.scenes import dispersion
 from uwbench.scenes.poses import camera_from_board, sample_poses, true_corners, true_corners_by_band
 from uwbench.scenes.spec_model import SceneSpec
@@ -179,6 +179,18 @@ def _store(out: Path, rel: str, manifest: dict, manifest_path: Path, render_spec
     files.atomic_write_json(manifest_path, manifest)
 
 
+def _refuse_foreign_folder(out: Path) -> None:
+    """A render writes only into a new or empty folder or a render's own (its manifest there): a folder of
+    someone's files (photos with their capture.json, notes, another tool's truth.json) is not replaced."""
+    if not out.is_dir() or (out / CACHE_FILE).is_file():
+        return
+    theirs = sorted(p.name for p in out.iterdir() if p.name != LOCK_NAME)
+    if theirs:
+        shown = ", ".join(theirs[:3]) + (", ..." if len(theirs) > 3 else "")
+        raise DataError(f"{out}: holds files that are not a render's ({shown}) and no {CACHE_FILE}; render into a "
+                        "new or empty folder, or into a capture uwbench rendered")
+
+
 def render_capture(spec: SceneSpec, out: str | Path, *, force: bool = False, progress: bool = True) -> dict:
     """Render ``spec`` into ``out`` unless an intact capture with the same key is there.
 
@@ -210,6 +222,7 @@ def render_capture(spec: SceneSpec, out: str | Path, *, force: bool = False, pro
             return {"cached": True, "reason": "cache hit", "images": None, "wall_s": time.perf_counter() - t_start,
                     "variant": variant}
         reason = "forced" if force else reason
+        _refuse_foreign_folder(out)
 
         # Images that an interrupted render of the same key left behind, verified, are kept.
         old = {}

@@ -13,6 +13,7 @@ import math
 
 import numpy as np
 
+from uwbench.core.contracts import SQUARE_MM_RANGE
 from uwbench.scenes import dispersion as _dispersion
 from uwbench.scenes import optics
 from uwbench.scenes.spec_checks import (
@@ -149,7 +150,9 @@ def parse_board_table(t: dict) -> BoardSpec:
         raise SpecError(f"board.type: must be one of {list(BOARD_TYPES)} (got {kind!r})")
     cols = _int(t, "cols", w, lo=2, hi=_BOARD_MAX_CORNERS_PER_SIDE)
     rows = _int(t, "rows", w, lo=2, hi=_BOARD_MAX_CORNERS_PER_SIDE)
-    square = _num(t, "square_mm", w, lo=0, lo_open=True)
+    # The capture record's range (uwbench.core.contracts), so that the render's capture.json passes its reader.
+    square = _num(t, "square_mm", w, lo=SQUARE_MM_RANGE[0], hi=SQUARE_MM_RANGE[1],
+                  why="; the printed square side in mm")
     margin = _int(t, "margin_squares", w, default=1, lo=1, hi=50)
     if kind == "chess":
         for key in ("dictionary", "marker_ratio"):

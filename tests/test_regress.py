@@ -9,6 +9,7 @@ import pytest
 from uwbench.bench.harness import regress
 
 SCENE = "sun2024-tilted-air6-water8@0.25"
+PEER_SCENE = "aquacal-2cam-air4-water6@0.5"
 
 
 def _now():
@@ -64,7 +65,7 @@ def test_compare_flags_worse_dropped_and_missing_but_not_within_tolerance():
 
 
 def test_a_method_whose_package_is_missing_is_not_checked_rather_than_missing():
-    peer = [{"scene": "aquacal-2cam", "method": "aquacal", "metric": m, "value": v}
+    peer = [{"scene": PEER_SCENE, "method": "aquacal", "metric": m, "value": v}
             for m, v in (("converged", 1.0), ("d0_error_mm", 0.73))]
     base = regress.make_baseline(_now() + peer, {"git_sha": "x", "versions": {}, "machine": {}})
     # Run without the package, the peer's values are absent: compared as they are, that is a regression ...
@@ -83,7 +84,7 @@ def test_update_refuses_to_drop_the_values_of_a_method_not_installed(tmp_path, m
     """A baseline that gates aquacal is not rewritten where aquacal is missing (the gate would lose it)."""
     from uwbench.bench.cli import main
 
-    peer = [{"scene": "aquacal-2cam", "method": "aquacal", "metric": "converged", "value": 1.0}]
+    peer = [{"scene": PEER_SCENE, "method": "aquacal", "metric": "converged", "value": 1.0}]
     path = tmp_path / "b.json"
     path.write_text(json.dumps(regress.make_baseline(_now() + peer, {"git_sha": "x", "versions": {}, "machine": {}})))
     before = path.read_bytes()

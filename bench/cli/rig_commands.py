@@ -160,17 +160,39 @@ def _parse_opts(pairs: list[str]) -> dict:
     return opts
 
 
+def _is_protected(path: Path) -> bool:
+    """A capture's own file or an image, by the name given or the one a link points to."""
+    return any(any(fnmatch.fnmatch(p.name, pat) for pat in _PROTECTED_NAMES) or p.suffix.lower() in _IMAGE_SUFFIXES
+               for p in (path, path.resolve()))
+
+
+def _refuse_foreign_output(out: Path, schema: str, suggestion: Path) -> None:
+    """An existing --out is written over only when it is a file of ``schema`` (one uwbench wrote): any
+    other file there (a spec, notes, a device such as /dev/null) is the user's, and is refused."""
+    if not out.exists():
+        return
+    if not out.is_file():
+        raise UsageError(f"--out {out}: is not a regular file; give a file path such as {suggestion}")
+    with open(out, "rb") as f:
+        head = f.read(4096)
+    if f'"schema": "{schema}"'.encode() not in head:
+        raise UsageError(f"--out {out}: exists and is not a {schema} file uwbench wrote; give a new file such as {suggestion}")
+
+
 def _check_calibration_out(out: Path, inputs: list[Path], method: str):
-    """Refuse an --out that would overwrite an input or a capture's own files."""
+    """Refuse an --out that would overwrite an input, a capture's own files or a file uwbench did not write."""
+    from uwbench.methods.calibration import CALIB_SCHEMA
+
     suggestion = f"calibration_{method}.json"
     if out.is_dir():
         raise UsageError(f"--out {out}: is a folder; give a file path such as {out / suggestion}")
-    name = out.name
-    if any(fnmatch.fnmatch(name, pat) for pat in _PROTECTED_NAMES) or out.suffix.lower() in _IMAGE_SUFFIXES:
-        raise UsageError(f"--out {out}: would overwrite a capture's {name}; write the calibration to a new file such as {out.with_name(suggestion)}")
+    if _is_protected(out):
+        raise UsageError(f"--out {out}: would overwrite a capture's {out.resolve().name}; write the calibration to a new file "
+                         f"such as {out.with_name(suggestion)}")
     for p in inputs:
         if out.resolve() == p.resolve() or (out.exists() and p.exists() and os.path.samefile(out, p)):
             raise UsageError(f"--out {out}: is the input {p}; give another file such as {out.with_name(suggestion)}")
+    _refuse_foreign_output(out, CALIB_SCHEMA, out.with_name(suggestion))
 
 
 def _observations_for(src: Path, quiet: bool) -> Path:
@@ -296,10 +318,9 @@ def cmd_measure(args) -> int:
     out = Path(args.out) if args.out else cap / f"spherebar_{'points_' if points else ''}{name}.json"
     if out.is_dir():
         raise UsageError(f"--out {out}: is a folder; give a file path such as {out / f'spherebar_{name}.json'}")
-    if any(fnmatch.fnmatch(out.name, pat) for pat in _PROTECTED_NAMES) or out.suffix.lower() in _IMAGE_SUFFIXES or (
-        not oracle and out.resolve() == Path(args.calibration).resolve()
-    ):
+    if _is_protected(out) or (not oracle and out.resolve() == Path(args.calibration).resolve()):
         raise UsageError(f"--out {out}: would overwrite an input; write the measurement to a new file such as {out.with_name(f'spherebar_{name}.json')}")
+    _refuse_foreign_output(out, spherebar.SCHEMA, out.with_name(f"spherebar_{name}.json"))
     if oracle:
         from uwbench.bench.harness.oracle import truth_calibration
         from uwbench.scenes.capture import load_truth

@@ -195,9 +195,9 @@ def bench_methods(preset: str = "sun2024", noise_px: float = 0.2, repeats: int =
     return rows, setup
 
 
-def _parse_list(text: str, what: str, convert, fix: str):
+def _parse_list(text: str, what: str, convert, fix: str, sep: str = ","):
     try:
-        values = [convert(v) for v in text.replace("x", ",").split(",") if v.strip()]
+        values = [convert(v) for v in text.lower().split(sep) if v.strip()]
     except ValueError:
         values = []
     if not values or any(v <= 0 for v in values):
@@ -209,7 +209,7 @@ def _run_methods(args) -> int:
     water = _parse_list(args.views, "--views", int, "comma-separated positive water view counts, e.g. 10,30,60") if args.views else None
     board = None
     if args.board:
-        board = _parse_list(args.board, "--board", int, "COLSxROWS inner corners, e.g. 9x6")
+        board = _parse_list(args.board, "--board", int, "COLSxROWS inner corners, e.g. 9x6", sep="x")
         if len(board) != 2:
             raise DataError(f"--board: expected COLSxROWS inner corners, e.g. 9x6 (got {args.board!r})")
     if args.air_fraction is not None and args.air_fraction < 0:

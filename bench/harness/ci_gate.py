@@ -64,14 +64,19 @@ def _ci_spherebar(spec):
                                                                     speckle=False))
 
 
+def ci_scene_specs() -> list[tuple]:
+    """(spec, methods) of every scene the ci experiment scores; the spec names are the baseline's scenes."""
+    return [
+        (_spec("sun2024-tilted", scale=0.25, water=8, air=6), MONO_METHODS),
+        (_ci_spherebar(_spec("liu2022-sim", scale=0.5, water=8, air=6)), STEREO_METHODS),
+        # Without the optional package its gated values are reported as not checked (bench.harness.regress), not run.
+        (_spec("aquacal-2cam", scale=0.5, water=6, air=4), [m for m in CI_PEER_METHODS if m in available_methods()]),
+    ]
+
+
 def ci(ctx: Context) -> pd.DataFrame:
     """Small images, few views, every method: the numbers `uwbench regress` compares (sun_ga: median of CI_GA_SEEDS)."""
-    scenes = [
-        (scene(ctx, _spec("sun2024-tilted", scale=0.25, water=8, air=6)), MONO_METHODS),
-        (scene(ctx, _ci_spherebar(_spec("liu2022-sim", scale=0.5, water=8, air=6))), STEREO_METHODS),
-        # Without the optional package its gated values are reported as not checked (bench.harness.regress), not run.
-        (scene(ctx, _spec("aquacal-2cam", scale=0.5, water=6, air=4)), [m for m in CI_PEER_METHODS if m in available_methods()]),
-    ]
+    scenes = [(scene(ctx, spec), methods) for spec, methods in ci_scene_specs()]
     seeds = {"sun_ga": CI_GA_SEEDS}
     jobs = {}
     for sc, methods in scenes:

@@ -401,7 +401,12 @@ BLOCKS = {
 def doc_files(root: str | Path) -> list[Path]:
     """README.md and docs/*.md under the repository root ``root``."""
     root = Path(root)
-    return [p for p in [root / "README.md", *sorted((root / "docs").glob("*.md"))] if p.is_file()]
+    paths = [root / "README.md", *sorted((root / "docs").glob("*.md"))]
+    # A link to nowhere or a folder under a doc's name would be skipped, and its blocks with it, unchecked.
+    broken = next((p for p in paths if (p.exists() or p.is_symlink()) and not p.is_file()), None)
+    if broken is not None:
+        raise ReportError(f"{broken}: not a readable file (a broken link or a folder); restore it")
+    return [p for p in paths if p.is_file()]
 
 
 def render(text: str, reports: Reports, path: str | Path = "the doc", blocks: dict | None = None) -> str:
@@ -442,7 +447,10 @@ def update_docs(root: str | Path, check: bool = False, blocks: dict | None = Non
     reports = Reports(Path(root) / "reports")
     with_blocks, stale = [], []
     for path in doc_files(root):
-        text = path.read_text(encoding="utf-8")
+        try:
+            text = path.read_text(encoding="utf-8")
+        except UnicodeDecodeError:
+            raise ReportError(f"{path}: not a UTF-8 text file; restore it from git") from None
         if not OPENING.search(text):
             continue
         with_blocks.append(path)

@@ -203,6 +203,16 @@ def _check_rule(p: Path, rule) -> None:
             raise BaselineError(f"{p}: rule.{key}: must map each of {sorted(ABS_TOL)} to a number >= 0 (got {d!r}); {fix}")
 
 
+def gateable() -> tuple[set[str], set[str], set[str]]:
+    """(the metrics the ci gate produces, the methods it may gate: every registered one, installed or not,
+    and truth, the scenes it scores)."""
+    from uwbench import methods
+    from uwbench.bench.harness.ci_gate import CI_METRICS, ci_scene_specs
+
+    return ({"converged", *CI_METRICS}, {*methods.available(), *methods.REQUIRES, "truth"},
+            {spec.name for spec, _ in ci_scene_specs()})
+
+
 def load_baseline(path: str | Path) -> dict:
     """The baseline, validated: every refusal is one line naming the file and the field."""
     p = Path(path)
@@ -231,6 +241,7 @@ def load_baseline(path: str | Path) -> dict:
         raise BaselineError(f"{p}: values: must be a non-empty list of {{scene, method, metric, value, tolerance}} "
                             f"(got {values!r:.40}); {fix}")
     seen = set()
+    metrics, known_methods, scenes = gateable()
     for i, v in enumerate(values):
         where = f"{p}: values[{i}]"
         if not isinstance(v, dict):
@@ -238,9 +249,20 @@ def load_baseline(path: str | Path) -> dict:
         missing = {*_KEYS, "value", "tolerance"} - set(v)
         if missing:
             raise BaselineError(f"{where}: lacks {sorted(missing)}; {fix}")
+        extra = sorted(set(v) - {*_KEYS, "value", "tolerance"})
+        if extra:  # the gate reads only these: a unit or a note written here would change nothing
+            raise BaselineError(f"{where}.{extra[0]}: not a baseline field (each value is scene, method, metric, value, "
+                                f"tolerance); {fix}")
         for k in _KEYS:
             if not isinstance(v[k], str) or not v[k]:
                 raise BaselineError(f"{where}.{k}: must be a non-empty string (got {v[k]!r}); {fix}")
+        # A name the gate never produces would only show, after the whole ci run, as a value that disappeared.
+        if v["metric"] not in metrics:
+            raise BaselineError(f"{where}.metric: {v['metric']!r} is not a gated metric ({', '.join(sorted(metrics))}); {fix}")
+        if v["method"] not in known_methods:
+            raise BaselineError(f"{where}.method: {v['method']!r} is not a method ({', '.join(sorted(known_methods))}); {fix}")
+        if v["scene"] not in scenes:
+            raise BaselineError(f"{where}.scene: {v['scene']!r} is not a scene of the ci experiment ({', '.join(sorted(scenes))}); {fix}")
         key = tuple(v[k] for k in _KEYS)
         if key in seen:
             raise BaselineError(f"{where}: {'/'.join(key)} appears twice; {fix}")

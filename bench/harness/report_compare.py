@@ -129,5 +129,11 @@ def compare_folders(committed: Path, now: Path) -> list[Difference]:
         if not (now / rel).is_file():
             out.append(Difference(str(rel), 0, "-", "-", "present", "missing", f"{now / rel} was not written"))
             continue
-        out += compare_texts(str(rel), (committed / rel).read_text(), (now / rel).read_text())
+        texts = []
+        for folder in (committed, now):
+            try:
+                texts.append((folder / rel).read_bytes().decode("utf-8"))
+            except UnicodeDecodeError:
+                raise DataError(f"{folder / rel}: not a UTF-8 text file (a report table is Markdown); regenerate it") from None
+        out += compare_texts(str(rel), *texts)
     return out

@@ -30,6 +30,9 @@ NOISE_KEYS = {
     "corner_px": ("synthetic", "i.i.d. Gaussian noise (px, per coordinate) added to the exact corner projections"),
     "image_gray": ("render", "i.i.d. Gaussian noise (8-bit grey levels) added to the rendered images before detection"),
 }
+# Beyond these a level is a typo: a corner moved by 100 px per coordinate is no corner of its square,
+# and an 8-bit image's whole range is 255 grey levels.
+NOISE_MAX = {"corner_px": 100.0, "image_gray": 255.0}
 
 
 TRUTH = "truth"
@@ -306,9 +309,10 @@ def _parse_axis(key, values, where: str, meths: list[str], source: str) -> Axis:
         needs = NOISE_KEYS[what][0]
         if source != needs:
             raise SweepError(f"{w}: applies to source = \"{needs}\" ({NOISE_KEYS[what][1]}); this sweep's source is \"{source}\"")
+        hi = NOISE_MAX[what]
         for v in values:
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
-                raise SweepError(f"{w}: {v!r} is not a noise level; give finite numbers >= 0")
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or not 0 <= v <= hi:
+                raise SweepError(f"{w}: {v!r} is not a noise level; give finite numbers from 0 to {hi:g} ({NOISE_KEYS[what][1]})")
         return Axis(key, values, "noise", option=what)
     if head == "method":
         parts = key.split(".")

@@ -181,7 +181,10 @@ def set_aside(results: Path, keys: set[str], out: Path, stale: str, finished: se
 
 
 def read_results(out: str | Path) -> pd.DataFrame:
-    """DIR/results as one DataFrame (what ``pandas.read_parquet(DIR / "results")`` gives)."""
+    """DIR/results' result files as one DataFrame (what ``pandas.read_parquet(DIR / "results")`` gives
+    while the folder holds only them): any other file a user put there (notes, a CSV) is not read."""
     import pandas as pd
 
-    return pd.read_parquet(Path(out) / "results")
+    results = Path(out) / "results"
+    files = sorted(str(p) for p in results.glob("*.parquet"))
+    return pd.read_parquet(files if files else results)

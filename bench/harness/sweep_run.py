@@ -104,6 +104,22 @@ class SweepRun:
     figures: list[Path]
 
 
+def _refuse_foreign_folder(out: Path) -> None:
+    """A sweep writes its summary.csv, figures and provenance.json into a new or empty folder or a
+    sweep's own (its sweep.json there), never over files of the same names that someone else put there."""
+    from uwbench.core.locks import LOCK_NAME
+
+    if not out.is_dir() or (out / "sweep.json").is_file():
+        return
+    # An empty results/ is what a run killed before it wrote sweep.json leaves.
+    theirs = sorted(p.name for p in out.iterdir() if p.name != LOCK_NAME
+                    and not (p.name == "results" and p.is_dir() and not any(p.iterdir())))
+    if theirs:
+        shown = ", ".join(theirs[:3]) + (", ..." if len(theirs) > 3 else "")
+        raise SweepError(f"--out {out}: holds files that are not a sweep's ({shown}) and no sweep.json; run the sweep into "
+                         "a new or empty folder, or into the folder of an earlier run of it")
+
+
 def run_sweep(sweep: Sweep | str | Path, out: str | Path | None = None, *, captures: str | Path = "captures",
               workers: int | None = None, scheduler: str | None = None, resume: bool = False, progress: bool = True,
               stale: str = "move", timings: dict | None = None, figures: bool = True, pool=None,
@@ -130,6 +146,7 @@ def run_sweep(sweep: Sweep | str | Path, out: str | Path | None = None, *, captu
     out = Path(out) if out else Path("sweeps") / sweep.name
     n_tasks = sweep.check_size(max_tasks)
     definition = sweep.definition()
+    _refuse_foreign_folder(out)
     if resume:
         prev = out / "sweep.json"
         if not prev.is_file():

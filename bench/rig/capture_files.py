@@ -13,9 +13,19 @@ from uwbench.core.files import sha256_file
 from uwbench.scenes.capture import CACHE_FILE, read_manifest
 
 
+def imread_or_raise(path: str | Path) -> np.ndarray | None:
+    """cv2.imread (None where it cannot decode), with OpenCV's refusals as a CaptureError naming the file:
+    a header claiming more pixels than OpenCV decodes (CV_IO_MAX_IMAGE_PIXELS) raises rather than allocating."""
+    try:
+        return cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    except cv2.error as exc:
+        raise CaptureError(f"{path}: OpenCV refuses to decode it ({(exc.err or str(exc)).strip()}: its header claims "
+                           "more pixels than an image can have, or it is corrupt); re-export it or remove it") from None
+
+
 def read_linear(path: str | Path) -> np.ndarray:
     """A stored image as float32 in [0, 1] (16-bit or 8-bit PNG, single channel or RGB)."""
-    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    img = imread_or_raise(path)
     if img is None:
         why = "missing" if not Path(path).is_file() else "not an image OpenCV can decode"
         raise CaptureError(f"{path}: cannot read the image ({why}); restore it or re-render the capture")

@@ -20,7 +20,8 @@ def load_capture_meta(capture_dir: str | Path) -> dict:
     capture_dir = Path(capture_dir)
     path = capture_dir / "capture.json"
     if not path.is_file():
-        raise CaptureError(f"{capture_dir} is not a capture: capture.json is missing (run `uwbench render` first)")
+        raise CaptureError(f"{capture_dir} is not a capture: capture.json is missing (run `uwbench render` for a render, "
+                           "or `uwbench import` for your own photos, first)")
     try:
         meta = read_json(path)
     except ValueError as exc:

@@ -16,9 +16,9 @@ import sys
 import tempfile
 from pathlib import Path
 
-import cv2
 import numpy as np
 
+from uwbench.bench.rig.capture_files import imread_or_raise
 from uwbench.bench.rig.detect import FIRST_SQUARES, CaptureError
 from uwbench.core import contracts
 from uwbench.core.errors import DataError
@@ -224,11 +224,11 @@ def _decode(path: Path) -> tuple[np.ndarray | None, str]:
         sys.stderr.flush()
         saved = os.dup(2)
     except (OSError, ValueError):  # no stderr to catch: decode without the check
-        return cv2.imread(str(path), cv2.IMREAD_UNCHANGED), ""
+        return imread_or_raise(path), ""
     with tempfile.TemporaryFile() as caught:
         os.dup2(caught.fileno(), 2)
         try:
-            img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+            img = imread_or_raise(path)
         finally:
             os.dup2(saved, 2)
             os.close(saved)

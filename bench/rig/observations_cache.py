@@ -11,7 +11,8 @@ import threading
 from pathlib import Path
 
 from uwbench.bench.rig.capture_detection import detect_capture_variants
-from uwbench.bench.rig.capture_files import manifest_key
+from uwbench.bench.rig.capture_files import manifest_key, verify_capture
+from uwbench.bench.rig.capture_meta import load_capture_meta
 from uwbench.bench.rig.source_record import detector_revision, observation_source, photo_digests
 from uwbench.core.files import read_json, sha256_file
 from uwbench.core.locks import entry_lock
@@ -52,6 +53,9 @@ def stale_reason(capture_dir: str | Path, obs_path: str | Path) -> str:
         return f"{obs_path} was detected from another render of {capture_dir} (capture key {str(src.get('capture_key'))[:12]}, now {key[:12]})"
     if src.get("detector_revision") != detector_revision():
         return f"{obs_path} was made by another detector ({src.get('detector_revision')}; now {detector_revision()})"
+    # The key is the render's; an image edited, truncated or removed since is caught by its digest
+    # (CaptureError naming it): its corners in obs_path no longer describe the folder.
+    verify_capture(capture_dir, load_capture_meta(capture_dir))
     return ""
 
 

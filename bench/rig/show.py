@@ -208,6 +208,9 @@ def camera_mismatch(calib: Calibration, cameras: dict[str, tuple[int, int]]) -> 
 def check_observations_match(calib: Calibration, obs, obs_path, cal_path) -> None:
     """Refuse observations of another rig or image size: their residuals against this calibration are nonsense."""
     why = camera_mismatch(calib, {c["name"]: tuple(c["image_size"]) for c in obs.cameras})
+    if not why:
+        why = next((f"has {len(obs.views(s))} {s} views, the calibration {len(views)}"
+                    for s, views in calib.views.items() if views and len(obs.views(s)) != len(views)), None)
     if why:
         raise DataError(f"{obs_path}: {why}; these observations are not the ones {cal_path} was made from: pass its own "
                         "with --observations")

@@ -87,6 +87,9 @@ INDEX_RANGE = (1.0, 3.0)
 # t_mm: a flat port's glass, tens of mm even at full ocean depth. d0_mm: a port's inner face is tens
 # of mm from the lens, but one air|water plane below a camera array (shared_interface) can be metres away.
 LENGTH_MAX_MM = {"t_mm": 500.0, "d0_mm": 5000.0}
+# An image side: the largest sensors (line scan aside) are about 20 000 px wide; a size over this
+# is a typo, and sizes the arrays every reader allocates for the image.
+IMAGE_SIDE_MAX_PX = 100_000
 
 
 def in_range(v, lo: float, hi: float) -> bool:
@@ -103,7 +106,8 @@ BOARD_RULES = (
 )
 CAMERA_RULES = (
     Rule("name", "a non-empty string", lambda v: isinstance(v, str) and bool(v)),
-    Rule("image_size", "[width, height] in pixels", lambda v: isinstance(v, list) and len(v) == 2 and all(is_int(x) and x > 0 for x in v)),
+    Rule("image_size", f"[width, height] in pixels, integers from 1 to {IMAGE_SIDE_MAX_PX}",
+         lambda v: isinstance(v, list) and len(v) == 2 and all(is_int(x) and 0 < x <= IMAGE_SIDE_MAX_PX for x in v)),
 )
 PRIOR_RULES = {
     **{k: Rule(k, f"a refractive index from {INDEX_RANGE[0]:g} to {INDEX_RANGE[1]:g} (air 1.0, water 1.333, glass about 1.5)",
@@ -148,6 +152,9 @@ def check_priors(priors, where: str = "priors") -> dict:
         priors = {}
     if not isinstance(priors, dict):
         raise ContractError(where, "must be an object {n_air, n_glass, n_water[, t_mm, d0_mm, shared_interface]}")
+    unknown = sorted(str(k) for k in priors if k not in PRIOR_RULES)
+    if unknown:  # a misspelt prior (t_m) would be ignored, the calibration run without it
+        raise ContractError(f"{where}.{unknown[0]}", f"is not a prior; the priors are {', '.join(PRIOR_RULES)}")
     out = dict(priors)
     for key in INDEX_PRIORS:
         out.setdefault(key, DEFAULT_PRIORS[key])

@@ -38,6 +38,11 @@ def atomic_write_bytes(path: str | Path, data: bytes) -> None:
     asked to write.
     """
     path = Path(path)
+    # A rename over a device, pipe or socket would replace it by a regular file (as root, /dev/null
+    # or /dev/full itself): only a regular file (or a link, which the rename replaces) is written over.
+    if path.exists() and not path.is_symlink() and not path.is_file():
+        kind = "a folder" if path.is_dir() else "not a regular file (a device, pipe or socket)"
+        raise DataError(f"cannot write {path}: it is {kind}; give the path of a new or regular file")
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
         fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
