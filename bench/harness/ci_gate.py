@@ -72,15 +72,16 @@ def ci_specs() -> list:
             _spec("aquacal-2cam", scale=0.5, water=6, air=4)]
 
 
+def ci_scene_specs() -> list[tuple]:
+    """(spec, methods) of every scene the ci experiment scores; the spec names are the baseline's scenes."""
+    mono, stereo, peer = ci_specs()
+    # Without the optional package its gated values are reported as not checked (bench.harness.regress), not run.
+    return [(mono, MONO_METHODS), (stereo, STEREO_METHODS), (peer, [m for m in CI_PEER_METHODS if m in available_methods()])]
+
+
 def ci(ctx: Context) -> pd.DataFrame:
     """Small images, few views, every method: the numbers `uwbench regress` compares (sun_ga: median of CI_GA_SEEDS)."""
-    mono, stereo, peer = ci_specs()
-    scenes = [
-        (scene(ctx, mono), MONO_METHODS),
-        (scene(ctx, stereo), STEREO_METHODS),
-        # Without the optional package its gated values are reported as not checked (bench.harness.regress), not run.
-        (scene(ctx, peer), [m for m in CI_PEER_METHODS if m in available_methods()]),
-    ]
+    scenes = [(scene(ctx, spec), methods) for spec, methods in ci_scene_specs()]
     seeds = {"sun_ga": CI_GA_SEEDS}
     jobs = {}
     for sc, methods in scenes:
