@@ -133,12 +133,12 @@ def test_gate_fails_when_the_baseline_claims_better_accuracy(gate):
 
 def test_gate_fails_when_a_method_stops_converging_or_a_value_disappears(gate):
     now, root, baseline = gate
-    data = json.loads(baseline.read_text())
-    data["values"].append({"scene": "nowhere", "method": "zhang", "metric": "reprojection_px@train", "value": 0.1, "tolerance": 0.01})
-    copy = root / "missing.json"
-    copy.write_text(json.dumps(data))
-    dropped = [dict(r, value=0.0) if (r["method"], r["metric"]) == ("liu_4d", "converged") else r for r in now]
-    code, text = _check(dropped, copy)
+    # A gated value this run no longer produces (zhang's train reprojection), and a method that stops converging.
+    gone = ("zhang", "reprojection_px@train")
+    assert any((r["method"], r["metric"]) == gone for r in now)
+    dropped = [dict(r, value=0.0) if (r["method"], r["metric"]) == ("liu_4d", "converged") else r for r in now
+               if (r["method"], r["metric"]) != gone]
+    code, text = _check(dropped, baseline)
     assert code == 1 and "missing" in text and "no longer converges" in text
 
 

@@ -242,6 +242,10 @@ def load_baseline(path: str | Path) -> dict:
                             f"(got {values!r:.40}); {fix}")
     seen = set()
     metrics, known_methods, scenes = gateable()
+    gate = data.get("gate")
+    if isinstance(gate, dict) and isinstance(gate.get("scenes"), list) and isinstance(gate.get("method"), str):
+        # One method's baseline (`uwbench regress --method`): its own method and scenes, which bench.harness.method_gate checks
+        scenes, known_methods = {str(s) for s in gate["scenes"]}, known_methods | {gate["method"]}
     for i, v in enumerate(values):
         where = f"{p}: values[{i}]"
         if not isinstance(v, dict):
@@ -262,7 +266,8 @@ def load_baseline(path: str | Path) -> dict:
         if v["method"] not in known_methods:
             raise BaselineError(f"{where}.method: {v['method']!r} is not a method ({', '.join(sorted(known_methods))}); {fix}")
         if v["scene"] not in scenes:
-            raise BaselineError(f"{where}.scene: {v['scene']!r} is not a scene of the ci experiment ({', '.join(sorted(scenes))}); {fix}")
+            raise BaselineError(f"{where}.scene: {v['scene']!r} is not a scene {'the gate records' if gate else 'of the ci experiment'} "
+                                f"({', '.join(sorted(scenes))}); {fix}")
         key = tuple(v[k] for k in _KEYS)
         if key in seen:
             raise BaselineError(f"{where}: {'/'.join(key)} appears twice; {fix}")
