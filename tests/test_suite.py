@@ -97,7 +97,7 @@ def test_the_leaderboard_puts_a_submission_beside_the_builtins(results, tmp_path
     assert set(rows) == {"zhang", "sun_ga", "refractive_ba", "my-opencv (submitted)"}
     # The submission is zhang's own cameras: its cell equals zhang's.
     assert rows["my-opencv (submitted)"][0] == rows["zhang"][0] and rows["my-opencv (submitted)"][1] == "—"
-    assert rows["sun_ga"][1] == "n/a" and "sun_ga on small-stereo: MethodError" in text
+    assert rows["sun_ga"][1] == "declined" and "sun_ga on small-stereo: MethodError" in text
     records = load_scores(res)
     ba = next(r for r in records if r["method"] == "refractive_ba" and r["task"] == "small-stereo")
     assert rows["refractive_ba"][1] != "—" and float(rows["refractive_ba"][1]) == pytest.approx(headline_value(ba["rows"], "stereo"), rel=0.05)

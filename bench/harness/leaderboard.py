@@ -110,8 +110,9 @@ def leaderboard_table(records: list[dict], version: str) -> tuple[list[str], lis
                 row.append("")
             elif not finite:
                 why = recs[0].get("reason") or "no headline metric in its rows"
-                # A MethodError is the method declining data it does not model (one camera, glass, ...): not a failure.
-                row.append("n/a" if why.startswith("MethodError") else "failed")
+                # A MethodError is the method declining data it does not model or cannot support (one camera, glass,
+                # a degenerate solve it detects): its reason, not a failed fit.
+                row.append("declined" if why.startswith("MethodError") else "failed")
                 notes.append(f"{name} on {task}: {why}")
             elif len(recs) > 1:
                 row.append(fmt_spread(finite))
